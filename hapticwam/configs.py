@@ -1,0 +1,125 @@
+"""Typed configs for every component and the named profiles ``ci``, ``quick``, ``paper``.
+
+One code path: a profile only changes sizes and counts.  ``get_profile(name)`` returns a
+fresh :class:`ExperimentConfig`; ``ExperimentConfig.replace(section, **kw)`` derives a
+variant without mutating the original.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from hapticwam.data import schema
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulated rig: rates, sensor resolution, noise, safety guard."""
+    tactile_grid: tuple[int, int] = (48, 36)   # (W, H) taxels per fingertip
+    rgb_size: tuple[int, int] = (64, 64)       # (H, W) of the static scene camera
+    render: bool = True                        # render RGB + gel images (False: physics/tactile only)
+    episode_seconds: float = 14.0              # hard cap on an episode
+    wrench_noise_std: float = 0.02             # relative noise on the "motor current" effort signal
+    wrench_filter_hz: float = 8.0              # first-order low-pass cutoff of the wrench estimate
+    guard_force_n: float = 60.0                # tactile safety guard: pinch force cutoff
+    guard_action: str = "open"                 # "open" the gripper or "halt" the arm when tripped
+    gripper_force_limit_n: float = 80.0        # actuator force range of the gripper
+    tactile_noise_std: float = 0.03            # relative noise of the per-taxel (uncalibrated) force field
+    tactile_bias: float = 0.05                 # multiplicative gain error of the per-taxel force field
+
+    def __post_init__(self):
+        _check(tuple(self.tactile_grid) in [tuple(g) for g in schema.TACTILE_GRIDS.values()]
+               or (self.tactile_grid[0] >= 4 and self.tactile_grid[1] >= 3),
+               f"SimConfig.tactile_grid must be (W, H) with W >= 4, H >= 3, got {self.tactile_grid}")
+        _check(self.rgb_size[0] % 8 == 0 and self.rgb_size[1] % 8 == 0,
+               f"SimConfig.rgb_size must be multiples of 8 (VAE downsampling), got {self.rgb_size}")
+        _check(self.guard_action in ("open", "halt"),
+               f"SimConfig.guard_action must be 'open' or 'halt', got {self.guard_action!r}")
+        _check(self.episode_seconds > 1.0, f"SimConfig.episode_seconds must be > 1, got {self.episode_seconds}")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Demonstration counts per task and the validation split."""
+    nominal: int = 250
+    failures: int = 35
+    seed: int = 0                 # base seed; episode i of a task uses seed + i
+    workers: int = 1
+    val_fraction: float = 0.11    # of nominal episodes (paper: 94 of 855 episodes)
+
+    def __post_init__(self):
+        _check(self.nominal >= 0 and self.failures >= 0, "CollectConfig counts must be >= 0")
+        _check(0.0 <= self.val_fraction < 1.0, f"CollectConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """Training-window timing (paper, Training and Inference) and event thresholds."""
+    n_future_frames: int = 12          # future RGB targets
+    frame_hz: float = 4.0              # 12 frames at 4 Hz = 3 s
+    contact_offsets: tuple[float, ...] = (1.0, 2.0, 3.0)   # contact targets after the anchor (s)
+    n_actions: int = 16                # action targets at 0.1 .. 1.6 s
+    action_hz: float = 10.0
+    wrench_history: int = 32           # last k controller ticks (0.256 s at 125 Hz)
+    contact_force_n: float = 0.5       # resultant normal force above which a finger is in contact
+    slip_threshold: float = 0.3        # slip score above which a held contact is "slip"
+    windows_per_episode: int = 8       # paper: eight windows per episode
+
+    def __post_init__(self):
+        _check(self.n_future_frames % 4 == 0, "WindowConfig.n_future_frames must be a multiple of 4 (VAE temporal groups)")
+        _check(len(self.contact_offsets) >= 1, "WindowConfig.contact_offsets must not be empty")
+        _check(self.wrench_history >= 1, "WindowConfig.wrench_history must be >= 1")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str
+    sim: SimConfig = field(default_factory=SimConfig)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    window: WindowConfig = field(default_factory=WindowConfig)
+
+    def replace(self, section: str | None = None, **changes) -> "ExperimentConfig":
+        """A copy with ``changes`` applied to ``section`` (or to top-level fields)."""
+        if section is None:
+            return dataclasses.replace(self, **changes)
+        if not hasattr(self, section):
+            raise ValueError(f"ExperimentConfig has no section {section!r}")
+        return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **changes)})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _ci() -> ExperimentConfig:
+    return ExperimentConfig(
+        name="ci",
+        collect=CollectConfig(nominal=2, failures=1, seed=0, workers=1),
+    )
+
+
+def _quick() -> ExperimentConfig:
+    return ExperimentConfig(
+        name="quick",
+        collect=CollectConfig(nominal=16, failures=3, seed=0, workers=2),
+    )
+
+
+def _paper() -> ExperimentConfig:
+    return ExperimentConfig(
+        name="paper",
+        collect=CollectConfig(nominal=250, failures=35, seed=0, workers=8),
+    )
+
+
+PROFILES = {"ci": _ci, "quick": _quick, "paper": _paper}
+
+
+def get_profile(name: str) -> ExperimentConfig:
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}; expected one of {sorted(PROFILES)}")
+    return PROFILES[name]()
