@@ -1,0 +1,187 @@
+"""The shared executor: 10 Hz action chunks -> 125 Hz pose targets -> joint servo.
+
+Every policy (expert, teacher, student, Diffusion Policy) drives the rig through this
+one executor, so safety guards and timing are identical across models.
+
+* An action row is ``[dpos (3, m), drotvec (3, rad), aperture (1, m)]``: the pose delta
+  is applied to the executor's current end-effector *target* (position added, rotation
+  composed on the left in the base frame); the aperture is absolute.
+* Between two actions (0.1 s) the target is interpolated linearly (slerp for rotation)
+  at the 125 Hz controller rate; damped-least-squares IK turns it into joint targets for
+  the joint position servos, which run with gravity compensation routed through the
+  actuators (``actuatorgravcomp``).
+* The gripper aperture command is rate limited (Robotiq-like closing speed).
+* Tactile safety guard: when the measured pinch force exceeds ``guard_force_n`` the
+  guard trips and either opens the gripper or halts the arm (``guard_action``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from hapticwam.configs import SimConfig
+from hapticwam.data import schema
+from hapticwam.sim.scene import Scene
+
+CONTROL_DT = 1.0 / schema.RATES["robot"]      # 8 ms
+ACTION_DT = 1.0 / schema.RATES["action"]      # 100 ms
+GRIPPER_SPEED = 0.06                           # m/s of aperture change
+MAX_STEP_POS = 0.05                            # m per action, larger deltas are clipped
+MAX_STEP_ROT = 0.5                             # rad per action
+
+
+def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(rv))
+    if th < 1e-12:
+        return np.eye(3)
+    k = rv / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+
+
+def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).reshape(-1))
+    if q[0] < 0:
+        q = -q
+    s = np.linalg.norm(q[1:])
+    if s < 1e-12:
+        return np.zeros(3)
+    return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
+
+
+def mat_to_quat(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).reshape(-1))
+    return q
+
+
+def slerp_mat(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
+    return rotvec_to_mat(s * mat_to_rotvec(R1 @ R0.T)) @ R0
+
+
+class IK:
+    """Damped least-squares IK on the TCP site, on a private MjData."""
+
+    def __init__(self, scene: Scene, damping: float = 1e-4, iters: int = 3):
+        self.scene, self.damping, self.iters = scene, damping, iters
+        self.data = mujoco.MjData(scene.model)
+        self._jp = np.zeros((3, scene.model.nv))
+        self._jr = np.zeros((3, scene.model.nv))
+
+    def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m, d, s = self.scene.model, self.data, self.scene
+        d.qpos[s.arm_qpos] = q
+        mujoco.mj_kinematics(m, d)
+        return d.site_xpos[s.tcp_site].copy(), d.site_xmat[s.tcp_site].reshape(3, 3).copy()
+
+    def solve(self, pos: np.ndarray, R: np.ndarray, q_init: np.ndarray) -> tuple[np.ndarray, float]:
+        """Joint angles reaching (pos, R) starting from ``q_init``; returns (q, position residual m)."""
+        m, d, s = self.scene.model, self.data, self.scene
+        q = q_init.copy()
+        err_p = np.inf
+        for _ in range(self.iters):
+            p, Rc = self.fk(q)
+            err_p_vec = pos - p
+            err_r = mat_to_rotvec(R @ Rc.T)
+            err_p = float(np.linalg.norm(err_p_vec))
+            if err_p < 1e-5 and np.linalg.norm(err_r) < 1e-4:
+                break
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_jacSite(m, d, self._jp, self._jr, s.tcp_site)
+            J = np.vstack([self._jp[:, s.arm_dof], self._jr[:, s.arm_dof]])     # (6, 6)
+            e = np.concatenate([err_p_vec, err_r])
+            dq = J.T @ np.linalg.solve(J @ J.T + self.damping * np.eye(6), e)
+            q = q + dq
+        p, _ = self.fk(q)
+        return q, float(np.linalg.norm(pos - p))
+
+
+@dataclass
+class GuardState:
+    tripped: bool = False
+    trip_time: float = float("nan")
+    peak_force: float = 0.0
+
+
+class Executor:
+    """Holds the pose/aperture targets and turns them into actuator commands."""
+
+    def __init__(self, scene: Scene, cfg: SimConfig):
+        self.scene, self.cfg = scene, cfg
+        self.ik = IK(scene)
+        self.reset(np.zeros(6), schema.GRIPPER_MAX)
+
+    # --- state ---------------------------------------------------------------------
+    def reset(self, q0: np.ndarray, aperture: float, pos: np.ndarray | None = None,
+              R: np.ndarray | None = None) -> None:
+        if pos is None or R is None:
+            pos, R = self.ik.fk(q0)
+        self.q_des = q0.copy()
+        self.pos_from = self.pos_to = pos.copy()
+        self.R_from = self.R_to = R.copy()
+        self.t_from = 0.0
+        self.aperture_target = float(aperture)
+        self.aperture_cmd = float(aperture)
+        self.guard = GuardState()
+        self.ik_residual = 0.0
+
+    @property
+    def target_pos(self) -> np.ndarray:
+        return self.pos_to
+
+    @property
+    def target_R(self) -> np.ndarray:
+        return self.R_to
+
+    def set_action(self, action: np.ndarray, t: float) -> None:
+        """Apply one 10 Hz action row at time ``t`` (s)."""
+        a = np.asarray(action, dtype=float).reshape(-1)
+        if a.shape != (schema.ACTION_DIM,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be {schema.ACTION_DIM} finite numbers "
+                             f"[dpos(3), drotvec(3), aperture], got {np.asarray(action).tolist()}")
+        dpos = a[:3]
+        n = np.linalg.norm(dpos)
+        if n > MAX_STEP_POS:
+            dpos = dpos * (MAX_STEP_POS / n)
+        drot = a[3:6]
+        n = np.linalg.norm(drot)
+        if n > MAX_STEP_ROT:
+            drot = drot * (MAX_STEP_ROT / n)
+        # start the new segment from where the interpolation is now
+        self.pos_from, self.R_from = self._interp(t)
+        self.t_from = t
+        if self.guard.tripped and self.cfg.guard_action == "halt":
+            self.pos_to, self.R_to = self.pos_from.copy(), self.R_from.copy()
+        else:
+            self.pos_to = self.pos_to + dpos
+            self.R_to = rotvec_to_mat(drot) @ self.R_to
+        self.aperture_target = float(np.clip(a[6], 0.0, schema.GRIPPER_MAX))
+
+    def _interp(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        s = float(np.clip((t - self.t_from) / ACTION_DT, 0.0, 1.0))
+        return self.pos_from + s * (self.pos_to - self.pos_from), slerp_mat(self.R_from, self.R_to, s)
+
+    # --- 125 Hz tick ----------------------------------------------------------------
+    def control_tick(self, data: mujoco.MjData, t: float, pinch_force: float) -> None:
+        """Write actuator commands for time ``t`` given the latest measured pinch force (N)."""
+        s = self.scene
+        self.guard.peak_force = max(self.guard.peak_force, pinch_force)
+        if not self.guard.tripped and pinch_force > self.cfg.guard_force_n:
+            self.guard.tripped, self.guard.trip_time = True, t
+        pos, R = self._interp(t)
+        self.q_des, self.ik_residual = self.ik.solve(pos, R, self.q_des)
+        data.ctrl[s.arm_actuators] = self.q_des
+        target = self.aperture_target
+        if self.guard.tripped and self.cfg.guard_action == "open":
+            target = schema.GRIPPER_MAX
+        step = GRIPPER_SPEED * CONTROL_DT
+        self.aperture_cmd += float(np.clip(target - self.aperture_cmd, -step, step))
+        data.ctrl[s.gripper_actuator] = self.aperture_cmd
+
+    def tracking_error(self, data: mujoco.MjData, t: float) -> float:
+        """Distance (m) between the interpolated TCP target and the actual TCP."""
+        pos, _ = self._interp(t)
+        return float(np.linalg.norm(pos - data.site_xpos[self.scene.tcp_site]))

@@ -1,0 +1,277 @@
+"""Gymnasium-style environment of the simulated rig: ``make_env(task)``.
+
+``reset(seed=...)`` draws the seed's hidden physics and start pose; ``step(action)``
+applies one 10 Hz action row ``[dpos(3), drotvec(3), aperture]`` through the shared
+executor and advances 50 physics steps (0.1 s).  Inside a step the streams run at their
+native rates on the physics clock: controller/wrench/object at 125 Hz, tactile at 8 Hz,
+scene RGB at 15 Hz.
+
+Observations (dict):
+
+* student keys: ``rgb`` uint8 (H, W, 3), ``robot_state`` float32 (16,), ``wrench_hist``
+  float32 (k, 6), ``prev_action`` float32 (7,), ``t`` float, ``task`` str
+* teacher extras: ``gel`` uint8 (2, Hg, Wg, 3), ``fields`` float32 (2, 8, Hg, Wg),
+  ``fields_prev`` (the previous tactile tick), ``contact_state`` float32 (2, 11)
+
+With ``record=True`` every stream is kept and :meth:`HapticEnv.episode_arrays` returns
+them in the dataset format of :mod:`hapticwam.data.schema`.
+"""
+from __future__ import annotations
+
+from collections import deque
+
+import mujoco
+import numpy as np
+
+from hapticwam.configs import SimConfig
+from hapticwam.data import schema
+from hapticwam.sim import tactile as tactile_mod
+from hapticwam.sim import tasks as tasks_mod
+from hapticwam.sim import ur3
+from hapticwam.sim.controller import Executor, mat_to_quat
+from hapticwam.sim.scene import CAMERA_NAME, build_scene
+from hapticwam.sim.wrench import ArmWrenchEstimator
+
+STEPS_PER_TICK = int(round(1.0 / schema.RATES["robot"] / schema.PHYSICS_DT))       # 4
+STEPS_PER_ACTION = int(round(1.0 / schema.RATES["action"] / schema.PHYSICS_DT))    # 50
+HOME_TCP = np.array([0.30, -0.02, 0.22])     # start pose of the TCP (m), tool pointing down
+HOME_APERTURE = 0.080
+
+
+def robot_state_vector(ee_pos: np.ndarray, ee_R: np.ndarray, aperture: float, q: np.ndarray) -> np.ndarray:
+    """The 16-dim model state: ee position, first two columns of R, aperture, joints."""
+    return np.concatenate([ee_pos, ee_R[:, 0], ee_R[:, 1], [aperture], q]).astype(np.float32)
+
+
+def tool_down_rotation(yaw: float) -> np.ndarray:
+    """Tool frame with z pointing down and the finger axis (tool y) at ``yaw`` in the plane."""
+    y = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+    z = np.array([0.0, 0.0, -1.0])
+    x = np.cross(y, z)
+    return np.stack([x, y, z], axis=1)
+
+
+class _Streams:
+    """Per-stream lists of (t, fields) that become the episode arrays."""
+
+    def __init__(self):
+        self.t: dict[str, list] = {k: [] for k in ("robot", "wrench", "object", "action", "rgb", "tactile")}
+        self.v: dict[str, list] = {}
+
+    def add(self, stream: str, t: float, **fields) -> None:
+        self.t[stream].append(t)
+        for k, val in fields.items():
+            self.v.setdefault(f"{stream}/{k}", []).append(val)
+
+    def arrays(self, spec: dict) -> dict[str, np.ndarray]:
+        out = {f"{s}/t": np.asarray(ts, dtype=np.float64) for s, ts in self.t.items() if ts}
+        for key, vals in self.v.items():
+            shape, dtype = spec[key]
+            out[key] = np.asarray(vals).astype(dtype).reshape((len(vals),) + tuple(shape))
+        return out
+
+
+class HapticEnv:
+    """The simulated UR3 tactile rig for one task."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": schema.RATES["rgb"]}
+
+    def __init__(self, task: str, cfg: SimConfig | None = None, record: bool = False):
+        if task not in schema.TASKS:
+            raise ValueError(f"make_env: unknown task {task!r}; expected one of {schema.TASKS}")
+        self.task, self.cfg, self.record = task, cfg or SimConfig(), record
+        self.scene = build_scene(task, self.cfg)
+        self.model = self.scene.model
+        self.data = mujoco.MjData(self.model)
+        self.executor = Executor(self.scene, self.cfg)
+        self.wrench = ArmWrenchEstimator(self.scene, self.cfg.wrench_noise_std, self.cfg.wrench_filter_hz)
+        self.tactile = tactile_mod.TactileSensor(self.model, ("left", "right"), tuple(self.cfg.tactile_grid),
+                                                 noise_std=self.cfg.tactile_noise_std, bias=self.cfg.tactile_bias)
+        tactile_mod.disable_sensors(self.model)
+        self.renderer = None
+        if self.cfg.render:
+            h, w = self.cfg.rgb_size
+            self.renderer = mujoco.Renderer(self.model, h, w)
+        self._spec = schema.stream_spec(tuple(self.cfg.tactile_grid), tuple(self.cfg.rgb_size))
+        self.seed = None
+
+    # --- gym API --------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        seed = 0 if seed is None else int(seed)
+        self.seed = seed
+        self.hidden, self.start = tasks_mod.sample_task(self.task, seed)
+        if options and "hidden" in options:
+            self.hidden = tasks_mod.HiddenPhysics(**{**self.hidden.__dict__, **options["hidden"]})
+        tasks_mod.apply_hidden_physics(self.scene, self.hidden)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        R0 = tool_down_rotation(0.0)
+        q0, _ = self.executor.ik.solve(HOME_TCP, R0, ur3.HOME_Q)
+        for _ in range(20):
+            q0, res = self.executor.ik.solve(HOME_TCP, R0, q0)
+        d.qpos[self.scene.arm_qpos] = q0
+        d.qpos[self.scene.finger_qpos] = HOME_APERTURE / 2
+        tasks_mod.place_object(self.scene, d, self.start)
+        mujoco.mj_forward(m, d)
+        self.executor.reset(q0, HOME_APERTURE, HOME_TCP.copy(), R0)
+        self.wrench.reset(seed=seed + 1_000_003)
+        self.tactile.reset(seed=seed + 2_000_003) if _accepts_seed(self.tactile.reset) else self.tactile.reset()
+        self.monitor = tasks_mod.TaskMonitor(self.scene, self.hidden)
+        self.monitor.reset(d)
+        self.step_count = 0
+        self.next_tactile = 0.0
+        self.next_rgb = 0.0
+        self.prev_action = np.array([0, 0, 0, 0, 0, 0, HOME_APERTURE], dtype=np.float32)
+        k = 32
+        self.wrench_hist = deque([np.zeros(6, np.float32)] * k, maxlen=k)
+        self.tactile_last = None
+        self.tactile_prev = None
+        self.rgb_last = None
+        self.pinch_measured = 0.0
+        self.streams = _Streams() if self.record else None
+        self.tracking_errors = []
+        self._advance(0)   # log t = 0 samples (controller tick, tactile, rgb)
+        return self._obs(), self._info()
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        t = self.time
+        self.executor.set_action(a, t)
+        self.prev_action = a.astype(np.float32)
+        if self.streams is not None:
+            self.streams.add("action", t, value=a.astype(np.float32))
+        self._advance(STEPS_PER_ACTION)
+        truncated = self.time >= self.cfg.episode_seconds - 1e-9
+        return self._obs(), 0.0, False, truncated, self._info()
+
+    def close(self):
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+    @property
+    def time(self) -> float:
+        return self.step_count * schema.PHYSICS_DT
+
+    def outcome(self) -> tasks_mod.Outcome:
+        return self.monitor.finish(self.data)
+
+    # --- the physics clock -------------------------------------------------------------
+    def _advance(self, n_steps: int) -> None:
+        m, d = self.model, self.data
+        dt = schema.PHYSICS_DT
+        end = self.step_count + n_steps
+        while True:
+            t = self.step_count * dt
+            if self.step_count % STEPS_PER_TICK == 0:
+                self._control_tick(t)
+            if t >= self.next_tactile - 1e-9:
+                self._tactile_tick(t)
+                self.next_tactile += 1.0 / schema.RATES["tactile"]
+            if self.renderer is not None and t >= self.next_rgb - 1e-9:
+                self._rgb_tick(t)
+                self.next_rgb += 1.0 / schema.RATES["rgb"]
+            if self.step_count >= end:
+                break
+            mujoco.mj_step(m, d)
+            self.step_count += 1
+
+    def _control_tick(self, t: float) -> None:
+        d, s = self.data, self.scene
+        ctrl_dt = STEPS_PER_TICK * schema.PHYSICS_DT
+        self.monitor.tick(d, t, ctrl_dt)
+        w = self.wrench.update(d, ctrl_dt).astype(np.float32)
+        self.wrench_hist.append(w)
+        self.executor.control_tick(d, t, self.pinch_measured)
+        self.tracking_errors.append(self.executor.tracking_error(d, t))
+        if self.streams is not None:
+            ee_pos = d.site_xpos[s.tcp_site].copy()
+            R = d.site_xmat[s.tcp_site].reshape(3, 3)
+            ap = float(d.qpos[s.finger_qpos].sum())
+            q = d.qpos[s.arm_qpos].copy()
+            self.streams.add("robot", t, q=q, qd=d.qvel[s.arm_dof].copy(), ee_pos=ee_pos, ee_quat=mat_to_quat(R),
+                             gripper=[ap], state=robot_state_vector(ee_pos, R, ap, q),
+                             target_pos=self.executor.target_pos.copy())
+            self.streams.add("wrench", t, est=w)
+            self.streams.add("object", t, pos=d.xpos[s.object_body].copy(), quat=d.xquat[s.object_body].copy())
+
+    def _tactile_tick(self, t: float) -> None:
+        tactile_mod.evaluate_sensors(self.model, self.data)
+        r = self.tactile.read(self.model, self.data, render_gel=self.cfg.render)
+        self.tactile_prev = self.tactile_last if self.tactile_last is not None else r
+        self.tactile_last = r
+        st = r.state
+        self.pinch_measured = float(np.nan_to_num(st[:, 2]).mean()) if st[:, 2].min() > 0 else float(st[:, 2].max() / 2)
+        self.monitor.tactile_tick(st)
+        if self.streams is not None:
+            gel = r.gel if r.gel is not None else np.zeros(self._spec["tactile/gel"][0], np.uint8)
+            self.streams.add("tactile", t, fields=r.fields, state=r.state, gel=gel)
+
+    def _rgb_tick(self, t: float) -> None:
+        self.renderer.update_scene(self.data, camera=CAMERA_NAME)
+        self.rgb_last = self.renderer.render().copy()
+        if self.streams is not None:
+            self.streams.add("rgb", t, frames=self.rgb_last)
+
+    # --- observations -------------------------------------------------------------------
+    def robot_state(self) -> np.ndarray:
+        d, s = self.data, self.scene
+        return robot_state_vector(d.site_xpos[s.tcp_site].copy(), d.site_xmat[s.tcp_site].reshape(3, 3),
+                                  float(d.qpos[s.finger_qpos].sum()), d.qpos[s.arm_qpos].copy())
+
+    def _obs(self) -> dict:
+        h, w = self.cfg.rgb_size
+        rgb = self.rgb_last if self.rgb_last is not None else np.zeros((h, w, 3), np.uint8)
+        r, rp = self.tactile_last, self.tactile_prev
+        return {
+            "rgb": rgb,
+            "robot_state": self.robot_state(),
+            "wrench_hist": np.stack(self.wrench_hist).astype(np.float32),
+            "prev_action": self.prev_action.copy(),
+            "t": self.time,
+            "task": self.task,
+            "gel": r.gel if r.gel is not None else np.zeros(self._spec["tactile/gel"][0], np.uint8),
+            "fields": r.fields.astype(np.float32),
+            "fields_prev": rp.fields.astype(np.float32),
+            "contact_state": r.state.astype(np.float32),
+        }
+
+    def _info(self) -> dict:
+        return {"t": self.time, "guard_tripped": self.executor.guard.tripped, "seed": self.seed,
+                "ik_residual": self.executor.ik_residual}
+
+    def privileged(self) -> dict:
+        """State the scripted expert may use (never given to a learned policy)."""
+        d, s = self.data, self.scene
+        return {
+            "object_pos": d.xpos[s.object_body].copy(),
+            "object_R": d.xmat[s.object_body].reshape(3, 3).copy(),
+            "pad_forces": tasks_mod.pad_object_forces(s, d),
+            "hidden": self.hidden,
+            "target_pos": self.executor.target_pos.copy(),
+            "target_R": self.executor.target_R.copy(),
+            "aperture": float(d.qpos[s.finger_qpos].sum()),
+            "target_center": s.target["center"].copy(),
+            "target_floor_z": float(s.target["floor_z"]),
+        }
+
+    def episode_arrays(self) -> dict[str, np.ndarray]:
+        if self.streams is None:
+            raise RuntimeError("episode_arrays() needs make_env(..., record=True)")
+        return self.streams.arrays(self._spec)
+
+    def render(self):
+        return self.rgb_last
+
+
+def _accepts_seed(fn) -> bool:
+    import inspect
+    try:
+        return "seed" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def make_env(task: str, cfg: SimConfig | None = None, record: bool = False) -> HapticEnv:
+    """The rig for ``task`` ("waffles", "carton" or "egg") with Gymnasium-style reset/step."""
+    return HapticEnv(task, cfg, record=record)

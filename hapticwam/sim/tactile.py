@@ -1,0 +1,463 @@
+"""DM-Tac W2L-like optical-tactile fingertip built on MuJoCo's native ``tactile`` sensor.
+
+Two parts:
+
+* :func:`add_tactile_pad` puts one fingertip on a body of an ``MjSpec`` (colliding pad box,
+  face site, hidden non-colliding skin mesh, native tactile sensor);
+* :class:`TactileSensor` turns the native readings plus ``mj_contactForce`` into the
+  schema's per-finger outputs: 8 mechanical fields ``[2, 8, H, W]``, the 11-d contact
+  state ``[2, 11]`` and optionally gel images ``[2, H, W, 3]``.
+
+Evaluation at 8 Hz uses the ``mjDSBL_SENSOR`` trick (:func:`disable_sensors`,
+:func:`evaluate_sensors`, :class:`TactileClock`): every sensor is switched off for the
+physics steps and the tactile stage is computed only on a tactile tick, right after
+``mj_step``, from the same contacts, poses and velocities the step used.
+
+Native sensor facts (MuJoCo 4.0.1, checked by ``tests/sim/test_tactile.py``)
+-------------------------------------------------------------------------------
+* MJCF ``<sensor><tactile name=".." mesh="SKIN_MESH" geom="SKIN_GEOM"/></sensor>``;
+  ``MjSpec``: ``spec.add_sensor(type=mjSENS_TACTILE, objtype=mjOBJ_MESH, objname=mesh,
+  reftype=mjOBJ_GEOM, refname=geom)``.  The mesh is ``mesh.make_plate([rx, ry])``
+  (``builtin="plate"``): ``rx * ry`` vertices at the cell centres of a 2 x 2 square, flat at
+  mesh ``z = -1``; with ``scale = (a, b, sz)`` the taxels lie at ``z = -sz`` of the geom.
+* Stage: ``sensor_needstage == mjSTAGE_VEL`` -> computed by ``mj_sensorVel``.
+* ``sensordata`` holds ``3 * rx * ry`` values, channel-major: penetration depth (m, >= 0),
+  then ``|v_t1|`` and ``|v_t2|`` (m/s, unsigned relative tangential speed along the skin's
+  x and y); taxel index ``ix * ry + iy``.
+* The sensor scans contacts of any geom on the skin's (weld) body and queries the other
+  geom's SDF at every taxel: boxes, ellipsoids, cylinders work; a mesh object needs
+  ``spec.mesh(name).needsdf = True``.
+
+Conventions of the outputs (schema units)
+-----------------------------------------
+Pad frame: x along the 36 mm length, y along the 27 mm width, z the outward face normal
+(into the object), origin at the face centre.  Grid ``[H, W]``: row ``h`` at
+``y = -13.5 mm + (h + 0.5) * 27 / H``, column ``w`` at ``x = -18 mm + (w + 0.5) * 36 / W``.
+
+* resultant wrench ``fx .. tz``: the force and torque the pad applies to the touching
+  object(s), in the pad frame, torque about the face centre (so a squeeze gives fz > 0 and a
+  held object's weight shows as a tangential force opposing gravity).  Exact (calibrated):
+  it is ``mj_contactForce`` summed over the pad geom's contacts.
+* ``depth`` (mm): native penetration depth per taxel; ``mask = depth > depth_threshold``.
+* ``force_x, force_y, force_z`` (N per taxel): the resultant force distributed over the
+  taxels in proportion to depth (Hertz-like pressure ~ indentation), then multiplied by a
+  fixed per-taxel gain ``1 + bias * N(0, 1)`` (seeded) and per-read noise
+  ``1 + noise_std * N(0, 1)``: the "uncalibrated" field.  Its sum matches ``f`` to within
+  that noise/bias band, the resultant itself carries no noise.
+* ``deform_x, deform_y`` (mm): in-plane gel surface displacement: the elastic shear of a
+  gel layer (thickness ``gel_thickness``, shear modulus ``gel_shear_modulus``) under the
+  tangential traction the object exerts on it (``-f_t / taxel area``), plus a radial bulge
+  away from the indentation (``-bulge_gain * gel_thickness * grad(depth)``), both spread
+  by a Gaussian of ``gel_blur_mm`` (the layer distributes load).  The gel is dragged in the
+  direction opposite to the pad's friction force on the object.
+* ``shear_x, shear_y`` (mm): sliding displacement of the object relative to the pad since
+  the previous tick: the native per-taxel tangential speed (sign from the rigid-body
+  relative velocity at the taxel) times the time since the previous read (``tick_dt`` on
+  the first read after :meth:`TactileSensor.reset`).
+* ``slip`` in [0, 1]: ``s_inst = 1 - exp(-v / slip_speed_scale)`` with ``v`` the
+  depth-weighted mean native tangential speed over the contact; stateful peak-hold
+  ``s = max(s_inst, slip_decay * s_prev)`` so a slip burst stays visible for a few ticks;
+  0 and state cleared whenever the pad has no contact.
+* ``area`` (m^2) = taxels in contact x taxel area; ``mask_frac`` = their fraction;
+  ``cop_x, cop_y`` (m) = normal-force-weighted mean of the pad's contact points, NaN
+  without contact.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import mujoco
+import numpy as np
+
+from hapticwam.data import schema
+from hapticwam.sim.gel import GelRenderer
+
+SKIN_GROUP = 5            # hidden geom group of the skin meshes (never render it)
+_SKIN_SCALE_Z = 1e-3      # plate mesh z scale; the taxels sit at z = -_SKIN_SCALE_Z of the skin geom
+_MIN_FORCE = 1e-9         # N; below this a pad counts as out of contact
+
+# ----------------------------------------------------------------------------- model side
+
+
+def add_tactile_pad(spec: mujoco.MjSpec, body: mujoco.MjsBody, name: str, pos, quat,
+                    grid: tuple[int, int] = (48, 36), thickness: float = 0.004,
+                    friction=(1.0, 0.02, 0.001), *, condim: int = 4,
+                    solref=(0.004, 1.0), priority: int = 0,
+                    rgba=(0.15, 0.15, 0.17, 1.0)) -> None:
+    """Add one tactile fingertip to ``body``.
+
+    ``pos`` (body frame, m) is the centre of the contact face and ``quat`` (w, x, y, z) the
+    pad frame: x along the 36 mm length, y along the 27 mm width, z the outward face normal
+    pointing into the grasped object.  Adds, all named from ``name``:
+
+    * geom ``<name>_pad``: colliding box, face 36 x 27 mm at ``pos``, ``thickness`` deep
+      behind it (along -z), ``condim``, ``solref`` (default ``0.004 1``), ``friction``;
+      ``priority`` > 0 makes the pad's contact parameters override the object's;
+    * site ``<name>_face`` at the face centre with the pad frame;
+    * mesh ``<name>_skin`` (builtin plate, ``grid = (W, H)`` taxels) and geom ``<name>_skin``
+      using it: non-colliding, massless, geom group 5, taxels exactly on the face;
+    * sensor ``<name>_tactile``: the native tactile sensor on that skin.
+    """
+    gw, gh = int(grid[0]), int(grid[1])
+    if gw < 2 or gh < 2:
+        raise ValueError(f"add_tactile_pad({name!r}): grid must be (W, H) >= (2, 2), got {grid}")
+    if condim not in (3, 4, 6):
+        raise ValueError(f"add_tactile_pad({name!r}): condim must be 3, 4 or 6, got {condim}")
+    if thickness <= 0:
+        raise ValueError(f"add_tactile_pad({name!r}): thickness must be > 0, got {thickness}")
+    pos = np.asarray(pos, dtype=float)
+    quat = np.asarray(quat, dtype=float)
+    quat = quat / np.linalg.norm(quat)
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, quat)
+    normal = rot.reshape(3, 3)[:, 2]                                  # pad z in the body frame
+    half_x, half_y = schema.PAD_SIZE[0] / 2, schema.PAD_SIZE[1] / 2
+
+    body.add_geom(name=f"{name}_pad", type=mujoco.mjtGeom.mjGEOM_BOX,
+                  size=[half_x, half_y, thickness / 2], pos=pos - normal * thickness / 2,
+                  quat=quat, condim=condim, friction=list(friction), solref=list(solref),
+                  priority=priority, rgba=list(rgba))
+    body.add_site(name=f"{name}_face", pos=pos, quat=quat, size=[0.002, 0.002, 0.002],
+                  group=SKIN_GROUP)
+    mesh = spec.add_mesh(name=f"{name}_skin")
+    mesh.make_plate([gw, gh])
+    mesh.scale = [half_x, half_y, _SKIN_SCALE_Z]
+    body.add_geom(name=f"{name}_skin", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"{name}_skin",
+                  pos=pos + normal * _SKIN_SCALE_Z, quat=quat, contype=0, conaffinity=0,
+                  group=SKIN_GROUP, density=0.0, rgba=[0.9, 0.4, 0.1, 0.5])
+    spec.add_sensor(name=f"{name}_tactile", type=mujoco.mjtSensor.mjSENS_TACTILE,
+                    objtype=mujoco.mjtObj.mjOBJ_MESH, objname=f"{name}_skin",
+                    reftype=mujoco.mjtObj.mjOBJ_GEOM, refname=f"{name}_skin")
+
+
+# ----------------------------------------------------------------------------- 8 Hz evaluation
+
+
+def disable_sensors(model: mujoco.MjModel) -> None:
+    """Switch every sensor off for ordinary physics steps (``mjDSBL_SENSOR``)."""
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+
+
+def evaluate_sensors(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Compute the velocity-stage sensors (the tactile ones) now; call right after ``mj_step``.
+
+    Clears ``mjDSBL_SENSOR``, runs ``mj_sensorVel`` (the stage that computes the native
+    tactile sensor) on the contacts, poses and velocities of the step just taken, then
+    restores the flag as it was.  The tactile values equal those an always-on sensor
+    would have produced in that step.  Other velocity-stage sensors are computed too but
+    read ``qvel`` after integration; position/acceleration-stage sensors are untouched.
+    """
+    flag = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+    was_disabled = model.opt.disableflags & flag
+    model.opt.disableflags &= ~flag
+    try:
+        mujoco.mj_sensorVel(model, data)
+    finally:
+        model.opt.disableflags |= was_disabled
+
+
+class TactileClock:
+    """Decides which physics steps are tactile ticks (``rate_hz``, default 8 Hz).
+
+    ``due(time)`` is True once per period, at the first step whose time reaches the next
+    tick (ticks at ``t0 + k / rate_hz``); :meth:`step` wraps ``mj_step`` and evaluates the
+    sensors on a tick.
+    """
+
+    def __init__(self, rate_hz: float = schema.RATES["tactile"], t0: float = 0.0):
+        if rate_hz <= 0:
+            raise ValueError(f"TactileClock.rate_hz must be > 0, got {rate_hz}")
+        self.rate_hz = float(rate_hz)
+        self.period = 1.0 / self.rate_hz
+        self.reset(t0)
+
+    def reset(self, t0: float = 0.0) -> None:
+        self._k = 0
+        self._t0 = float(t0)
+
+    @property
+    def next_tick(self) -> float:
+        return self._t0 + self._k * self.period
+
+    def due(self, time: float) -> bool:
+        if time + 1e-9 >= self.next_tick:
+            # skip ticks that a long gap jumped over; one reading per call at most
+            self._k = int(np.floor((time + 1e-9 - self._t0) / self.period)) + 1
+            return True
+        return False
+
+    def step(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        """``mj_step``; on a tactile tick also :func:`evaluate_sensors`.  Returns whether it ticked."""
+        mujoco.mj_step(model, data)
+        if self.due(data.time):
+            evaluate_sensors(model, data)
+            return True
+        return False
+
+
+# ----------------------------------------------------------------------------- contact wrench
+
+
+@dataclass
+class PadWrench:
+    """Calibrated contact resultant of one pad, pad frame (see module docstring)."""
+    wrench: np.ndarray        # [6] fx, fy, fz (N), tx, ty, tz (N m) about the face centre
+    cop: np.ndarray           # [2] m, NaN without contact
+    bodies: dict              # body id -> normal force (N) it receives from the pad
+
+
+def pad_contact_wrench(model: mujoco.MjModel, data: mujoco.MjData, pad_geom: int,
+                       face_site: int) -> PadWrench:
+    """Sum ``mj_contactForce`` over the contacts of geom ``pad_geom``, in the pad frame."""
+    rot = data.site_xmat[face_site].reshape(3, 3)                     # columns: pad axes in world
+    centre = data.site_xpos[face_site]
+    force = np.zeros(3)
+    torque = np.zeros(3)
+    cop_acc = np.zeros(2)
+    fn_sum = 0.0
+    bodies: dict[int, float] = {}
+    if data.ncon:
+        geoms = data.contact.geom[:data.ncon]                          # [ncon, 2]
+        hits = np.nonzero((geoms[:, 0] == pad_geom) | (geoms[:, 1] == pad_geom))[0]
+        res = np.zeros(6)
+        for i in hits:
+            con = data.contact[i]
+            if con.efc_address < 0:                                   # inside margin, no constraint
+                continue
+            mujoco.mj_contactForce(model, data, int(i), res)
+            frame = con.frame.reshape(3, 3)                            # rows: normal, t1, t2
+            # contact-frame force acts on geom2; the pad's force on the object:
+            sign = 1.0 if con.geom[0] == pad_geom else -1.0
+            f_w = sign * frame.T @ res[:3]
+            t_w = sign * frame.T @ res[3:] if con.dim > 3 else np.zeros(3)
+            r_w = con.pos - centre
+            f_p = rot.T @ f_w
+            force += f_p
+            torque += rot.T @ (np.cross(r_w, f_w) + t_w)
+            r_p = rot.T @ r_w
+            fn = max(f_p[2], 0.0)
+            cop_acc += fn * r_p[:2]
+            fn_sum += fn
+            other = con.geom[1] if con.geom[0] == pad_geom else con.geom[0]
+            b = int(model.geom_bodyid[other])
+            bodies[b] = bodies.get(b, 0.0) + fn
+    cop = cop_acc / fn_sum if fn_sum > _MIN_FORCE else np.full(2, np.nan)
+    return PadWrench(np.concatenate([force, torque]), cop, bodies)
+
+
+# ----------------------------------------------------------------------------- the sensor
+
+
+@dataclass
+class TactileReading:
+    """One tactile tick for both fingers (finger 0 = left, 1 = right)."""
+    fields: np.ndarray            # [2, 8, H, W] float32, schema.MECH_CHANNELS, mm / N per taxel
+    state: np.ndarray             # [2, 11] float32, schema.CONTACT_STATE
+    gel: np.ndarray | None        # [2, H, W, 3] uint8 RGB, when rendered
+    time: float                   # data.time of the reading (s)
+
+
+@dataclass
+class _Pad:
+    name: str
+    sensor_adr: int
+    pad_geom: int
+    skin_geom: int
+    face_site: int
+    weld_body: int
+
+
+class TactileSensor:
+    """Reads both fingertips from a model built with :func:`add_tactile_pad`.
+
+    ``grid`` is ``(W, H)`` and must match the pads' skins.  ``noise_std`` and ``bias`` are
+    the per-taxel force-field noise and fixed gain error (relative); ``seed`` seeds both.
+    The sensor keeps the previous tick (time, slip score): call :meth:`reset` at episode start.
+    """
+
+    def __init__(self, model: mujoco.MjModel, pad_names=("left", "right"),
+                 grid: tuple[int, int] = (48, 36), noise_std: float = 0.03, bias: float = 0.05,
+                 seed: int = 0, *, tick_dt: float = 1.0 / schema.RATES["tactile"],
+                 depth_threshold: float = 1e-7, slip_speed_scale: float = 0.005,
+                 slip_decay: float = 0.5, gel_thickness: float = 0.003,
+                 gel_shear_modulus: float = 2.0e5, bulge_gain: float = 0.5,
+                 gel_blur_mm: float = 0.75):
+        gw, gh = int(grid[0]), int(grid[1])
+        self.grid = (gw, gh)
+        if noise_std < 0 or bias < 0:
+            raise ValueError(f"TactileSensor: noise_std and bias must be >= 0, got {noise_std}, {bias}")
+        if not 0.0 <= slip_decay < 1.0:
+            raise ValueError(f"TactileSensor.slip_decay must be in [0, 1), got {slip_decay}")
+        self.pads = [self._find_pad(model, n, gw, gh) for n in pad_names]
+        self.noise_std = float(noise_std)
+        self.bias = float(bias)
+        self.seed = int(seed)
+        self.tick_dt = float(tick_dt)
+        self.depth_threshold = float(depth_threshold)
+        self.slip_speed_scale = float(slip_speed_scale)
+        self.slip_decay = float(slip_decay)
+        self._pitch = (schema.PAD_SIZE[0] / gw, schema.PAD_SIZE[1] / gh)      # m per taxel (x, y)
+        self._taxel_area = self._pitch[0] * self._pitch[1]
+        # deformation (mm) per unit traction (Pa): h / G, in mm
+        self._compliance_mm = gel_thickness / gel_shear_modulus * 1e3
+        self._bulge_mm = bulge_gain * gel_thickness * 1e3
+        self._blur_px = gel_blur_mm / (min(self._pitch) * 1e3)
+        xs = (np.arange(gw) + 0.5) * self._pitch[0] - schema.PAD_SIZE[0] / 2
+        ys = (np.arange(gh) + 0.5) * self._pitch[1] - schema.PAD_SIZE[1] / 2
+        self.taxel_x, self.taxel_y = np.meshgrid(xs, ys)                      # [H, W] m, pad frame
+        self._gel = GelRenderer(self.grid, schema.PAD_SIZE)
+        rng = np.random.default_rng(self.seed)
+        # fixed-pattern gain of the uncalibrated force field: [fingers, 3, H, W]
+        self.gain = np.clip(1.0 + self.bias * rng.standard_normal((len(self.pads), 3, gh, gw)),
+                            0.05, None).astype(np.float32)
+        self.reset()
+
+    @classmethod
+    def from_config(cls, model: mujoco.MjModel, sim_cfg, seed: int = 0,
+                    pad_names=("left", "right")) -> "TactileSensor":
+        """Build from a :class:`hapticwam.configs.SimConfig`."""
+        return cls(model, pad_names, tuple(sim_cfg.tactile_grid), sim_cfg.tactile_noise_std,
+                   sim_cfg.tactile_bias, seed)
+
+    @staticmethod
+    def _find_pad(model: mujoco.MjModel, name: str, gw: int, gh: int) -> _Pad:
+        ids = {}
+        for key, obj in (("sensor", mujoco.mjtObj.mjOBJ_SENSOR), ("pad", mujoco.mjtObj.mjOBJ_GEOM),
+                         ("skin", mujoco.mjtObj.mjOBJ_GEOM), ("face", mujoco.mjtObj.mjOBJ_SITE)):
+            full = f"{name}_tactile" if key == "sensor" else f"{name}_{key}"
+            ids[key] = mujoco.mj_name2id(model, obj, full)
+            if ids[key] < 0:
+                raise ValueError(f"TactileSensor: model has no {obj.name[6:].lower()} {full!r} "
+                                 f"(build the pad with add_tactile_pad(..., name={name!r}))")
+        sid = ids["sensor"]
+        if model.sensor_type[sid] != mujoco.mjtSensor.mjSENS_TACTILE:
+            raise ValueError(f"TactileSensor: sensor {name}_tactile is not a tactile sensor")
+        if model.sensor_dim[sid] != 3 * gw * gh:
+            n = model.sensor_dim[sid] // 3
+            raise ValueError(f"TactileSensor: pad {name!r} has {n} taxels but grid {(gw, gh)} "
+                             f"needs {gw * gh}; build the pad with the same grid")
+        weld = int(model.body_weldid[model.geom_bodyid[ids["skin"]]])
+        return _Pad(name, int(model.sensor_adr[sid]), ids["pad"], ids["skin"], ids["face"], weld)
+
+    def reset(self) -> None:
+        """Forget the previous tick (start of an episode)."""
+        self._prev_time: float | None = None
+        self._slip = np.zeros(len(self.pads))
+        self._rng = np.random.default_rng([self.seed, 1])
+
+    # -- per-pad pieces ----------------------------------------------------------------------
+
+    def _native(self, data: mujoco.MjData, pad: _Pad) -> np.ndarray:
+        """Native sensor block -> [3, H, W]: depth (m), |v_x|, |v_y| (m/s)."""
+        gw, gh = self.grid
+        n = gw * gh
+        raw = data.sensordata[pad.sensor_adr:pad.sensor_adr + 3 * n]
+        return raw.reshape(3, gw, gh).transpose(0, 2, 1)
+
+    def relative_velocity(self, model: mujoco.MjModel, data: mujoco.MjData, pad_index: int,
+                          body: int, mask: np.ndarray) -> np.ndarray:
+        """Signed velocity of ``body`` relative to the pad at the masked taxels, pad frame.
+
+        Rigid-body kinematics like the native sensor's (pad velocity at the taxel, object
+        velocity at one reference point, here the object's body origin), signed and
+        projected on the pad's x and y axes -> ``[n, 2]`` (m/s).
+        """
+        pad = self.pads[pad_index]
+        rot = data.site_xmat[pad.face_site].reshape(3, 3)
+        pts = (data.site_xpos[pad.face_site] + self.taxel_x[mask, None] * rot[:, 0]
+               + self.taxel_y[mask, None] * rot[:, 1])                        # [n, 3] world
+        def vel_at(b: int, p: np.ndarray) -> np.ndarray:
+            cv = data.cvel[b]
+            com = data.subtree_com[model.body_rootid[b]]
+            return cv[3:] + np.cross(cv[:3], p - com)
+        v_obj = vel_at(body, data.xpos[body][None, :])                        # [1, 3]
+        v_pad = vel_at(pad.weld_body, pts)                                    # [n, 3]
+        v_rel = v_obj - v_pad                                                 # object w.r.t. pad
+        return v_rel @ rot[:, :2]                                             # [n, 2]
+
+    def _blur(self, field: np.ndarray) -> np.ndarray:
+        if self._blur_px < 0.3:
+            return field
+        return cv2.GaussianBlur(field, (0, 0), self._blur_px, borderType=cv2.BORDER_CONSTANT)
+
+    def _read_pad(self, model, data, f: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        gw, gh = self.grid
+        pad = self.pads[f]
+        fields = np.zeros((schema.N_MECH, gh, gw), dtype=np.float32)          # [8, H, W]
+        state = np.zeros(schema.N_CONTACT_STATE, dtype=np.float32)
+        state[7:9] = np.nan
+        pw = pad_contact_wrench(model, data, pad.pad_geom, pad.face_site)
+        native = self._native(data, pad)                                      # [3, H, W]
+        depth = native[0]
+        mask = depth > self.depth_threshold                                   # [H, W]
+        fz = pw.wrench[2]
+        if fz <= _MIN_FORCE and not mask.any():
+            self._slip[f] = 0.0
+            return fields, state
+        if not mask.any():
+            # point-like contact between taxel centres: the taxel under the CoP registers it
+            ix = int(np.clip((pw.cop[0] + schema.PAD_SIZE[0] / 2) / self._pitch[0], 0, gw - 1))
+            iy = int(np.clip((pw.cop[1] + schema.PAD_SIZE[1] / 2) / self._pitch[1], 0, gh - 1))
+            mask = np.zeros_like(mask)
+            mask[iy, ix] = True
+            weights = mask.astype(np.float64)
+        else:
+            weights = np.where(mask, depth, 0.0)
+            weights /= weights.sum()
+        # distributed force: calibrated resultant shared in proportion to depth
+        true_force = pw.wrench[:3, None, None] * weights[None]                # [3, H, W] N
+        n_on = int(mask.sum())
+        noise = 1.0 + self.noise_std * self._rng.standard_normal((3, n_on))
+        measured = np.zeros((3, gh, gw), dtype=np.float32)
+        measured[:, mask] = true_force[:, mask] * self.gain[f][:, mask] * noise
+        measured[2] = np.maximum(measured[2], 0.0)
+        # deformation: elastic shear under the traction the object puts on the gel + bulge
+        traction = -true_force[:2] / self._taxel_area                         # [2, H, W] Pa
+        depth_mm = (depth * 1e3).astype(np.float32)
+        gy, gx = np.gradient(depth_mm, self._pitch[1] * 1e3, self._pitch[0] * 1e3)
+        deform = self._compliance_mm * traction - self._bulge_mm * np.stack([gx, gy])
+        deform = np.stack([self._blur(deform[0].astype(np.float32)),
+                           self._blur(deform[1].astype(np.float32))])
+        # sliding: native speeds, signed by the rigid-body relative velocity
+        body = max(pw.bodies, key=pw.bodies.get) if pw.bodies else None
+        speed = native[1:, mask]                                              # [2, n]
+        if body is not None:
+            signed = self.relative_velocity(model, data, f, body, mask).T     # [2, n]
+            vel = np.copysign(speed, signed)
+        else:
+            vel = speed
+        shear = np.zeros((2, gh, gw), dtype=np.float32)
+        shear[:, mask] = vel * dt * 1e3
+        fields[0:2] = deform
+        fields[2] = depth_mm
+        fields[3:5] = shear
+        fields[5:8] = measured
+        # contact state
+        w_on = weights[mask]
+        v_slip = float(np.sum(w_on * np.hypot(speed[0], speed[1])))
+        s_inst = 1.0 - np.exp(-v_slip / self.slip_speed_scale)
+        self._slip[f] = max(s_inst, self.slip_decay * self._slip[f])
+        state[0:6] = pw.wrench
+        state[6] = n_on * self._taxel_area
+        state[7:9] = pw.cop
+        state[9] = self._slip[f]
+        state[10] = n_on / (gw * gh)
+        return fields, state
+
+    def read(self, model: mujoco.MjModel, data: mujoco.MjData,
+             render_gel: bool = False) -> TactileReading:
+        """Read both pads from the current ``sensordata`` and contacts (evaluate sensors first)."""
+        gw, gh = self.grid
+        nf = len(self.pads)
+        now = float(data.time)
+        dt = self.tick_dt if self._prev_time is None else max(now - self._prev_time, 0.0)
+        self._prev_time = now
+        fields = np.zeros((nf, schema.N_MECH, gh, gw), dtype=np.float32)
+        state = np.zeros((nf, schema.N_CONTACT_STATE), dtype=np.float32)
+        for f in range(nf):
+            fields[f], state[f] = self._read_pad(model, data, f, dt)
+        gel = None
+        if render_gel:
+            gel = np.stack([self._gel.render(fields[f, 2], fields[f, 0:2]) for f in range(nf)])
+        return TactileReading(fields, state, gel, now)

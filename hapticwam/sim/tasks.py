@@ -1,0 +1,192 @@
+"""Tasks: hidden per-seed physics, start poses and outcome scoring.
+
+Each seed draws physics that the scene image does not show: object mass, friction,
+contact compliance (MuJoCo ``solref`` time constant of the object's contacts: a larger
+value is a softer object that sinks further into the pads) and the force at which the
+object is crushed (waffles, carton) or cracks (egg).  The right grip therefore depends
+on touch: too little force and the object slips out during the lift, too much and it
+is damaged.
+
+Outcome levels (paper, Evaluation Protocol): 0 no held grasp, 1 held, 2 lifted,
+3 placed.  A damaged object never counts as placed (its level is capped at 2).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import mujoco
+import numpy as np
+
+from hapticwam.data import schema
+from hapticwam.sim.scene import OBJECTS, START_CENTER, Scene
+
+# hidden physics ranges per task: uniform in [lo, hi]
+HIDDEN_RANGES = {
+    "waffles": dict(mass=(0.15, 0.40), friction=(0.30, 0.70), softness=(0.004, 0.020), crush_n=(9.0, 20.0)),
+    "carton": dict(mass=(0.20, 0.45), friction=(0.30, 0.60), softness=(0.004, 0.012), crush_n=(13.0, 28.0)),
+    "egg": dict(mass=(0.05, 0.07), friction=(0.15, 0.35), softness=(0.004, 0.006), crush_n=(6.0, 14.0)),
+}
+START_JITTER = 0.03     # m, uniform in x and y
+START_YAW = 0.35        # rad, uniform in [-START_YAW, START_YAW]
+CONTACT_N = 0.5         # normal force for "a pad touches the object"
+LIFT_M = 0.03           # object rise for "lifted"
+HOLD_S = 0.25           # both pads in contact this long for "held"
+G = 9.81
+
+
+@dataclass(frozen=True)
+class HiddenPhysics:
+    mass: float
+    friction: float
+    softness: float
+    crush_n: float
+
+    @property
+    def min_grip_n(self) -> float:
+        """Static pinch force needed to hold the object against gravity with two pads."""
+        return self.mass * G / (2.0 * self.friction)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["min_grip_n"] = self.min_grip_n
+        return d
+
+
+@dataclass(frozen=True)
+class StartPose:
+    x: float
+    y: float
+    yaw: float
+
+
+def sample_task(task: str, seed: int) -> tuple[HiddenPhysics, StartPose]:
+    """Hidden physics and start pose for ``seed`` (deterministic)."""
+    if task not in HIDDEN_RANGES:
+        raise ValueError(f"unknown task {task!r}; expected one of {schema.TASKS}")
+    rng = np.random.default_rng([schema.TASKS.index(task), int(seed), 7919])
+    r = HIDDEN_RANGES[task]
+    hp = HiddenPhysics(**{k: float(rng.uniform(*v)) for k, v in r.items()})
+    xy = START_CENTER + rng.uniform(-START_JITTER, START_JITTER, size=2)
+    return hp, StartPose(float(xy[0]), float(xy[1]), float(rng.uniform(-START_YAW, START_YAW)))
+
+
+def apply_hidden_physics(scene: Scene, hp: HiddenPhysics) -> None:
+    """Write ``hp`` into the compiled model in place (mass, inertia, friction, compliance)."""
+    m = scene.model
+    b, g = scene.object_body, scene.object_geom
+    if not hasattr(scene, "_nominal"):
+        scene._nominal = (float(m.body_mass[b]), m.body_inertia[b].copy())
+    mass0, inertia0 = scene._nominal
+    m.body_mass[b] = hp.mass
+    m.body_inertia[b] = inertia0 * (hp.mass / mass0)
+    m.geom_friction[g] = [hp.friction, 0.005, 0.0001]
+    m.geom_solref[g] = [hp.softness, 1.0]
+    m.geom_rgba[g] = OBJECTS[scene.task]["rgba"]   # undo a previous episode's damage tint
+
+
+def place_object(scene: Scene, data: mujoco.MjData, pose: StartPose) -> None:
+    o = OBJECTS[scene.task]
+    z = o["size"][2] + 0.0005
+    adr = scene.object_qpos
+    data.qpos[adr:adr + 3] = [pose.x, pose.y, z]
+    data.qpos[adr + 3:adr + 7] = [np.cos(pose.yaw / 2), 0.0, 0.0, np.sin(pose.yaw / 2)]
+    data.qvel[scene.object_dof:scene.object_dof + 6] = 0.0
+
+
+def pad_object_forces(scene: Scene, data: mujoco.MjData) -> np.ndarray:
+    """Normal force (N) between each pad and the object, (2,), from ``mj_contactForce``."""
+    out = np.zeros(2)
+    f6 = np.zeros(6)
+    og = scene.object_geom
+    pads = scene.pad_geoms
+    for i in range(data.ncon):
+        c = data.contact[i]
+        g1, g2 = c.geom1, c.geom2
+        if og not in (g1, g2):
+            continue
+        other = g2 if g1 == og else g1
+        for k in range(2):
+            if other == pads[k]:
+                mujoco.mj_contactForce(scene.model, data, i, f6)
+                out[k] += f6[0]
+    return out
+
+
+@dataclass
+class Outcome:
+    level: int = 0
+    success: bool = False
+    pinch_peak_n: float = 0.0
+    grasp_label: str = "clean"
+    damaged: bool = False
+    cracked: bool = False
+    touched: bool = False
+    held_s: float = 0.0
+    lifted: bool = False
+    placed: bool = False
+    damage_time: float = float("nan")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["damage_time"] = None if not np.isfinite(self.damage_time) else float(self.damage_time)
+        return d
+
+
+@dataclass
+class TaskMonitor:
+    """Tracks contact, lift and damage during an episode and scores its outcome."""
+    scene: Scene
+    hidden: HiddenPhysics
+    z0: float = 0.0
+    out: Outcome = field(default_factory=Outcome)
+
+    def reset(self, data: mujoco.MjData) -> None:
+        self.z0 = float(data.xpos[self.scene.object_body][2])
+        self.out = Outcome()
+
+    def tick(self, data: mujoco.MjData, t: float, dt: float) -> np.ndarray:
+        """Controller-rate update; returns the privileged per-pad normal forces (2,)."""
+        f = pad_object_forces(self.scene, data)
+        o = self.out
+        if f.max() > CONTACT_N:
+            o.touched = True
+        both = bool(f.min() > CONTACT_N)
+        o.held_s = o.held_s + dt if both else 0.0 if not o.lifted else o.held_s
+        pinch = float(f.mean()) if both else float(f.max()) / 2.0
+        if pinch > self.hidden.crush_n and not o.damaged:
+            o.damaged, o.damage_time = True, t
+            o.cracked = self.scene.task == "egg"
+            # a damaged object shows it: darker (crushed) or with a crack-grey tint
+            self.scene.model.geom_rgba[self.scene.object_geom, :3] *= np.array([0.55, 0.45, 0.45])
+        z = float(data.xpos[self.scene.object_body][2])
+        if both and o.held_s >= HOLD_S and z - self.z0 > LIFT_M:
+            o.lifted = True
+        return f
+
+    def tactile_tick(self, state: np.ndarray) -> None:
+        """Sensor-based pinch peak: mean over fingers of the resultant force norm (N)."""
+        pinch = float(np.linalg.norm(state[:, :3], axis=1).mean())
+        self.out.pinch_peak_n = max(self.out.pinch_peak_n, pinch)
+
+    def finish(self, data: mujoco.MjData) -> Outcome:
+        s, o = self.scene, self.out
+        pos = data.xpos[s.object_body]
+        vel = np.linalg.norm(data.qvel[s.object_dof:s.object_dof + 3])
+        tgt = s.target
+        inside = bool(np.all(np.abs(pos[:2] - tgt["center"]) < tgt["half"] - 0.005))
+        low = bool(pos[2] < tgt["wall_top"] + OBJECTS[s.task]["size"][2] + 0.01)
+        free = bool(pad_object_forces(s, data).max() < CONTACT_N)
+        o.placed = inside and low and free and vel < 0.05
+        held = o.held_s >= HOLD_S or o.lifted
+        level = 3 if (o.placed and (o.lifted or held)) else 2 if o.lifted else 1 if held else 0
+        if o.damaged:
+            level = min(level, 2)
+        o.level = int(level)
+        o.success = o.level == 3
+        if o.damaged:
+            o.grasp_label = "over_grasp"
+        elif o.touched and not o.lifted:
+            o.grasp_label = "under_grasp"
+        else:
+            o.grasp_label = "clean"
+        return o

@@ -1,0 +1,66 @@
+"""Arm-side wrench estimate from actuator effort minus inverse dynamics (no wrist sensor).
+
+The rig has no wrist force/torque sensor: like a UR controller's motor-current based
+estimate, the external wrench at the TCP is inferred from the joint efforts.  With
+``tau_act`` the (noisy) measured actuator torques, ``tau_passive`` the joint damping and
+``rne(q, qd, qdd)`` the rigid-body inverse dynamics of the robot (mass matrix times an
+acceleration estimated by finite differences, plus Coriolis and gravity):
+
+    J(q)^T F_ext = rne(q, qd, qdd) - tau_act - tau_passive
+
+``F_ext = [fx, fy, fz, tx, ty, tz]`` is the wrench the environment exerts on the TCP in
+the world (= base) frame; holding a payload of mass m gives ``fz ~ -m g``.  The estimate
+is low-pass filtered (first order).
+"""
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from hapticwam.sim.scene import Scene
+
+
+class ArmWrenchEstimator:
+    def __init__(self, scene: Scene, noise_std: float = 0.02, filter_hz: float = 8.0,
+                 abs_noise_nm: float = 0.05, seed: int = 0):
+        self.scene = scene
+        self.noise_std, self.abs_noise = noise_std, abs_noise_nm
+        self.filter_hz = filter_hz
+        self.rng = np.random.default_rng(seed)
+        m = scene.model
+        self._rne = np.zeros(m.nv)
+        self._jp = np.zeros((3, m.nv))
+        self._jr = np.zeros((3, m.nv))
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.qd_prev = None
+        self.qdd = np.zeros(len(self.scene.arm_dof))
+        self.value = np.zeros(6)
+
+    def update(self, data: mujoco.MjData, dt: float) -> np.ndarray:
+        """One controller tick: returns the filtered wrench estimate (6,)."""
+        m, s = self.scene.model, self.scene
+        dof = s.arm_dof
+        qd = data.qvel[dof].copy()
+        alpha = dt / (dt + 1.0 / (2 * np.pi * self.filter_hz))
+        if self.qd_prev is not None:
+            self.qdd += alpha * ((qd - self.qd_prev) / dt - self.qdd)
+        self.qd_prev = qd
+        # inverse dynamics with the estimated acceleration (robot dofs only)
+        saved = data.qacc.copy()
+        data.qacc[:] = 0.0
+        data.qacc[dof] = self.qdd
+        mujoco.mj_rne(m, data, 1, self._rne)
+        data.qacc[:] = saved
+        tau_act = data.qfrc_actuator[dof]
+        tau_meas = tau_act * (1.0 + self.noise_std * self.rng.standard_normal(len(dof))) \
+            + self.abs_noise * self.rng.standard_normal(len(dof))
+        tau_ext = self._rne[dof] - tau_meas - data.qfrc_passive[dof]
+        mujoco.mj_jacSite(m, data, self._jp, self._jr, s.tcp_site)
+        J = np.vstack([self._jp[:, dof], self._jr[:, dof]])            # (6, 6)
+        F, *_ = np.linalg.lstsq(J.T, tau_ext, rcond=None)
+        self.value += alpha * (F - self.value)
+        return self.value.copy()
