@@ -119,6 +119,7 @@ class HapticEnv:
         self.monitor = tasks_mod.TaskMonitor(self.scene, self.hidden)
         self.monitor.reset(d)
         self.step_count = 0
+        self._sampled_step = -1
         self.next_tactile = 0.0
         self.next_rgb = 0.0
         self.prev_action = np.array([0, 0, 0, 0, 0, 0, HOME_APERTURE], dtype=np.float32)
@@ -158,21 +159,24 @@ class HapticEnv:
 
     # --- the physics clock -------------------------------------------------------------
     def _advance(self, n_steps: int) -> None:
+        """Run ``n_steps`` physics steps; each stream samples at the start of the step where
+        its next sample time falls (the t = 0 samples are taken by ``_advance(0)`` in reset)."""
         m, d = self.model, self.data
         dt = schema.PHYSICS_DT
-        end = self.step_count + n_steps
-        while True:
-            t = self.step_count * dt
-            if self.step_count % STEPS_PER_TICK == 0:
-                self._control_tick(t)
-            if t >= self.next_tactile - 1e-9:
-                self._tactile_tick(t)
-                self.next_tactile += 1.0 / schema.RATES["tactile"]
-            if self.renderer is not None and t >= self.next_rgb - 1e-9:
-                self._rgb_tick(t)
-                self.next_rgb += 1.0 / schema.RATES["rgb"]
-            if self.step_count >= end:
-                break
+        for _ in range(max(n_steps, 1)):
+            if self._sampled_step != self.step_count:
+                self._sampled_step = self.step_count
+                t = self.step_count * dt
+                if self.step_count % STEPS_PER_TICK == 0:
+                    self._control_tick(t)
+                if t >= self.next_tactile - 1e-9:
+                    self._tactile_tick(t)
+                    self.next_tactile += 1.0 / schema.RATES["tactile"]
+                if self.renderer is not None and t >= self.next_rgb - 1e-9:
+                    self._rgb_tick(t)
+                    self.next_rgb += 1.0 / schema.RATES["rgb"]
+            if n_steps == 0:
+                return
             mujoco.mj_step(m, d)
             self.step_count += 1
 

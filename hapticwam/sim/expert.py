@@ -39,12 +39,15 @@ class Segment:
 
 class ScriptedExpert:
     def __init__(self, env: HapticEnv, kind: str = "nominal", failure_mode: str | None = None,
-                 seed: int = 0):
+                 seed: int = 0, fixed_squeeze: float | None = None):
+        """``fixed_squeeze`` (m): instead of closing on force, close to the object's visible
+        width minus this squeeze and keep that aperture -- a grip chosen from the image alone."""
         if kind not in schema.KINDS:
             raise ValueError(f"expert kind must be one of {schema.KINDS}, got {kind!r}")
         if kind == "failure" and failure_mode not in schema.FAILURE_MODES:
             raise ValueError(f"a failure demonstration needs failure_mode in {schema.FAILURE_MODES}, got {failure_mode!r}")
         self.env, self.kind, self.failure_mode = env, kind, failure_mode
+        self.fixed_squeeze = fixed_squeeze
         self.rng = np.random.default_rng([int(seed), 424242])
         self.done = False
         self._plan()
@@ -102,6 +105,7 @@ class ScriptedExpert:
         self.aperture = self.seg_start_ap
         self.close_t = 0.0
         self.closing_done = False
+        self.at_force = 0
 
     # --- acting --------------------------------------------------------------------
     def _desired_from_segments(self, segs: list[Segment], dt: float):
@@ -137,13 +141,21 @@ class ScriptedExpert:
             f = p["pad_forces"]
             pinch = float(f.mean()) if f.min() > 0.3 else 0.0
             self.close_t += dt
-            if pinch <= 0.0:
-                self.aperture -= 0.004      # free closing: 40 mm/s
+            if self.fixed_squeeze is not None:
+                goal = 2 * self.obj_half_width - self.fixed_squeeze
+                self.aperture = float(max(goal, self.aperture - 0.004))
+                self.closing_done = self.close_t >= 1.5
+            elif pinch <= 0.0:
+                # free closing: fast until a few mm from the (privileged) object width, then slow
+                near = self.aperture <= 2 * self.obj_half_width + 0.003
+                self.aperture -= 0.0006 if near else 0.004
             elif pinch < self.f_target:
                 # proportional squeeze on the estimated pad-object compliance
-                self.aperture -= float(np.clip((self.f_target - pinch) / (0.5 * GRIPPER_KP), 0.0002, 0.002))
+                self.aperture -= float(np.clip((self.f_target - pinch) / (0.6 * GRIPPER_KP), 0.0001, 0.0015))
+                self.at_force = 0
             else:
-                self.closing_done = True
+                self.at_force += 1
+                self.closing_done = self.at_force >= 2
             self.aperture = float(max(self.aperture, 0.0))
             if self.closing_done or self.close_t > 4.0:
                 self.phase = "post"
@@ -164,10 +176,11 @@ class ScriptedExpert:
 
 
 def run_expert_episode(env: HapticEnv, seed: int, kind: str = "nominal", failure_mode: str | None = None,
-                       max_steps: int | None = None):
-    """Reset ``env`` to ``seed`` and let the expert finish the task; returns (outcome, n_steps)."""
-    env.reset(seed=seed)
-    expert = ScriptedExpert(env, kind, failure_mode, seed=seed)
+                       max_steps: int | None = None, fixed_squeeze: float | None = None,
+                       reset_options: dict | None = None):
+    """Reset ``env`` to ``seed`` and let the expert finish the task; returns (outcome, n_steps, expert)."""
+    env.reset(seed=seed, options=reset_options)
+    expert = ScriptedExpert(env, kind, failure_mode, seed=seed, fixed_squeeze=fixed_squeeze)
     limit = max_steps or int(env.cfg.episode_seconds * schema.RATES["action"])
     n = 0
     while not expert.done and n < limit:

@@ -12,8 +12,8 @@ mechanical fields the simulator already has:
 * a marker grid (``marker_pitch_mm``) is drawn as soft dark dots whose positions are
   displaced by the in-plane deformation field (mm).
 
-Everything is numpy + OpenCV on the taxel grid itself (one pixel per taxel), so a 48 x 36
-image costs tens of microseconds and a 384 x 288 image a few milliseconds.
+Everything is numpy + OpenCV on the taxel grid itself (one pixel per taxel); only the window
+around the contact is shaded, the rest is a precomputed image of the undeformed gel.
 
 Shapes: ``depth_mm`` is ``[H, W]``, ``deform_mm`` is ``[2, H, W]`` (x, y components in the
 pad frame), the image is ``[H, W, 3]`` uint8 RGB with row ``h`` at pad ``y_h`` and column
@@ -26,7 +26,7 @@ import numpy as np
 
 from hapticwam.data import schema
 
-# base gel colour (RGB, 0..255) and the three lights: (rgb gain, azimuth in rad)
+# base gel colour (RGB, 0..255); light c (azimuth _LIGHT_AZIMUTHS[c] from pad +x) tints channel c
 _BASE_RGB = np.array([118.0, 122.0, 128.0], dtype=np.float32)
 _LIGHT_AZIMUTHS = np.array([0.0, 2.0 * np.pi / 3.0, 4.0 * np.pi / 3.0])
 _LIGHT_GAIN = 190.0        # colour levels per unit change of n . L
@@ -62,39 +62,66 @@ class GelRenderer:
         self._lights = np.stack([ce * np.cos(_LIGHT_AZIMUTHS), ce * np.sin(_LIGHT_AZIMUTHS),
                                  np.full(3, se)], axis=1).astype(np.float32)
         self._flat = self._lights[:, 2].copy()                                # n . L of a flat gel
-        self._rest_markers = self._marker_layer(self._x, self._y)
+        self._margin = int(np.ceil(4 * self.blur_px)) + 2
+        flat = np.zeros((gh, gw), dtype=np.float32)
+        self._rest = np.clip(self._shade(flat, self._x, self._y), 0, 255).astype(np.uint8)  # [H, W, 3]
 
     def _marker_layer(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Soft dot grid at positions (x, y) mm: 1 at a marker centre, 0 between markers."""
         p = self.marker_pitch
-        dx = (x + p / 2) % p - p / 2                                          # [H, W]
-        dy = (y + p / 2) % p - p / 2
+        dx = x - p * np.rint(x / p)                                           # [h, w] in [-p/2, p/2]
+        dy = y - p * np.rint(y / p)
         return np.exp(-(dx * dx + dy * dy) * self._inv_2r2)
 
+    def _shade(self, height: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Shaded RGB float image of a height map (mm) with markers at displaced (x, y) mm."""
+        gx = cv2.Sobel(height, cv2.CV_32F, 1, 0, ksize=1, borderType=cv2.BORDER_REPLICATE)
+        gy = cv2.Sobel(height, cv2.CV_32F, 0, 1, ksize=1, borderType=cv2.BORDER_REPLICATE)
+        gx *= 0.5 / self.pitch_mm[0]                                          # slopes (mm / mm)
+        gy *= 0.5 / self.pitch_mm[1]
+        inv = 1.0 / np.sqrt(1.0 + gx * gx + gy * gy)                          # |n| normalisation
+        shade = 1.0 - _MARKER_DARKNESS * self._marker_layer(x, y)
+        img = np.empty(height.shape + (3,), dtype=np.float32)
+        for c in range(3):                                                    # n = (-gx, -gy, 1) inv
+            lx, ly, lz = self._lights[c]
+            ndotl = (lz - lx * gx - ly * gy) * inv
+            img[..., c] = (_BASE_RGB[c] + _LIGHT_GAIN * (ndotl - self._flat[c])) * shade
+        return img
+
     def render(self, depth_mm: np.ndarray, deform_mm: np.ndarray | None = None) -> np.ndarray:
-        """``depth_mm`` [H, W], ``deform_mm`` [2, H, W] or None -> RGB image [H, W, 3] uint8."""
+        """``depth_mm`` [H, W], ``deform_mm`` [2, H, W] or None -> RGB image [H, W, 3] uint8.
+
+        Only the window around non-zero depth/deformation is shaded (plus the reach of the
+        height blur); the rest is the precomputed undeformed gel.
+        """
         gw, gh = self.grid
         if depth_mm.shape != (gh, gw):
             raise ValueError(f"GelRenderer.render: depth_mm must be [H, W] = {(gh, gw)}, got {depth_mm.shape}")
-        height = -np.asarray(depth_mm, dtype=np.float32)                      # [H, W] mm, dents < 0
-        if self.blur_px > 0.3 and np.any(height):
-            height = cv2.GaussianBlur(height, (0, 0), self.blur_px, borderType=cv2.BORDER_REPLICATE)
-        gy, gx = np.gradient(height, self.pitch_mm[1], self.pitch_mm[0])      # slopes (mm / mm)
-        inv = 1.0 / np.sqrt(1.0 + gx * gx + gy * gy)                          # [H, W]
-        # n = (-gx, -gy, 1) * inv ; shade = sum over lights of (n . L - flat) per colour
-        ndotl = (-gx[..., None] * self._lights[:, 0] - gy[..., None] * self._lights[:, 1]
-                 + self._lights[:, 2]) * inv[..., None]                       # [H, W, 3]
-        img = _BASE_RGB + _LIGHT_GAIN * (ndotl - self._flat)                  # [H, W, 3]
-        if deform_mm is None or not np.any(deform_mm):
-            markers = self._rest_markers
-        else:
-            if deform_mm.shape != (2, gh, gw):
-                raise ValueError(f"GelRenderer.render: deform_mm must be [2, H, W] = {(2, gh, gw)}, "
-                                 f"got {deform_mm.shape}")
+        if deform_mm is not None and deform_mm.shape != (2, gh, gw):
+            raise ValueError(f"GelRenderer.render: deform_mm must be [2, H, W] = {(2, gh, gw)}, "
+                             f"got {deform_mm.shape}")
+        active = depth_mm != 0
+        if deform_mm is not None:
+            active = active | (deform_mm[0] != 0) | (deform_mm[1] != 0)
+        rows = np.flatnonzero(active.any(axis=1))
+        img = self._rest.copy()
+        if rows.size == 0:
+            return img
+        cols = np.flatnonzero(active.any(axis=0))
+        m = self._margin
+        win = (slice(max(rows[0] - m, 0), min(rows[-1] + m + 1, gh)),
+               slice(max(cols[0] - m, 0), min(cols[-1] + m + 1, gw)))
+        height = -np.asarray(depth_mm[win], dtype=np.float32)                 # dents < 0
+        if self.blur_px > 0.3:
+            # blur over the whole window; pixels beyond the window are flat (height 0)
+            height = cv2.GaussianBlur(height, (0, 0), self.blur_px, borderType=cv2.BORDER_CONSTANT)
+        x, y = self._x[win], self._y[win]
+        if deform_mm is not None:
             # a marker printed at x0 is seen at x0 + u(x0); sample with x0 ~ x - u(x)
-            markers = self._marker_layer(self._x - deform_mm[0], self._y - deform_mm[1])
-        img *= (1.0 - _MARKER_DARKNESS * markers)[..., None]
-        return np.clip(img, 0.0, 255.0).astype(np.uint8)
+            x = x - deform_mm[(0,) + win]
+            y = y - deform_mm[(1,) + win]
+        img[win] = np.clip(self._shade(height, x, y), 0.0, 255.0).astype(np.uint8)
+        return img
 
 
 def render_gel(depth_mm: np.ndarray, deform_mm: np.ndarray | None = None,

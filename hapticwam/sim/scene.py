@@ -112,7 +112,7 @@ def _object_xml(task: str) -> str:
     <body name="object" pos="{START_CENTER[0]} {START_CENTER[1]} {o["size"][2] + 0.001:.4f}">
       <freejoint name="object_free"/>
       <geom name="object_geom" type="{o["type"]}" size="{_fmt(o["size"])}" rgba="{_fmt(o["rgba"])}"
-            mass="0.2" priority="1" condim="4" friction="0.6 0.005 0.0001" solref="0.004 1"/>
+            mass="0.2" priority="1" condim="3" friction="0.6 0.005 0.0001" solref="0.004 1"/>
     </body>'''
 
 
@@ -149,7 +149,7 @@ def scene_xml(task: str, cfg: SimConfig) -> tuple[str, dict]:
     xml = f'''
 <mujoco model="hapticwam_{task}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{schema.PHYSICS_DT}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <option timestep="{schema.PHYSICS_DT}" integrator="implicitfast" cone="elliptic" impratio="3"/>
   <visual>
     <global offwidth="{max(rw, 640)}" offheight="{max(rh, 480)}"/>
     <quality shadowsize="0" offsamples="0"/>

@@ -22,8 +22,10 @@ Native sensor facts (MuJoCo 4.0.1, checked by ``tests/sim/test_tactile.py``)
   mesh ``z = -1``; with ``scale = (a, b, sz)`` the taxels lie at ``z = -sz`` of the geom.
 * Stage: ``sensor_needstage == mjSTAGE_VEL`` -> computed by ``mj_sensorVel``.
 * ``sensordata`` holds ``3 * rx * ry`` values, channel-major: penetration depth (m, >= 0),
-  then ``|v_t1|`` and ``|v_t2|`` (m/s, unsigned relative tangential speed along the skin's
-  x and y); taxel index ``ix * ry + iy``.
+  then two unsigned speed channels; taxel index ``ix * ry + iy``.  The speed channels are
+  the relative velocity projected on the *world* x and y axes (the plate's tangent frame is
+  not rotated by the skin geom's pose), so they are not pad-frame sliding speeds unless
+  the pad is world-aligned; only the depth channel is used here.
 * The sensor scans contacts of any geom on the skin's (weld) body and queries the other
   geom's SDF at every taxel: boxes, ellipsoids, cylinders work; a mesh object needs
   ``spec.mesh(name).needsdf = True``.
@@ -42,7 +44,8 @@ Pad frame: x along the 36 mm length, y along the 27 mm width, z the outward face
 * ``force_x, force_y, force_z`` (N per taxel): the resultant force distributed over the
   taxels in proportion to depth (Hertz-like pressure ~ indentation), then multiplied by a
   fixed per-taxel gain ``1 + bias * N(0, 1)`` (seeded) and per-read noise
-  ``1 + noise_std * N(0, 1)``: the "uncalibrated" field.  Its sum matches ``f`` to within
+  ``1 + noise_std * N(0, 1)`` (a random slice of a seeded bank of normal samples, which
+  keeps the full grid fast): the "uncalibrated" field.  Its sum matches ``f`` to within
   that noise/bias band, the resultant itself carries no noise.
 * ``deform_x, deform_y`` (mm): in-plane gel surface displacement: the elastic shear of a
   gel layer (thickness ``gel_thickness``, shear modulus ``gel_shear_modulus``) under the
@@ -51,11 +54,15 @@ Pad frame: x along the 36 mm length, y along the 27 mm width, z the outward face
   by a Gaussian of ``gel_blur_mm`` (the layer distributes load).  The gel is dragged in the
   direction opposite to the pad's friction force on the object.
 * ``shear_x, shear_y`` (mm): sliding displacement of the object relative to the pad since
-  the previous tick: the native per-taxel tangential speed (sign from the rigid-body
-  relative velocity at the taxel) times the time since the previous read (``tick_dt`` on
-  the first read after :meth:`TactileSensor.reset`).
+  the previous read, per contact taxel: the object's material point now under the taxel
+  versus where it was in the pad frame at the previous read (rigid-body poses of both
+  bodies; on the first read after :meth:`TactileSensor.reset`, relative velocity x
+  ``tick_dt``).  A displacement, not an instantaneous velocity: in MuJoCo's soft contact
+  a sliding contact chatters and the instantaneous velocity swings several-fold from one
+  2 ms step to the next.
 * ``slip`` in [0, 1]: ``s_inst = 1 - exp(-v / slip_speed_scale)`` with ``v`` the
-  depth-weighted mean native tangential speed over the contact; stateful peak-hold
+  depth-weighted mean sliding speed ``|shear| / dt`` over the contact (scale 5 mm/s: a
+  static hold creeps ~0.05 mm/s, i.e. ~0.01); stateful peak-hold
   ``s = max(s_inst, slip_decay * s_prev)`` so a slip burst stays visible for a few ticks;
   0 and state cleared whenever the pad has no contact.
 * ``area`` (m^2) = taxels in contact x taxel area; ``mask_frac`` = their fraction;
@@ -143,7 +150,7 @@ def evaluate_sensors(model: mujoco.MjModel, data: mujoco.MjData) -> None:
     """Compute the velocity-stage sensors (the tactile ones) now; call right after ``mj_step``.
 
     Clears ``mjDSBL_SENSOR``, runs ``mj_sensorVel`` (the stage that computes the native
-    tactile sensor) on the contacts, poses and velocities of the step just taken, then
+    tactile sensor: ``sensor_needstage == mjSTAGE_VEL``) on the contacts, poses and velocities of the step just taken, then
     restores the flag as it was.  The tactile values equal those an always-on sensor
     would have produced in that step.  Other velocity-stage sensors are computed too but
     read ``qvel`` after integration; position/acceleration-stage sensors are untouched.
@@ -207,42 +214,47 @@ class PadWrench:
     bodies: dict              # body id -> normal force (N) it receives from the pad
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of [n, 3] arrays (cheaper than np.cross for small n)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
 def pad_contact_wrench(model: mujoco.MjModel, data: mujoco.MjData, pad_geom: int,
                        face_site: int) -> PadWrench:
     """Sum ``mj_contactForce`` over the contacts of geom ``pad_geom``, in the pad frame."""
-    rot = data.site_xmat[face_site].reshape(3, 3)                     # columns: pad axes in world
-    centre = data.site_xpos[face_site]
-    force = np.zeros(3)
-    torque = np.zeros(3)
-    cop_acc = np.zeros(2)
-    fn_sum = 0.0
+    nan_cop = np.full(2, np.nan)
+    if not data.ncon:
+        return PadWrench(np.zeros(6), nan_cop, {})
+    con = data.contact
+    geoms = con.geom                                                     # [ncon, 2]
+    hits = np.flatnonzero(((geoms[:, 0] == pad_geom) | (geoms[:, 1] == pad_geom))
+                          & (con.efc_address >= 0))                      # constrained contacts only
+    if hits.size == 0:
+        return PadWrench(np.zeros(6), nan_cop, {})
+    res = np.zeros((hits.size, 6))
+    for j, i in enumerate(hits):
+        mujoco.mj_contactForce(model, data, int(i), res[j])
+    frames = con.frame[hits].reshape(-1, 3, 3)                           # rows: normal, t1, t2
+    # the contact-frame force acts on geom2; the pad's force on the object:
+    pad_first = geoms[hits, 0] == pad_geom
+    sign = np.where(pad_first, 1.0, -1.0)[:, None]
+    f_w = sign * np.einsum("nji,nj->ni", frames, res[:, :3])             # [n, 3] world
+    t_w = sign * np.einsum("nji,nj->ni", frames, res[:, 3:])
+    t_w[con.dim[hits] <= 3] = 0.0
+    rot = data.site_xmat[face_site].reshape(3, 3)                        # columns: pad axes
+    r_w = con.pos[hits] - data.site_xpos[face_site]                      # [n, 3]
+    f_p = f_w @ rot                                                      # [n, 3] pad frame
+    force = f_p.sum(axis=0)
+    torque = (_cross(r_w, f_w) + t_w).sum(axis=0) @ rot
+    fn = np.maximum(f_p[:, 2], 0.0)
+    fn_sum = float(fn.sum())
+    cop = (fn @ (r_w @ rot[:, :2])) / fn_sum if fn_sum > _MIN_FORCE else nan_cop
+    others = np.where(pad_first, geoms[hits, 1], geoms[hits, 0])
     bodies: dict[int, float] = {}
-    if data.ncon:
-        geoms = data.contact.geom[:data.ncon]                          # [ncon, 2]
-        hits = np.nonzero((geoms[:, 0] == pad_geom) | (geoms[:, 1] == pad_geom))[0]
-        res = np.zeros(6)
-        for i in hits:
-            con = data.contact[i]
-            if con.efc_address < 0:                                   # inside margin, no constraint
-                continue
-            mujoco.mj_contactForce(model, data, int(i), res)
-            frame = con.frame.reshape(3, 3)                            # rows: normal, t1, t2
-            # contact-frame force acts on geom2; the pad's force on the object:
-            sign = 1.0 if con.geom[0] == pad_geom else -1.0
-            f_w = sign * frame.T @ res[:3]
-            t_w = sign * frame.T @ res[3:] if con.dim > 3 else np.zeros(3)
-            r_w = con.pos - centre
-            f_p = rot.T @ f_w
-            force += f_p
-            torque += rot.T @ (np.cross(r_w, f_w) + t_w)
-            r_p = rot.T @ r_w
-            fn = max(f_p[2], 0.0)
-            cop_acc += fn * r_p[:2]
-            fn_sum += fn
-            other = con.geom[1] if con.geom[0] == pad_geom else con.geom[0]
-            b = int(model.geom_bodyid[other])
-            bodies[b] = bodies.get(b, 0.0) + fn
-    cop = cop_acc / fn_sum if fn_sum > _MIN_FORCE else np.full(2, np.nan)
+    for b, f in zip(model.geom_bodyid[others], fn):
+        bodies[int(b)] = bodies.get(int(b), 0.0) + float(f)
     return PadWrench(np.concatenate([force, torque]), cop, bodies)
 
 
@@ -273,7 +285,8 @@ class TactileSensor:
 
     ``grid`` is ``(W, H)`` and must match the pads' skins.  ``noise_std`` and ``bias`` are
     the per-taxel force-field noise and fixed gain error (relative); ``seed`` seeds both.
-    The sensor keeps the previous tick (time, slip score): call :meth:`reset` at episode start.
+    The sensor keeps the previous read (time, body poses, slip score): call :meth:`reset` at
+    episode start.  Read right after :func:`evaluate_sensors` (or an always-on step).
     """
 
     def __init__(self, model: mujoco.MjModel, pad_names=("left", "right"),
@@ -303,6 +316,7 @@ class TactileSensor:
         self._compliance_mm = gel_thickness / gel_shear_modulus * 1e3
         self._bulge_mm = bulge_gain * gel_thickness * 1e3
         self._blur_px = gel_blur_mm / (min(self._pitch) * 1e3)
+        self._margin = int(np.ceil(4 * self._blur_px)) + 2 if self._blur_px >= 0.3 else 2
         xs = (np.arange(gw) + 0.5) * self._pitch[0] - schema.PAD_SIZE[0] / 2
         ys = (np.arange(gh) + 0.5) * self._pitch[1] - schema.PAD_SIZE[1] / 2
         self.taxel_x, self.taxel_y = np.meshgrid(xs, ys)                      # [H, W] m, pad frame
@@ -311,6 +325,8 @@ class TactileSensor:
         # fixed-pattern gain of the uncalibrated force field: [fingers, 3, H, W]
         self.gain = np.clip(1.0 + self.bias * rng.standard_normal((len(self.pads), 3, gh, gw)),
                             0.05, None).astype(np.float32)
+        # per-read noise is drawn as random slices of this bank (4 pads' worth of samples)
+        self._bank = rng.standard_normal(4 * 3 * gw * gh, dtype=np.float32)
         self.reset()
 
     @classmethod
@@ -340,102 +356,142 @@ class TactileSensor:
         weld = int(model.body_weldid[model.geom_bodyid[ids["skin"]]])
         return _Pad(name, int(model.sensor_adr[sid]), ids["pad"], ids["skin"], ids["face"], weld)
 
-    def reset(self) -> None:
-        """Forget the previous tick (start of an episode)."""
-        self._prev_time: float | None = None
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the previous read (start of an episode).
+
+        ``seed`` reseeds the per-read noise stream (same seed -> same noise sequence); the
+        fixed per-taxel gain pattern is a property of the sensor and stays.
+        """
+        self._prev: tuple[float, np.ndarray, np.ndarray] | None = None   # time, xpos, xmat
         self._slip = np.zeros(len(self.pads))
-        self._rng = np.random.default_rng([self.seed, 1])
+        self._rng = np.random.default_rng([self.seed if seed is None else int(seed), 1])
 
     # -- per-pad pieces ----------------------------------------------------------------------
 
-    def _native(self, data: mujoco.MjData, pad: _Pad) -> np.ndarray:
-        """Native sensor block -> [3, H, W]: depth (m), |v_x|, |v_y| (m/s)."""
+    def native(self, data: mujoco.MjData, pad_index: int) -> np.ndarray:
+        """Raw native block of one pad -> ``[3, H, W]``: depth (m), then the two speed channels.
+
+        Only the depth channel is used: in MuJoCo 4.0.1 the two speed channels are the
+        relative velocity projected on the *world* x and y axes (the plate's tangents are
+        not rotated by the skin's pose), unsigned -- not the pad-frame sliding speed.
+        """
         gw, gh = self.grid
-        n = gw * gh
-        raw = data.sensordata[pad.sensor_adr:pad.sensor_adr + 3 * n]
+        adr = self.pads[pad_index].sensor_adr
+        raw = data.sensordata[adr:adr + 3 * gw * gh]
         return raw.reshape(3, gw, gh).transpose(0, 2, 1)
 
-    def relative_velocity(self, model: mujoco.MjModel, data: mujoco.MjData, pad_index: int,
-                          body: int, mask: np.ndarray) -> np.ndarray:
-        """Signed velocity of ``body`` relative to the pad at the masked taxels, pad frame.
+    def sliding_displacement(self, model: mujoco.MjModel, data: mujoco.MjData, pad_index: int,
+                             body: int, x: np.ndarray, y: np.ndarray,
+                             dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Displacement (m) of ``body`` relative to the pad over the last ``dt``, pad frame.
 
-        Rigid-body kinematics like the native sensor's (pad velocity at the taxel, object
-        velocity at one reference point, here the object's body origin), signed and
-        projected on the pad's x and y axes -> ``[n, 2]`` (m/s).
+        For pad-frame face points ``(x, y)`` (m, any shape): the object's material point now
+        at ``(x, y)`` minus where that point was in the pad frame at the previous read
+        (rigid-body poses of both bodies; the map is affine in ``(x, y)``).  Without a
+        previous read: the relative velocity at ``(x, y)`` times ``dt``.
         """
         pad = self.pads[pad_index]
-        rot = data.site_xmat[pad.face_site].reshape(3, 3)
-        pts = (data.site_xpos[pad.face_site] + self.taxel_x[mask, None] * rot[:, 0]
-               + self.taxel_y[mask, None] * rot[:, 1])                        # [n, 3] world
-        def vel_at(b: int, p: np.ndarray) -> np.ndarray:
-            cv = data.cvel[b]
-            com = data.subtree_com[model.body_rootid[b]]
-            return cv[3:] + np.cross(cv[:3], p - com)
-        v_obj = vel_at(body, data.xpos[body][None, :])                        # [1, 3]
-        v_pad = vel_at(pad.weld_body, pts)                                    # [n, 3]
-        v_rel = v_obj - v_pad                                                 # object w.r.t. pad
-        return v_rel @ rot[:, :2]                                             # [n, 2]
+        rot = data.site_xmat[pad.face_site].reshape(3, 3)                     # pad axes (columns)
+        centre = data.site_xpos[pad.face_site]
+        if self._prev is not None:
+            _, xpos0, xmat0 = self._prev
+            ro, ro0 = data.xmat[body].reshape(3, 3), xmat0[body].reshape(3, 3)
+            b = int(model.site_bodyid[pad.face_site])                          # pad's body
+            rb, rb0 = data.xmat[b].reshape(3, 3), xmat0[b].reshape(3, 3)
+            rot0 = rb0 @ rb.T @ rot                                             # face pose before
+            centre0 = xpos0[b] + rb0 @ (rb.T @ (centre - data.xpos[b]))
+            move = ro0 @ ro.T                                                   # object rotation since
+            amat = rot0.T @ move @ rot                                          # pad-now -> pad-before
+            bvec = rot0.T @ (xpos0[body] - centre0 + move @ (centre - data.xpos[body]))
+            dx = x - (amat[0, 0] * x + amat[0, 1] * y + bvec[0])
+            dy = y - (amat[1, 0] * x + amat[1, 1] * y + bvec[1])
+            return dx, dy
+        # first read: v_rel(p) = v_obj(p) - v_pad(p), affine in (x, y) on the face
+        def vel(bid: int) -> tuple[np.ndarray, np.ndarray]:
+            cv = data.cvel[bid]
+            com = data.subtree_com[model.body_rootid[bid]]
+            return cv[3:] + np.cross(cv[:3], centre - com), cv[:3]
+        (v_o, w_o), (v_p, w_p) = vel(body), vel(pad.weld_body)
+        k = rot.T @ (v_o - v_p)                                                 # at the face centre
+        wz = float((rot.T @ (w_o - w_p))[2])
+        return (k[0] - wz * y) * dt, (k[1] + wz * x) * dt
+
+    def _noise(self, shape: tuple[int, ...]) -> np.ndarray:
+        """Standard-normal samples: a random contiguous slice of a seeded bank (fast)."""
+        n = int(np.prod(shape))
+        start = int(self._rng.integers(0, self._bank.size - n + 1))
+        return self._bank[start:start + n].reshape(shape)
 
     def _blur(self, field: np.ndarray) -> np.ndarray:
         if self._blur_px < 0.3:
             return field
         return cv2.GaussianBlur(field, (0, 0), self._blur_px, borderType=cv2.BORDER_CONSTANT)
 
-    def _read_pad(self, model, data, f: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def _window(self, mask: np.ndarray) -> tuple[slice, slice]:
+        """Rows/columns around the contact that the gel blur can reach (all else stays 0)."""
+        gw, gh = self.grid
+        rows = np.flatnonzero(mask.any(axis=1))
+        cols = np.flatnonzero(mask.any(axis=0))
+        m = self._margin
+        return (slice(max(rows[0] - m, 0), min(rows[-1] + m + 1, gh)),
+                slice(max(cols[0] - m, 0), min(cols[-1] + m + 1, gw)))
+
+    def _read_pad(self, model, data, f: int, dt: float, fields: np.ndarray) -> np.ndarray:
+        """Fill ``fields`` [8, H, W] (zeros on entry) for pad ``f``; return its state [11]."""
         gw, gh = self.grid
         pad = self.pads[f]
-        fields = np.zeros((schema.N_MECH, gh, gw), dtype=np.float32)          # [8, H, W]
         state = np.zeros(schema.N_CONTACT_STATE, dtype=np.float32)
         state[7:9] = np.nan
         pw = pad_contact_wrench(model, data, pad.pad_geom, pad.face_site)
-        native = self._native(data, pad)                                      # [3, H, W]
-        depth = native[0]
+        depth = self.native(data, f)[0]                                       # [H, W] m
         mask = depth > self.depth_threshold                                   # [H, W]
-        fz = pw.wrench[2]
-        if fz <= _MIN_FORCE and not mask.any():
+        any_depth = bool(mask.any())
+        if pw.wrench[2] <= _MIN_FORCE and not any_depth:
             self._slip[f] = 0.0
-            return fields, state
-        if not mask.any():
+            return state
+        if not any_depth:
             # point-like contact between taxel centres: the taxel under the CoP registers it
             ix = int(np.clip((pw.cop[0] + schema.PAD_SIZE[0] / 2) / self._pitch[0], 0, gw - 1))
             iy = int(np.clip((pw.cop[1] + schema.PAD_SIZE[1] / 2) / self._pitch[1], 0, gh - 1))
             mask = np.zeros_like(mask)
             mask[iy, ix] = True
-            weights = mask.astype(np.float64)
-        else:
-            weights = np.where(mask, depth, 0.0)
-            weights /= weights.sum()
-        # distributed force: calibrated resultant shared in proportion to depth
-        true_force = pw.wrench[:3, None, None] * weights[None]                # [3, H, W] N
-        n_on = int(mask.sum())
-        noise = 1.0 + self.noise_std * self._rng.standard_normal((3, n_on))
-        measured = np.zeros((3, gh, gw), dtype=np.float32)
-        measured[:, mask] = true_force[:, mask] * self.gain[f][:, mask] * noise
-        measured[2] = np.maximum(measured[2], 0.0)
-        # deformation: elastic shear under the traction the object puts on the gel + bulge
-        traction = -true_force[:2] / self._taxel_area                         # [2, H, W] Pa
-        depth_mm = (depth * 1e3).astype(np.float32)
-        gy, gx = np.gradient(depth_mm, self._pitch[1] * 1e3, self._pitch[0] * 1e3)
-        deform = self._compliance_mm * traction - self._bulge_mm * np.stack([gx, gy])
-        deform = np.stack([self._blur(deform[0].astype(np.float32)),
-                           self._blur(deform[1].astype(np.float32))])
-        # sliding: native speeds, signed by the rigid-body relative velocity
+        win = self._window(mask)
+        d_w = depth[win].astype(np.float32)                                   # [h, w] m
+        m_w = mask[win]
+        weights = np.where(m_w, d_w, 0.0).astype(np.float32) if any_depth else m_w.astype(np.float32)
+        weights /= weights.sum()
+        n_on = int(np.count_nonzero(m_w))
+        f3 = pw.wrench[:3].astype(np.float32)
+        # distributed force: calibrated resultant shared in proportion to depth, then
+        # per-taxel gain error and per-read noise (the uncalibrated field)
+        true_force = f3[:, None, None] * weights                              # [3, h, w] N
+        measured = true_force * self.gain[f][(slice(None),) + win]            # 0 off the contact
+        if self.noise_std > 0:
+            measured *= 1.0 + self.noise_std * self._noise(true_force.shape)
+        np.maximum(measured[2], 0.0, out=measured[2])
+        # deformation: elastic shear under the traction the object puts on the gel, plus a
+        # radial bulge away from the indentation, spread by the gel layer
+        depth_mm = d_w * 1e3
+        gx = cv2.Sobel(depth_mm, cv2.CV_32F, 1, 0, ksize=1, borderType=cv2.BORDER_REPLICATE)
+        gy = cv2.Sobel(depth_mm, cv2.CV_32F, 0, 1, ksize=1, borderType=cv2.BORDER_REPLICATE)
+        k_t = -self._compliance_mm / self._taxel_area
+        k_bx = -self._bulge_mm / (2e3 * self._pitch[0])
+        k_by = -self._bulge_mm / (2e3 * self._pitch[1])
+        fields[(0,) + win] = self._blur(k_t * true_force[0] + k_bx * gx)
+        fields[(1,) + win] = self._blur(k_t * true_force[1] + k_by * gy)
+        fields[(2,) + win] = depth_mm
+        fields[(slice(5, 8),) + win] = measured
+        # sliding since the previous read, from the rigid-body motion of the touching object
+        v_slip = 0.0
         body = max(pw.bodies, key=pw.bodies.get) if pw.bodies else None
-        speed = native[1:, mask]                                              # [2, n]
-        if body is not None:
-            signed = self.relative_velocity(model, data, f, body, mask).T     # [2, n]
-            vel = np.copysign(speed, signed)
-        else:
-            vel = speed
-        shear = np.zeros((2, gh, gw), dtype=np.float32)
-        shear[:, mask] = vel * dt * 1e3
-        fields[0:2] = deform
-        fields[2] = depth_mm
-        fields[3:5] = shear
-        fields[5:8] = measured
-        # contact state
-        w_on = weights[mask]
-        v_slip = float(np.sum(w_on * np.hypot(speed[0], speed[1])))
+        if body is not None and dt > 0:
+            dx, dy = self.sliding_displacement(model, data, f, body, self.taxel_x[win],
+                                               self.taxel_y[win], dt)         # [h, w] m
+            dx = np.where(m_w, dx, 0.0)
+            dy = np.where(m_w, dy, 0.0)
+            fields[(3,) + win] = dx * 1e3
+            fields[(4,) + win] = dy * 1e3
+            v_slip = float(np.sum(weights * np.hypot(dx, dy))) / dt
         s_inst = 1.0 - np.exp(-v_slip / self.slip_speed_scale)
         self._slip[f] = max(s_inst, self.slip_decay * self._slip[f])
         state[0:6] = pw.wrench
@@ -443,7 +499,7 @@ class TactileSensor:
         state[7:9] = pw.cop
         state[9] = self._slip[f]
         state[10] = n_on / (gw * gh)
-        return fields, state
+        return state
 
     def read(self, model: mujoco.MjModel, data: mujoco.MjData,
              render_gel: bool = False) -> TactileReading:
@@ -451,12 +507,12 @@ class TactileSensor:
         gw, gh = self.grid
         nf = len(self.pads)
         now = float(data.time)
-        dt = self.tick_dt if self._prev_time is None else max(now - self._prev_time, 0.0)
-        self._prev_time = now
+        dt = self.tick_dt if self._prev is None else max(now - self._prev[0], 0.0)
         fields = np.zeros((nf, schema.N_MECH, gh, gw), dtype=np.float32)
         state = np.zeros((nf, schema.N_CONTACT_STATE), dtype=np.float32)
         for f in range(nf):
-            fields[f], state[f] = self._read_pad(model, data, f, dt)
+            state[f] = self._read_pad(model, data, f, dt, fields[f])
+        self._prev = (now, data.xpos.copy(), data.xmat.copy())
         gel = None
         if render_gel:
             gel = np.stack([self._gel.render(fields[f, 2], fields[f, 0:2]) for f in range(nf)])

@@ -58,12 +58,14 @@ class SqueezeRig:
 def make_squeeze_rig(grid: tuple[int, int] = (48, 36), object: str = "box", force: float = 10.0,
                      object_offset=(0.0, 0.0), object_mass: float = 0.1, support: bool = False,
                      friction=(1.0, 0.02, 0.001), sensors_disabled: bool = True,
-                     condim: int = 4) -> SqueezeRig:
+                     condim: int = 4, driven: bool = False) -> SqueezeRig:
     """Build and initialise the rig (ctrl set to close; call ``rig.step`` to squeeze).
 
     ``object`` is ``"box"`` (16 x 20 x 16 mm), ``"ellipsoid"`` (semi-axes 12, 10, 15 mm) or
     ``"cylinder"`` (radius 10 mm, axis along world x, i.e. along the pads' y, 20 mm long).
-    ``support=True`` adds a static table under the object.  ``sensors_disabled`` sets
+    ``support=True`` adds a static table under the object.  ``driven=True`` replaces the
+    object's free joint by a slide joint along the pads' x (world z) with a velocity
+    actuator ``object_drive`` (ctrl in m/s, up to 100 N): a controlled tangential slide.  ``sensors_disabled`` sets
     ``mjDSBL_SENSOR`` (evaluate with :func:`hapticwam.sim.tactile.evaluate_sensors`).
     """
     if object not in ("box", "ellipsoid", "cylinder"):
@@ -81,7 +83,10 @@ def make_squeeze_rig(grid: tuple[int, int] = (48, 36), object: str = "box", forc
     dx, dy = float(object_offset[0]), float(object_offset[1])
     centre = np.array([dy, 0.0, RIG_HEIGHT + dx])
     obj = spec.worldbody.add_body(name="object", pos=centre)
-    obj.add_freejoint(name="object_free")
+    if driven:
+        obj.add_joint(name="object_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, 0.0, 1.0])
+    else:
+        obj.add_freejoint(name="object_free")
     common = dict(name="object_geom", mass=object_mass, condim=condim, friction=list(friction),
                   solref=[0.004, 1.0], rgba=[0.8, 0.6, 0.3, 1.0])
     w = OBJECT_HALF_WIDTH
@@ -118,12 +123,19 @@ def make_squeeze_rig(grid: tuple[int, int] = (48, 36), object: str = "box", forc
         act.forcerange = [-force, force]
         act.ctrlrange = [-0.02, 0.03]
 
+    if driven:
+        drive = spec.add_actuator(name="object_drive", target="object_slide",
+                                  trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        drive.set_to_velocity(kv=5000.0)
+        drive.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        drive.forcerange = [-100.0, 100.0]
+        drive.ctrlrange = [-1.0, 1.0]
     model = spec.compile()
     if sensors_disabled:
         disable_sensors(model)
     data = mujoco.MjData(model)
-    data.ctrl[:] = 0.02            # target 20 mm past the object: saturates at +force
-    mujoco.mj_forward(model, data)
     acts = (model.actuator("left_act").id, model.actuator("right_act").id)
+    data.ctrl[list(acts)] = 0.02   # target 20 mm past the object: saturates at +force
+    mujoco.mj_forward(model, data)
     return SqueezeRig(model, data, tuple(grid), float(force), model.body("object").id,
                       model.geom("object_geom").id, acts)

@@ -1,0 +1,93 @@
+"""Low-rank adaptation (LoRA, Hu et al. 2021) with one entry point, :func:`apply_lora`.
+
+``apply_lora(module)`` freezes every parameter already in ``module`` and replaces each
+``nn.Linear`` submodule whose attribute name is in ``targets`` by a :class:`LoRALinear`:
+
+    y = W x + b + (alpha / r) * B (A x),    A (r, in) Kaiming-uniform, B (out, r) zeros
+
+so the adapted module computes exactly the same function right after wrapping; only A and B
+train.  The default targets are the linear layers of :mod:`hapticwam.models.dit`:
+self-attention ``qkv``/``proj``, cross-attention ``q``/``kv``/``proj`` and MLP ``fc1``/``fc2``
+(adaLN modulation, embeddings and the final layer stay frozen).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+DIT_TARGETS = ("qkv", "proj", "q", "kv", "fc1", "fc2")
+
+
+class LoRALinear(nn.Module):
+    def __init__(self, base: nn.Linear, rank: int = 16, alpha: float = 16.0):
+        super().__init__()
+        if not isinstance(base, nn.Linear):
+            raise TypeError(f"LoRALinear wraps nn.Linear, got {type(base).__name__}")
+        if rank < 1:
+            raise ValueError(f"LoRA rank must be >= 1, got {rank}")
+        self.base = base
+        self.rank, self.alpha, self.scaling = rank, alpha, alpha / rank
+        p = base.weight
+        self.lora_A = nn.Parameter(torch.empty(rank, base.in_features, dtype=p.dtype, device=p.device))
+        self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank, dtype=p.dtype, device=p.device))
+        nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
+
+    @property
+    def in_features(self) -> int:
+        return self.base.in_features
+
+    @property
+    def out_features(self) -> int:
+        return self.base.out_features
+
+    @property
+    def weight(self) -> torch.Tensor:  # the frozen base weight, for code that inspects it
+        return self.base.weight
+
+    def delta_weight(self) -> torch.Tensor:  # (out, in)
+        return self.scaling * self.lora_B @ self.lora_A
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (..., in) -> (..., out)
+        return self.base(x) + self.scaling * ((x @ self.lora_A.t()) @ self.lora_B.t())
+
+    def extra_repr(self) -> str:
+        return f"rank={self.rank}, alpha={self.alpha}"
+
+
+@dataclass
+class LoRAReport:
+    trainable: int                         # parameters with requires_grad after wrapping (LoRA A, B)
+    total: int                             # all parameters of the module, LoRA included
+    wrapped: list[str] = field(default_factory=list)   # qualified names of the wrapped linears
+
+    @property
+    def frozen(self) -> int:
+        return self.total - self.trainable
+
+
+def apply_lora(module: nn.Module, rank: int = 16, alpha: float = 16.0,
+               targets: tuple[str, ...] = DIT_TARGETS) -> LoRAReport:
+    """Freeze ``module`` and wrap its ``nn.Linear`` children named in ``targets`` (in place)."""
+    for p in module.parameters():
+        p.requires_grad_(False)
+    targets = tuple(targets)
+    found = [(name, parent, attr) for name, parent in module.named_modules()
+             for attr, child in parent.named_children()
+             if attr in targets and isinstance(child, nn.Linear)]
+    if not found:
+        raise ValueError(f"apply_lora found no nn.Linear named one of {targets} in {type(module).__name__}")
+    wrapped = []
+    for name, parent, attr in found:
+        setattr(parent, attr, LoRALinear(getattr(parent, attr), rank=rank, alpha=alpha))
+        wrapped.append(f"{name}.{attr}" if name else attr)
+    trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
+    total = sum(p.numel() for p in module.parameters())
+    return LoRAReport(trainable=trainable, total=total, wrapped=wrapped)
+
+
+def lora_parameters(module: nn.Module) -> list[nn.Parameter]:
+    """The LoRA A/B parameters of ``module`` (for an optimizer group)."""
+    return [p for m in module.modules() if isinstance(m, LoRALinear) for p in (m.lora_A, m.lora_B)]
