@@ -77,11 +77,97 @@ class WindowConfig:
 
 
 @dataclass(frozen=True)
+class ModelConfig:
+    """HapticWAM network sizes and the paper's loss weights (Eqs. train-weights, aux-weights)."""
+    dit_size: str = "tiny"            # key of hapticwam.models.dit.DIT_SIZES
+    lora_rank: int = 16
+    lora_alpha: float = 16.0
+    vae_base_channels: int = 16
+    text_dim: int = 128
+    hht_width: int = 64
+    acc_hidden: int = 128
+    nu: float = 0.5                   # heteroscedastic weighting exponent
+    lambda_a: float = 1.0
+    lambda_v: float = 0.1
+    lambda_c: float = 1.0
+    lambda_e: float = 0.5
+    lambda_w: float = 0.5
+    lambda_g: float = 0.2
+    lambda_sigma: float = 0.01
+    n_candidates: int = 4             # inference: candidate chunks per replan
+    flow_steps: int = 10              # inference: Euler steps
+
+    def __post_init__(self):
+        _check(self.lora_rank >= 1, f"ModelConfig.lora_rank must be >= 1, got {self.lora_rank}")
+        _check(0.0 <= self.nu <= 1.0, f"ModelConfig.nu must be in [0, 1], got {self.nu}")
+        _check(self.n_candidates >= 1 and self.flow_steps >= 1, "ModelConfig.n_candidates and flow_steps must be >= 1")
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Frozen-backbone pretraining: the VAE on RGB + gel frames, then the DiT as a video world model."""
+    vae_steps: int = 4000
+    vae_batch: int = 16
+    vae_lr: float = 1e-3
+    backbone_steps: int = 20000
+    backbone_batch: int = 16
+    backbone_lr: float = 3e-4
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Teacher training (paper, Training and Inference) and the sim/rollout fine-tuning stage."""
+    steps: int = 20000
+    batch_size: int = 8
+    lr_lora: float = 1e-4
+    lr_new: float = 3e-4
+    warmup: int = 500
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    bf16: bool = True                 # autocast where the device supports it
+    log_every: int = 10
+    eval_every: int = 500
+    ckpt_every: int = 500
+    eval_batches: int = 8
+    seed: int = 0
+    # fine-tuning stage: "--finetune" multiplies the LRs by this and uses its own EMA/steps
+    finetune_lr_scale: float = 0.2
+    finetune_ema_decay: float = 0.995
+    finetune_steps: int = 2000
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """Haptic-Imagination Distillation (Eq. student-weights) and the student's schedule."""
+    steps: int = 1000
+    batch_size: int = 8
+    eta: float = 4.0
+    rho: float = 1.0
+    lambda_gt: float = 0.5
+    lambda_sigma_ro: float = 1.0
+    lr_lora: float = 1e-4
+    lr_new: float = 3e-4
+    warmup: int = 50
+    ema_decay: float = 0.999
+    teacher_flow_steps: int = 4       # Euler steps of the frozen-teacher samples per batch
+    log_every: int = 10
+    eval_every: int = 250
+    ckpt_every: int = 250
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     name: str
     sim: SimConfig = field(default_factory=SimConfig)
     collect: CollectConfig = field(default_factory=CollectConfig)
     window: WindowConfig = field(default_factory=WindowConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
 
     def replace(self, section: str | None = None, **changes) -> "ExperimentConfig":
         """A copy with ``changes`` applied to ``section`` (or to top-level fields)."""
@@ -99,6 +185,11 @@ def _ci() -> ExperimentConfig:
     return ExperimentConfig(
         name="ci",
         collect=CollectConfig(nominal=2, failures=1, seed=0, workers=1),
+        pretrain=PretrainConfig(vae_steps=20, vae_batch=4, backbone_steps=20, backbone_batch=4),
+        train=TrainConfig(steps=12, batch_size=2, warmup=2, log_every=2, eval_every=6, ckpt_every=6,
+                          eval_batches=1, finetune_steps=4),
+        distill=DistillConfig(steps=8, batch_size=2, warmup=2, log_every=2, eval_every=4, ckpt_every=4,
+                              teacher_flow_steps=2),
     )
 
 
@@ -106,6 +197,10 @@ def _quick() -> ExperimentConfig:
     return ExperimentConfig(
         name="quick",
         collect=CollectConfig(nominal=16, failures=3, seed=0, workers=2),
+        pretrain=PretrainConfig(vae_steps=600, vae_batch=8, backbone_steps=800, backbone_batch=8),
+        train=TrainConfig(steps=800, batch_size=8, warmup=50, log_every=10, eval_every=200, ckpt_every=200,
+                          eval_batches=4, finetune_steps=200),
+        distill=DistillConfig(steps=400, batch_size=8, warmup=20, eval_every=100, ckpt_every=100),
     )
 
 
@@ -113,6 +208,7 @@ def _paper() -> ExperimentConfig:
     return ExperimentConfig(
         name="paper",
         collect=CollectConfig(nominal=250, failures=35, seed=0, workers=8),
+        model=ModelConfig(dit_size="small"),
     )
 
 
