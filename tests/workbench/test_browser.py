@@ -1,0 +1,156 @@
+"""The Viser view rendered by a real browser: headless Chromium (SwiftShader WebGL) screenshots
+the demo scene with magenta force arrows; the picture must be non-blank and show them."""
+import base64
+import json
+import os
+import signal
+import subprocess
+import time
+import urllib.request
+from pathlib import Path
+
+import cv2
+import mujoco
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from workbench.demo import demo_model, squeeze
+from workbench.overlay_geometry import contact_forces
+from workbench.overlays import ForceArrows
+from workbench.viser_scene import MujocoViserScene
+
+CHROMIUM = "/usr/bin/chromium"
+SCREENSHOT_COPY = Path("/tmp/hapticwam_viser_browser.png")
+WINDOW = (1024, 768)
+MAGENTA = (255, 0, 255)
+
+pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                                reason=f"{CHROMIUM} not installed (CI installs it with .ci/install_chromium)")
+
+
+class HeadlessChromium:
+    """Headless Chromium driven over the DevTools protocol (the protocol chromedriver speaks).
+
+    The browser renders in real time, so the test can poll screenshots until the WebGL
+    scene has arrived over Viser's websocket instead of guessing a fixed delay.
+    """
+
+    def __init__(self, profile: Path):
+        self.proc = subprocess.Popen(
+            [CHROMIUM, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
+             "--enable-unsafe-swiftshader", "--disable-gpu-sandbox", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             f"--user-data-dir={profile}", f"--window-size={WINDOW[0]},{WINDOW[1]}",
+             "--remote-debugging-port=0", "about:blank"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        self.ws, self._id, self.events = None, 0, []
+        port_file = profile / "DevToolsActivePort"
+        deadline = time.monotonic() + 30
+        while not (port_file.exists() and port_file.read_text().strip()):
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                raise RuntimeError("chromium did not open its DevTools port")
+            time.sleep(0.1)
+        port = int(port_file.read_text().split()[0])
+        while True:   # the first page target appears shortly after the port
+            pages = [t for t in json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list"))
+                     if t["type"] == "page"]
+            if pages or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        self.ws = connect(pages[0]["webSocketDebuggerUrl"], max_size=None, open_timeout=10)
+        self.call("Emulation.setDeviceMetricsOverride",
+                  width=WINDOW[0], height=WINDOW[1], deviceScaleFactor=1, mobile=False)
+
+    def call(self, method: str, **params) -> dict:
+        self._id += 1
+        self.ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        while True:
+            msg = json.loads(self.ws.recv(timeout=30))
+            if msg.get("id") == self._id:
+                if "error" in msg:
+                    raise RuntimeError(f"{method}: {msg['error']}")
+                return msg["result"]
+            self.events.append(msg.get("method"))
+
+    def open(self, url: str, timeout_s: float = 30) -> None:
+        """Navigate and wait for the page's load event."""
+        self.call("Page.enable")
+        self.call("Page.navigate", url=url)
+        deadline = time.monotonic() + timeout_s
+        while "Page.loadEventFired" not in self.events:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{url} did not load; events: {self.events[-10:]}")
+            self.events.append(json.loads(self.ws.recv(timeout=timeout_s)).get("method"))
+
+    def screenshot(self) -> np.ndarray:
+        png = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+        return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+
+    def close(self) -> None:
+        if self.ws is not None:
+            self.ws.close()
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)   # chromium's own process group, started above
+        self.proc.wait()
+
+
+def magenta_pixels(bgr: np.ndarray) -> int:
+    b, g, r = (bgr[..., i].astype(int) for i in range(3))
+    return int(((r > 150) & (b > 150) & (g < 100) & (np.abs(r - b) < 60)).sum())
+
+
+def blue_pixels(bgr: np.ndarray) -> int:
+    """Pixels of the blue crate, counted left of Viser's control panel and below its toast."""
+    view = bgr[160:, : int(0.65 * WINDOW[0])].astype(int)
+    b, g, r = view[..., 0], view[..., 1], view[..., 2]
+    return int(((b > 110) & (b > r + 60) & (b > g + 30)).sum())
+
+
+def test_browser_renders_scene_and_force_arrows(server, tmp_path):
+    model = demo_model()
+    data = mujoco.MjData(model)
+    squeeze(model, data, closing=0.05, seconds=0.4)
+    MujocoViserScene(server, model).update(data)
+    pads = {model.geom("pad_left_box").id, model.geom("pad_right_box").id}
+    points, forces = contact_forces(model, data, pads)
+    grid = np.array([[x, y, 0.0] for x in (-0.1, 0.1) for y in (-0.1, 0.1)])
+    arrows = ForceArrows(server, "/overlays/contacts/forces", scale=0.01, shaft_radius=0.004, head_radius=0.01)
+    drawn = arrows.set(np.concatenate([points, grid]), np.concatenate([forces, np.tile([0, 0, 15.0], (4, 1))]),
+                       colors=MAGENTA)
+    assert len(drawn.length) == len(points) + 4
+    # Image-based lighting is prefiltered on the GPU when a client connects; SwiftShader takes
+    # 10-20 s for it on 2 busy cores, so the test lights the scene with the default lights plus a hemisphere fill.
+    server.scene.configure_environment_map(None)
+    server.scene.add_light_hemisphere("/lights/fill", sky_color=(255, 255, 255), ground_color=(90, 90, 90))
+    server.initial_camera.position = (0.45, -0.55, 0.45)
+    server.initial_camera.look_at = (0.0, -0.02, 0.05)
+    url = f"http://127.0.0.1:{server.get_port()}"
+
+    def poll(done, timeout_s):
+        """Screenshots every 0.5 s until ``done(image)``; returns the last one and the history."""
+        deadline, image, seen = time.monotonic() + timeout_s, None, []
+        while time.monotonic() < deadline:
+            time.sleep(0.5)
+            image = browser.screenshot()
+            seen.append((round(float(image.std()), 1), magenta_pixels(image), blue_pixels(image)))
+            if done(image):
+                break
+        return image, seen[-5:]
+
+    browser = HeadlessChromium(tmp_path / "profile")
+    try:
+        browser.open(url)
+        image, seen = poll(lambda im: im.std() > 10 and magenta_pixels(im) >= 300 and blue_pixels(im) >= 300, 45)
+        cv2.imwrite(str(SCREENSHOT_COPY), image)
+        arrows.clear()                       # a live update must take the arrows off the page
+        cleared, seen_cleared = poll(lambda im: magenta_pixels(im) < 20, 15)
+    finally:
+        browser.close()
+    assert image.shape == (WINDOW[1], WINDOW[0], 3)
+    # (std, magenta pixels, blue pixels) of the last polls are in each message
+    assert image.std() > 10, f"blank page: {seen}"
+    assert magenta_pixels(image) >= 300, f"force arrows not visible: {seen}"
+    assert blue_pixels(image) >= 300, f"MuJoCo scene (blue crate) not visible: {seen}"
+    assert magenta_pixels(cleared) < 20, f"cleared arrows still drawn: {seen_cleared}"
+    assert blue_pixels(cleared) >= 300, f"scene lost after clearing the arrows: {seen_cleared}"
