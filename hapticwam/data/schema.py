@@ -21,8 +21,8 @@ from __future__ import annotations
 
 SCHEMA_VERSION = 1
 
-# Native stream rates (Hz).  Physics runs at 500 Hz (2 ms step) and is not stored.
-PHYSICS_DT = 0.002
+# Native stream rates (Hz).  Physics runs at 1 kHz (1 ms step) and is not stored.
+PHYSICS_DT = 0.001
 RATES = {
     "robot": 125.0,     # controller ticks (UR servo rate)
     "wrench": 125.0,    # arm-side wrench estimate, one per controller tick

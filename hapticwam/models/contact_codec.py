@@ -337,9 +337,12 @@ class ContactCodec:
         two_s2 = 2 * s.cop_sigma_cells ** 2
         y = torch.log(vals.clamp(min=1e-12)) + (dr ** 2 + dc ** 2).float() / two_s2   # (N, 9)
         A = torch.stack([torch.ones_like(y), dr.float().expand_as(y), dc.float().expand_as(y)], -1)
+        # float64: in float32 the 1e-8 ridge vanishes next to O(1) weights, and a noisy
+        # (predicted) frame whose weighted cells are collinear would make M singular
+        A, w, y = A.double(), w.double(), y.double()
         AtW = A.transpose(1, 2) * w[:, None, :]                                # (N, 3, 9)
-        M = AtW @ A + 1e-8 * torch.eye(3, device=ch.device)                    # (N, 3, 3)
-        theta = torch.linalg.solve(M, (AtW @ y[..., None]))[..., 0]            # (N, 3)
+        M = AtW @ A + 1e-8 * torch.eye(3, dtype=A.dtype, device=ch.device)     # (N, 3, 3)
+        theta = torch.linalg.solve(M, (AtW @ y[..., None]))[..., 0].to(ch.dtype)   # (N, 3)
         delta = (theta[:, 1:] * s.cop_sigma_cells ** 2).clamp(-1.0, 1.0)       # (N, 2) rows, cols
         rc = torch.stack([r0, c0], -1).float() + delta
         rc = torch.stack([rc[:, 0].clamp(-0.5, GRID[0] - 0.5), rc[:, 1].clamp(-0.5, GRID[1] - 0.5)], -1)

@@ -32,9 +32,11 @@ CAMERA_NAME = "scene"
 # object geometry per task (fixed; what varies per seed is hidden physics and pose)
 OBJECTS = {
     # type, size (MuJoCo half sizes / radii), rgba, grasp height above the table (object centre)
-    "waffles": dict(type="box", size=(0.045, 0.0275, 0.0175), rgba=(0.86, 0.64, 0.30, 1.0)),
-    "carton": dict(type="box", size=(0.025, 0.025, 0.05), rgba=(0.92, 0.92, 0.88, 1.0)),
-    "egg": dict(type="ellipsoid", size=(0.028, 0.0215, 0.0215), rgba=(0.95, 0.86, 0.72, 1.0)),
+    "waffles": dict(type="box", size=(0.045, 0.0275, 0.0175), rgba=(0.86, 0.64, 0.30, 1.0), condim=3, rolling=0.0001),
+    "carton": dict(type="box", size=(0.025, 0.025, 0.05), rgba=(0.92, 0.92, 0.88, 1.0), condim=3, rolling=0.0001),
+    # the egg lies on its side; slightly flattened (z) so that it does not roll like a cylinder
+    # rolling resistance (condim 6) so that a released egg comes to rest on the tray
+    "egg": dict(type="ellipsoid", size=(0.028, 0.022, 0.0195), rgba=(0.95, 0.86, 0.72, 1.0), condim=6, rolling=0.003),
 }
 TARGET_CENTER = np.array([0.30, 0.14])
 START_CENTER = np.array([0.30, -0.14])
@@ -112,7 +114,7 @@ def _object_xml(task: str) -> str:
     <body name="object" pos="{START_CENTER[0]} {START_CENTER[1]} {o["size"][2] + 0.001:.4f}">
       <freejoint name="object_free"/>
       <geom name="object_geom" type="{o["type"]}" size="{_fmt(o["size"])}" rgba="{_fmt(o["rgba"])}"
-            mass="0.2" priority="1" condim="3" friction="0.6 0.005 0.0001" solref="0.004 1"/>
+            mass="0.2" priority="1" condim="{o["condim"]}" friction="0.6 0.005 {o["rolling"]}" solref="0.004 1"/>
     </body>'''
 
 

@@ -79,7 +79,7 @@ def apply_hidden_physics(scene: Scene, hp: HiddenPhysics) -> None:
     mass0, inertia0 = scene._nominal
     m.body_mass[b] = hp.mass
     m.body_inertia[b] = inertia0 * (hp.mass / mass0)
-    m.geom_friction[g] = [hp.friction, 0.005, 0.0001]
+    m.geom_friction[g] = [hp.friction, 0.005, OBJECTS[scene.task]["rolling"]]
     m.geom_solref[g] = [hp.softness, 1.0]
     m.geom_rgba[g] = OBJECTS[scene.task]["rgba"]   # undo a previous episode's damage tint
 
@@ -152,7 +152,8 @@ class TaskMonitor:
             o.touched = True
         both = bool(f.min() > CONTACT_N)
         o.held_s = o.held_s + dt if both else 0.0 if not o.lifted else o.held_s
-        pinch = float(f.mean()) if both else float(f.max()) / 2.0
+        # crushing needs a squeeze between both pads (a pinch, mean of the two normal forces)
+        pinch = float(f.mean()) if both else 0.0
         if pinch > self.hidden.crush_n and not o.damaged:
             o.damaged, o.damage_time = True, t
             o.cracked = self.scene.task == "egg"
