@@ -72,17 +72,22 @@ def frame_times(anchor: float, cfg: WindowConfig) -> np.ndarray:
 
 
 def action_times(anchor: float, cfg: WindowConfig) -> tuple[np.ndarray, np.ndarray]:
-    """``(prev, future)`` (n_actions,) times: a - 1.6 .. a - 0.1 and a + 0.1 .. a + 1.6 s."""
+    """``(prev, future)`` (n_actions,) issue times: a - 1.6 .. a - 0.1 and a + 0.0 .. a + 1.5 s.
+
+    The future chunk is the one a policy replanning at the anchor issues; its rows reach
+    their pose targets 0.1 .. 1.6 s after the anchor (the paper's action targets).  The
+    previous chunk is the one executed just before the anchor.
+    """
     k = np.arange(1, cfg.n_actions + 1) / cfg.action_hz
-    return anchor - k[::-1], anchor + k
+    return anchor - k[::-1], anchor + k - 1.0 / cfg.action_hz
 
 
 def action_weight(meta: dict) -> float:
     """0 for deliberate failures and failed rollouts (no ground-truth action loss), else 1."""
     if meta.get("kind") == "failure":
         return 0.0
-    if meta.get("source") == "rollout" and not meta.get("outcome", {}).get("success", False):
-        return 0.0
+    if not meta.get("outcome", {}).get("success", False):
+        return 0.0   # a failed demonstration or rollout teaches no actions
     return 1.0
 
 
@@ -233,7 +238,9 @@ class WindowSampler:
         digest = hashlib.sha256(f"{self.seed}:{name}".encode()).digest()
         rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
         span = duration - horizon(self.cfg)
-        return (np.arange(n) + rng.random(n)) / n * span          # stratified, sorted
+        a = (np.arange(n) + rng.random(n)) / n * span              # stratified, sorted
+        # snap to the action clock: a replan happens on an action tick
+        return np.clip(np.round(a * self.cfg.action_hz) / self.cfg.action_hz, 0.0, max(span, 0.0))
 
     def anchors(self, name: str) -> np.ndarray:
         """(windows_per_episode,) anchor times of episode ``name``."""

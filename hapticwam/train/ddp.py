@@ -101,17 +101,18 @@ def is_main() -> bool:
     return get_rank() == 0
 
 
-def wrap(model: nn.Module, info: DistInfo | None = None) -> nn.Module:
+def wrap(model: nn.Module, info: DistInfo | None = None, find_unused_parameters: bool = False) -> nn.Module:
     """``DistributedDataParallel(model)`` when the process group spans > 1 rank, else ``model``.
 
-    The model must already be on this rank's device.  Parameters unused in a step are allowed
-    (``find_unused_parameters=True``), so heads that skip a batch do not hang the all-reduce.
+    The model must already be on this rank's device.  Pass ``find_unused_parameters=True`` for a
+    model whose steps leave some trainable parameters out of the loss (DDP's error message
+    says so when it is needed; the flag costs a graph traversal per update).
     """
     if not is_distributed():
         return model
     info = info or setup_distributed()
     ids = [info.device.index] if info.device.type == "cuda" else None
-    return DistributedDataParallel(model, device_ids=ids, find_unused_parameters=True)
+    return DistributedDataParallel(model, device_ids=ids, find_unused_parameters=find_unused_parameters)
 
 
 def unwrap(model: nn.Module) -> nn.Module:

@@ -153,7 +153,8 @@ class Trainer:
                  normalizers: dict, grad_clip: float = 1.0, weight_decay: float = 0.01,
                  bf16: bool | str = True, log_every: int = 10, ckpt_every: int = 500, seed: int = 0,
                  desc: str = "train", *, ema_warmup: bool = True,
-                 device: str | torch.device | None = None, progress: bool = True):
+                 device: str | torch.device | None = None, progress: bool = True,
+                 find_unused_parameters: bool = False):
         for name, v in (("steps", steps), ("log_every", log_every), ("ckpt_every", ckpt_every)):
             _positive(name, v)
         if not isinstance(warmup, int) or not 0 <= warmup <= steps:
@@ -174,7 +175,7 @@ class Trainer:
         self._trainable = [p for g in groups for p in g["params"]]
         self.optimizer = torch.optim.AdamW(groups, lr=groups[0]["lr"], weight_decay=weight_decay)
         self.scheduler = make_scheduler(self.optimizer, warmup, steps)
-        self.wrapped = ddp.wrap(self.model, self.dist)            # DDP broadcasts rank 0's weights
+        self.wrapped = ddp.wrap(self.model, self.dist, find_unused_parameters)   # broadcasts rank 0's weights
         self.ema = EMA(self.model, ema_decay, warmup=ema_warmup)
         self.step = 0
         self.last_metrics: dict[str, float] = {}

@@ -60,10 +60,11 @@ def test_timing(tagged, anchor):
     ft = a["rgb/t"][w["rgb"][:, 0, 0, 0].astype(int)]
     want = anchor + np.arange(13) / 4.0
     assert np.all(ft <= want + 1e-9) and np.all(want - ft < 1 / 15 + 1e-9)
-    # future actions at anchor + 0.1 .. 1.6 s, each issued at the latest action tick <= that time
+    # future actions issued at anchor + 0.0 .. 1.5 s (they reach their targets 0.1 .. 1.6 s
+    # after the anchor), each the latest action tick <= that time
     ai = w["actions"][:, 0].astype(int)
     at = a["action/t"][ai]
-    want = anchor + np.arange(1, 17) / 10.0
+    want = anchor + np.arange(0, 16) / 10.0
     assert np.all(at <= want + 1e-9) and np.all(want - at < 0.1 + 1e-9)
     np.testing.assert_array_equal(w["actions"], a["action/value"][ai])
     # previous chunk at anchor - 1.6 .. - 0.1 s; before the episode start: zero deltas, first gripper
@@ -139,7 +140,9 @@ def test_sampler_anchors_and_access(dataset_dir):
     span = 8.0 - horizon(CFG)
     assert horizon(CFG) == 3.0 and len(an) == 8
     k = np.arange(8)
-    assert np.all(an >= k / 8 * span) and np.all(an < (k + 1) / 8 * span)        # stratified
+    # stratified, then snapped to the 10 Hz action clock (within half an action period)
+    assert np.all(an >= k / 8 * span - 0.05 - 1e-9) and np.all(an <= (k + 1) / 8 * span + 0.05 + 1e-9)
+    np.testing.assert_allclose(an * 10, np.round(an * 10), atol=1e-9)
     np.testing.assert_array_equal(an, WindowSampler(paths[::-1], CFG, seed=3).anchors(name))
     assert not np.allclose(an, WindowSampler(paths, CFG, seed=4).anchors(name))
     w = s[5]

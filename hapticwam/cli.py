@@ -1,0 +1,177 @@
+"""The ``hapticwam`` command.
+
+    hapticwam collect   --task {waffles,carton,egg,all} --nominal N --failures M --seed S --out DIR
+                        [--workers W] [--profile P]
+    hapticwam validate  DIR
+    hapticwam study     {expert,touch} [--tasks ...] [--json FILE]
+    hapticwam tour      [--out DIR]            rig pictures: scene, tactile modalities, a grasp
+    hapticwam pretrain  --data DIR --out DIR [--profile P] [--resume]
+    hapticwam train-teacher --data DIR --backbone DIR --out DIR [--profile P] [--resume]
+    hapticwam quickstart [--out DIR]          the README's main job
+
+Every long command shows a progress bar; output directories are written atomically and
+can be resumed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from hapticwam.data import schema
+
+
+def _profile(name: str | None):
+    from hapticwam.configs import get_profile
+    return get_profile(name or os.environ.get("HAPTICWAM_PROFILE", "quick"))
+
+
+def _tasks(value: str) -> list[str]:
+    if value == "all":
+        return list(schema.TASKS)
+    tasks = [t.strip() for t in value.split(",") if t.strip()]
+    bad = [t for t in tasks if t not in schema.TASKS]
+    if bad:
+        raise SystemExit(f"hapticwam: --task {value!r}: unknown task(s) {bad}; expected one of {schema.TASKS} or 'all'")
+    return tasks
+
+
+def _seed_range(value: str) -> list[int]:
+    try:
+        if "-" in value:
+            a, b = value.split("-", 1)
+            return list(range(int(a), int(b) + 1))
+        return [int(v) for v in value.split(",")]
+    except ValueError:
+        raise SystemExit(f"hapticwam: --seeds {value!r}: expected A-B or a comma-separated list of integers")
+
+
+def cmd_collect(args) -> int:
+    from hapticwam.sim.collect import collect, outcome_table
+    cfg = _profile(args.profile)
+    workers = args.workers if args.workers is not None else cfg.collect.workers
+    t0 = time.time()
+    manifest = collect(args.out, _tasks(args.task), args.nominal, args.failures, args.seed, workers, cfg,
+                       command=["hapticwam", *sys.argv[1:]])
+    n = len(manifest["episodes"])
+    print(outcome_table(manifest))
+    print(f"{n} episodes in {args.out} ({time.time() - t0:.0f} s); manifest: {Path(args.out) / 'manifest.json'}")
+    return 0
+
+
+def cmd_validate(args) -> int:
+    from hapticwam.data.validate import main as validate_main
+    return validate_main([args.dir])
+
+
+def cmd_study(args) -> int:
+    from hapticwam.sim import studies
+    tasks = _tasks(args.tasks)
+    if args.what == "expert":
+        seeds = _seed_range(args.seeds)
+        res = [studies.expert_success(t, seeds, workers=args.workers) for t in tasks]
+        for r in res:
+            print(f"{r['task']:<8} expert placed {r['successes']}/{r['trials']} "
+                  f"({100 * r['success_rate']:.0f} %) on seeds {seeds[0]}-{seeds[-1]}")
+    else:
+        res = [studies.touch_matters(t, workers=args.workers) for t in tasks]
+        print(studies.summarize_touch(res))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_tour(args) -> int:
+    from hapticwam.sim.tour import write_tour
+    paths = write_tour(args.out, _profile(args.profile))
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_pretrain(args) -> int:
+    from hapticwam.train.pretrain import pretrain
+    report = pretrain(args.data, args.out, profile=_profile(args.profile).name, resume=args.resume)
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+def cmd_train_teacher(args) -> int:
+    from hapticwam.train.teacher import train_teacher
+    report = train_teacher(args.data, args.backbone, args.out, profile=_profile(args.profile).name,
+                           resume=args.resume, finetune_from=args.finetune_from)
+    print(json.dumps(report, indent=1, default=str))
+    return 0
+
+
+def cmd_quickstart(args) -> int:
+    from hapticwam.quickstart import quickstart
+    return quickstart(args.out, profile=_profile(args.profile).name)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hapticwam", description="HapticWAM workbench")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("collect", help="collect scripted-expert demonstrations")
+    c.add_argument("--task", default="all", help="waffles, carton, egg, a comma list, or all")
+    c.add_argument("--nominal", type=int, required=True, help="nominal demonstrations per task")
+    c.add_argument("--failures", type=int, default=0, help="deliberate failures per task")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--out", required=True)
+    c.add_argument("--workers", type=int, default=None)
+    c.add_argument("--profile", default=None, help="ci, quick or paper (sensor sizes)")
+    c.set_defaults(fn=cmd_collect)
+
+    v = sub.add_parser("validate", help="check a dataset directory")
+    v.add_argument("dir")
+    v.set_defaults(fn=cmd_validate)
+
+    s = sub.add_parser("study", help="measure the rig: expert success, touch-matters")
+    s.add_argument("what", choices=["expert", "touch"])
+    s.add_argument("--tasks", default="all")
+    s.add_argument("--seeds", default="101-120")
+    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--json", default=None)
+    s.set_defaults(fn=cmd_study)
+
+    t = sub.add_parser("tour", help="pictures of the rig and its tactile modalities")
+    t.add_argument("--out", default="runs/tour")
+    t.add_argument("--profile", default=None)
+    t.set_defaults(fn=cmd_tour)
+
+    pr = sub.add_parser("pretrain", help="pretrain the frozen VAE and video backbone")
+    pr.add_argument("--data", required=True)
+    pr.add_argument("--out", required=True)
+    pr.add_argument("--profile", default=None)
+    pr.add_argument("--resume", action="store_true")
+    pr.set_defaults(fn=cmd_pretrain)
+
+    tt = sub.add_parser("train-teacher", help="train the tactile teacher")
+    tt.add_argument("--data", required=True)
+    tt.add_argument("--backbone", required=True)
+    tt.add_argument("--out", required=True)
+    tt.add_argument("--profile", default=None)
+    tt.add_argument("--resume", action="store_true")
+    tt.add_argument("--finetune-from", default=None, help="teacher checkpoint to fine-tune (sim/rollout stage)")
+    tt.set_defaults(fn=cmd_train_teacher)
+
+    q = sub.add_parser("quickstart", help="the main job on the quick profile")
+    q.add_argument("--out", default="runs/quickstart")
+    q.add_argument("--profile", default=None)
+    q.set_defaults(fn=cmd_quickstart)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    return int(args.fn(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""Demonstration collection: the scripted expert on the rig, written as a dataset.
+
+``collect(out_dir, tasks, nominal, failures, seed, workers, cfg)`` plans the episodes,
+runs them on worker processes (spawn; each keeps one environment per task) and writes
+them through :class:`hapticwam.data.manifest.DatasetWriter`: every episode file is written
+atomically by its worker, the manifest by the parent.  An interrupted collection resumes:
+episodes already in the manifest (with their files) are skipped, never rewritten.
+
+Seeds: nominal demonstration ``i`` of a run with base seed ``S`` uses start seed
+``1000 + S + i``, deliberate failure ``j`` uses ``5000 + S + j`` (alternating over- and
+under-grasp), so demonstrations never share starts with the evaluation seeds 101-120.
+"""
+from __future__ import annotations
+
+import json
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from hapticwam.configs import ExperimentConfig, SimConfig
+from hapticwam.data import schema
+from hapticwam.data.manifest import DatasetWriter, write_episode
+
+NOMINAL_SEED0 = 1000
+FAILURE_SEED0 = 5000
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    name: str
+    task: str
+    seed: int
+    kind: str
+    failure_mode: str | None
+
+
+def plan_episodes(tasks, nominal: int, failures: int, seed: int = 0) -> list[EpisodeJob]:
+    jobs = []
+    for task in tasks:
+        if task not in schema.TASKS:
+            raise ValueError(f"--task: unknown task {task!r}; expected one of {schema.TASKS} or 'all'")
+        for i in range(nominal):
+            s = NOMINAL_SEED0 + seed + i
+            jobs.append(EpisodeJob(f"{task}_nominal_{s:05d}", task, s, "nominal", None))
+        for j in range(failures):
+            s = FAILURE_SEED0 + seed + j
+            fm = schema.FAILURE_MODES[j % 2]
+            jobs.append(EpisodeJob(f"{task}_failure_{s:05d}", task, s, "failure", fm))
+    return jobs
+
+
+def record_episode(env, seed: int, kind: str = "nominal", failure_mode: str | None = None,
+                   source: str = "expert", policy_fn=None) -> tuple[dict, dict]:
+    """Run one episode on a ``record=True`` env; returns (arrays, meta) in the dataset format.
+
+    With ``policy_fn`` (obs -> action row or None to stop) a learned policy drives the rig
+    instead of the scripted expert (rollouts, DAgger-style aggregation).
+    """
+    from hapticwam.sim.expert import run_expert_episode
+    extra = {}
+    if policy_fn is None:
+        outcome, _, expert = run_expert_episode(env, seed, kind, failure_mode)
+        extra["expert"] = {"force_target_n": float(expert.f_target), "open_aperture_m": expert.open_aperture}
+    else:
+        obs, _ = env.reset(seed=seed)
+        while env.time < env.cfg.episode_seconds - 1e-9:
+            a = policy_fn(obs)
+            if a is None:
+                break
+            obs, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        outcome = env.outcome()
+    arrays = env.episode_arrays()
+    te = np.asarray(env.tracking_errors)
+    meta = {
+        "schema_version": schema.SCHEMA_VERSION,
+        "task": env.task,
+        "seed": int(seed),
+        "kind": kind,
+        "failure_mode": failure_mode,
+        "text": schema.TASK_TEXT[env.task],
+        "rates": dict(schema.RATES),
+        "tactile_grid": [int(x) for x in env.cfg.tactile_grid],
+        "rgb_size": [int(x) for x in env.cfg.rgb_size],
+        "duration": float(env.time),
+        "outcome": {k: (bool(v) if isinstance(v, (bool, np.bool_)) else v)
+                    for k, v in outcome.to_dict().items()},
+        "hidden": env.hidden.to_dict(),
+        "streams_present": sorted({k.split("/")[0] for k in arrays}),
+        "source": source,
+        "tracking_error_mm": {"mean": float(te.mean() * 1000), "max": float(te.max() * 1000)},
+        **extra,
+    }
+    return arrays, meta
+
+
+_ENVS: dict = {}
+
+
+def _run_job(args) -> dict:
+    out_dir, job, sim_cfg = args
+    from hapticwam.sim.env import make_env
+    env = _ENVS.get(job.task)
+    if env is None:
+        env = _ENVS[job.task] = make_env(job.task, SimConfig(**sim_cfg), record=True)
+    arrays, meta = record_episode(env, job.seed, job.kind, job.failure_mode)
+    return write_episode(out_dir, job.name, arrays, meta)
+
+
+def collect(out_dir, tasks, nominal: int, failures: int, seed: int = 0, workers: int = 1,
+            cfg: ExperimentConfig | None = None, command=("hapticwam", "collect"),
+            progress: bool = True) -> dict:
+    """Collect (or resume) a dataset in ``out_dir``; returns the final manifest."""
+    from hapticwam.configs import get_profile
+    cfg = cfg or get_profile("quick")
+    sim_cfg = asdict(cfg.sim)
+    writer = DatasetWriter(out_dir, cfg.to_dict(), command, profile=cfg.name)
+    jobs = [j for j in plan_episodes(tasks, nominal, failures, seed) if not writer.has(j.name)]
+    bar = tqdm(total=len(jobs), desc=f"collect -> {Path(out_dir).name}", unit="ep", disable=not progress)
+    if workers <= 1:
+        for job in jobs:
+            writer.register(_run_job((str(out_dir), job, sim_cfg)))
+            bar.update(1)
+    else:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            futs = [pool.submit(_run_job, (str(out_dir), job, sim_cfg)) for job in jobs]
+            for f in as_completed(futs):
+                writer.register(f.result())
+                bar.update(1)
+    bar.close()
+    return writer.finalize(cfg.collect.val_fraction)
+
+
+def outcome_table(manifest: dict) -> str:
+    """Per task and kind: episodes and outcome counts (Markdown)."""
+    rows = {}
+    for e in manifest["episodes"]:
+        key = (e["task"], e["kind"] if e["kind"] == "nominal" else e["failure_mode"])
+        r = rows.setdefault(key, {"n": 0, "placed": 0, "labels": {}})
+        r["n"] += 1
+        r["placed"] += int(bool(e["outcome"]["success"]))
+        lab = e["outcome"]["grasp_label"]
+        r["labels"][lab] = r["labels"].get(lab, 0) + 1
+    lines = ["| task | kind | episodes | placed | grasp labels |", "|---|---|---|---|---|"]
+    for (task, kind), r in sorted(rows.items()):
+        lines.append(f"| {task} | {kind} | {r['n']} | {r['placed']} | {json.dumps(r['labels'])} |")
+    return "\n".join(lines)

@@ -1,0 +1,107 @@
+"""Measurements of the rig itself: the scripted expert's success, and why touch matters.
+
+* :func:`expert_success` runs the force-aware expert on shared starts and counts placements.
+* :func:`touch_matters` compares the expert's force-aware grip with a grip chosen from the
+  image alone: close to the object's visible width minus a fixed squeeze and keep that
+  aperture.  The squeeze is tuned per task on calibration seeds (the best single value
+  a vision-only operator could pick), then both grips run on the evaluation seeds.  The
+  share of seeds where the fixed grip fails but the force-aware grip places the object is
+  the measurement the issue asks for.
+
+Both run on worker processes (spawn) and return plain dicts (JSON-ready).
+"""
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+
+from hapticwam.configs import SimConfig
+
+DEFAULT_SQUEEZES = (0.002, 0.004, 0.006, 0.008, 0.010, 0.014)
+
+
+def _run_many(job: tuple) -> list[dict]:
+    task, seeds, kind, failure_mode, squeeze = job
+    from hapticwam.sim.env import make_env
+    from hapticwam.sim.expert import run_expert_episode
+    env = make_env(task, SimConfig(render=False))
+    out = []
+    for s in seeds:
+        o, _, ex = run_expert_episode(env, int(s), kind, failure_mode, fixed_squeeze=squeeze)
+        out.append({"seed": int(s), "level": o.level, "success": bool(o.success), "label": o.grasp_label,
+                    "pinch_peak_n": float(o.pinch_peak_n), "damaged": bool(o.damaged),
+                    "min_grip_n": env.hidden.min_grip_n, "crush_n": env.hidden.crush_n})
+    env.close()
+    return out
+
+
+def _map(jobs: list[tuple], workers: int) -> list[list[dict]]:
+    if workers <= 1:
+        return [_run_many(j) for j in jobs]
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        return list(pool.map(_run_many, jobs))
+
+
+def _split(seeds, n):
+    seeds = list(seeds)
+    return [seeds[i::n] for i in range(n)] if n > 1 else [seeds]
+
+
+def expert_success(task: str, seeds, workers: int = 2, kind: str = "nominal",
+                   failure_mode: str | None = None) -> dict:
+    parts = _map([(task, chunk, kind, failure_mode, None) for chunk in _split(seeds, workers)], workers)
+    rows = sorted(sum(parts, []), key=lambda r: r["seed"])
+    n_ok = sum(r["success"] for r in rows)
+    return {"task": task, "kind": kind, "failure_mode": failure_mode, "trials": len(rows),
+            "successes": n_ok, "success_rate": n_ok / max(len(rows), 1), "episodes": rows}
+
+
+def touch_matters(task: str, calib_seeds=range(1, 11), test_seeds=range(101, 121),
+                  squeezes=DEFAULT_SQUEEZES, workers: int = 2) -> dict:
+    calib = {}
+    for sq in squeezes:
+        parts = _map([(task, chunk, "nominal", None, sq) for chunk in _split(calib_seeds, workers)], workers)
+        rows = sum(parts, [])
+        calib[f"{sq * 1000:.0f}mm"] = {"squeeze_m": sq, "successes": sum(r["success"] for r in rows),
+                                        "trials": len(rows)}
+    best = max(calib.values(), key=lambda c: (c["successes"], -c["squeeze_m"]))
+    sq = best["squeeze_m"]
+    fixed = sorted(sum(_map([(task, c, "nominal", None, sq) for c in _split(test_seeds, workers)], workers), []),
+                   key=lambda r: r["seed"])
+    expert = sorted(sum(_map([(task, c, "nominal", None, None) for c in _split(test_seeds, workers)], workers), []),
+                    key=lambda r: r["seed"])
+    fixed_fail_expert_ok = [f["seed"] for f, e in zip(fixed, expert) if e["success"] and not f["success"]]
+    n = len(expert)
+    return {
+        "task": task,
+        "calibration": calib,
+        "chosen_squeeze_m": sq,
+        "test_seeds": [int(s) for s in test_seeds],
+        "expert_successes": sum(e["success"] for e in expert),
+        "fixed_successes": sum(f["success"] for f in fixed),
+        "fixed_fails_where_expert_succeeds": len(fixed_fail_expert_ok),
+        "share_fixed_fails_where_expert_succeeds": len(fixed_fail_expert_ok) / max(n, 1),
+        "fixed_failure_labels": {lab: sum(1 for f in fixed if not f["success"] and f["label"] == lab)
+                                 for lab in ("over_grasp", "under_grasp", "clean")},
+        "fixed_pinch_peak_n": [f["pinch_peak_n"] for f in fixed],
+        "expert_pinch_peak_n": [e["pinch_peak_n"] for e in expert],
+        "trials": n,
+    }
+
+
+def summarize_touch(results: list[dict]) -> str:
+    lines = ["task     expert   fixed-aperture  fixed fails where expert succeeds  (squeeze)"]
+    for r in results:
+        lines.append(f"{r['task']:<8} {r['expert_successes']:>2}/{r['trials']:<5} {r['fixed_successes']:>2}/{r['trials']:<13}"
+                     f" {r['fixed_fails_where_expert_succeeds']:>2}/{r['trials']} = "
+                     f"{100 * r['share_fixed_fails_where_expert_succeeds']:.0f} %"
+                     f"                  ({r['chosen_squeeze_m'] * 1000:.0f} mm)")
+    return "\n".join(lines)
+
+
+def pinch_window(task: str, seeds) -> np.ndarray:
+    """(n, 2) feasible pinch-force windows [min grip, crush] of ``seeds`` (hidden physics)."""
+    from hapticwam.sim.tasks import sample_task
+    return np.array([[sample_task(task, s)[0].min_grip_n, sample_task(task, s)[0].crush_n] for s in seeds])

@@ -1,0 +1,205 @@
+"""Teacher training (paper, Training and Inference) and the simulation / rollout fine-tuning stage.
+
+    result = train_teacher("data/quick", "ckpt/backbone", "ckpt/teacher", profile="quick")
+
+1. windows: a :class:`WindowSampler` over the dataset's train split (plus every episode of the
+   ``rollouts`` dataset directories, DAgger-style) and one over the val split;
+2. normalisers: :class:`CodecScales` and :class:`HHTNorm` fitted on up to
+   ``NORM_WINDOWS`` training windows (reused from the checkpoint when fine-tuning / resuming);
+3. the teacher: frozen backbone from ``backbone_dir`` + LoRA + new modules
+   (``finetune_from=DIR``: the weights of a teacher checkpoint instead);
+4. the shared :class:`~hapticwam.train.trainer.Trainer` (AdamW, warm-up + cosine, EMA, atomic
+   checkpoints of kind ``"teacher"`` in ``out_dir``, ``metrics.jsonl``, resume, DDP);
+   fine-tuning uses ``TrainConfig.finetune_steps``, LRs x ``finetune_lr_scale`` and EMA
+   ``finetune_ema_decay``; masked losses follow from ``has_tactile`` / ``action_weight``;
+5. ``out_dir/report.json``: initial and final validation metrics (:func:`evaluate_teacher`)
+   and whether the deployed (EMA) teacher beats the majority-event and repeat-last-action
+   baselines.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hapticwam.configs import ExperimentConfig, get_profile
+from hapticwam.data.manifest import episode_paths
+from hapticwam.data.windows import WindowSampler, collate
+from hapticwam.models.contact_codec import CodecScales
+from hapticwam.models.hht import HHTNorm
+from hapticwam.models.wam import HapticWAM, load_backbone, wam_from_checkpoint
+from hapticwam.train import ddp
+from hapticwam.train.checkpoint import load_checkpoint, read_checkpoint_config
+from hapticwam.train.evaluation import evaluate_teacher, evaluation_batches, evaluation_indices
+from hapticwam.train.trainer import Trainer
+
+KIND = "teacher"
+NORM_WINDOWS = 64
+REPORT = "report.json"
+INITIAL_EVAL = "eval_initial.json"
+
+
+class StepBatches:
+    """``next_batch(step)`` for the Trainer: deterministic, resumable, distinct per rank.
+
+    Global window position ``k = (step * world + rank) * batch_size + i`` walks the sampler's
+    ``epoch_order(k // len)`` (episode-blocked, so the LRU cache decodes each episode about
+    once per epoch).  Numeric arrays become tensors.
+    """
+
+    def __init__(self, sampler: WindowSampler, batch_size: int):
+        if len(sampler) == 0:
+            raise ValueError("StepBatches: the sampler has no windows")
+        self.sampler, self.batch_size = sampler, int(batch_size)
+        self._orders: dict[int, np.ndarray] = {}
+
+    def _order(self, epoch: int) -> np.ndarray:
+        if epoch not in self._orders:
+            self._orders = {epoch: self.sampler.epoch_order(epoch)}       # keep one epoch's order
+        return self._orders[epoch]
+
+    def indices(self, step: int, rank: int = 0, world: int = 1) -> list[int]:
+        n = len(self.sampler)
+        start = (int(step) * world + rank) * self.batch_size
+        return [int(self._order(k // n)[k % n]) for k in range(start, start + self.batch_size)]
+
+    def __call__(self, step: int) -> dict:
+        idx = self.indices(step, ddp.get_rank(), ddp.get_world_size())
+        batch = collate([self.sampler[i] for i in idx])
+        return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) and v.dtype.kind in "biuf" else v
+                for k, v in batch.items()}
+
+
+def fit_normalizers(sampler: WindowSampler, n: int = NORM_WINDOWS) -> tuple[CodecScales, HHTNorm]:
+    """Codec scales and HHT input statistics from up to ``n`` evenly spread training windows."""
+    batch = collate([sampler[int(i)] for i in evaluation_indices(len(sampler), n)])
+    batch = {k: v for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype.kind in "biuf"}
+    return CodecScales.fit(batch), HHTNorm.fit(batch)
+
+
+def _samplers(exp: ExperimentConfig, data_dir, rollouts) -> tuple[WindowSampler, WindowSampler, dict]:
+    train = list(episode_paths(data_dir, split="train"))
+    for r in rollouts:
+        train += episode_paths(r)
+    val = episode_paths(data_dir, split="val")
+    if not train:
+        raise ValueError(f"{data_dir}: no training episodes (split 'train')")
+    if not val:
+        raise ValueError(f"{data_dir}: no validation episodes (split 'val'); collect with val_fraction > 0")
+    seed = exp.train.seed
+    info = {"data_dir": str(data_dir), "rollouts": [str(r) for r in rollouts],
+            "train_episodes": len(train), "val_episodes": len(val)}
+    tr, va = WindowSampler(train, exp.window, seed=seed), WindowSampler(val, exp.window, seed=seed + 1)
+    info.update(train_windows=len(tr), val_windows=len(va))
+    return tr, va, info
+
+
+def _normalizers_from(ckpt_dir) -> tuple[CodecScales, HHTNorm]:
+    _, _, norms, _ = load_checkpoint(ckpt_dir, expected_kind=KIND)
+    return CodecScales.from_dict(norms["codec"]), HHTNorm.from_dict(norms["hht"])
+
+
+def _beats(final: dict) -> dict:
+    """The baseline comparisons of the learning-works check."""
+    nan = float("nan")
+    acc, f1 = final.get("event_accuracy", nan), final.get("event_macro_f1", nan)
+    out = {
+        "event_accuracy_beats_majority": bool(acc > final.get("event_majority_accuracy", nan)),
+        "event_macro_f1_beats_majority": bool(f1 > final.get("event_majority_macro_f1", nan)),
+        "action_sampled_beats_repeat_last": bool(final["action_mse_sampled"] < final["action_mse_repeat_last"]),
+        "action_x0_beats_repeat_last": bool(final["action_mse_x0"] < final["action_mse_repeat_last"]),
+    }
+    out["beats_event_baseline"] = out["event_accuracy_beats_majority"] and out["event_macro_f1_beats_majority"]
+    out["beats_action_baseline"] = out["action_sampled_beats_repeat_last"] or out["action_x0_beats_repeat_last"]
+    out["learning_works"] = out["beats_event_baseline"] and out["beats_action_baseline"]
+    return out
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=float) + "\n")
+    os.replace(tmp, path)
+
+
+def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resume: bool = False,
+                  finetune_from=None, rollouts=(), config: ExperimentConfig | None = None,
+                  progress: bool = True) -> dict:
+    """Train (or fine-tune) the tactile teacher; returns the report written to ``out_dir/report.json``.
+
+    ``config`` overrides the named ``profile``.  With ``finetune_from`` the backbone comes
+    from that teacher checkpoint and ``backbone_dir`` may be None.
+    """
+    exp = config or get_profile(profile)
+    tc = exp.train
+    out_dir = Path(out_dir)
+    torch.manual_seed(tc.seed)
+    train_s, val_s, data_info = _samplers(exp, data_dir, tuple(rollouts))
+
+    finetune = finetune_from is not None
+    resuming = resume and (out_dir / "config.json").is_file()
+    if finetune:
+        state, cfg, norms, _ = load_checkpoint(finetune_from, expected_kind=KIND)
+        model = wam_from_checkpoint(state, cfg, norms)
+    else:
+        if backbone_dir is None:
+            raise ValueError("train_teacher needs backbone_dir (or finetune_from)")
+        codec, norm = _normalizers_from(out_dir) if resuming else fit_normalizers(train_s)
+        vae, dit = load_backbone(backbone_dir)
+        model = HapticWAM(exp.model, student=False, codec_scales=codec, hht_norm=norm, vae=vae, dit=dit)
+    if finetune:
+        steps, ema = tc.finetune_steps, tc.finetune_ema_decay
+        lr_cfg = dataclasses.replace(tc, lr_lora=tc.lr_lora * tc.finetune_lr_scale, lr_new=tc.lr_new * tc.finetune_lr_scale)
+    else:
+        steps, ema, lr_cfg = tc.steps, tc.ema_decay, tc
+    warmup = min(tc.warmup, steps)
+    run_config = {**model.checkpoint_config(), "profile": exp.name, "experiment": exp.to_dict(),
+                  "stage": "finetune" if finetune else "train", "data": data_info,
+                  "backbone_dir": None if backbone_dir is None else str(backbone_dir),
+                  "finetune_from": None if finetune_from is None else str(finetune_from)}
+    trainer = Trainer(model, model.param_groups(lr_cfg), steps=steps, warmup=warmup, ema_decay=ema,
+                      out_dir=out_dir, kind=KIND, config=run_config, normalizers=model.normalizers(),
+                      grad_clip=tc.grad_clip, weight_decay=tc.weight_decay, bf16=tc.bf16,
+                      log_every=tc.log_every, ckpt_every=tc.ckpt_every, seed=tc.seed,
+                      desc="finetune-teacher" if finetune else "teacher", progress=progress)
+
+    val_batches = evaluation_batches(val_s, tc.eval_batches, tc.batch_size)
+    evaluate = lambda m: evaluate_teacher(m, val_batches, tc.eval_batches, seed=tc.seed)   # noqa: E731
+    init_path = out_dir / INITIAL_EVAL
+    if resuming and init_path.is_file():
+        initial = json.loads(init_path.read_text())
+    else:
+        initial = evaluate(model)
+        if ddp.is_main():
+            out_dir.mkdir(parents=True, exist_ok=True)
+            _write_json(init_path, initial)
+
+    t0 = time.perf_counter()
+    result = trainer.fit(StepBatches(train_s, tc.batch_size), eval_fn=evaluate, eval_every=tc.eval_every,
+                         resume=resume)
+    wall = time.perf_counter() - t0
+    # the Trainer evaluates the EMA model at the last step (with the same fixed batches and noise)
+    final = dict(result["eval"]) if result.get("eval") else evaluate(trainer.ema_model)
+    trainable, total = model.report_params()
+    terms = sorted(k for k in initial if k == "loss" or k.startswith("l_"))
+    report = {
+        "kind": KIND, "profile": exp.name, "stage": run_config["stage"], "steps": result["step"],
+        "batch_size": tc.batch_size, "data": data_info,
+        "params": {"trainable": trainable, "total": total},
+        "val_loss": {k: {"initial": initial[k], "final": final[k]} for k in terms},
+        "event": {k: final.get(k) for k in ("event_accuracy", "event_macro_f1", "event_majority_accuracy",
+                                             "event_majority_macro_f1", "event_majority_class", "event_labels")},
+        "action": {k: final[k] for k in final if k.startswith("action_")},
+        "initial": initial, "final": final, "baselines": _beats(final),
+        "timing": {"fit_s": wall, "train_steps_per_s": result["metrics"].get("steps_per_s")},
+        "checkpoint": str(out_dir),
+    }
+    report["learning_works"] = report["baselines"]["learning_works"]
+    if ddp.is_main():
+        _write_json(out_dir / REPORT, report)
+    read_checkpoint_config(out_dir, expected_kind=KIND)                 # the run left a checkpoint
+    return report
