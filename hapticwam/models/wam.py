@@ -29,9 +29,8 @@ Inference (:meth:`HapticWAM.sample`): K candidates in one batched forward per Eu
 Gaussian noise at τ = 1 to τ = 0; the ACC key bias is computed once per replan (it depends on
 observations and the previous package only).
 
-Backbone directories: ``save_checkpoint(dir, Backbone(vae, dit), kind="backbone",
-config={"vae": asdict(VAEConfig), "dit": asdict(DiTConfig)}, normalizers={})`` -- see
-:func:`save_backbone` / :func:`load_backbone`.  Teacher / student checkpoints store the whole
+Backbone directories are those of :mod:`hapticwam.train.pretrain` (:func:`load_backbone`;
+:func:`save_backbone` writes one from modules, e.g. for tests).  Teacher / student checkpoints store the whole
 model state dict with :meth:`HapticWAM.checkpoint_config` and :meth:`HapticWAM.normalizers`;
 :func:`load_wam` rebuilds the model from one.
 """
@@ -73,17 +72,6 @@ LOSS_TERMS = ("l_act", "l_vid", "l_con", "l_w", "l_evt", "l_band", "l_acc", "l_s
 
 # --- backbone directories -------------------------------------------------------------------
 
-class Backbone(nn.Module):
-    """The frozen pretrained pair as stored in a backbone directory (state keys ``vae.*``, ``dit.*``)."""
-
-    def __init__(self, vae: CausalVideoVAE, dit: DiT):
-        super().__init__()
-        self.vae, self.dit = vae, dit
-
-    def config(self) -> dict:
-        return {"vae": dataclasses.asdict(self.vae.cfg), "dit": dataclasses.asdict(self.dit.cfg)}
-
-
 def _dataclass_from_dict(cls, d: Mapping):
     """``cls(**d)`` with JSON lists turned back into tuples and unknown keys rejected."""
     names = {f.name for f in dataclasses.fields(cls)}
@@ -93,33 +81,28 @@ def _dataclass_from_dict(cls, d: Mapping):
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
-def backbone_from_state(state_dict: Mapping[str, torch.Tensor], config: Mapping) -> tuple[CausalVideoVAE, DiT]:
-    """Rebuild ``(vae, dit)`` from a backbone state dict (``vae.*``, ``dit.*``) and its config."""
-    cfg = config.get("backbone", config)
-    if "vae" not in cfg or "dit" not in cfg:
-        raise ValueError(f"backbone config needs 'vae' and 'dit' sections, got keys {sorted(cfg)}")
-    vae = CausalVideoVAE(_dataclass_from_dict(VAEConfig, cfg["vae"]))
-    dit = DiT(_dataclass_from_dict(DiTConfig, cfg["dit"]))
-    for name, mod in (("vae", vae), ("dit", dit)):
-        sub = {k[len(name) + 1:]: v for k, v in state_dict.items() if k.startswith(name + ".")}
-        if not sub:
-            raise ValueError(f"backbone state dict has no '{name}.*' entries")
-        mod.load_state_dict(sub, strict=True)
-    return vae, dit
+def text_config(text: TextEncoder) -> dict:
+    return {"dim": text.dim, "max_tokens": text.max_tokens, "vocab_size": text.vocab_size, "seed": text.seed}
 
 
-def load_backbone(backbone_dir: str | Path) -> tuple[CausalVideoVAE, DiT]:
-    """The frozen ``(vae, dit)`` of a backbone checkpoint directory (kind ``"backbone"``)."""
-    from hapticwam.train.checkpoint import load_checkpoint   # models never need train otherwise
-    state, config, _, _ = load_checkpoint(backbone_dir, expected_kind="backbone")
-    return backbone_from_state(state, config)
+def load_backbone(backbone_dir: str | Path) -> tuple[CausalVideoVAE, DiT, TextEncoder]:
+    """The frozen ``(vae, dit, text_encoder)`` of a backbone directory written by
+    :func:`hapticwam.train.pretrain.pretrain` (its ``out_dir`` or ``out_dir/backbone``)."""
+    from hapticwam.train.pretrain import load_backbone as _load   # the one backbone format
+    vae, dit, text, _ = _load(backbone_dir)
+    return vae, dit, text
 
 
-def save_backbone(out_dir: str | Path, vae: CausalVideoVAE, dit: DiT, extra: dict | None = None) -> None:
-    """Write a backbone directory that :func:`load_backbone` reads."""
+def save_backbone(out_dir: str | Path, vae: CausalVideoVAE, dit: DiT, text: TextEncoder | None = None,
+                  extra: dict | None = None) -> None:
+    """Write ``(vae, dit, text)`` as a kind-"backbone" checkpoint in the format of
+    :mod:`hapticwam.train.pretrain` (e.g. a random tiny backbone for tests)."""
     from hapticwam.train.checkpoint import save_checkpoint
-    bb = Backbone(vae, dit)
-    save_checkpoint(out_dir, bb, kind="backbone", config=bb.config(), normalizers={}, extra=extra)
+    from hapticwam.train.pretrain import BackboneObjective
+    text = text or TextEncoder(dim=dit.cfg.text_dim)
+    config = {"vae": dataclasses.asdict(vae.cfg), "dit": dataclasses.asdict(dit.cfg), "text": text_config(text)}
+    save_checkpoint(out_dir, BackboneObjective(vae, dit, text), kind="backbone", config=config,
+                    normalizers={}, extra=extra)
 
 
 # --- batches ----------------------------------------------------------------------------------
@@ -205,13 +188,15 @@ class SampleOutput:
 class HapticWAM(nn.Module):
     """Teacher (``student=False``) or student world-action model.
 
-    ``vae`` / ``dit``: the pretrained frozen backbone (copied; default: freshly built from
-    ``cfg`` for a later ``load_state_dict``).  ``cfg.text_dim`` follows the DiT's text width.
+    ``vae`` / ``dit`` / ``text``: the pretrained frozen backbone and its text encoder (copied;
+    default: freshly built from ``cfg`` for a later ``load_state_dict``).  ``cfg.text_dim``
+    follows the DiT's text width.
     """
 
     def __init__(self, cfg: ModelConfig, student: bool, codec_scales: CodecScales | None = None,
                  hht_norm: HHTNorm | None = None, vae: CausalVideoVAE | None = None,
-                 dit: DiT | None = None, acc_inner_steps: int = 2, flow: RectifiedFlow | None = None):
+                 dit: DiT | None = None, text: TextEncoder | None = None, acc_inner_steps: int = 2,
+                 flow: RectifiedFlow | None = None):
         super().__init__()
         if acc_inner_steps < 1:
             raise ValueError(f"HapticWAM: acc_inner_steps must be >= 1, got {acc_inner_steps}")
@@ -230,7 +215,9 @@ class HapticWAM(nn.Module):
         self.vae = vae.requires_grad_(False)
         self.backbone = dit
         apply_lora(self.backbone, rank=cfg.lora_rank, alpha=cfg.lora_alpha)   # freezes the base
-        self.text = TextEncoder(dim=self.cfg.text_dim)
+        self.text = copy.deepcopy(text) if text is not None else TextEncoder(dim=self.cfg.text_dim)
+        if self.text.dim != self.cfg.text_dim:
+            raise ValueError(f"HapticWAM: text encoder dim {self.text.dim} != DiT text_dim {self.cfg.text_dim}")
         T, W = dit.tokens_per_frame, dit.width
         self.patch = int(round((L.LATENT_H * L.LATENT_W / T) ** 0.5))
         self.hht = HapticTokenizer(self.hht_norm, tactile=not student, hidden=cfg.hht_width,
@@ -267,7 +254,8 @@ class HapticWAM(nn.Module):
     def checkpoint_config(self) -> dict:
         return {"model": dataclasses.asdict(self.cfg), "student": self.student,
                 "acc_inner_steps": self.acc_inner_steps, "flow": dataclasses.asdict(self.flow),
-                "backbone": {"vae": dataclasses.asdict(self.vae.cfg), "dit": dataclasses.asdict(self.backbone.cfg)}}
+                "backbone": {"vae": dataclasses.asdict(self.vae.cfg), "dit": dataclasses.asdict(self.backbone.cfg),
+                             "text": text_config(self.text)}}
 
     def normalizers(self) -> dict:
         return {"codec": self.codec_scales.to_dict(), "hht": self.hht_norm.to_dict()}
@@ -517,7 +505,7 @@ def student_from_teacher(teacher: HapticWAM) -> HapticWAM:
         raise ValueError("student_from_teacher: got a student")
     student = HapticWAM(teacher.cfg, student=True, codec_scales=teacher.codec_scales, hht_norm=teacher.hht_norm,
                         vae=CausalVideoVAE(teacher.vae.cfg), dit=DiT(teacher.backbone.cfg),
-                        acc_inner_steps=teacher.acc_inner_steps, flow=teacher.flow).to(teacher.device)
+                        text=TextEncoder(**text_config(teacher.text)), acc_inner_steps=teacher.acc_inner_steps, flow=teacher.flow).to(teacher.device)
     t_state = teacher.state_dict()
     s_state = student.state_dict()
     missing = [k for k in s_state if k not in t_state or t_state[k].shape != s_state[k].shape]
@@ -535,6 +523,7 @@ def wam_from_checkpoint(state_dict: Mapping[str, torch.Tensor], config: Mapping,
                       hht_norm=HHTNorm.from_dict(normalizers["hht"]),
                       vae=CausalVideoVAE(_dataclass_from_dict(VAEConfig, bb["vae"])),
                       dit=DiT(_dataclass_from_dict(DiTConfig, bb["dit"])),
+                      text=TextEncoder(**bb["text"]) if "text" in bb else None,
                       acc_inner_steps=int(config.get("acc_inner_steps", 2)),
                       flow=_dataclass_from_dict(RectifiedFlow, config["flow"]) if "flow" in config else None)
     model.load_state_dict(dict(state_dict), strict=True)

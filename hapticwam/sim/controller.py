@@ -32,21 +32,26 @@ MAX_STEP_POS = 0.05                            # m per action, larger deltas are
 MAX_STEP_ROT = 0.5                             # rad per action
 
 
+_EYE3 = np.eye(3)
+
+
 def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(rv))
+    q = np.empty(4)
+    th = float(np.sqrt(rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2]))
     if th < 1e-12:
-        return np.eye(3)
-    k = rv / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+        return _EYE3.copy()
+    mujoco.mju_axisAngle2Quat(q, np.asarray(rv, dtype=float) / th, th)
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, q)
+    return R.reshape(3, 3)
 
 
 def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
+    q = np.empty(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).reshape(-1))
     if q[0] < 0:
         q = -q
-    s = np.linalg.norm(q[1:])
+    s = float(np.sqrt(q[1] * q[1] + q[2] * q[2] + q[3] * q[3]))
     if s < 1e-12:
         return np.zeros(3)
     return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
@@ -70,6 +75,7 @@ class IK:
         self.data = mujoco.MjData(scene.model)
         self._jp = np.zeros((3, scene.model.nv))
         self._jr = np.zeros((3, scene.model.nv))
+        self._damp_eye = damping * np.eye(6)
 
     def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         m, d, s = self.scene.model, self.data, self.scene
@@ -86,14 +92,14 @@ class IK:
             p, Rc = self.fk(q)
             err_p_vec = pos - p
             err_r = mat_to_rotvec(R @ Rc.T)
-            err_p = float(np.linalg.norm(err_p_vec))
-            if err_p < 1e-5 and np.linalg.norm(err_r) < 1e-4:
+            err_p = float(np.sqrt(err_p_vec @ err_p_vec))
+            if err_p < 1e-5 and float(err_r @ err_r) < 1e-8:
                 break
             mujoco.mj_comPos(m, d)
             mujoco.mj_jacSite(m, d, self._jp, self._jr, s.tcp_site)
             J = np.vstack([self._jp[:, s.arm_dof], self._jr[:, s.arm_dof]])     # (6, 6)
             e = np.concatenate([err_p_vec, err_r])
-            dq = J.T @ np.linalg.solve(J @ J.T + self.damping * np.eye(6), e)
+            dq = J.T @ np.linalg.solve(J @ J.T + self._damp_eye, e)
             q = q + dq
         p, _ = self.fk(q)
         return q, float(np.linalg.norm(pos - p))

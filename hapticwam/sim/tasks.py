@@ -96,19 +96,18 @@ def place_object(scene: Scene, data: mujoco.MjData, pose: StartPose) -> None:
 def pad_object_forces(scene: Scene, data: mujoco.MjData) -> np.ndarray:
     """Normal force (N) between each pad and the object, (2,), from ``mj_contactForce``."""
     out = np.zeros(2)
-    f6 = np.zeros(6)
+    n = data.ncon
+    if n == 0:
+        return out
+    g = data.contact.geom                                                    # (n, 2)
     og = scene.object_geom
-    pads = scene.pad_geoms
-    for i in range(data.ncon):
-        c = data.contact[i]
-        g1, g2 = c.geom1, c.geom2
-        if og not in (g1, g2):
-            continue
-        other = g2 if g1 == og else g1
-        for k in range(2):
-            if other == pads[k]:
-                mujoco.mj_contactForce(scene.model, data, i, f6)
-                out[k] += f6[0]
+    f6 = np.zeros(6)
+    for k in range(2):
+        pad = scene.pad_geoms[k]
+        hit = ((g[:, 0] == og) & (g[:, 1] == pad)) | ((g[:, 1] == og) & (g[:, 0] == pad))
+        for i in np.flatnonzero(hit):
+            mujoco.mj_contactForce(scene.model, data, int(i), f6)
+            out[k] += f6[0]
     return out
 
 

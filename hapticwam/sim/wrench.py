@@ -54,13 +54,16 @@ class ArmWrenchEstimator:
         data.qacc[:] = 0.0
         data.qacc[dof] = self.qdd
         mujoco.mj_rne(m, data, 1, self._rne)
-        data.qacc[:] = saved
+        data.qacc[:] = saved                      # leave the simulation state untouched
         tau_act = data.qfrc_actuator[dof]
         tau_meas = tau_act * (1.0 + self.noise_std * self.rng.standard_normal(len(dof))) \
             + self.abs_noise * self.rng.standard_normal(len(dof))
         tau_ext = self._rne[dof] - tau_meas - data.qfrc_passive[dof]
         mujoco.mj_jacSite(m, data, self._jp, self._jr, s.tcp_site)
         J = np.vstack([self._jp[:, dof], self._jr[:, dof]])            # (6, 6)
-        F, *_ = np.linalg.lstsq(J.T, tau_ext, rcond=None)
+        try:
+            F = np.linalg.solve(J.T, tau_ext)
+        except np.linalg.LinAlgError:            # at a singular configuration
+            F, *_ = np.linalg.lstsq(J.T, tau_ext, rcond=None)
         self.value += alpha * (F - self.value)
         return self.value.copy()

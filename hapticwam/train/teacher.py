@@ -149,8 +149,8 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
         if backbone_dir is None:
             raise ValueError("train_teacher needs backbone_dir (or finetune_from)")
         codec, norm = _normalizers_from(out_dir) if resuming else fit_normalizers(train_s)
-        vae, dit = load_backbone(backbone_dir)
-        model = HapticWAM(exp.model, student=False, codec_scales=codec, hht_norm=norm, vae=vae, dit=dit)
+        vae, dit, text = load_backbone(backbone_dir)
+        model = HapticWAM(exp.model, student=False, codec_scales=codec, hht_norm=norm, vae=vae, dit=dit, text=text)
     if finetune:
         steps, ema = tc.finetune_steps, tc.finetune_ema_decay
         lr_cfg = dataclasses.replace(tc, lr_lora=tc.lr_lora * tc.finetune_lr_scale, lr_new=tc.lr_new * tc.finetune_lr_scale)

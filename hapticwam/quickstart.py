@@ -1,0 +1,108 @@
+"""The README's main job: the pipeline stage by stage on one profile, resumable.
+
+Each finished stage leaves ``OUT/stages/<stage>.json`` (its summary); a rerun skips
+finished stages, and the long stages (collection, training) resume internally too.
+The job ends by printing where the reports and plots are.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import time
+from pathlib import Path
+
+from hapticwam.configs import get_profile
+
+
+def _done(out: Path, stage: str) -> dict | None:
+    p = out / "stages" / f"{stage}.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def _mark(out: Path, stage: str, summary: dict) -> None:
+    d = out / "stages"
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{stage}.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1, default=str))
+    tmp.replace(d / f"{stage}.json")
+
+
+def _stage_tour(out: Path, cfg) -> dict:
+    from hapticwam.sim.tour import write_tour
+    return {"plots": [str(p) for p in write_tour(out / "tour", cfg)]}
+
+
+def _stage_collect(out: Path, cfg) -> dict:
+    from hapticwam.data import schema
+    from hapticwam.sim.collect import collect, outcome_table
+    m = collect(out / "dataset", list(schema.TASKS), cfg.collect.nominal, cfg.collect.failures,
+                cfg.collect.seed, cfg.collect.workers, cfg,
+                command=["hapticwam", "quickstart", "--profile", cfg.name])
+    table = outcome_table(m)
+    (out / "dataset" / "outcomes.md").write_text(table + "\n")
+    print(table)
+    return {"episodes": len(m["episodes"]), "table": str(out / "dataset" / "outcomes.md")}
+
+
+def _stage_validate(out: Path, cfg) -> dict:
+    from hapticwam.data.validate import validate_dataset
+    problems = validate_dataset(out / "dataset")
+    if problems:
+        raise RuntimeError("dataset validation failed:\n" + "\n".join(problems[:20]))
+    return {"problems": 0}
+
+
+def _stage_pretrain(out: Path, cfg) -> dict:
+    from hapticwam.train.pretrain import pretrain
+    return pretrain(out / "dataset", out / "backbone", profile=cfg.name, resume=True)
+
+
+def _stage_teacher(out: Path, cfg) -> dict:
+    from hapticwam.train.teacher import train_teacher
+    return train_teacher(out / "dataset", out / "backbone", out / "teacher", profile=cfg.name, resume=True)
+
+
+STAGES = [
+    ("tour", _stage_tour),
+    ("collect", _stage_collect),
+    ("validate", _stage_validate),
+    ("pretrain", _stage_pretrain),
+    ("teacher", _stage_teacher),
+]
+
+
+def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    cfg = get_profile(profile)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_all = time.time()
+    timings = {}
+    for name, fn in STAGES:
+        if stages is not None and name not in stages:
+            continue
+        prev = _done(out, name)
+        if prev is not None:
+            print(f"[quickstart] {name}: done earlier (delete {out / 'stages' / (name + '.json')} to redo)")
+            continue
+        print(f"[quickstart] {name} ...", flush=True)
+        t0 = time.time()
+        summary = fn(out, cfg)
+        summary = {"seconds": time.time() - t0, **(summary or {})}
+        timings[name] = summary["seconds"]
+        _mark(out, name, summary)
+        print(f"[quickstart] {name}: {summary['seconds']:.0f} s", flush=True)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_children_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    summary = {"profile": profile, "wall_s_this_run": time.time() - t_all, "stage_s": timings,
+               "peak_rss_mb": peak_mb, "peak_rss_children_mb": peak_children_mb}
+    (out / "quickstart.json").write_text(json.dumps(summary, indent=1))
+    print("\nDone. Outputs:")
+    for label, rel in (("rig tour plots", "tour"), ("dataset + outcomes.md", "dataset"),
+                       ("backbone report", "backbone/report.json"), ("teacher report", "teacher/report.json"),
+                       ("timings and memory", "quickstart.json")):
+        p = out / rel
+        if p.exists():
+            print(f"  {label:<22} {p}")
+    return 0
