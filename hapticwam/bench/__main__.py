@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-SUBCOMMANDS = ("train",)
+SUBCOMMANDS = ("train", "sim")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -146,6 +146,23 @@ def _link_or_copy(src, dst) -> None:
         shutil.copy2(src, dst, follow_symlinks=False)
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _set_default_modes(root: Path) -> None:
+    """mkdtemp makes 0700 directories (and safetensors 0600 files): give the usual umask modes."""
+    mask = _umask()
+    for dirpath, dirnames, filenames in os.walk(root):
+        os.chmod(dirpath, 0o777 & ~mask)
+        for f in filenames:
+            p = os.path.join(dirpath, f)
+            if not os.path.islink(p) and os.stat(p).st_nlink == 1:   # leave carried-over hard links alone
+                os.chmod(p, 0o666 & ~mask)
+
+
 def _swap_in(tmp: Path, out_dir: Path) -> None:
     """Make ``tmp`` become ``out_dir`` atomically; the previous ``out_dir`` (if any) is removed."""
     if out_dir.exists():
@@ -214,6 +231,7 @@ def save_checkpoint(out_dir, model: torch.nn.Module, kind: str, config: dict, no
             _carry_over(out_dir, tmp, owned)
         elif out_dir.exists():
             raise CheckpointError(f"{out_dir}: exists and is not a directory; refusing to replace it")
+        _set_default_modes(tmp)
         _fsync_path(tmp)
         _swap_in(tmp, out_dir)
     except BaseException:
