@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-SUBCOMMANDS = ("train", "sim")
+SUBCOMMANDS = ("train", "sim", "dp")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -110,7 +110,8 @@ def step_rates(env, state, spec, loops: dict, grid_env=None) -> dict:
     from hapticwam.sim.tactile import TactileClock, evaluate_sensors
 
     m, d, sensor = env.model, env.data, env.tactile
-    assert m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_SENSOR), "env must run with sensors disabled"
+    if not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_SENSOR):
+        raise RuntimeError("bench sim: the env must run with mjDSBL_SENSOR set (tactile.disable_sensors)")
     reps = loops["repeats"]
 
     def physics(n):

@@ -94,6 +94,7 @@ class HapticEnv:
             self.renderer = mujoco.Renderer(self.model, h, w)
         self._spec = schema.stream_spec(tuple(self.cfg.tactile_grid), tuple(self.cfg.rgb_size))
         self.seed = None
+        self.action_space, self.observation_space = _spaces(self.cfg)
 
     # --- gym API --------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -111,6 +112,9 @@ class HapticEnv:
             q0, res = self.executor.ik.solve(HOME_TCP, R0, q0)
         d.qpos[self.scene.arm_qpos] = q0
         d.qpos[self.scene.finger_qpos] = HOME_APERTURE / 2
+        # servo targets at the start pose before anything reads actuator efforts
+        d.ctrl[self.scene.arm_actuators] = q0
+        d.ctrl[self.scene.gripper_actuator] = HOME_APERTURE
         tasks_mod.place_object(self.scene, d, self.start)
         mujoco.mj_forward(m, d)
         self.executor.reset(q0, HOME_APERTURE, HOME_TCP.copy(), R0)
@@ -266,6 +270,27 @@ class HapticEnv:
 
     def render(self):
         return self.rgb_last
+
+
+def _spaces(cfg: SimConfig):
+    """Gymnasium spaces of the action row and the observation dict."""
+    from gymnasium import spaces
+    inf = np.inf
+    gw, gh = cfg.tactile_grid
+    h, w = cfg.rgb_size
+    act = spaces.Box(low=np.array([-0.05] * 3 + [-0.5] * 3 + [0.0], np.float32),
+                     high=np.array([0.05] * 3 + [0.5] * 3 + [schema.GRIPPER_MAX], np.float32), dtype=np.float32)
+    obs = spaces.Dict({
+        "rgb": spaces.Box(0, 255, (h, w, 3), np.uint8),
+        "robot_state": spaces.Box(-inf, inf, (schema.ROBOT_STATE_DIM,), np.float32),
+        "wrench_hist": spaces.Box(-inf, inf, (32, 6), np.float32),
+        "prev_action": spaces.Box(-inf, inf, (schema.ACTION_DIM,), np.float32),
+        "gel": spaces.Box(0, 255, (2, gh, gw, 3), np.uint8),
+        "fields": spaces.Box(-inf, inf, (2, schema.N_MECH, gh, gw), np.float32),
+        "fields_prev": spaces.Box(-inf, inf, (2, schema.N_MECH, gh, gw), np.float32),
+        "contact_state": spaces.Box(-inf, inf, (2, schema.N_CONTACT_STATE), np.float32),
+    })
+    return act, obs
 
 
 def _accepts_seed(fn) -> bool:

@@ -58,7 +58,9 @@ class ArmWrenchEstimator:
         tau_act = data.qfrc_actuator[dof]
         tau_meas = tau_act * (1.0 + self.noise_std * self.rng.standard_normal(len(dof))) \
             + self.abs_noise * self.rng.standard_normal(len(dof))
-        tau_ext = self._rne[dof] - tau_meas - data.qfrc_passive[dof]
+        # mj_rne leaves out the rotor inertia (armature): add it for the estimated acceleration
+        tau_id = self._rne[dof] + m.dof_armature[dof] * self.qdd
+        tau_ext = tau_id - tau_meas - data.qfrc_passive[dof]
         mujoco.mj_jacSite(m, data, self._jp, self._jr, s.tcp_site)
         J = np.vstack([self._jp[:, dof], self._jr[:, dof]])            # (6, 6)
         try:

@@ -1,0 +1,157 @@
+"""Replan-loop settings of the deployed HapticWAM teacher / student (paper, Training and Inference).
+
+One replan (:class:`hapticwam.policy.replan.HapticWAMPolicy`) does, in order:
+
+1. **Sample** ``n_candidates`` chunks ``(16, 7)`` in one batched ``HapticWAM.sample`` call with
+   ``flow_steps`` Euler steps; ACC gets the package imagined at the previous replan (None at the
+   first replan: the model self-generates it).
+2. **Screen** each candidate by its predicted contact and its descent (penalties, below); a
+   candidate whose total penalty exceeds ``screen_reject`` is rejected (if every candidate is,
+   none is: the least penalised wins).
+3. **Select** the surviving candidate with the highest score
+   ``-(continuity_weight * d_cont + penalty_contact + penalty_descent)``, ``d_cont`` the distance
+   of its first ``continuity_steps`` rows to the remainder of the previous plan (at the first
+   replan: to the candidates' element-wise median, i.e. the most typical candidate).
+4. **Closing veto** on the chosen chunk.
+5. **Playback length** from the chosen candidate's predicted uncertainty.
+
+Screening penalties (what and why)
+----------------------------------
+The contact package and the gripper command come out of the same joint sample, so a candidate
+whose imagined contact contradicts its own gripper command is an incoherent sample -- the
+failure that matters for grasping (closing on air, letting go of a held object):
+
+* ``penalty_contact = contact_weight * [close_cm * (1 - p_contact) + open_cm * p_held]``: closing
+  (``close_cm``: how far, in cm, the chunk's smallest aperture lies below the current commanded
+  aperture) while the event head predicts no contact at +1 s, or opening (``open_cm``) while it
+  predicts the object still held (``p_held = p(hold) + p(slip)`` at +1 s).  ``p_contact`` is
+  ``1 - p(none)`` of the candidate's event head at the first contact step (+1 s).
+* ``penalty_descent = descent_weight * max(0, descent_floor_z - min z) / 1 cm``: the
+  end-effector polyline (current TCP + cumulative ``dpos``) descending below the height at which
+  the fingertips reach the table (TCP at the pad centre, pads 36 mm long, so 18 mm; the default
+  floor leaves 4 mm for pressing before penalising).
+
+Closing veto
+------------
+A candidate *closes* when its smallest aperture lies more than ``veto_close_mm`` below the
+current commanded aperture.  It is *vetoed* when it closes while its contact probability is below
+``veto_threshold``; ``veto_source`` picks that probability: ``"event"`` (``p_contact`` above, per
+candidate), ``"acc"`` (the ACC anticipatory gate g, shared by the candidates) or ``"max"`` (the
+larger of the two).  The executed chunk of a vetoed choice has its aperture rows held at the
+current aperture (``max(row, current)``: it may open, not close); its pose rows are unchanged.
+``veto=False`` switches the veto off (flags are still recorded).
+
+Uncertainty-dependent playback
+------------------------------
+``s`` = mean predicted log σ of the chosen candidate over the 3 contact steps and 7 groups.
+Rows executed before the next replan::
+
+    n = n_execute                                   if s <= sigma_low
+    n = min_execute                                 if s >= sigma_high
+    n = round(n_execute - (s - sigma_low) / (sigma_high - sigma_low) * (n_execute - min_execute))
+
+``sigma_low = 0`` is the uncertainty head's output at initialisation (σ = 1, a residual the size
+of the packed scale), so an untrained head plays the nominal 8 rows.
+
+Ablations (paper, Contact-Imagination Ablation): ``zero_contact`` clamps the generated contact
+frames to the zero package during sampling; ``zero_acc`` zeros only ACC's previous-package input.
+Both go straight to ``HapticWAM.sample``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+CHUNK = 16                                   # rows per sampled chunk
+VETO_SOURCES = ("event", "acc", "max")
+
+
+def _check(cond: bool, field: str, msg: str) -> None:
+    if not cond:
+        raise ValueError(f"PolicyConfig.{field} {msg}")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Settings of :class:`hapticwam.policy.replan.HapticWAMPolicy` (see the module docstring)."""
+    n_candidates: int = 4              # chunks per replan, one batched sample() call
+    flow_steps: int = 10               # Euler steps of the sampler
+    n_execute: int = 8                 # rows executed per replan at nominal confidence
+    min_execute: int = 4               # rows executed per replan when uncertain
+    sigma_low: float = 0.0             # mean log σ at or below which n_execute rows are played
+    sigma_high: float = 0.75           # mean log σ at or above which min_execute rows are played
+    veto: bool = True                  # apply the contact-probability closing veto
+    veto_threshold: float = 0.5        # contact probability below which closing is vetoed
+    veto_close_mm: float = 5.0         # aperture decrease over the chunk that counts as closing
+    veto_source: str = "event"         # "event" (1 - p(none) at +1 s), "acc" (ACC gate) or "max"
+    contact_weight: float = 1.0        # penalty per cm of gripper motion contradicting the package
+    descent_weight: float = 1.0        # penalty per cm of descent below descent_floor_z
+    descent_floor_z: float = 0.014     # m: lowest planned TCP height before the descent penalty
+    screen_reject: float = 2.0         # total penalty above which a candidate is rejected
+    continuity_weight: float = 1.0     # weight of d_cont in the score
+    continuity_steps: int = 4          # leading rows compared with the previous plan's remainder
+    continuity_pos_m: float = 0.01     # d_cont units: 1 cm of cumulative position,
+    continuity_rot_rad: float = 0.1    # 0.1 rad of cumulative rotation,
+    continuity_grip_m: float = 0.01    # 1 cm of aperture
+    zero_contact: bool = False         # ablation: zero contact package during sampling
+    zero_acc: bool = False             # ablation: zero ACC previous-package input
+    seed: int = 0                      # sampling noise seed (reset(seed) overrides it)
+
+    def __post_init__(self):
+        _check(isinstance(self.n_candidates, int) and self.n_candidates >= 1, "n_candidates",
+               f"must be an integer >= 1, got {self.n_candidates!r}")
+        _check(isinstance(self.flow_steps, int) and self.flow_steps >= 1, "flow_steps",
+               f"must be an integer >= 1, got {self.flow_steps!r}")
+        _check(isinstance(self.n_execute, int) and 1 <= self.n_execute <= CHUNK, "n_execute",
+               f"must be an integer in [1, {CHUNK}], got {self.n_execute!r}")
+        _check(isinstance(self.min_execute, int) and 1 <= self.min_execute <= self.n_execute, "min_execute",
+               f"must be an integer in [1, n_execute={self.n_execute}], got {self.min_execute!r}")
+        for name in ("sigma_low", "sigma_high", "veto_threshold", "veto_close_mm", "contact_weight",
+                     "descent_weight", "descent_floor_z", "screen_reject", "continuity_weight",
+                     "continuity_pos_m", "continuity_rot_rad", "continuity_grip_m"):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), name,
+                   f"must be a finite number, got {v!r}")
+        _check(self.sigma_high > self.sigma_low, "sigma_high",
+               f"must be > sigma_low={self.sigma_low}, got {self.sigma_high}")
+        _check(0.0 <= self.veto_threshold <= 1.0, "veto_threshold", f"must be in [0, 1], got {self.veto_threshold}")
+        _check(self.veto_close_mm >= 0.0, "veto_close_mm", f"must be >= 0, got {self.veto_close_mm}")
+        _check(self.veto_source in VETO_SOURCES, "veto_source",
+               f"must be one of {VETO_SOURCES}, got {self.veto_source!r}")
+        for name in ("contact_weight", "descent_weight", "continuity_weight"):
+            _check(getattr(self, name) >= 0.0, name, f"must be >= 0, got {getattr(self, name)}")
+        _check(self.screen_reject > 0.0, "screen_reject", f"must be > 0, got {self.screen_reject}")
+        _check(isinstance(self.continuity_steps, int) and 1 <= self.continuity_steps <= CHUNK, "continuity_steps",
+               f"must be an integer in [1, {CHUNK}], got {self.continuity_steps!r}")
+        for name in ("continuity_pos_m", "continuity_rot_rad", "continuity_grip_m"):
+            _check(getattr(self, name) > 0.0, name, f"must be > 0, got {getattr(self, name)}")
+        for name in ("veto", "zero_contact", "zero_acc"):
+            _check(isinstance(getattr(self, name), bool), name, f"must be a bool, got {getattr(self, name)!r}")
+        _check(isinstance(self.seed, int) and not isinstance(self.seed, bool), "seed",
+               f"must be an integer, got {self.seed!r}")
+
+    def playback_length(self, mean_log_sigma: float) -> int:
+        """Rows to execute before the next replan for a mean predicted log σ (module docstring)."""
+        s = float(mean_log_sigma)
+        if not math.isfinite(s) or s >= self.sigma_high:
+            return self.min_execute
+        if s <= self.sigma_low:
+            return self.n_execute
+        frac = (s - self.sigma_low) / (self.sigma_high - self.sigma_low)
+        return int(round(self.n_execute - frac * (self.n_execute - self.min_execute)))
+
+    def replace(self, **changes) -> "PolicyConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: Mapping) -> "PolicyConfig":
+        names = {f.name for f in dataclasses.fields(PolicyConfig)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"PolicyConfig.from_dict: unknown keys {unknown}")
+        return PolicyConfig(**dict(d))

@@ -1,0 +1,155 @@
+"""Tasks: hidden per-seed physics, start poses, outcome levels and grasp labels."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from hapticwam.configs import SimConfig
+from hapticwam.data import schema
+from hapticwam.sim import tasks
+from hapticwam.sim.env import make_env
+from hapticwam.sim.expert import ScriptedExpert
+from hapticwam.sim.scene import OBJECTS, START_CENTER
+
+SEEDS = range(200)
+
+
+@pytest.mark.parametrize("task", schema.TASKS)
+def test_hidden_physics_is_deterministic_per_seed_and_within_ranges(task):
+    draws = [tasks.sample_task(task, s) for s in SEEDS]
+    again = [tasks.sample_task(task, s) for s in SEEDS]
+    assert draws == again
+    hp = np.array([[h.mass, h.friction, h.softness, h.crush_n] for h, _ in draws])     # (200, 4)
+    ranges = tasks.HIDDEN_RANGES[task]
+    for j, key in enumerate(("mass", "friction", "softness", "crush_n")):
+        lo, hi = ranges[key]
+        assert hp[:, j].min() >= lo and hp[:, j].max() <= hi, key
+        # the draws cover the range (uniform): 200 samples reach both ends' 10 %
+        assert hp[:, j].min() < lo + 0.1 * (hi - lo) and hp[:, j].max() > hi - 0.1 * (hi - lo), key
+    assert len({tuple(r) for r in hp}) == len(SEEDS)                       # every seed differs
+    starts = np.array([[p.x, p.y, p.yaw] for _, p in draws])
+    assert np.all(np.abs(starts[:, :2] - START_CENTER) <= tasks.START_JITTER)
+    assert np.all(np.abs(starts[:, 2]) <= tasks.START_YAW)
+
+
+def test_tasks_draw_independent_physics_for_the_same_seed():
+    a, _ = tasks.sample_task("waffles", 5)
+    b, _ = tasks.sample_task("carton", 5)
+    lo_a = tasks.HIDDEN_RANGES["waffles"]["friction"]
+    lo_b = tasks.HIDDEN_RANGES["carton"]["friction"]
+    assert (a.friction - lo_a[0]) / (lo_a[1] - lo_a[0]) != pytest.approx((b.friction - lo_b[0]) / (lo_b[1] - lo_b[0]))
+
+
+def test_min_grip_is_the_two_pad_friction_hold():
+    hp = tasks.HiddenPhysics(mass=0.3, friction=0.5, softness=0.01, crush_n=15.0)
+    assert hp.min_grip_n == pytest.approx(0.3 * 9.81 / (2 * 0.5))
+    assert hp.to_dict()["min_grip_n"] == pytest.approx(hp.min_grip_n)
+    # every seed is feasible: the window [min grip, crush] is open, with a margin
+    for task in schema.TASKS:
+        ratio = [h.crush_n / h.min_grip_n for h, _ in (tasks.sample_task(task, s) for s in range(1000))]
+        assert min(ratio) > 1.4, (task, min(ratio))
+
+
+def test_unknown_task_is_rejected():
+    with pytest.raises(ValueError, match="unknown task"):
+        tasks.sample_task("cup", 0)
+
+
+@pytest.fixture(scope="module")
+def waffles_env():
+    e = make_env("waffles", SimConfig(render=False))
+    yield e
+    e.close()
+
+
+def test_reset_writes_the_seed_physics_into_the_model(waffles_env):
+    env = waffles_env
+    m, g, b = env.model, env.scene.object_geom, env.scene.object_body
+    inertia_per_kg = None
+    for seed in (3, 4):
+        env.reset(seed=seed)
+        hp, start = tasks.sample_task("waffles", seed)
+        assert env.hidden == hp
+        assert m.body_mass[b] == pytest.approx(hp.mass)
+        assert m.geom_friction[g][0] == pytest.approx(hp.friction)
+        assert m.geom_solref[g] == pytest.approx([hp.softness, 1.0])
+        ipk = m.body_inertia[b] / hp.mass
+        inertia_per_kg = ipk if inertia_per_kg is None else inertia_per_kg
+        assert ipk == pytest.approx(inertia_per_kg)                       # inertia scales with mass
+        pos = env.data.xpos[b]
+        assert pos[:2] == pytest.approx([start.x, start.y], abs=1e-6)
+        assert pos[2] == pytest.approx(OBJECTS["waffles"]["size"][2] + 0.0005, abs=1e-6)
+        R = env.data.xmat[b].reshape(3, 3)
+        assert np.arctan2(R[1, 0], R[0, 0]) == pytest.approx(start.yaw, abs=1e-6)
+
+
+def test_reset_options_override_hidden_physics(waffles_env):
+    env = waffles_env
+    env.reset(seed=3, options={"hidden": {"mass": 0.4, "crush_n": 30.0}})
+    hp, _ = tasks.sample_task("waffles", 3)
+    assert (env.hidden.mass, env.hidden.crush_n) == (0.4, 30.0)
+    assert (env.hidden.friction, env.hidden.softness) == (hp.friction, hp.softness)
+    assert env.model.body_mass[env.scene.object_body] == pytest.approx(0.4)
+
+
+# ----------------------------------------------------------------------------- outcomes
+
+
+def test_untouched_object_is_level_0_clean(waffles_env):
+    env = waffles_env
+    env.reset(seed=101)
+    for _ in range(10):
+        env.step(np.array([0, 0, 0, 0, 0, 0, 0.08], np.float32))
+    o = env.outcome()
+    assert (o.level, o.success, o.grasp_label, o.touched, o.placed) == (0, False, "clean", False, False)
+    assert o.to_dict()["damage_time"] is None
+    json.dumps(o.to_dict())
+
+
+def test_held_is_level_1_and_lifted_is_level_2(waffles_env):
+    """Grasp and hold on the table (level 1: held, not lifted: labelled under-grasp), then lift
+    and hold in the air above the start (level 2: lifted, not placed)."""
+    env = waffles_env
+    env.reset(seed=101)
+    ex = ScriptedExpert(env, "nominal", seed=101)
+    while ex.phase != "post":
+        env.step(ex.act())
+    hold = np.concatenate([np.zeros(6), [ex.aperture]]).astype(np.float32)
+    for _ in range(5):
+        env.step(hold)
+    o = env.outcome()
+    assert o.held_s >= tasks.HOLD_S and not o.lifted
+    assert (o.level, o.success, o.grasp_label) == (1, False, "under_grasp")
+    while not (ex.phase == "post" and ex.seg_i >= 2):               # settle + lift
+        env.step(ex.act())
+    for _ in range(5):
+        env.step(hold)
+    o = env.outcome()
+    assert env.data.xpos[env.scene.object_body][2] - env.monitor.z0 > tasks.LIFT_M
+    assert (o.level, o.lifted, o.placed, o.grasp_label, o.damaged) == (2, True, False, "clean", False)
+
+
+def test_a_damaged_object_never_counts_as_placed(waffles_env):
+    """The nominal expert plans its grip (~8 N) from the seed's physics, but the monitor judges
+    with a crush force of 3 N: the object ends in the box (placed) crushed, so the level is
+    capped at 2 and the label is over-grasp; the damage tint is undone at the next reset."""
+    env = waffles_env
+    env.reset(seed=101)
+    ex = ScriptedExpert(env, "nominal", seed=101)
+    env.monitor.hidden = dataclasses.replace(env.hidden, crush_n=3.0)
+    while not ex.done:
+        env.step(ex.act())
+    for _ in range(3):
+        env.step(np.concatenate([np.zeros(6), [ex.aperture]]).astype(np.float32))
+    o = env.outcome()
+    assert ex.f_target > 3.0
+    assert o.placed and o.lifted and o.damaged and not o.cracked
+    assert (o.level, o.success, o.grasp_label) == (2, False, "over_grasp")
+    assert 0.0 < o.damage_time < 14.0 and o.pinch_peak_n > 3.0
+    tinted = env.model.geom_rgba[env.scene.object_geom].copy()
+    assert not np.allclose(tinted, OBJECTS["waffles"]["rgba"])
+    env.reset(seed=101)
+    assert np.allclose(env.model.geom_rgba[env.scene.object_geom], OBJECTS["waffles"]["rgba"])
