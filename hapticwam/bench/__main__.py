@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-SUBCOMMANDS = ("train", "sim", "dp")
+SUBCOMMANDS = ("train", "sim", "dp", "replan")
 
 
 def build_parser() -> argparse.ArgumentParser:

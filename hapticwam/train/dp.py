@@ -18,8 +18,9 @@
 
 The experiment configs (:mod:`hapticwam.configs`) have no DP section yet, so the per-profile
 training settings live here in :data:`DP_TRAIN_PROFILES` (``ci`` / ``quick`` / ``paper``; the
-paper: 100,000 updates at batch 64, all ~263 M parameters from scratch); the window timing
-comes from the experiment profile of the same name.
+paper: 100,000 updates at batch 64, all parameters trained from scratch, 263.0 M there and
+265.0 M for the ``paper`` size here); the window timing comes from the experiment profile of
+the same name.
 """
 from __future__ import annotations
 

@@ -1,0 +1,133 @@
+"""``bench replan``: the latency of one HapticWAM replan (teacher, student) and of one DP replan.
+
+Times :meth:`hapticwam.policy.replan.HapticWAMPolicy.predict_action_chunk` -- the whole replan:
+observation encoding, the batched sample of ``--candidates`` chunks with ``--flow-steps`` Euler
+steps, screening, selection, veto and playback -- on one observation with the shapes of the rig
+(64 x 64 RGB, 48 x 36 tactile grid, 32 x 6 wrench history; from a synthetic episode).  The
+first replan (which also self-generates the previous package) is reported apart
+(``*_first_ms``); the medians are over ``--n`` steady-state replans after ``--warmup`` untimed
+ones, each reusing the previous package as in deployment.
+
+Models: the checkpoints in ``--checkpoints`` (``teacher/``, ``student/``) when present, else a
+randomly initialised model of ``--size`` (default tiny: DiT width 128, 6 blocks) and its student
+(:func:`hapticwam.models.wam.student_from_teacher`); random weights cost the same time.  When
+:mod:`hapticwam.models.diffusion_policy` exists its tiny ``predict_action_chunk`` is timed in the
+same run (``dp_ms_median``).
+
+Targets (reported, never asserted): student <= 100 ms median on 2 CPU cores at tiny size with 4
+candidates (``student_within_target``) and not slower than DP (``student_not_slower_than_dp``).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+TARGET_MS = 100.0
+DEFAULT_CKPTS = Path(__file__).resolve().parents[2] / "data_samples" / "checkpoints"
+
+
+def example_obs(task: str = "waffles", tactile_grid=(48, 36), seed: int = 0) -> dict:
+    """An environment-shaped observation (teacher + student keys) from a synthetic episode."""
+    from hapticwam.configs import WindowConfig
+    from hapticwam.data.episode import Episode
+    from hapticwam.data.synthetic import synthetic_episode
+    from hapticwam.data.windows import make_window
+    ep = Episode(*synthetic_episode(task, seed, "nominal", tactile_grid=tuple(tactile_grid)), None)
+    w = make_window(ep, 1.0, WindowConfig())
+    return {"rgb": w["rgb"][0], "robot_state": w["robot_state"], "wrench_hist": w["wrench_hist"],
+            "prev_action": w["prev_chunk"][-1].copy(), "t": 1.0, "task": task,
+            **{k: w[k] for k in ("gel", "fields", "fields_prev", "contact_state")}}
+
+
+def build_models(size: str = "tiny", checkpoints: str | Path | None = None):
+    """``(teacher, student, source)``: loaded from ``checkpoints/{teacher,student}`` when both exist,
+    else random of ``size``."""
+    from hapticwam.configs import ModelConfig
+    from hapticwam.models.wam import HapticWAM, load_wam, student_from_teacher
+    ck = Path(checkpoints) if checkpoints else None
+    if ck is not None and (ck / "teacher" / "config.json").is_file() and (ck / "student" / "config.json").is_file():
+        return (load_wam(ck / "teacher", "teacher").eval(), load_wam(ck / "student", "student").eval(),
+                f"checkpoints:{ck}")
+    torch.manual_seed(0)
+    teacher = HapticWAM(ModelConfig(dit_size=size), student=False).eval()
+    return teacher, student_from_teacher(teacher).eval(), f"random:{size}"
+
+
+def replan_times_ms(policy, obs: dict, n: int = 20, warmup: int = 2) -> tuple[float, list[float]]:
+    """``(first_ms, steady_ms)``: the first replan after ``reset`` and ``n`` timed replans after
+    ``warmup`` more (CUDA synchronised)."""
+    if n < 1 or warmup < 0:
+        raise ValueError(f"replan_times_ms: need n >= 1 and warmup >= 0, got n={n}, warmup={warmup}")
+    cuda = policy.model.device.type == "cuda"
+    policy.reset()
+
+    def one() -> float:
+        if cuda:
+            torch.cuda.synchronize(policy.model.device)
+        t0 = time.perf_counter()
+        policy.predict_action_chunk(obs)
+        if cuda:
+            torch.cuda.synchronize(policy.model.device)
+        return 1e3 * (time.perf_counter() - t0)
+
+    first = one()
+    for _ in range(warmup):
+        one()
+    return first, [one() for _ in range(n)]
+
+
+def add_parser(sub, parents) -> argparse.ArgumentParser:
+    p = sub.add_parser("replan", parents=parents, help="HapticWAM teacher/student (and DP) replan latency",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--candidates", type=int, default=4, help="candidate chunks per replan (default 4)")
+    p.add_argument("--flow-steps", type=int, default=10, help="Euler steps per replan (default 10)")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    p.add_argument("--n", type=int, default=12, help="timed replans per model (default 12, at least 10)")
+    p.add_argument("--warmup", type=int, default=2, help="untimed replans after the first (default 2)")
+    p.add_argument("--size", default="tiny", help="DiT size of the random models (default tiny)")
+    p.add_argument("--checkpoints", default=str(DEFAULT_CKPTS),
+                   help="directory with teacher/ and student/ checkpoints to time instead (when present)")
+    p.add_argument("--no-dp", action="store_true", help="skip the Diffusion Policy measurement")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    return p
+
+
+def run(args) -> dict:
+    from hapticwam.policy.config import PolicyConfig
+    from hapticwam.policy.replan import HapticWAMPolicy
+    if args.n < 10:
+        raise SystemExit(f"bench replan: --n must be >= 10 (medians over at least 10 replans), got {args.n}")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    teacher, student, source = build_models(args.size, args.checkpoints)
+    cfg = PolicyConfig(n_candidates=args.candidates, flow_steps=args.flow_steps)
+    obs = example_obs()
+    result = {"candidates": args.candidates, "flow_steps": args.flow_steps, "threads": torch.get_num_threads(),
+              "models": source, "device": args.device, "n": args.n, "warmup": args.warmup}
+    for name, model in (("teacher", teacher), ("student", student)):
+        model = model.to(args.device)
+        first, ms = replan_times_ms(HapticWAMPolicy(model, cfg), obs, args.n, args.warmup)
+        result.update({f"{name}_ms_median": float(np.median(ms)), f"{name}_ms_p90": float(np.percentile(ms, 90)),
+                       f"{name}_first_ms": first, f"{name}_ms": ms,
+                       f"{name}_params": model.report_params()[1],
+                       f"{name}_dit": dataclasses.asdict(model.backbone.cfg)})
+    if not args.no_dp and importlib.util.find_spec("hapticwam.models.diffusion_policy") is not None:
+        from hapticwam.bench.dp import chunk_times_ms
+        from hapticwam.models.diffusion_policy import DiffusionPolicy, dp_config
+        torch.manual_seed(0)
+        dp = DiffusionPolicy(dp_config("tiny")).to(args.device).eval()
+        ms = chunk_times_ms(dp, args.n, args.warmup)
+        result.update(dp_ms_median=float(np.median(ms)), dp_ms_p90=float(np.percentile(ms, 90)), dp_ms=ms,
+                      dp_num_inference_steps=dp.cfg.num_inference_steps, dp_params=dp.report_params()[1])
+    result["target_ms"] = TARGET_MS
+    result["student_within_target"] = bool(result["student_ms_median"] <= TARGET_MS)
+    if "dp_ms_median" in result:
+        result["student_not_slower_than_dp"] = bool(result["student_ms_median"] <= result["dp_ms_median"])
+    result["torch"] = torch.__version__
+    return result
