@@ -60,8 +60,9 @@ class ScriptedExpert:
             if self.failure_mode == "over_grasp":
                 return hi * self.rng.uniform(1.25, 1.6)
             return lo * self.rng.uniform(0.25, 0.55)
-        f = lo * self.rng.uniform(2.2, 3.0) + self.rng.uniform(1.0, 2.0)
-        return float(np.clip(f, 1.6 * lo + 0.5, 0.72 * hi))
+        # a margin over the static minimum for the lift's acceleration, well below the crush force
+        f = lo * self.rng.uniform(1.5, 1.7) + self.rng.uniform(0.2, 0.5)
+        return float(min(f, 0.7 * hi))
 
     def _plan(self) -> None:
         env, rng = self.env, self.rng

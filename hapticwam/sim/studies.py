@@ -19,7 +19,7 @@ import numpy as np
 
 from hapticwam.configs import SimConfig
 
-DEFAULT_SQUEEZES = (0.002, 0.004, 0.006, 0.008, 0.010, 0.014)
+DEFAULT_SQUEEZES = (0.003, 0.005, 0.007, 0.009, 0.012)
 
 
 def _run_many(job: tuple) -> list[dict]:

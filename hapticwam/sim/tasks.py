@@ -3,9 +3,11 @@
 Each seed draws physics that the scene image does not show: object mass, friction,
 contact compliance (MuJoCo ``solref`` time constant of the object's contacts: a larger
 value is a softer object that sinks further into the pads) and the force at which the
-object is crushed (waffles, carton) or cracks (egg).  The right grip therefore depends
-on touch: too little force and the object slips out during the lift, too much and it
-is damaged.
+object is crushed (waffles, carton) or cracks (egg).  The crush force is drawn as a
+multiple (``crush_ratio``) of the pinch force the object needs not to slip,
+``m g / (2 mu)``: every seed has a feasible force window, but where that window lies
+varies several-fold from seed to seed.  The right grip therefore depends on touch: too
+little force and the object slips out during the lift, too much and it is damaged.
 
 Outcome levels (paper, Evaluation Protocol): 0 no held grasp, 1 held, 2 lifted,
 3 placed.  A damaged object never counts as placed (its level is capped at 2).
@@ -22,9 +24,9 @@ from hapticwam.sim.scene import OBJECTS, START_CENTER, Scene
 
 # hidden physics ranges per task: uniform in [lo, hi]
 HIDDEN_RANGES = {
-    "waffles": dict(mass=(0.15, 0.40), friction=(0.30, 0.70), softness=(0.004, 0.020), crush_n=(9.0, 20.0)),
-    "carton": dict(mass=(0.20, 0.45), friction=(0.30, 0.60), softness=(0.004, 0.012), crush_n=(13.0, 28.0)),
-    "egg": dict(mass=(0.05, 0.07), friction=(0.15, 0.35), softness=(0.004, 0.006), crush_n=(6.0, 14.0)),
+    "waffles": dict(mass=(0.15, 0.40), friction=(0.15, 0.70), softness=(0.004, 0.020), crush_ratio=(2.4, 3.4)),
+    "carton": dict(mass=(0.20, 0.45), friction=(0.15, 0.60), softness=(0.004, 0.012), crush_ratio=(2.4, 3.4)),
+    "egg": dict(mass=(0.05, 0.07), friction=(0.10, 0.35), softness=(0.004, 0.006), crush_ratio=(2.4, 3.4)),
 }
 START_JITTER = 0.03     # m, uniform in x and y
 START_YAW = 0.35        # rad, uniform in [-START_YAW, START_YAW]
@@ -64,8 +66,9 @@ def sample_task(task: str, seed: int) -> tuple[HiddenPhysics, StartPose]:
     if task not in HIDDEN_RANGES:
         raise ValueError(f"unknown task {task!r}; expected one of {schema.TASKS}")
     rng = np.random.default_rng([schema.TASKS.index(task), int(seed), 7919])
-    r = HIDDEN_RANGES[task]
-    hp = HiddenPhysics(**{k: float(rng.uniform(*v)) for k, v in r.items()})
+    d = {k: float(rng.uniform(*v)) for k, v in HIDDEN_RANGES[task].items()}
+    ratio = d.pop("crush_ratio")
+    hp = HiddenPhysics(**d, crush_n=d["mass"] * G / (2.0 * d["friction"]) * ratio)
     xy = START_CENTER + rng.uniform(-START_JITTER, START_JITTER, size=2)
     return hp, StartPose(float(xy[0]), float(xy[1]), float(rng.uniform(-START_YAW, START_YAW)))
 

@@ -22,9 +22,9 @@ def test_hidden_physics_is_deterministic_per_seed_and_within_ranges(task):
     draws = [tasks.sample_task(task, s) for s in SEEDS]
     again = [tasks.sample_task(task, s) for s in SEEDS]
     assert draws == again
-    hp = np.array([[h.mass, h.friction, h.softness, h.crush_n] for h, _ in draws])     # (200, 4)
+    hp = np.array([[h.mass, h.friction, h.softness, h.crush_n / h.min_grip_n] for h, _ in draws])  # (200, 4)
     ranges = tasks.HIDDEN_RANGES[task]
-    for j, key in enumerate(("mass", "friction", "softness", "crush_n")):
+    for j, key in enumerate(("mass", "friction", "softness", "crush_ratio")):
         lo, hi = ranges[key]
         assert hp[:, j].min() >= lo and hp[:, j].max() <= hi, key
         # the draws cover the range (uniform): 200 samples reach both ends' 10 %
@@ -50,7 +50,10 @@ def test_min_grip_is_the_two_pad_friction_hold():
     # every seed is feasible: the window [min grip, crush] is open, with a margin
     for task in schema.TASKS:
         ratio = [h.crush_n / h.min_grip_n for h, _ in (tasks.sample_task(task, s) for s in range(1000))]
-        assert min(ratio) > 1.4, (task, min(ratio))
+        assert min(ratio) >= tasks.HIDDEN_RANGES[task]["crush_ratio"][0] > 1.4, (task, min(ratio))
+        # ... but where the window lies varies several-fold between seeds (touch matters)
+        lo = [h.min_grip_n for h, _ in (tasks.sample_task(task, s) for s in range(1000))]
+        assert max(lo) / min(lo) > 3.0, task
 
 
 def test_unknown_task_is_rejected():
