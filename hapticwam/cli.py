@@ -7,6 +7,10 @@
     hapticwam tour      [--out DIR]            rig pictures: scene, tactile modalities, a grasp
     hapticwam pretrain  --data DIR --out DIR [--profile P] [--resume]
     hapticwam train-teacher --data DIR --backbone DIR --out DIR [--profile P] [--resume]
+    hapticwam distill   --teacher DIR --data DIR [--rollouts DIR ...] --out DIR [--action-only]
+    hapticwam train-dp  --data DIR --out DIR [--profile P] [--resume]
+    hapticwam rollout   --policy DIR --task T --seeds A-B --out DIR
+    hapticwam report    DIR [--out DIR]
     hapticwam quickstart [--out DIR]          the README's main job
 
 Every long command shows a progress bar; output directories are written atomically and
@@ -108,6 +112,33 @@ def cmd_train_teacher(args) -> int:
     return 0
 
 
+def cmd_distill(args) -> int:
+    from hapticwam.train.distill import distill
+    report = distill(args.teacher, args.data, args.out, rollouts=tuple(args.rollouts or ()),
+                     profile=_profile(args.profile).name, resume=args.resume, action_only=args.action_only)
+    print(json.dumps(report, indent=1, default=str))
+    return 0
+
+
+def cmd_train_dp(args) -> int:
+    from hapticwam.train.dp import train_dp
+    report = train_dp(args.data, args.out, profile=_profile(args.profile).name, resume=args.resume)
+    print(json.dumps(report, indent=1, default=str))
+    return 0
+
+
+def cmd_rollout(args) -> int:
+    from hapticwam.policy.rollout import rollout
+    res = rollout(args.policy, args.task, _seed_range(args.seeds), args.out, profile=_profile(args.profile).name)
+    print(json.dumps(res, indent=1, default=str))
+    return 0
+
+
+def cmd_report(args) -> int:
+    from hapticwam.eval.report import main as report_main
+    return report_main([args.dir] + (["--out", args.out] if args.out else []))
+
+
 def cmd_quickstart(args) -> int:
     from hapticwam.quickstart import quickstart
     return quickstart(args.out, profile=_profile(args.profile).name)
@@ -159,6 +190,36 @@ def build_parser() -> argparse.ArgumentParser:
     tt.add_argument("--resume", action="store_true")
     tt.add_argument("--finetune-from", default=None, help="teacher checkpoint to fine-tune (sim/rollout stage)")
     tt.set_defaults(fn=cmd_train_teacher)
+
+    ds = sub.add_parser("distill", help="Haptic-Imagination Distillation of a student from a teacher")
+    ds.add_argument("--teacher", required=True)
+    ds.add_argument("--data", required=True)
+    ds.add_argument("--rollouts", nargs="*", default=[])
+    ds.add_argument("--out", required=True)
+    ds.add_argument("--profile", default=None)
+    ds.add_argument("--resume", action="store_true")
+    ds.add_argument("--action-only", action="store_true", help="ablation: no contact/event matching")
+    ds.set_defaults(fn=cmd_distill)
+
+    dp = sub.add_parser("train-dp", help="train the Diffusion Policy baseline (nominal demonstrations only)")
+    dp.add_argument("--data", required=True)
+    dp.add_argument("--out", required=True)
+    dp.add_argument("--profile", default=None)
+    dp.add_argument("--resume", action="store_true")
+    dp.set_defaults(fn=cmd_train_dp)
+
+    ro = sub.add_parser("rollout", help="run a policy on the rig and record the rollouts as a dataset")
+    ro.add_argument("--policy", required=True)
+    ro.add_argument("--task", required=True, choices=list(schema.TASKS))
+    ro.add_argument("--seeds", default="101-110")
+    ro.add_argument("--out", required=True)
+    ro.add_argument("--profile", default=None)
+    ro.set_defaults(fn=cmd_rollout)
+
+    rp = sub.add_parser("report", help="render the paper's tables and plots from recorded trials")
+    rp.add_argument("dir")
+    rp.add_argument("--out", default=None)
+    rp.set_defaults(fn=cmd_report)
 
     q = sub.add_parser("quickstart", help="the main job on the quick profile")
     q.add_argument("--out", default="runs/quickstart")
