@@ -198,8 +198,8 @@ def _quick() -> ExperimentConfig:
         name="quick",
         collect=CollectConfig(nominal=16, failures=3, seed=0, workers=2),
         pretrain=PretrainConfig(vae_steps=400, vae_batch=4, backbone_steps=500, backbone_batch=8),
-        train=TrainConfig(steps=400, batch_size=8, warmup=40, log_every=10, eval_every=100, ckpt_every=100,
-                          eval_batches=4, finetune_steps=100),
+        train=TrainConfig(steps=400, batch_size=8, warmup=40, log_every=10, eval_every=200, ckpt_every=100,
+                          eval_batches=3, finetune_steps=100),
         distill=DistillConfig(steps=200, batch_size=8, warmup=20, eval_every=100, ckpt_every=100),
     )
 

@@ -325,6 +325,22 @@ def _validate_stream(arrays, s: str, spec, duration: float, source) -> None:
             _fail(source, key, f"wrong shape {tuple(a.shape)}, expected {want} (T={len(t)} from {tkey})")
         if a.dtype.kind == "f":
             _check_finite(a, key, source)
+            _check_magnitude(a, key, source)
+
+
+# physically impossible magnitudes: a diverged simulation (MuJoCo resets the state after it)
+MAX_ABS = {"object/pos": 10.0, "robot/ee_pos": 10.0, "wrench/est": 1e4, "tactile/state": 1e4,
+           "tactile/fields": 1e4, "robot/qd": 1e3}
+
+
+def _check_magnitude(a: np.ndarray, key: str, source) -> None:
+    lim = MAX_ABS.get(key)
+    if lim is None or a.size == 0:
+        return
+    m = float(np.nanmax(np.abs(a.astype(np.float32))))
+    if m > lim:
+        _fail(source, key, f"value of magnitude {m:.3g} exceeds the physical bound {lim:g} "
+                           f"(a diverged simulation?)")
 
 
 def _check_finite(a: np.ndarray, key: str, source) -> None:

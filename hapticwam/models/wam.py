@@ -190,13 +190,14 @@ class HapticWAM(nn.Module):
 
     ``vae`` / ``dit`` / ``text``: the pretrained frozen backbone and its text encoder (copied;
     default: freshly built from ``cfg`` for a later ``load_state_dict``).  ``cfg.text_dim``
-    follows the DiT's text width.
+    follows the DiT's text width.  ``action_residual``: the action frames carry the chunk minus
+    the last executed action (``prev_chunk[:, -1]`` repeated), added back when sampling.
     """
 
     def __init__(self, cfg: ModelConfig, student: bool, codec_scales: CodecScales | None = None,
                  hht_norm: HHTNorm | None = None, vae: CausalVideoVAE | None = None,
                  dit: DiT | None = None, text: TextEncoder | None = None, acc_inner_steps: int = 2,
-                 flow: RectifiedFlow | None = None):
+                 flow: RectifiedFlow | None = None, action_residual: bool = True):
         super().__init__()
         if acc_inner_steps < 1:
             raise ValueError(f"HapticWAM: acc_inner_steps must be >= 1, got {acc_inner_steps}")
@@ -205,7 +206,7 @@ class HapticWAM(nn.Module):
         if (dit.latent_channels, tuple(dit.latent_hw)) != (L.LATENT_C, (L.LATENT_H, L.LATENT_W)):
             raise ValueError(f"HapticWAM needs a DiT over ({L.LATENT_C}, {L.LATENT_H}, {L.LATENT_W}) latents")
         self.cfg = dataclasses.replace(cfg, text_dim=dit.cfg.text_dim)
-        self.student, self.acc_inner_steps = student, acc_inner_steps
+        self.student, self.acc_inner_steps, self.action_residual = student, acc_inner_steps, action_residual
         self.codec_scales, self.hht_norm = codec_scales or CodecScales(), hht_norm or HHTNorm()
         self.codec = ContactCodec(self.codec_scales)
         self.flow = flow or RectifiedFlow()
@@ -253,7 +254,7 @@ class HapticWAM(nn.Module):
 
     def checkpoint_config(self) -> dict:
         return {"model": dataclasses.asdict(self.cfg), "student": self.student,
-                "acc_inner_steps": self.acc_inner_steps, "flow": dataclasses.asdict(self.flow),
+                "acc_inner_steps": self.acc_inner_steps, "action_residual": self.action_residual, "flow": dataclasses.asdict(self.flow),
                 "backbone": {"vae": dataclasses.asdict(self.vae.cfg), "dit": dataclasses.asdict(self.backbone.cfg),
                              "text": text_config(self.text)}}
 
@@ -356,16 +357,24 @@ class HapticWAM(nn.Module):
             x = self.flow.step(x, v * keep[None, :, None, None, None], tau, taus[i + 1].expand(x.shape[0]))
         return x, h
 
+    def action_reference(self, prev_chunk: torch.Tensor) -> torch.Tensor:
+        """``(B, 16, 7)`` the chunk the action frames are relative to: the last executed action
+        repeated (``action_residual``) or zeros."""
+        ref = prev_chunk.float()[:, -1:].expand(-1, L.N_ACTION * L.ACTIONS_PER_FRAME, -1)
+        return ref if self.action_residual else torch.zeros_like(ref)
+
     # --- training -------------------------------------------------------------------------
     def targets(self, b: Mapping) -> tuple[torch.Tensor, torch.Tensor]:
         """Clean generated frames ``x0 (B, 10, 16, 8, 8)`` (future video latents, packed
-        package -- the zero package where ``has_tactile`` is 0 --, packed actions) and the
+        package -- the zero package where ``has_tactile`` is 0 --, packed actions relative to
+        :meth:`action_reference`) and the
         conditioning latent ``(B, 16, 8, 8)``."""
         lat = self.encode_video(b["rgb"])                                      # (B, 4, 16, 8, 8)
         contact = self.codec.pack({k: b[k] for k in PACKAGE_KEYS})            # (B, 3, 16, 8, 8)
         has_t = b["has_tactile"].float().reshape(-1, 1, 1, 1, 1) > 0
         contact = torch.where(has_t, contact, torch.zeros_like(contact))
-        return torch.cat([lat[:, 1:], contact, self.codec.pack_actions(b["actions"])], 1), lat[:, 0]
+        actions = self.codec.pack_actions(b["actions"].float() - self.action_reference(b["prev_chunk"]))
+        return torch.cat([lat[:, 1:], contact, actions], 1), lat[:, 0]
 
     def forward(self, batch: Mapping, generator: torch.Generator | None = None):
         """Teacher objective on a window batch -> ``(loss, metrics)`` (floats)."""
@@ -464,7 +473,9 @@ class HapticWAM(nn.Module):
         contact = x[:, self.sl_contact]
         split = lambda t: t.unflatten(0, (B, K))                               # noqa: E731
         package = {k: split(v) for k, v in self.codec.unpack(contact).items()}
-        return SampleOutput(actions=split(self.codec.unpack_actions(x[:, self.sl_action])), package=package,
+        ref = self.action_reference(obs.prev_chunk).repeat_interleave(K, 0)              # (BK, 16, 7)
+        actions = self.codec.unpack_actions(x[:, self.sl_action]) + ref
+        return SampleOutput(actions=split(actions), package=package,
                             event_probs=split(ev_logits.softmax(-1)), log_sigma=split(log_sigma),
                             contact_frames=split(contact), video=split(x[:, self.sl_video]),
                             gate=acc_out.gate, p_evt=acc_out.p_evt, prev_package=prev)
@@ -505,7 +516,8 @@ def student_from_teacher(teacher: HapticWAM) -> HapticWAM:
         raise ValueError("student_from_teacher: got a student")
     student = HapticWAM(teacher.cfg, student=True, codec_scales=teacher.codec_scales, hht_norm=teacher.hht_norm,
                         vae=CausalVideoVAE(teacher.vae.cfg), dit=DiT(teacher.backbone.cfg),
-                        text=TextEncoder(**text_config(teacher.text)), acc_inner_steps=teacher.acc_inner_steps, flow=teacher.flow).to(teacher.device)
+                        text=TextEncoder(**text_config(teacher.text)), acc_inner_steps=teacher.acc_inner_steps,
+                        flow=teacher.flow, action_residual=teacher.action_residual).to(teacher.device)
     t_state = teacher.state_dict()
     s_state = student.state_dict()
     missing = [k for k in s_state if k not in t_state or t_state[k].shape != s_state[k].shape]
@@ -525,6 +537,8 @@ def wam_from_checkpoint(state_dict: Mapping[str, torch.Tensor], config: Mapping,
                       dit=DiT(_dataclass_from_dict(DiTConfig, bb["dit"])),
                       text=TextEncoder(**bb["text"]) if "text" in bb else None,
                       acc_inner_steps=int(config.get("acc_inner_steps", 2)),
+                      # a checkpoint without the key predates relative actions: absolute ones
+                      action_residual=bool(config.get("action_residual", False)),
                       flow=_dataclass_from_dict(RectifiedFlow, config["flow"]) if "flow" in config else None)
     model.load_state_dict(dict(state_dict), strict=True)
     return model

@@ -9,6 +9,8 @@ episodes already in the manifest (with their files) are skipped, never rewritten
 Seeds: nominal demonstration ``i`` of a run with base seed ``S`` uses start seed
 ``1000 + S + i``, deliberate failure ``j`` uses ``5000 + S + j`` (alternating over- and
 under-grasp), so demonstrations never share starts with the evaluation seeds 101-120.
+A start whose simulation diverges (MuJoCo's bad-acceleration warning; rare contact
+blow-ups) is replaced by ``seed + 20000 k``; the episode's meta records ``replaces_seed``.
 """
 from __future__ import annotations
 
@@ -27,6 +29,8 @@ from hapticwam.data.manifest import DatasetWriter, write_episode
 
 NOMINAL_SEED0 = 1000
 FAILURE_SEED0 = 5000
+REPLACE_SEED_STEP = 20000   # a start whose simulation diverges is replaced by seed + k * this
+MAX_REPLACEMENTS = 3
 
 
 @dataclass(frozen=True)
@@ -94,6 +98,7 @@ def record_episode(env, seed: int, kind: str = "nominal", failure_mode: str | No
         "streams_present": sorted({k.split("/")[0] for k in arrays}),
         "source": source,
         "tracking_error_mm": {"mean": float(te.mean() * 1000), "max": float(te.max() * 1000)},
+        "sim_unstable": bool(env.unstable),
         **extra,
     }
     return arrays, meta
@@ -108,7 +113,16 @@ def _run_job(args) -> dict:
     env = _ENVS.get(job.task)
     if env is None:
         env = _ENVS[job.task] = make_env(job.task, SimConfig(**sim_cfg), record=True)
-    arrays, meta = record_episode(env, job.seed, job.kind, job.failure_mode)
+    # a start whose simulation diverges (rare: contact blow-ups) is replaced, deterministically
+    for k in range(MAX_REPLACEMENTS + 1):
+        seed = job.seed + k * REPLACE_SEED_STEP
+        arrays, meta = record_episode(env, seed, job.kind, job.failure_mode)
+        if not meta["sim_unstable"]:
+            break
+    else:
+        raise RuntimeError(f"collect: episode {job.name}: the simulation diverged on {MAX_REPLACEMENTS + 1} starts")
+    if k:
+        meta["replaces_seed"] = job.seed
     return write_episode(out_dir, job.name, arrays, meta)
 
 

@@ -161,6 +161,14 @@ class HapticEnv:
     def outcome(self) -> tasks_mod.Outcome:
         return self.monitor.finish(self.data)
 
+    @property
+    def unstable(self) -> bool:
+        """Whether MuJoCo flagged a diverged state in this episode (it then resets the data)."""
+        w = self.data.warning
+        return any(w[int(k)].number > 0 for k in (mujoco.mjtWarning.mjWARN_BADQACC,
+                                                   mujoco.mjtWarning.mjWARN_BADQVEL,
+                                                   mujoco.mjtWarning.mjWARN_BADQPOS))
+
     # --- the physics clock -------------------------------------------------------------
     def _advance(self, n_steps: int) -> None:
         """Run ``n_steps`` physics steps; each stream samples at the start of the step where
