@@ -63,12 +63,67 @@ def _stage_teacher(out: Path, cfg) -> dict:
     return train_teacher(out / "dataset", out / "backbone", out / "teacher", profile=cfg.name, resume=True)
 
 
+ROLLOUT_SEEDS = range(3001, 3003)     # teacher rollouts for DAgger-style aggregation (not eval starts)
+
+
+def _stage_rollouts(out: Path, cfg) -> dict:
+    from hapticwam.data import schema
+    from hapticwam.policy.rollout import rollout
+    res = {}
+    for task in schema.TASKS:
+        r = rollout(out / "teacher", task, list(ROLLOUT_SEEDS), out / "rollouts" / "teacher", profile=cfg.name)
+        res[task] = r.get("success_rate") if isinstance(r, dict) else r
+    return {"success_rate": res}
+
+
+def _stage_student(out: Path, cfg) -> dict:
+    from hapticwam.train.distill import distill
+    return distill(out / "teacher", out / "dataset", out / "student", rollouts=(out / "rollouts" / "teacher",),
+                   profile=cfg.name, resume=True)
+
+
+def _stage_action_only(out: Path, cfg) -> dict:
+    from hapticwam.train.distill import distill
+    return distill(out / "teacher", out / "dataset", out / "action_only", rollouts=(out / "rollouts" / "teacher",),
+                   profile=cfg.name, resume=True, action_only=True)
+
+
+def _stage_dp(out: Path, cfg) -> dict:
+    from hapticwam.train.dp import train_dp
+    return train_dp(out / "dataset", out / "dp", profile=cfg.name, resume=True)
+
+
+def _stage_evaluate(out: Path, cfg) -> dict:
+    from hapticwam.eval.protocol import evaluate
+    models = {"teacher": out / "teacher", "student": out / "student", "action_only": out / "action_only",
+              "dp": out / "dp"}
+    return evaluate({k: str(v) for k, v in models.items()}, out / "eval", profile=cfg.name)
+
+
+def _stage_ablate(out: Path, cfg) -> dict:
+    from hapticwam.eval.ablate import ablate
+    return ablate(out / "student", out / "ablation", data_dir=out / "dataset", profile=cfg.name)
+
+
+def _stage_report(out: Path, cfg) -> dict:
+    from hapticwam.eval.report import render_report
+    res = render_report(out / "eval")
+    return {"report": str(out / "eval" / "report.md"), **{k: str(v) for k, v in res.items() if k == "paths"}}
+
+
 STAGES = [
     ("tour", _stage_tour),
     ("collect", _stage_collect),
     ("validate", _stage_validate),
     ("pretrain", _stage_pretrain),
     ("teacher", _stage_teacher),
+    ("rollouts", _stage_rollouts),
+    ("student", _stage_student),
+    ("action_only", _stage_action_only),
+    ("dp", _stage_dp),
+    ("evaluate", _stage_evaluate),
+    ("ablate", _stage_ablate),
+    ("report", _stage_report),
 ]
 
 
@@ -101,7 +156,9 @@ def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[s
     print("\nDone. Outputs:")
     for label, rel in (("rig tour plots", "tour"), ("dataset + outcomes.md", "dataset"),
                        ("backbone report", "backbone/report.json"), ("teacher report", "teacher/report.json"),
-                       ("timings and memory", "quickstart.json")):
+                       ("student report", "student/report.json"), ("DP report", "dp/report.json"),
+                       ("evaluation report", "eval/report.md"), ("evaluation plots", "eval"),
+                       ("ablation report", "ablation/report.md"), ("timings and memory", "quickstart.json")):
         p = out / rel
         if p.exists():
             print(f"  {label:<22} {p}")
