@@ -11,6 +11,9 @@
     hapticwam train-dp  --data DIR --out DIR [--profile P] [--resume]
     hapticwam rollout   --policy DIR --task T --seeds A-B --out DIR
     hapticwam report    DIR [--out DIR]
+    hapticwam evaluate  --model NAME=DIR ... [--tasks ...] [--seeds A-B] [--profile P] --out DIR
+    hapticwam ablate    --student DIR --out DIR
+    hapticwam view      [--replay PATH] [--policy DIR] [--port N]   (the UI lives in workbench/)
     hapticwam quickstart [--out DIR]          the README's main job
 
 Every long command shows a progress bar; output directories are written atomically and
@@ -139,6 +142,14 @@ def cmd_report(args) -> int:
     return report_main([args.dir] + (["--out", args.out] if args.out else []))
 
 
+def cmd_passthrough(module: str):
+    """Subcommands whose module parses its own arguments (``main(argv)``)."""
+    def run(args) -> int:
+        import importlib
+        return int(importlib.import_module(module).main(args.rest) or 0)
+    return run
+
+
 def cmd_quickstart(args) -> int:
     from hapticwam.quickstart import quickstart
     return quickstart(args.out, profile=_profile(args.profile).name)
@@ -220,6 +231,14 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("dir")
     rp.add_argument("--out", default=None)
     rp.set_defaults(fn=cmd_report)
+
+    for name, module, help_ in (
+            ("evaluate", "hapticwam.eval.protocol", "closed-loop evaluation on shared starts (trials.csv)"),
+            ("ablate", "hapticwam.eval.ablate", "contact-imagination ablation and endpoint-error probe"),
+            ("view", "workbench.view", "Viser 3D view of the rig (live or replay); prints the URL")):
+        sp = sub.add_parser(name, help=help_, add_help=False)
+        sp.add_argument("rest", nargs=argparse.REMAINDER)
+        sp.set_defaults(fn=cmd_passthrough(module))
 
     q = sub.add_parser("quickstart", help="the main job on the quick profile")
     q.add_argument("--out", default="runs/quickstart")

@@ -30,6 +30,10 @@ ACTION_DT = 1.0 / schema.RATES["action"]      # 100 ms
 GRIPPER_SPEED = 0.06                           # m/s of aperture change
 MAX_STEP_POS = 0.05                            # m per action, larger deltas are clipped
 MAX_STEP_ROT = 0.5                             # rad per action
+# shared safety limits of the executor (every policy): TCP workspace box (m) and joint speed
+WORKSPACE_LO = np.array([0.05, -0.35, 0.0])
+WORKSPACE_HI = np.array([0.55, 0.35, 0.45])
+MAX_JOINT_SPEED = np.array([3.14, 3.14, 3.14, 6.28, 6.28, 6.28])   # rad/s, UR3 ratings
 
 
 _EYE3 = np.eye(3)
@@ -162,7 +166,7 @@ class Executor:
         if self.guard.tripped and self.cfg.guard_action == "halt":
             self.pos_to, self.R_to = self.pos_from.copy(), self.R_from.copy()
         else:
-            self.pos_to = self.pos_to + dpos
+            self.pos_to = np.clip(self.pos_to + dpos, WORKSPACE_LO, WORKSPACE_HI)
             self.R_to = rotvec_to_mat(drot) @ self.R_to
         self.aperture_target = float(np.clip(a[6], 0.0, schema.GRIPPER_MAX))
 
@@ -178,7 +182,12 @@ class Executor:
         if not self.guard.tripped and pinch_force > self.cfg.guard_force_n:
             self.guard.tripped, self.guard.trip_time = True, t
         pos, R = self._interp(t)
-        self.q_des, self.ik_residual = self.ik.solve(pos, R, self.q_des)
+        q_new, self.ik_residual = self.ik.solve(pos, R, self.q_des)
+        # joint speed limit: an IK jump (e.g. a policy commanding a pose near a singularity)
+        # is spread over several ticks instead of slamming the servos
+        lim = MAX_JOINT_SPEED * CONTROL_DT
+        dq = q_new - self.q_des
+        self.q_des = np.where(np.abs(dq) <= lim, q_new, self.q_des + np.clip(dq, -lim, lim))
         data.ctrl[s.arm_actuators] = self.q_des
         target = self.aperture_target
         if self.guard.tripped and self.cfg.guard_action == "open":

@@ -157,8 +157,8 @@ def test_gravity_compensation_holds_the_pose_with_zero_actions(env):
 # ----------------------------------------------------------------------------- safety guard
 
 
-def run_guarded_grasp(action: str, guard_n: float = 4.0, max_steps: int = 110):
-    """The nominal expert on waffles seed 101 (force target ~8 N) with a low force cutoff."""
+def run_guarded_grasp(action: str, guard_n: float = 2.0, max_steps: int = 110):
+    """The nominal expert on waffles seed 101 (force target ~4.8 N) with a low force cutoff."""
     env = make_env("waffles", SimConfig(render=False, guard_force_n=guard_n, guard_action=action))
     env.reset(seed=101)
     ex = ScriptedExpert(env, "nominal", seed=101)
@@ -176,7 +176,7 @@ def test_guard_open_trips_at_the_cutoff_and_opens_the_gripper():
     env, ex, at_trip = run_guarded_grasp("open")
     g = env.executor.guard
     assert g.tripped and at_trip is not None
-    assert g.peak_force > 4.0
+    assert g.peak_force > 2.0
     assert g.peak_force < ex.f_target           # opened before the expert reached its target force
     assert env.data.qpos[env.scene.finger_qpos].sum() == pytest.approx(schema.GRIPPER_MAX, abs=1e-3)
     o = env.outcome()

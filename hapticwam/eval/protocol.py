@@ -1,0 +1,536 @@
+"""Closed-loop evaluation protocol (paper, Evaluation Protocol): shared starts, alternated order.
+
+    res = evaluate({"teacher": "runs/teacher", "student": "runs/student", "dp": "runs/dp"}, "runs/eval")
+    hapticwam evaluate --model teacher=runs/teacher --model student=runs/student --out runs/eval
+
+Every model runs on the same starts per task (default seeds 101-120 for waffles and carton,
+101-110 for eggs; a profile scales them, :data:`EVAL_PROFILES`).  A start's launch order over
+the evaluated *arms* (``(model, condition)`` pairs, in the order given) is reversed on every
+second start (start index 1, 3, ...; seeds 102, 104, ... by default), so no arm always runs
+first; each trial records its position (``order``, 0 = launched first at that start).
+
+Every trial goes through the shared executor, :func:`hapticwam.sim.collect.record_episode`
+with ``source="eval"`` and the arm's ``policy_fn``: the same rig, safety guard (tactile force
+cutoff), gripper timing and episode cap for every model; what differs per model is its own
+policy config.  The loader dispatches on the checkpoint kind: ``"teacher"`` / ``"student"`` ->
+:class:`hapticwam.policy.replan.HapticWAMPolicy` with a :class:`PolicyConfig` whose
+``zero_contact`` / ``zero_acc`` switches carry the condition; ``"dp"`` ->
+:func:`hapticwam.models.diffusion_policy.load_dp` (Diffusion Policy has no contact package:
+only the ``"intact"`` condition applies to it; other conditions are skipped for it).
+
+Shared starts are never replaced: a start whose simulation diverges (MuJoCo's instability
+warning; collection would swap such a start) stays a trial of that arm, scored as the rig left
+it and flagged ``sim_unstable`` (the summary's ``episode_error`` says which physical bound its
+recording breaks, if any; the file is kept so it can still be inspected).
+
+Sampling noise is seeded per start (``policy.reset(seed)`` with the start seed), so the arms of
+one start share their noise draws where their samplers agree in shape.
+
+Per trial, in ``out_dir/trials/`` (``<stem> = <model>__<condition>__<task>__<seed>``):
+
+    <stem>.npz            the recorded episode (hapticwam.data.episode.save_episode; the viewer
+                          replays it), meta extended with "policy" and "eval"
+    <stem>.records.json   {"trial", "policy", "outcome", "n_replans", "records": [ReplanRecord.to_dict()]}
+                          (Diffusion Policy: no replan records, only its replan latencies)
+    <stem>.json           the trial summary (the trials.csv row plus provenance); written last, so
+                          a trial counts as finished only when all three files exist
+
+and ``out_dir/trials.csv`` (:data:`TRIAL_COLUMNS`), rewritten atomically from every trial summary
+in ``out_dir/trials`` after each trial, and ``out_dir/evaluation.json`` (the plan, incl. the
+launch order of every start).  Resumable: a finished trial is never re-run (its summary is read
+back), so an interrupted evaluation continues where it stopped.  A finished trial recorded with
+another checkpoint or episode cap under the same name is an error, not silently mixed in.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from hapticwam.data import schema
+
+CONDITIONS = ("intact", "zero_contact", "zero_acc")
+HAPTICWAM_KINDS = ("teacher", "student")
+DP_KIND = "dp"
+TRIALS_DIR = "trials"
+TRIALS_CSV = "trials.csv"
+PLAN_JSON = "evaluation.json"
+TRIAL_COLUMNS = ("model", "condition", "task", "seed", "order", "outcome_level", "success", "pinch_peak_n",
+                 "grasp_label", "cracked", "touched", "replan_ms_median", "replans", "duration", "kind", "wall_s",
+                 "sim_unstable")
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+PAPER_SEEDS = {"waffles": tuple(range(101, 121)), "carton": tuple(range(101, 121)), "egg": tuple(range(101, 111))}
+
+
+# --- configuration ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What a profile changes in the evaluation: counts and sizes only (one code path)."""
+    name: str
+    seeds: Mapping[str, tuple[int, ...]] = field(default_factory=lambda: dict(PAPER_SEEDS))
+    episode_seconds: float | None = None   # episode cap; None: the profile's SimConfig (14 s)
+    n_candidates: int | None = None        # replan candidates; None: the model's
+    flow_steps: int | None = None          # Euler steps per replan; None: the model's
+    ablation_starts: int = 10              # ablation: the first N starts per task (paper: ten)
+    probe_episodes: int | None = None      # probe: at most N validation episodes (None: all)
+    probe_window_s: float = 1.5            # probe: anchors in the last 1.5 s before the first close
+    probe_spacing_s: float = 0.1           # probe: one anchor every 0.1 s
+    close_step_mm: float = 3.0             # probe: a close is an aperture command step down > 3 mm
+
+    def __post_init__(self):
+        for task, seeds in self.seeds.items():
+            if task not in schema.TASKS:
+                raise ValueError(f"EvalConfig.seeds: unknown task {task!r}; expected one of {schema.TASKS}")
+            if not seeds:
+                raise ValueError(f"EvalConfig.seeds[{task!r}]: no seeds")
+        if self.episode_seconds is not None and not self.episode_seconds > 1.0:
+            raise ValueError(f"EvalConfig.episode_seconds must be > 1 s, got {self.episode_seconds}")
+        if self.ablation_starts < 1:
+            raise ValueError(f"EvalConfig.ablation_starts must be >= 1, got {self.ablation_starts}")
+        if not (self.probe_window_s > 0 and self.probe_spacing_s > 0 and self.close_step_mm > 0):
+            raise ValueError("EvalConfig.probe_window_s, probe_spacing_s and close_step_mm must be > 0")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["seeds"] = {k: list(v) for k, v in self.seeds.items()}
+        return d
+
+
+EVAL_PROFILES = {
+    # tests / nbval: two starts per task, 3 s episodes, 2 Euler steps
+    "ci": dict(seeds={"waffles": (101, 102), "carton": (101, 102), "egg": (101, 102)}, episode_seconds=3.0,
+               flow_steps=2, ablation_starts=2, probe_episodes=3),
+    # the README's main job: half the paper's starts, full-length episodes
+    "quick": dict(seeds={"waffles": tuple(range(101, 111)), "carton": tuple(range(101, 111)),
+                         "egg": tuple(range(101, 106))}, ablation_starts=5),
+    # the paper's protocol: 20 / 20 / 10 starts, ten ablation starts, every validation episode
+    "paper": dict(),
+}
+
+
+def eval_config(profile: str = "quick", **overrides) -> EvalConfig:
+    """The :class:`EvalConfig` of a profile (``ci``, ``quick``, ``paper``), with ``overrides``."""
+    if profile not in EVAL_PROFILES:
+        raise ValueError(f"unknown evaluation profile {profile!r}; expected one of {sorted(EVAL_PROFILES)}")
+    return EvalConfig(name=profile, **{**EVAL_PROFILES[profile], **overrides})
+
+
+# --- small helpers ----------------------------------------------------------------------------
+
+def trial_stem(model: str, condition: str, task: str, seed: int) -> str:
+    return f"{model}__{condition}__{task}__{int(seed)}"
+
+
+def launch_order(arms: Sequence, start_index: int) -> list:
+    """The arms in launch order at start ``start_index``: as given on even, reversed on odd starts."""
+    arms = list(arms)
+    return arms[::-1] if start_index % 2 else arms
+
+
+def _check_model_name(name: str) -> None:
+    if not isinstance(name, str) or not _NAME.match(name) or "__" in name:
+        raise ValueError(f"model name {name!r} must match {_NAME.pattern} without '__' (it names the trial files)")
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        mask = os.umask(0o022)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)             # mkstemp makes 0600 files; give the usual mode
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    _write_atomic(Path(path), (json.dumps(_jsonable(obj), indent=1, allow_nan=False) + "\n").encode())
+
+
+def checkpoint_kind(ckpt_dir) -> str:
+    """The ``kind`` of a checkpoint directory (reads only its config.json)."""
+    from hapticwam.train.checkpoint import read_checkpoint_config
+    return read_checkpoint_config(ckpt_dir)["kind"]
+
+
+def _median(xs) -> float:
+    xs = [float(x) for x in xs if x is not None and math.isfinite(float(x))]
+    return float(np.median(xs)) if xs else float("nan")
+
+
+# --- policies ---------------------------------------------------------------------------------
+
+class EvalPolicy:
+    """One evaluated arm: a loaded policy behind ``reset(seed)`` / ``act(obs)`` plus its records."""
+
+    def __init__(self, name: str, condition: str, ckpt: str, kind: str, policy, describe: dict):
+        self.name, self.condition, self.ckpt, self.kind = name, condition, ckpt, kind
+        self.policy, self.describe = policy, describe
+        self._replan_ms: list[float] = []
+
+    def reset(self, seed: int) -> None:
+        self._replan_ms = []
+        if self.kind == DP_KIND:
+            self.policy.reset(seed=int(seed))
+        else:
+            self.policy.reset(seed=self.policy.cfg.seed * 1_000_003 + int(seed))
+
+    def act(self, obs) -> np.ndarray:
+        if self.kind != DP_KIND:
+            return self.policy.select_action(obs)
+        n0 = self.policy.n_replans
+        t0 = time.perf_counter()
+        a = self.policy.select_action(obs)
+        if self.policy.n_replans != n0:
+            self._replan_ms.append(1e3 * (time.perf_counter() - t0))
+        return np.asarray(a, np.float32)
+
+    def records(self) -> list[dict]:
+        return [] if self.kind == DP_KIND else [r.to_dict() for r in self.policy.records]
+
+    def replan_ms(self) -> list[float]:
+        return list(self._replan_ms) if self.kind == DP_KIND else [float(r.wall_ms) for r in self.policy.records]
+
+
+def load_eval_policies(name: str, ckpt_dir, conditions: Sequence[str], cfg: EvalConfig,
+                       device: str = "cpu") -> dict[str, EvalPolicy]:
+    """``{condition: EvalPolicy}`` for one checkpoint, dispatching on its kind (module docstring).
+
+    The HapticWAM model is loaded once and shared by the conditions (each has its own
+    :class:`PolicyConfig`); Diffusion Policy gets only ``"intact"``.
+    """
+    kind = checkpoint_kind(ckpt_dir)
+    ckpt = str(ckpt_dir)
+    if kind == DP_KIND:
+        from hapticwam.models.diffusion_policy import load_dp
+        if "intact" not in conditions:
+            return {}
+        dp = load_dp(ckpt_dir).to(device)
+        desc = {"kind": DP_KIND, "ckpt": ckpt, "config": {"dp": dataclasses.asdict(dp.cfg)}}
+        return {"intact": EvalPolicy(name, "intact", ckpt, DP_KIND, dp, desc)}
+    if kind not in HAPTICWAM_KINDS:
+        raise ValueError(f"{ckpt_dir}: a {kind!r} checkpoint cannot be evaluated; expected one of "
+                         f"{HAPTICWAM_KINDS + (DP_KIND,)}")
+    from hapticwam.models.wam import load_wam
+    from hapticwam.policy.config import PolicyConfig
+    from hapticwam.policy.replan import HapticWAMPolicy
+    model = load_wam(ckpt_dir, expected_kind=kind).to(device)
+    base = PolicyConfig(n_candidates=cfg.n_candidates or model.cfg.n_candidates,
+                        flow_steps=cfg.flow_steps or model.cfg.flow_steps)
+    out = {}
+    for c in conditions:
+        pcfg = base.replace(zero_contact=c == "zero_contact", zero_acc=c == "zero_acc")
+        pol = HapticWAMPolicy(model, pcfg, ckpt=ckpt)
+        out[c] = EvalPolicy(name, c, ckpt, kind, pol, pol.describe())
+    return out
+
+
+# --- trials -----------------------------------------------------------------------------------
+
+def _row(summary: dict) -> dict:
+    return {k: summary.get(k) for k in TRIAL_COLUMNS}
+
+
+def read_summaries(out_dir) -> list[dict]:
+    """Every finished trial summary in ``out_dir/trials`` (sorted by model, condition, task, seed)."""
+    d = Path(out_dir) / TRIALS_DIR
+    rows = []
+    for p in sorted(d.glob("*.json")) if d.is_dir() else []:
+        if p.name.endswith(".records.json") or p.name.startswith("."):
+            continue
+        stem = p.name[:-len(".json")]
+        if not ((d / f"{stem}.npz").is_file() and (d / f"{stem}.records.json").is_file()):
+            continue
+        rows.append(json.loads(p.read_text()))
+    task_rank = {t: i for i, t in enumerate(schema.TASKS)}
+    cond_rank = {c: i for i, c in enumerate(CONDITIONS)}
+    rows.sort(key=lambda r: (r["model"], cond_rank.get(r["condition"], 99), r["condition"],
+                             task_rank.get(r["task"], 99), int(r["seed"])))
+    return rows
+
+
+def _csv_value(v):
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else repr(round(v, 6))
+    return v
+
+
+def write_trials_csv(out_dir) -> Path:
+    """Rewrite ``out_dir/trials.csv`` atomically from the trial summaries; returns its path."""
+    rows = read_summaries(out_dir)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(TRIAL_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: _csv_value(v) for k, v in _row(r).items()})
+    path = Path(out_dir) / TRIALS_CSV
+    _write_atomic(path, buf.getvalue().encode())
+    return path
+
+
+def trial_finished(out_dir, stem: str) -> bool:
+    d = Path(out_dir) / TRIALS_DIR
+    return all((d / f"{stem}{ext}").is_file() for ext in (".npz", ".records.json", ".json"))
+
+
+def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir) -> dict:
+    """Run one start with one arm on ``env`` (a ``record=True`` rig of ``task``); write its files."""
+    from hapticwam.data.episode import EpisodeError, save_episode, validate_episode
+    from hapticwam.sim.collect import record_episode
+    stem = trial_stem(arm.name, arm.condition, task, seed)
+    d = Path(out_dir) / TRIALS_DIR
+    t0 = time.perf_counter()
+    arm.reset(seed)
+    arrays, meta = record_episode(env, seed, kind="nominal", source="eval", policy_fn=arm.act)
+    wall = time.perf_counter() - t0
+    meta["policy"] = arm.describe
+    meta["eval"] = {"model": arm.name, "condition": arm.condition, "order": int(order), "trial": stem}
+    # shared starts are never replaced: a start whose simulation diverged stays a trial of the
+    # arm (flagged sim_unstable); its episode file is kept even if it breaks the physical bounds
+    try:
+        validate_episode(arrays, meta, source=str(d / f"{stem}.npz"))
+        episode_error = None
+    except EpisodeError as e:
+        episode_error = str(e)
+    save_episode(d / f"{stem}.npz", arrays, meta)
+    records = arm.records()
+    ms = arm.replan_ms()
+    n_replans = len(records) if arm.kind != DP_KIND else int(arm.policy.n_replans)
+    write_json_atomic(d / f"{stem}.records.json",
+                      {"trial": stem, "policy": arm.describe, "outcome": meta["outcome"], "n_replans": n_replans,
+                       "replan_ms": ms, "records": records})
+    o = meta["outcome"]
+    summary = {"model": arm.name, "condition": arm.condition, "task": task, "seed": int(seed), "order": int(order),
+               "outcome_level": int(o["level"]), "success": bool(o["success"]),
+               "pinch_peak_n": float(o["pinch_peak_n"]), "grasp_label": o["grasp_label"],
+               "cracked": bool(o["cracked"]), "touched": bool(o.get("touched", False)),
+               "replan_ms_median": _median(ms), "replans": n_replans, "duration": float(meta["duration"]),
+               "kind": arm.kind, "wall_s": round(wall, 3), "sim_unstable": bool(meta.get("sim_unstable", False)),
+               "episode_error": episode_error, "ckpt": arm.ckpt,
+               "episode_seconds": float(env.cfg.episode_seconds), "outcome": o, "policy": arm.describe}
+    write_json_atomic(d / f"{stem}.json", summary)
+    return summary
+
+
+def _resolve_seeds(tasks, seeds, cfg: EvalConfig) -> dict[str, list[int]]:
+    out = {}
+    for t in tasks:
+        if seeds is not None and t in seeds:
+            s = [int(x) for x in seeds[t]]
+        elif t in cfg.seeds:
+            s = [int(x) for x in cfg.seeds[t]]
+        else:
+            s = list(PAPER_SEEDS[t])
+        if not s or len(set(s)) != len(s):
+            raise ValueError(f"evaluate: seeds for {t!r} must be non-empty and distinct, got {s}")
+        out[t] = s
+    return out
+
+
+def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[str] = ("waffles", "carton", "egg"),
+             seeds: Mapping[str, Sequence[int]] | None = None, profile: str = "quick",
+             conditions: Sequence[str] = ("intact",), progress: bool = True,
+             cfg: EvalConfig | None = None, device: str = "cpu") -> dict:
+    """Evaluate ``models`` (``{name: checkpoint dir}``) closed-loop on shared starts (module docstring).
+
+    ``seeds``: ``{task: [seed, ...]}`` overriding the profile's starts per task; ``profile``: the
+    experiment profile of the rig and the :class:`EvalConfig` (``cfg`` overrides the latter);
+    ``conditions``: ablation conditions of :data:`CONDITIONS` applied to every HapticWAM model.
+    Returns ``{"out_dir", "trials_csv", "rows", "ran", "skipped", "orders", "seconds_per_trial"}``
+    (``orders[task][seed]`` the launch order, as ``"model/condition"`` strings).
+    """
+    from tqdm.auto import tqdm
+
+    from hapticwam.configs import get_profile
+    if not models:
+        raise ValueError("evaluate: no models given")
+    for name in models:
+        _check_model_name(name)
+    tasks = list(tasks)
+    bad = [t for t in tasks if t not in schema.TASKS]
+    if bad or not tasks:
+        raise ValueError(f"evaluate: unknown task(s) {bad or tasks}; expected some of {schema.TASKS}")
+    conditions = list(conditions)
+    badc = [c for c in conditions if c not in CONDITIONS]
+    if badc or not conditions or len(set(conditions)) != len(conditions):
+        raise ValueError(f"evaluate: conditions must be distinct values of {CONDITIONS}, got {conditions}")
+    cfg = cfg or eval_config(profile)
+    exp = get_profile(profile)
+    sim = exp.sim if cfg.episode_seconds is None else dataclasses.replace(exp.sim, episode_seconds=cfg.episode_seconds)
+    seeds_by_task = _resolve_seeds(tasks, seeds, cfg)
+    out_dir = Path(out_dir)
+    (out_dir / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
+
+    kinds = {name: checkpoint_kind(ckpt) for name, ckpt in models.items()}
+    arms = [(m, c) for m in models for c in conditions if kinds[m] != DP_KIND or c == "intact"]
+    orders = {t: {s: [f"{m}/{c}" for m, c in launch_order(arms, i)] for i, s in enumerate(seeds_by_task[t])}
+              for t in tasks}
+    write_json_atomic(out_dir / PLAN_JSON, {
+        "models": {m: str(p) for m, p in models.items()}, "kinds": kinds, "tasks": tasks,
+        "seeds": seeds_by_task, "conditions": conditions, "profile": profile, "eval_config": cfg.to_dict(),
+        "episode_seconds": sim.episode_seconds, "orders": orders,
+        "order_rule": "arms (model, condition) in the given order on even start indices, reversed on odd ones"})
+
+    policies: dict[str, dict[str, EvalPolicy]] = {}
+    rows, ran, skipped, wall = [], 0, 0, []
+    total = sum(len(seeds_by_task[t]) for t in tasks) * len(arms)
+    bar = tqdm(total=total, desc=f"evaluate -> {out_dir.name}", unit="trial", disable=not progress)
+    try:
+        for task in tasks:
+            env = None
+            try:
+                for i, seed in enumerate(seeds_by_task[task]):
+                    for pos, (m, c) in enumerate(launch_order(arms, i)):
+                        stem = trial_stem(m, c, task, seed)
+                        if trial_finished(out_dir, stem):
+                            s = json.loads((out_dir / TRIALS_DIR / f"{stem}.json").read_text())
+                            _check_same_trial(s, stem, models[m], sim.episode_seconds)
+                            rows.append(s)
+                            skipped += 1
+                            bar.update(1)
+                            continue
+                        if m not in policies:
+                            policies[m] = load_eval_policies(m, models[m], conditions, cfg, device)
+                        if env is None:
+                            from hapticwam.sim.env import make_env
+                            env = make_env(task, sim, record=True)
+                        s = run_trial(env, policies[m][c], task, seed, pos, out_dir)
+                        write_trials_csv(out_dir)
+                        rows.append(s)
+                        ran += 1
+                        wall.append(s["wall_s"])
+                        bar.update(1)
+                        bar.set_postfix(placed=sum(r["success"] for r in rows), of=len(rows))
+            finally:
+                if env is not None:
+                    env.close()
+    finally:
+        bar.close()
+    csv_path = write_trials_csv(out_dir)
+    return {"out_dir": str(out_dir), "trials_csv": str(csv_path), "rows": rows, "ran": ran, "skipped": skipped,
+            "orders": orders, "seconds_per_trial": float(np.mean(wall)) if wall else float("nan")}
+
+
+def _check_same_trial(summary: dict, stem: str, ckpt, episode_seconds: float) -> None:
+    same_ckpt = Path(summary.get("ckpt", "")).resolve() == Path(ckpt).resolve()
+    same_cap = abs(float(summary.get("episode_seconds", episode_seconds)) - float(episode_seconds)) < 1e-9
+    if not (same_ckpt and same_cap):
+        raise ValueError(f"trial {stem!r} in this output directory was recorded with checkpoint "
+                         f"{summary.get('ckpt')!r} and a {summary.get('episode_seconds')} s cap, not {str(ckpt)!r} "
+                         f"and {episode_seconds} s; use another --out or another model name")
+
+
+# --- command line -----------------------------------------------------------------------------
+
+def _parse_models(values: Sequence[str]) -> dict[str, str]:
+    out = {}
+    for v in values:
+        if "=" not in v:
+            raise ValueError(f"--model {v!r}: expected NAME=DIR")
+        name, path = v.split("=", 1)
+        name = name.strip()
+        _check_model_name(name)
+        if name in out:
+            raise ValueError(f"--model {v!r}: model name {name!r} given twice")
+        out[name] = path
+    return out
+
+
+def _parse_tasks(values: Sequence[str] | None) -> list[str]:
+    if not values:
+        return list(schema.TASKS)
+    tasks = [t.strip() for v in values for t in v.split(",") if t.strip()]
+    if tasks == ["all"]:
+        return list(schema.TASKS)
+    bad = [t for t in tasks if t not in schema.TASKS]
+    if bad:
+        raise ValueError(f"--tasks: unknown task(s) {bad}; expected some of {schema.TASKS} or 'all'")
+    return tasks
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hapticwam evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("--model", action="append", required=True, metavar="NAME=DIR",
+                   help="a model to evaluate: its name in the tables and its checkpoint directory (repeat)")
+    p.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default all: {' '.join(schema.TASKS)})")
+    p.add_argument("--seeds", default=None, help="start seeds for every task, A-B or a comma list "
+                                                  "(default: the profile's, e.g. 101-120 / 101-110 for eggs)")
+    p.add_argument("--profile", default="quick", help="experiment / evaluation profile (ci, quick, paper)")
+    p.add_argument("--conditions", nargs="+", default=["intact"], choices=CONDITIONS,
+                   help="ablation conditions applied to the HapticWAM models (default intact)")
+    p.add_argument("--episode-seconds", type=float, default=None, help="override the profile's episode cap")
+    p.add_argument("--out", required=True, help="evaluation directory (resumed when it exists)")
+    p.add_argument("--no-report", action="store_true", help="do not render the report afterwards")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hapticwam.policy.rollout import parse_seeds
+    args = build_parser().parse_args(argv)
+    try:
+        models = _parse_models(args.model)
+        tasks = _parse_tasks(args.tasks)
+        seeds = None if args.seeds is None else {t: parse_seeds(args.seeds) for t in tasks}
+        overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
+        cfg = eval_config(args.profile, **overrides)
+    except ValueError as e:
+        raise SystemExit(f"hapticwam evaluate: {e}")
+    res = evaluate(models, args.out, tasks=tasks, seeds=seeds, profile=args.profile, conditions=args.conditions,
+                   progress=not args.quiet, cfg=cfg)
+    rows = res["rows"]
+    for m in models:
+        for c in args.conditions:
+            for t in tasks:
+                sel = [r for r in rows if r["model"] == m and r["condition"] == c and r["task"] == t]
+                if sel:
+                    print(f"{m:>12} {c:>12} {t:>8}: {sum(r['success'] for r in sel)}/{len(sel)} placed")
+    print(f"{res['ran']} trials run, {res['skipped']} already done -> {res['trials_csv']}")
+    if not args.no_report:
+        from hapticwam.eval.report import render_report
+        print(f"report -> {render_report(args.out)['report']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,165 @@
+"""The closed-loop protocol on the rig: a tiny random student and a tiny Diffusion Policy on one task
+x two starts (ci profile, 3 s episode cap): trials.csv columns and rows, alternated launch order,
+per-trial episode + records files, resume without re-running, render_report on the output, CLI."""
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hapticwam.configs import ModelConfig
+from hapticwam.data.episode import load_episode
+from hapticwam.eval import protocol
+from hapticwam.eval.protocol import (TRIAL_COLUMNS, EvalConfig, eval_config, evaluate, launch_order, main,
+                                     trial_stem)
+from hapticwam.eval.report import render_report
+from hapticwam.models.diffusion_policy import DiffusionPolicy, DPNormalizer, dp_config
+from hapticwam.models.dit import DiT, DiTConfig
+from hapticwam.models.vae import CausalVideoVAE, VAEConfig
+from hapticwam.models.wam import HapticWAM, student_from_teacher
+from hapticwam.train.checkpoint import save_checkpoint
+
+TASK, SEEDS = "egg", [101, 102]
+BRIEF_COLUMNS = ("model", "condition", "task", "seed", "order", "outcome_level", "success", "pinch_peak_n",
+                 "grasp_label", "cracked", "touched", "replan_ms_median", "replans", "duration")
+
+
+def tiny_student(seed: int = 0) -> HapticWAM:
+    """A tiny random student (as tests/policy/conftest.py builds its teacher, then HID-initialised)."""
+    torch.manual_seed(seed)
+    dit = DiT(DiTConfig(width=32, depth=2, heads=2, text_dim=32))
+    g = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for m in [b.adaLN_modulation[-1] for b in dit.blocks] + [dit.final_layer.adaLN_modulation[-1],
+                                                                  dit.final_layer.linear]:
+            m.weight.copy_(torch.randn(m.weight.shape, generator=g) * 0.05)
+            m.bias.copy_(torch.randn(m.bias.shape, generator=g) * 0.05)
+    cfg = ModelConfig(text_dim=32, hht_width=16, acc_hidden=16, lora_rank=4, lora_alpha=4.0)
+    teacher = HapticWAM(cfg, student=False, vae=CausalVideoVAE(VAEConfig(base_channels=8)), dit=dit).eval()
+    return student_from_teacher(teacher).eval()
+
+
+def tiny_dp() -> DiffusionPolicy:
+    torch.manual_seed(0)
+    stats = {"action": {"min": [-0.004] * 3 + [-0.02] * 3 + [0.04], "max": [0.004] * 3 + [0.02] * 3 + [0.08]},
+             "robot_state": {"min": [-1.0] * 16, "max": [1.0] * 16}, "wrench": {"min": [-5.0] * 6, "max": [5.0] * 6}}
+    return DiffusionPolicy(dp_config("tiny"), DPNormalizer(stats)).eval()
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpts")
+    s, dp = tiny_student(), tiny_dp()
+    save_checkpoint(d / "student", s, "student", s.checkpoint_config(), s.normalizers())
+    save_checkpoint(d / "dp", dp, "dp", dp.checkpoint_config(), dp.normalizers())
+    return {"student": d / "student", "dp": d / "dp"}
+
+
+@pytest.fixture(scope="module")
+def first(ckpts, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "run"
+    res = evaluate(ckpts, out, tasks=(TASK,), seeds={TASK: SEEDS}, profile="ci", progress=False)
+    return out, res
+
+
+def _csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_eval_config_profiles_and_order_rule():
+    paper = eval_config("paper")
+    assert paper.seeds["waffles"] == tuple(range(101, 121)) and paper.seeds["egg"] == tuple(range(101, 111))
+    assert paper.ablation_starts == 10 and paper.episode_seconds is None
+    ci = eval_config("ci")
+    assert all(len(v) <= 2 for v in ci.seeds.values()) and ci.episode_seconds <= 4.0
+    assert launch_order(["a", "b", "c"], 0) == ["a", "b", "c"] and launch_order(["a", "b", "c"], 3) == ["c", "b", "a"]
+    with pytest.raises(ValueError, match="unknown task"):
+        EvalConfig(name="x", seeds={"towel": (1,)})
+    with pytest.raises(ValueError, match="profile"):
+        eval_config("huge")
+
+
+def test_trials_csv_rows_columns_and_alternated_order(first):
+    out, res = first
+    rows = _csv(out / "trials.csv")
+    assert set(BRIEF_COLUMNS) <= set(rows[0]) and list(rows[0]) == list(TRIAL_COLUMNS)
+    assert len(rows) == 4 and res["ran"] == 4 and res["skipped"] == 0
+    assert {(r["model"], int(r["seed"])) for r in rows} == {(m, s) for m in ("student", "dp") for s in SEEDS}
+    assert {r["condition"] for r in rows} == {"intact"} and {r["task"] for r in rows} == {TASK}
+    order = {(r["model"], int(r["seed"])): int(r["order"]) for r in rows}
+    assert order == {("student", 101): 0, ("dp", 101): 1, ("dp", 102): 0, ("student", 102): 1}
+    assert res["orders"][TASK] == {101: ["student/intact", "dp/intact"], 102: ["dp/intact", "student/intact"]}
+    plan = json.loads((out / "evaluation.json").read_text())
+    assert plan["orders"][TASK]["102"] == ["dp/intact", "student/intact"] and plan["kinds"]["dp"] == "dp"
+    for r in rows:
+        assert 0 <= int(r["outcome_level"]) <= 3 and float(r["duration"]) == pytest.approx(3.0)
+        assert int(r["replans"]) >= 1 and float(r["replan_ms_median"]) > 0
+        assert r["success"] in ("True", "False") and r["kind"] == r["model"]
+
+
+def test_trial_files_hold_the_episode_and_replan_records(first, ckpts):
+    out, res = first
+    for s in res["rows"]:
+        stem = trial_stem(s["model"], "intact", TASK, s["seed"])
+        ep = load_episode(out / "trials" / f"{stem}.npz", validate=s["episode_error"] is None)
+        assert ep.meta["source"] == "eval" and ep.meta["seed"] == s["seed"] and ep.meta["task"] == TASK
+        assert ep.meta["eval"] == {"model": s["model"], "condition": "intact", "order": s["order"], "trial": stem}
+        assert ep.meta["outcome"]["level"] == s["outcome_level"] and len(ep.arrays["action/value"]) == 30
+        doc = json.loads((out / "trials" / f"{stem}.records.json").read_text())
+        assert doc["trial"] == stem and doc["n_replans"] == s["replans"] and len(doc["replan_ms"]) == s["replans"]
+        if s["model"] == "student":
+            recs = doc["records"]
+            assert len(recs) == s["replans"] and recs[0]["first"]
+            played = np.concatenate([np.asarray(r["chunk"], np.float32)[:r["playback"]] for r in recs])
+            np.testing.assert_array_equal(ep.arrays["action/value"], played[:30])
+            assert doc["policy"]["config"]["flow_steps"] == 2          # the ci profile's override
+        else:
+            assert doc["records"] == [] and doc["policy"]["kind"] == "dp"
+
+
+def test_rerun_skips_finished_trials_and_resumes_interrupted_ones(first, ckpts, monkeypatch):
+    out, res = first
+    files = sorted((out / "trials").iterdir())
+    mtimes = {p.name: p.stat().st_mtime_ns for p in files}
+    calls = []
+    real = protocol.run_trial
+    monkeypatch.setattr(protocol, "run_trial", lambda *a, **k: calls.append(a[1].name) or real(*a, **k))
+    again = evaluate(ckpts, out, tasks=(TASK,), seeds={TASK: SEEDS}, profile="ci", progress=False)
+    assert calls == [] and again["ran"] == 0 and again["skipped"] == 4
+    assert {p.name: p.stat().st_mtime_ns for p in sorted((out / "trials").iterdir())} == mtimes
+    assert [{k: r[k] for k in TRIAL_COLUMNS} for r in again["rows"]] == \
+        [{k: r[k] for k in TRIAL_COLUMNS} for r in res["rows"]]
+    # an interruption after the episode file but before the summary: exactly that trial runs again
+    stem = trial_stem("dp", "intact", TASK, 102)
+    (out / "trials" / f"{stem}.json").unlink()
+    assert len(_csv(out / "trials.csv")) == 4
+    resumed = evaluate(ckpts, out, tasks=(TASK,), seeds={TASK: SEEDS}, profile="ci", progress=False)
+    assert calls == ["dp"] and resumed["ran"] == 1 and resumed["skipped"] == 3
+    rows = _csv(out / "trials.csv")
+    assert len(rows) == 4 and {int(r["order"]) for r in rows if r["model"] == "dp" and r["seed"] == "102"} == {0}
+    # a finished trial recorded with another checkpoint under the same name is refused
+    with pytest.raises(ValueError, match="recorded with checkpoint"):
+        evaluate({"student": ckpts["dp"]}, out, tasks=(TASK,), seeds={TASK: SEEDS}, profile="ci", progress=False)
+
+
+def test_render_report_and_cli_on_the_output(first, ckpts, capsys):
+    out, _ = first
+    rep = render_report(out)
+    md = rep["report"].read_text()
+    assert "Student (Ours)" in md and "Diffusion Policy" in md
+    succ = {(r["model"], r["task"]): r for r in rep["success"]}
+    assert succ[("student", TASK)]["trials"] == 2 and succ[("dp", TASK)]["trials"] == 2
+    assert main(["--model", f"student={ckpts['student']}", "--model", f"dp={ckpts['dp']}", "--tasks", TASK,
+                 "--seeds", "101-102", "--profile", "ci", "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "0 trials run, 4 already done" in text and "report.md" in text
+    with pytest.raises(SystemExit, match="NAME=DIR"):
+        main(["--model", str(ckpts["student"]), "--out", str(out)])
+    with pytest.raises(SystemExit, match="unknown task"):
+        main(["--model", f"s={ckpts['student']}", "--tasks", "towel", "--out", str(out)])
+    with pytest.raises(ValueError, match="model name"):
+        evaluate({"a__b": ckpts["student"]}, out, tasks=(TASK,), profile="ci", progress=False)
