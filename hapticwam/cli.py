@@ -247,7 +247,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+PASSTHROUGH = {"evaluate": "hapticwam.eval.protocol", "ablate": "hapticwam.eval.ablate", "view": "workbench.view"}
+
+
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PASSTHROUGH:          # these parse their own arguments
+        import importlib
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        return int(importlib.import_module(PASSTHROUGH[argv[0]]).main(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     return int(args.fn(args) or 0)
