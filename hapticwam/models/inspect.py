@@ -15,8 +15,9 @@ plot_gel_encoding(enc)         6      gel image -> frozen-VAE latent (16 x 8 x 8
 plot_codec(w, codec)           26     per step: ΔF^z, packed frame, unpacked ΔF^z, CoP bumps,
                                       event band, wrench blocks, wrench values; the 4 action
                                       frames and the action round trip
-plot_predicted_package(m, w)   3 (4 + n) + 2 for n models: events, ΔF^z truth / models, CoP,
-                                      forces per step; position and aperture of the chunk
+plot_predicted_package(m, w)   *      per step: event-head p̂, ΔF^z recorded and per model, CoPs,
+                                      forces; the chunk's position and aperture
+                                      (* 3 (4 + n) + 2 axes for n models)
 plot_acc_over_rollout(r, m)    6      gate g, p_evt, b(p) g, μ_ℓ b(p) g per block, μ_ℓ,
                                       softplus(ζ_e)
 =============================  =====  ====================================================
