@@ -20,6 +20,9 @@ import numpy as np
 from hapticwam.sim.scene import Scene
 
 
+SATURATION = np.array([1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0])   # N, N m
+
+
 class ArmWrenchEstimator:
     def __init__(self, scene: Scene, noise_std: float = 0.02, filter_hz: float = 8.0,
                  abs_noise_nm: float = 0.05, seed: int = 0):
@@ -68,4 +71,6 @@ class ArmWrenchEstimator:
         except np.linalg.LinAlgError:            # at a singular configuration
             F, *_ = np.linalg.lstsq(J.T, tau_ext, rcond=None)
         self.value += alpha * (F - self.value)
+        # like a drive's current measurement, the estimate saturates (impacts, diverging policies)
+        np.clip(self.value, -SATURATION, SATURATION, out=self.value)
         return self.value.copy()
