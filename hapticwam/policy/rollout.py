@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import warnings
 import os
 import sys
 import tempfile
@@ -31,6 +32,7 @@ from tqdm.auto import tqdm
 
 from hapticwam.configs import ExperimentConfig, SimConfig, get_profile
 from hapticwam.data import schema
+from hapticwam.data.episode import EpisodeError
 from hapticwam.data.manifest import DatasetWriter
 from hapticwam.policy.config import PolicyConfig
 from hapticwam.policy.replan import HapticWAMPolicy, load_policy
@@ -116,7 +118,15 @@ def rollout(policy_dir, task: str, seeds: Iterable[int], out_dir, profile: str =
             _write_json_atomic(rpath, {"episode": name, "task": task, "seed": seed, "policy": info,
                                        "outcome": meta["outcome"],
                                        "records": [r.to_dict() for r in policy.records]})
-            writer.add(name, arrays, meta)
+            try:
+                writer.add(name, arrays, meta)
+            except EpisodeError as err:
+                # a rollout that left the physical envelope (a diverging policy) is not training
+                # data; it is reported, not written, and the remaining seeds still run
+                warnings.warn(f"rollout {name}: not recorded: {err}")
+                rows.append({**_summary_row(name, seed, meta["outcome"], len(policy.records), False,
+                                            time.perf_counter() - t0), "recorded": False, "error": str(err)})
+                continue
             rows.append(_summary_row(name, seed, meta["outcome"], len(policy.records), False,
                                      time.perf_counter() - t0))
             bar.set_postfix(success=sum(r["success"] for r in rows), of=len(rows))
