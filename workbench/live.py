@@ -1,0 +1,472 @@
+"""A live trial in the Viser view: the rig stepped under a policy, with measured and predicted contact.
+
+    server = viser.ViserServer()
+    session = LiveSession(server, "waffles", seed=101, policy="expert")   # or a HapticWAMPolicy, ...
+    session.step()          # one 10 Hz action step (50 physics steps), then the view is redrawn
+    session.run(40)         # 40 steps (stops early when the trial ends)
+    session.reset(102)      # a new seed (optionally a new task)
+    session.series.arrays() # {"t" (N,), "pinch" (N, 2), "event_probs" (N, 5)} for plots
+
+Scene tree (names like paths)::
+
+    /world/<body>/<geom>                     the MuJoCo scene (MujocoViserScene)
+    /overlays/measured/forces/{shaft,head}   measured fingertip force at each pad's CoP (magenta)
+    /overlays/measured/cop<i>, pad<i>        measured CoP markers, force_z heatmaps on the pad faces
+    /overlays/measured/slip                  slip indicators beside the pads (green -> red)
+    /overlays/wrench/{shaft,head}            arm-side wrench estimate at the TCP: force orange (FORCE_SCALE),
+                                             torque blue (WRENCH_TORQUE_SCALE = 0.02 m per N m)
+    /overlays/predicted/h<j>/{shaft,head}    predicted fingertip force at +j s (j = 1, 2, 3)
+    /overlays/predicted/cop                  predicted CoPs, one sphere per (horizon, finger)
+    /overlays/chunks/{candidates,chosen,vetoed}   the last replan's candidate end-effector paths
+
+The grasped object is drawn see-through (``OBJECT_OPACITY``): the measured and predicted force
+arrows point from the pad faces into it.
+
+GUI: the scene camera image, both gels and a status line.
+
+Predicted contact (from the policy's last :class:`~hapticwam.policy.replan.ReplanRecord`, the
+chosen candidate's unpacked package): for each horizon j and finger f the arrow starts at the
+predicted CoP ``c_cop[j, f]`` (pad frame, m; the pad centre when NaN) carried to world by the
+finger's *current* pad pose, and draws the predicted resultant force ``c_wrench[j, f, :3]`` (pad
+frame, N) rotated to world, at the measured arrows' scale (``FORCE_SCALE`` m/N).  Its colour is
+the predicted event of step j (``EVENT_COLORS``) mixed with white by ``HORIZON_FADE[j]`` and it
+is drawn with opacity ``HORIZON_OPACITY[j]``: later horizons are paler, thinner and more
+transparent.  A policy without records (the scripted expert, a Diffusion Policy, a plain
+callable) leaves the predicted overlays and the chunks hidden.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import viser
+
+from hapticwam.configs import get_profile
+from hapticwam.data.schema import EVENTS, N_EVENTS
+from hapticwam.sim.env import HapticEnv, make_env
+from hapticwam.sim.expert import ScriptedExpert
+from workbench.overlay_geometry import pad_point_to_world, sphere_mesh, to_uint8_colors
+from workbench.overlays import (
+    FORCE_SCALE,
+    ChunkPolylines,
+    ForceArrows,
+    ImagePanel,
+    TactileOverlay,
+    WrenchArrow,
+)
+from workbench.viser_scene import MujocoViserScene
+
+EVENT_COLORS = np.array([      # uint8 RGB per event class, in hapticwam.data.schema.EVENTS order
+    (140, 140, 150),           # none
+    (255, 190, 0),             # onset
+    (0, 190, 90),              # hold
+    (230, 30, 30),             # slip
+    (30, 120, 255),            # release
+], np.uint8)
+HORIZON_FADE = (0.0, 0.4, 0.65)      # share of white mixed into the event colour at +1, +2, +3 s
+HORIZON_OPACITY = (1.0, 0.6, 0.35)   # opacity of the predicted arrows at +1, +2, +3 s
+HORIZON_SHAFT = (0.0015, 0.0011, 0.0008)   # m, shaft radius per horizon
+FIELD_VMAX_FLOOR = 0.002             # N per taxel: lowest top of the heatmap colour scale
+APERTURE = 6                         # action column of the gripper aperture
+WRENCH_TORQUE_SCALE = 0.02          # m per N m: the arm's torques reach a few N m, overlays.TORQUE_SCALE would draw 0.4 m
+OBJECT_OPACITY = 0.4                # the grasped object is drawn see-through so the contact overlays inside show
+CAMERA = dict(position=(0.78, -0.50, 0.46), look_at=(0.28, -0.02, 0.06))
+assert len(EVENT_COLORS) == N_EVENTS
+
+
+# --- viewer-free geometry ---------------------------------------------------------------------
+
+@dataclass
+class PredictedContactGeometry:
+    """What :class:`PredictedContact` draws for one package (J horizons x F fingers)."""
+    cop_world: np.ndarray     # (J, F, 3) predicted CoP in world, NaN where the package has none
+    origins: np.ndarray       # (J, F, 3) arrow origins: the CoP, else the pad centre
+    forces: np.ndarray        # (J, F, 3) predicted resultant force in world (N)
+    events: np.ndarray        # (J,) predicted event index per horizon
+    colors: np.ndarray        # (J, 3) uint8: event colour faded with the horizon
+    opacity: np.ndarray       # (J,) per-horizon opacity
+
+
+def faded_color(event: int, horizon: int) -> np.ndarray:
+    """``(3,)`` uint8: the event's colour mixed with white by ``HORIZON_FADE[horizon]``."""
+    w = HORIZON_FADE[min(horizon, len(HORIZON_FADE) - 1)]
+    c = (1.0 - w) * EVENT_COLORS[int(event)].astype(np.float64) + w * 255.0
+    return np.round(c).astype(np.uint8)
+
+
+def package_events(package: Mapping[str, np.ndarray]) -> np.ndarray:
+    """``(J,)`` predicted event per horizon: ``c_event``, else the argmax of ``c_event_scores``."""
+    if "c_event" in package:
+        return np.asarray(package["c_event"], np.int64).reshape(-1)
+    return np.asarray(package["c_event_scores"]).argmax(-1).reshape(-1)
+
+
+def predicted_contact_geometry(package: Mapping[str, np.ndarray],
+                               pad_poses: Sequence[tuple[np.ndarray, np.ndarray]]) -> PredictedContactGeometry:
+    """Package (``c_cop (J, F, 2)`` m and ``c_wrench (J, F, 6)`` N / N m, pad frame; ``c_event (J,)``)
+    and the current ``(pos (3,), rot (3, 3))`` of each pad -> world geometry (module docstring)."""
+    cop = np.asarray(package["c_cop"], np.float64)                  # (J, F, 2)
+    wrench = np.asarray(package["c_wrench"], np.float64)            # (J, F, 6)
+    J, F = cop.shape[:2]
+    if wrench.shape[:2] != (J, F) or len(pad_poses) < F:
+        raise ValueError(f"package c_cop {cop.shape} / c_wrench {wrench.shape} and {len(pad_poses)} pad poses "
+                         "do not agree")
+    cop_world, origins, forces = (np.zeros((J, F, 3)) for _ in range(3))
+    for f in range(F):
+        pos, rot = (np.asarray(a, np.float64) for a in pad_poses[f])
+        rot = rot.reshape(3, 3)
+        for j in range(J):
+            cop_world[j, f] = pad_point_to_world(pos, rot, cop[j, f])
+            origins[j, f] = cop_world[j, f] if np.isfinite(cop[j, f]).all() else pos
+            forces[j, f] = rot @ np.nan_to_num(wrench[j, f, :3])
+    events = package_events(package)[:J]
+    colors = np.stack([faded_color(e, j) for j, e in enumerate(events)])
+    opacity = np.array([HORIZON_OPACITY[min(j, len(HORIZON_OPACITY) - 1)] for j in range(J)])
+    return PredictedContactGeometry(cop_world, origins, forces, events, colors, opacity)
+
+
+def close_steps(actions: np.ndarray) -> np.ndarray:
+    """``(K,)`` row of each candidate ``(K, 16, 7)`` where its aperture is smallest (where it closes)."""
+    return np.argmin(np.asarray(actions)[:, :, APERTURE], axis=1)
+
+
+def see_through_object(scene: MujocoViserScene, geom_id: int, opacity: float | None) -> None:
+    """Draw the object's geom with ``opacity`` (None: as modelled): the pads press their force
+    arrows, CoPs and heatmaps against (and into) the object, which would hide them."""
+    if opacity is not None and geom_id in scene.geom_handles:
+        scene.geom_handles[geom_id].opacity = float(opacity)
+
+
+def pad_poses(env: HapticEnv) -> list[tuple[np.ndarray, np.ndarray]]:
+    """World ``(pos (3,), rot (3, 3))`` of each pad face site (pad frame, z into the object)."""
+    d = env.data
+    return [(d.site_xpos[s].copy(), d.site_xmat[s].reshape(3, 3).copy()) for s in env.scene.pad_sites]
+
+
+# --- drawing ----------------------------------------------------------------------------------
+
+class PredictedContact:
+    """The predicted fingertip forces and CoPs of one contact package, faded with the horizon."""
+
+    def __init__(self, server: viser.ViserServer, name: str = "/overlays/predicted", n_horizons: int = 3,
+                 cop_radius: float = 0.002):
+        self.server = server
+        self.arrows: list[ForceArrows] = []
+        for j in range(n_horizons):
+            a = ForceArrows(server, f"{name}/h{j + 1}", scale=FORCE_SCALE,
+                            shaft_radius=HORIZON_SHAFT[j], head_radius=0.0032 - 0.0006 * j)
+            if HORIZON_OPACITY[j] < 1:
+                a.shaft.opacity = a.head.opacity = HORIZON_OPACITY[j]
+            self.arrows.append(a)
+        v, f = sphere_mesh(1.0, 12, 6)
+        self.cops = server.scene.add_batched_meshes_simple(
+            f"{name}/cop", v, f, np.zeros((0, 4)), np.zeros((0, 3)), visible=False, lod="off", cast_shadow=False)
+        self.cop_radius = cop_radius
+        self.geometry: PredictedContactGeometry | None = None
+
+    def set(self, package: Mapping[str, np.ndarray], poses: Sequence[tuple[np.ndarray, np.ndarray]]
+            ) -> PredictedContactGeometry:
+        g = predicted_contact_geometry(package, poses)
+        self.geometry = g
+        with self.server.atomic():
+            for j, arrows in enumerate(self.arrows):
+                if j < len(g.events):
+                    arrows.set(g.origins[j], g.forces[j], colors=g.colors[j])
+                else:
+                    arrows.clear()
+            ok = np.isfinite(g.cop_world).all(-1)                   # (J, F)
+            pts = g.cop_world[ok]
+            if len(pts) == 0:
+                self.cops.visible = False
+            else:
+                jj = np.nonzero(ok)[0]
+                self.cops.batched_positions = pts.astype(np.float32)
+                self.cops.batched_wxyzs = np.tile(np.array([1.0, 0, 0, 0], np.float32), (len(pts), 1))
+                self.cops.batched_scales = np.full(len(pts), self.cop_radius, np.float32)
+                self.cops.batched_colors = to_uint8_colors(g.colors[jj], len(pts))
+                self.cops.batched_opacities = g.opacity[jj].astype(np.float32)
+                self.cops.visible = True
+        return g
+
+    def clear(self) -> None:
+        self.geometry = None
+        with self.server.atomic():
+            for a in self.arrows:
+                a.clear()
+            self.cops.visible = False
+
+
+# --- the trial --------------------------------------------------------------------------------
+
+@dataclass
+class TrialSeries:
+    """Per-step time series of a trial, for plots.
+
+    ``t`` (s), ``pinch`` per finger (measured normal force fz, N), ``event_probs`` (5,) of the
+    last replan's chosen candidate at +1 s (NaN while the policy has made no replan).
+    """
+    t: list[float] = field(default_factory=list)
+    pinch: list[np.ndarray] = field(default_factory=list)
+    event_probs: list[np.ndarray] = field(default_factory=list)
+
+    def append(self, t: float, pinch: np.ndarray, event_probs: np.ndarray) -> None:
+        self.t.append(float(t))
+        self.pinch.append(np.asarray(pinch, np.float64).reshape(2))
+        self.event_probs.append(np.asarray(event_probs, np.float64).reshape(N_EVENTS))
+
+    def clear(self) -> None:
+        self.t.clear()
+        self.pinch.clear()
+        self.event_probs.clear()
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """``{"t": (N,), "pinch": (N, 2), "event_probs": (N, 5)}``."""
+        return {"t": np.asarray(self.t, np.float64),
+                "pinch": np.asarray(self.pinch, np.float64).reshape(-1, 2),
+                "event_probs": np.asarray(self.event_probs, np.float64).reshape(-1, N_EVENTS)}
+
+
+def describe_policy(policy: Any) -> str:
+    """A short name for the status line: "scripted expert", "HapticWAM student (<ckpt>)", ..."""
+    if isinstance(policy, str):
+        return "scripted expert" if policy == "expert" else policy
+    kind = getattr(policy, "kind", None)
+    if kind in ("teacher", "student"):
+        ckpt = getattr(policy, "ckpt", None)
+        return f"HapticWAM {kind}" + (f" ({ckpt})" if ckpt else "")
+    if type(policy).__name__ == "DiffusionPolicy":
+        return "Diffusion Policy"
+    return getattr(policy, "__name__", type(policy).__name__)
+
+
+def resolve_policy(policy: Any) -> Any:
+    """``"expert"``, a checkpoint directory (teacher / student / dp, read from its config.json), a
+    ``HapticWAMPolicy``, a ``DiffusionPolicy``, any object with ``select_action(obs)`` or a callable
+    ``obs -> action (7,)``."""
+    if isinstance(policy, str) and policy == "expert":
+        return policy
+    if isinstance(policy, (str, Path)):
+        from hapticwam.train.checkpoint import read_checkpoint_config
+        kind = read_checkpoint_config(policy)["kind"]
+        if kind == "dp":
+            from hapticwam.models.diffusion_policy import load_dp
+            return load_dp(policy)
+        if kind in ("teacher", "student"):
+            from hapticwam.policy.replan import load_policy
+            return load_policy(policy)
+        raise ValueError(f"LiveSession: {policy} is a {kind!r} checkpoint; expected teacher, student or dp")
+    if hasattr(policy, "select_action") or callable(policy):
+        return policy
+    raise ValueError(f"LiveSession: policy must be 'expert', a checkpoint directory, a policy with "
+                     f"select_action(obs) or a callable, got {policy!r}")
+
+
+class LiveSession:
+    """One live trial of ``task`` / ``seed`` under ``policy`` drawn on ``server`` (module docstring).
+
+    Attributes: ``env`` (the rig), ``scene`` (its MujocoViserScene), ``obs`` (the last
+    observation), ``done``, ``n_steps``, ``series`` (:class:`TrialSeries`), ``last_record`` (the
+    policy's last ReplanRecord or None) and the overlays ``measured``, ``wrench``, ``predicted``,
+    ``chunks``, ``rgb_panel``, ``gel_panel``.
+    """
+
+    def __init__(self, server: viser.ViserServer, task: str = "waffles", seed: int = 101,
+                 policy: Any = "expert", profile: str = "ci", *, record: bool = False,
+                 images: bool = True, set_camera: bool = True, object_opacity: float | None = OBJECT_OPACITY):
+        self.server, self.profile, self.record, self.images = server, profile, record, images
+        self.object_opacity = object_opacity
+        self.sim_cfg = get_profile(profile).sim
+        self.policy = resolve_policy(policy)
+        self.series = TrialSeries()
+        self.env: HapticEnv | None = None
+        self.scene: MujocoViserScene | None = None
+        self.task = None
+        self.expert: ScriptedExpert | None = None
+        self._drawn_record = None
+        self._world = server.scene.add_frame("/world", show_axes=False)
+        self._overlay_root = server.scene.add_frame("/overlays", show_axes=False)
+        self.measured = TactileOverlay(server, "/overlays/measured")
+        self.wrench = WrenchArrow(server, "/overlays/wrench", torque_scale=WRENCH_TORQUE_SCALE)
+        self.predicted = PredictedContact(server, "/overlays/predicted")
+        self.chunks = ChunkPolylines(server, "/overlays/chunks")
+        self.status = server.gui.add_markdown("")
+        self.rgb_panel = self.gel_panel = None
+        if images:
+            h, w = self.sim_cfg.rgb_size
+            gw, gh = self.sim_cfg.tactile_grid
+            self.rgb_panel = ImagePanel(server, "scene camera", shape=(h, w))
+            self.gel_panel = ImagePanel(server, "gels (left | right)", shape=(gh, 2 * gw + 2))
+        if set_camera:
+            server.initial_camera.position = CAMERA["position"]
+            server.initial_camera.look_at = CAMERA["look_at"]
+        self.reset(seed, task)
+
+    # --- control ------------------------------------------------------------------------------
+    @property
+    def policy_name(self) -> str:
+        return describe_policy(self.policy)
+
+    def set_policy(self, policy: Any) -> None:
+        """Swap the policy and restart the trial on the current seed."""
+        self.policy = resolve_policy(policy)
+        self.reset(self.seed)
+
+    def configure_policy(self, **changes) -> dict:
+        """Apply ``PolicyConfig`` changes (``n_candidates``, ``flow_steps``, ``zero_contact``,
+        ``zero_acc``, ...) to a HapticWAM policy; returns its new config as a dict, or ``{}`` for a
+        policy without a ``PolicyConfig`` (expert, DP, callables), whose settings stay as they are."""
+        cfg = getattr(self.policy, "cfg", None)
+        if cfg is None or not hasattr(cfg, "replace") or not hasattr(self.policy, "records"):
+            return {}
+        self.policy.cfg = cfg.replace(**changes)
+        return self.policy.cfg.to_dict()
+
+    def reset(self, seed: int | None = None, task: str | None = None) -> dict:
+        """Start a new trial (``seed`` default: the current one; a new ``task`` rebuilds the scene)."""
+        task = task or self.task or "waffles"
+        if task != self.task:
+            if self.env is not None:
+                self.env.close()
+            if self.scene is not None:
+                self.scene.remove()
+            self.env = make_env(task, self.sim_cfg, record=self.record)
+            self.task = task
+            self.scene = None
+        self.seed = int(self.seed if seed is None else seed)
+        self.obs, self.info = self.env.reset(seed=self.seed)
+        if self.scene is None:
+            self.scene = MujocoViserScene(self.server, self.env.model, root="/world", data=self.env.data)
+            see_through_object(self.scene, self.env.scene.object_geom, self.object_opacity)
+        self.expert = None
+        if isinstance(self.policy, str):                 # "expert"
+            self.expert = ScriptedExpert(self.env, "nominal", seed=self.seed)
+        elif hasattr(self.policy, "reset"):
+            try:
+                self.policy.reset(seed=self.seed)
+            except TypeError:
+                self.policy.reset()
+        self.done, self.n_steps = False, 0
+        self.series.clear()
+        self._drawn_record = None
+        self.draw()
+        self._log()
+        return self.obs
+
+    def act(self, obs: Mapping) -> np.ndarray:
+        """The policy's next action row ``(7,)``."""
+        if self.expert is not None:
+            return self.expert.act()
+        if hasattr(self.policy, "select_action"):
+            return np.asarray(self.policy.select_action(obs), np.float32)
+        return np.asarray(self.policy(obs), np.float32)
+
+    def step(self) -> dict:
+        """One 10 Hz step of the rig under the policy, then redraw; a finished trial stays put."""
+        if self.done:
+            return self.obs
+        action = self.act(self.obs)
+        self.obs, _, term, trunc, self.info = self.env.step(action)
+        self.n_steps += 1
+        self.done = bool(term or trunc or (self.expert is not None and self.expert.done))
+        self.draw()
+        self._log()
+        return self.obs
+
+    def run(self, n: int, realtime: bool = False, callback: Callable[["LiveSession"], Any] | None = None,
+            should_stop: Callable[[], bool] | None = None) -> int:
+        """Up to ``n`` steps (fewer when the trial ends or ``should_stop()``); ``realtime`` paces them
+        at 10 Hz; ``callback(session)`` runs after each.  Returns the number of steps taken."""
+        import time
+        dt = 1.0 / 10.0
+        taken = 0
+        next_t = time.monotonic()
+        for _ in range(int(n)):
+            if self.done or (should_stop is not None and should_stop()):
+                break
+            self.step()
+            taken += 1
+            if callback is not None:
+                callback(self)
+            if realtime:
+                next_t += dt
+                time.sleep(max(0.0, next_t - time.monotonic()))
+        return taken
+
+    @property
+    def time(self) -> float:
+        return float(self.env.time)
+
+    @property
+    def last_record(self):
+        recs = getattr(self.policy, "records", None)
+        return recs[-1] if recs else None
+
+    # --- drawing ------------------------------------------------------------------------------
+    def draw(self) -> None:
+        """Redraw the scene and every overlay from ``env.data`` and the last observation."""
+        env, obs = self.env, self.obs
+        poses = pad_poses(env)
+        fields = np.asarray(obs["fields"], np.float64)
+        fz = fields[:, self.measured.channel]
+        vmax = max(float(np.nanmax(fz)) if np.isfinite(fz).any() else 0.0, FIELD_VMAX_FLOOR)
+        tcp = env.data.site_xpos[env.scene.tcp_site].copy()
+        rec = self.last_record
+        with self.server.atomic():
+            self.scene.update(env.data)
+            self.measured.set(poses, obs["contact_state"], fields, vmax=vmax)
+            self.wrench.set(tcp, np.asarray(obs["wrench_hist"])[-1])
+            if rec is not None and getattr(rec, "package", None):
+                self.predicted.set(rec.package, poses)
+            else:
+                self.predicted.clear()
+            if rec is not self._drawn_record:
+                self.draw_chunks(rec)
+            if self.rgb_panel is not None:
+                self.rgb_panel.set(obs["rgb"])
+                self.gel_panel.set(list(obs["gel"]))
+            self.status.content = (f"**{self.task}** seed {self.seed} · {self.policy_name} · "
+                                   f"t = {self.time:.1f} s" + (" · done" if self.done else ""))
+
+    def draw_chunks(self, rec) -> None:
+        """Candidate paths of a ReplanRecord(-like) ``rec`` (polylines (K, 16, 3), chosen, vetoed,
+        actions (K, 16, 7)); ``None`` hides them."""
+        self._drawn_record = rec
+        if rec is None:
+            with self.server.atomic():
+                for h in (self.chunks.candidates, self.chunks.chosen, self.chunks.vetoed):
+                    h.visible = False
+            return
+        steps = close_steps(rec.actions) if getattr(rec, "actions", None) is not None else None
+        self.chunks.set(np.asarray(rec.polylines), int(rec.chosen), np.asarray(rec.vetoed, bool), steps)
+
+    def _log(self) -> None:
+        st = np.asarray(self.obs["contact_state"], np.float64)
+        rec = self.last_record
+        probs = np.full(N_EVENTS, np.nan)
+        if rec is not None:
+            probs = np.asarray(rec.event_probs, np.float64)[int(rec.chosen), 0]
+        self.series.append(self.time, st[:2, 2], probs)
+
+    def close(self) -> None:
+        """Remove every node and GUI element of the session and close the rig."""
+        with self.server.atomic():
+            if self.scene is not None:
+                self.scene.remove()
+            self._world.remove()
+            self._overlay_root.remove()
+            self.status.remove()
+            for p in (self.rgb_panel, self.gel_panel):
+                if p is not None:
+                    p.handle.remove()
+        if self.env is not None:
+            self.env.close()
+
+
+__all__ = ["EVENTS", "EVENT_COLORS", "HORIZON_FADE", "HORIZON_OPACITY", "LiveSession", "PredictedContact",
+           "PredictedContactGeometry", "TrialSeries", "close_steps", "faded_color", "pad_poses",
+           "predicted_contact_geometry", "resolve_policy"]
