@@ -73,9 +73,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from hapticwam.configs import PROFILES, DistillConfig, ExperimentConfig, ModelConfig, get_profile
-from hapticwam.data.episode import EpisodeError, read_meta
-from hapticwam.data.manifest import DatasetError, episode_paths
-from hapticwam.data.windows import WindowSampler, action_weight
+from hapticwam.data.episode import EpisodeError
+from hapticwam.data.manifest import DatasetError
 from hapticwam.models import layout as L
 from hapticwam.models.acc import ACCOutput, acc_loss, noisy_package_summary, package_summary
 from hapticwam.models.contact_codec import GROUPS, split_groups
@@ -84,7 +83,7 @@ from hapticwam.models.lora import LoRALinear
 from hapticwam.models.wam import N_GEN, TACTILE_KEYS, HapticWAM, ObsEncoding, load_wam, student_from_teacher
 from hapticwam.train import ddp
 from hapticwam.train.checkpoint import CONFIG, CheckpointError, read_checkpoint_config
-from hapticwam.train.evaluation import evaluate_teacher, evaluation_batches
+from hapticwam.train.evaluation import baseline_comparisons, evaluate_teacher, evaluation_batches, window_samplers
 from hapticwam.train.teacher import StepBatches
 from hapticwam.train.trainer import Trainer
 
@@ -377,41 +376,6 @@ def merge_lora_(module: nn.Module) -> int:
     return n
 
 
-def window_samplers(exp: ExperimentConfig, data_dir, rollouts=()) -> tuple[WindowSampler, WindowSampler, dict]:
-    """Training windows over the train split of ``data_dir`` plus every episode of each rollout
-    dataset, validation windows over the val split, and a description of both."""
-    train = list(episode_paths(data_dir, split="train"))
-    for r in rollouts:
-        train += episode_paths(r)
-    val = episode_paths(data_dir, split="val")
-    if not train:
-        raise ValueError(f"{data_dir}: no training episodes (split 'train')")
-    if not val:
-        raise ValueError(f"{data_dir}: no validation episodes (split 'val'); collect with val_fraction > 0")
-    seed = exp.distill.seed
-    tr, va = WindowSampler(train, exp.window, seed=seed), WindowSampler(val, exp.window, seed=seed + 1)
-    info = {"data_dir": str(data_dir), "rollouts": [str(r) for r in rollouts], "train_episodes": len(train),
-            "train_episodes_zero_action_weight": sum(action_weight(read_meta(p)) == 0.0 for p in train),
-            "val_episodes": len(val), "train_windows": len(tr), "val_windows": len(va)}
-    return tr, va, info
-
-
-def baseline_comparisons(final: dict) -> dict:
-    """Event readout vs the majority class and actions vs repeat-last-action (as for the teacher)."""
-    nan = float("nan")
-    acc, f1 = final.get("event_accuracy", nan), final.get("event_macro_f1", nan)
-    out = {
-        "event_accuracy_beats_majority": bool(acc > final.get("event_majority_accuracy", nan)),
-        "event_macro_f1_beats_majority": bool(f1 > final.get("event_majority_macro_f1", nan)),
-        "action_sampled_beats_repeat_last": bool(final["action_mse_sampled"] < final["action_mse_repeat_last"]),
-        "action_x0_beats_repeat_last": bool(final["action_mse_x0"] < final["action_mse_repeat_last"]),
-    }
-    out["beats_event_baseline"] = out["event_accuracy_beats_majority"] and out["event_macro_f1_beats_majority"]
-    out["beats_action_baseline"] = out["action_sampled_beats_repeat_last"] or out["action_x0_beats_repeat_last"]
-    out["learning_works"] = out["beats_event_baseline"] and out["beats_action_baseline"]
-    return out
-
-
 def _write_json(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(obj, indent=1, default=float) + "\n")
@@ -448,7 +412,7 @@ def distill(teacher_dir, data_dir, out_dir, rollouts=(), profile: str = "quick",
     if resuming:
         _check_resumable(out_dir, bool(action_only))
     torch.manual_seed(dc.seed)
-    train_s, val_s, data_info = window_samplers(exp, data_dir, tuple(rollouts))
+    train_s, val_s, data_info = window_samplers(exp, data_dir, tuple(rollouts), seed=exp.distill.seed)
 
     student = student_from_teacher(teacher)            # inherits the teacher's LoRA, then the teacher is
     merge_lora_(teacher.backbone)                      # frozen for good: fold its adapters (faster targets)

@@ -111,3 +111,41 @@ def evaluate_teacher(model, sampler, n_batches: int, batch_size: int = 8, n_step
         res.update({f"action_{k}_{name}": v for k, v in _action_parts(err).items()})
     res["action_windows"] = float(sum(len(e) for e in act["sampled"]))
     return res
+
+
+def window_samplers(exp, data_dir, rollouts=(), seed: int = 0):
+    """Training windows over the train split of ``data_dir`` plus every episode of each rollout
+    dataset, validation windows over its val split, and a description of both (teacher and HID)."""
+    from hapticwam.data.episode import read_meta
+    from hapticwam.data.manifest import episode_paths
+    from hapticwam.data.windows import WindowSampler, action_weight
+    train = list(episode_paths(data_dir, split="train"))
+    for r in rollouts:
+        train += episode_paths(r)
+    val = episode_paths(data_dir, split="val")
+    if not train:
+        raise ValueError(f"{data_dir}: no training episodes (split 'train')")
+    if not val:
+        raise ValueError(f"{data_dir}: no validation episodes (split 'val'); collect with val_fraction > 0")
+    tr, va = WindowSampler(train, exp.window, seed=seed), WindowSampler(val, exp.window, seed=seed + 1)
+    info = {"data_dir": str(data_dir), "rollouts": [str(r) for r in rollouts], "train_episodes": len(train),
+            "train_episodes_zero_action_weight": sum(action_weight(read_meta(p)) == 0.0 for p in train),
+            "val_episodes": len(val), "train_windows": len(tr), "val_windows": len(va)}
+    return tr, va, info
+
+
+def baseline_comparisons(final: dict) -> dict:
+    """The learning-works check: the event readout vs the majority class and the action chunk
+    vs repeating the last executed action (teacher and student reports)."""
+    nan = float("nan")
+    acc, f1 = final.get("event_accuracy", nan), final.get("event_macro_f1", nan)
+    out = {
+        "event_accuracy_beats_majority": bool(acc > final.get("event_majority_accuracy", nan)),
+        "event_macro_f1_beats_majority": bool(f1 > final.get("event_majority_macro_f1", nan)),
+        "action_sampled_beats_repeat_last": bool(final["action_mse_sampled"] < final["action_mse_repeat_last"]),
+        "action_x0_beats_repeat_last": bool(final["action_mse_x0"] < final["action_mse_repeat_last"]),
+    }
+    out["beats_event_baseline"] = out["event_accuracy_beats_majority"] and out["event_macro_f1_beats_majority"]
+    out["beats_action_baseline"] = out["action_sampled_beats_repeat_last"] or out["action_x0_beats_repeat_last"]
+    out["learning_works"] = out["beats_event_baseline"] and out["beats_action_baseline"]
+    return out

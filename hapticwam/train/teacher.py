@@ -28,14 +28,14 @@ import numpy as np
 import torch
 
 from hapticwam.configs import ExperimentConfig, get_profile
-from hapticwam.data.manifest import episode_paths
 from hapticwam.data.windows import WindowSampler, collate
 from hapticwam.models.contact_codec import CodecScales
 from hapticwam.models.hht import HHTNorm
 from hapticwam.models.wam import HapticWAM, load_backbone, wam_from_checkpoint
 from hapticwam.train import ddp
 from hapticwam.train.checkpoint import load_checkpoint, read_checkpoint_config
-from hapticwam.train.evaluation import evaluate_teacher, evaluation_batches, evaluation_indices
+from hapticwam.train.evaluation import (baseline_comparisons, evaluate_teacher, evaluation_batches,
+                                        evaluation_indices, window_samplers)
 from hapticwam.train.trainer import Trainer
 
 KIND = "teacher"
@@ -82,42 +82,9 @@ def fit_normalizers(sampler: WindowSampler, n: int = NORM_WINDOWS) -> tuple[Code
     return CodecScales.fit(batch), HHTNorm.fit(batch)
 
 
-def _samplers(exp: ExperimentConfig, data_dir, rollouts) -> tuple[WindowSampler, WindowSampler, dict]:
-    train = list(episode_paths(data_dir, split="train"))
-    for r in rollouts:
-        train += episode_paths(r)
-    val = episode_paths(data_dir, split="val")
-    if not train:
-        raise ValueError(f"{data_dir}: no training episodes (split 'train')")
-    if not val:
-        raise ValueError(f"{data_dir}: no validation episodes (split 'val'); collect with val_fraction > 0")
-    seed = exp.train.seed
-    info = {"data_dir": str(data_dir), "rollouts": [str(r) for r in rollouts],
-            "train_episodes": len(train), "val_episodes": len(val)}
-    tr, va = WindowSampler(train, exp.window, seed=seed), WindowSampler(val, exp.window, seed=seed + 1)
-    info.update(train_windows=len(tr), val_windows=len(va))
-    return tr, va, info
-
-
 def _normalizers_from(ckpt_dir) -> tuple[CodecScales, HHTNorm]:
     _, _, norms, _ = load_checkpoint(ckpt_dir, expected_kind=KIND)
     return CodecScales.from_dict(norms["codec"]), HHTNorm.from_dict(norms["hht"])
-
-
-def _beats(final: dict) -> dict:
-    """The baseline comparisons of the learning-works check."""
-    nan = float("nan")
-    acc, f1 = final.get("event_accuracy", nan), final.get("event_macro_f1", nan)
-    out = {
-        "event_accuracy_beats_majority": bool(acc > final.get("event_majority_accuracy", nan)),
-        "event_macro_f1_beats_majority": bool(f1 > final.get("event_majority_macro_f1", nan)),
-        "action_sampled_beats_repeat_last": bool(final["action_mse_sampled"] < final["action_mse_repeat_last"]),
-        "action_x0_beats_repeat_last": bool(final["action_mse_x0"] < final["action_mse_repeat_last"]),
-    }
-    out["beats_event_baseline"] = out["event_accuracy_beats_majority"] and out["event_macro_f1_beats_majority"]
-    out["beats_action_baseline"] = out["action_sampled_beats_repeat_last"] or out["action_x0_beats_repeat_last"]
-    out["learning_works"] = out["beats_event_baseline"] and out["beats_action_baseline"]
-    return out
 
 
 def _write_json(path: Path, obj) -> None:
@@ -138,7 +105,7 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
     tc = exp.train
     out_dir = Path(out_dir)
     torch.manual_seed(tc.seed)
-    train_s, val_s, data_info = _samplers(exp, data_dir, tuple(rollouts))
+    train_s, val_s, data_info = window_samplers(exp, data_dir, tuple(rollouts), seed=exp.train.seed)
 
     finetune = finetune_from is not None
     resuming = resume and (out_dir / "config.json").is_file()
@@ -194,7 +161,7 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
         "event": {k: final.get(k) for k in ("event_accuracy", "event_macro_f1", "event_majority_accuracy",
                                              "event_majority_macro_f1", "event_majority_class", "event_labels")},
         "action": {k: final[k] for k in final if k.startswith("action_")},
-        "initial": initial, "final": final, "baselines": _beats(final),
+        "initial": initial, "final": final, "baselines": baseline_comparisons(final),
         "timing": {"fit_s": wall, "train_steps_per_s": result["metrics"].get("steps_per_s")},
         "checkpoint": str(out_dir),
     }
