@@ -321,3 +321,17 @@ def _tactile(tt, pinch, slip, held, obj, T, grid, rng):
             prev_cx = cx
     gel += rng.normal(0, 1.5, gel.shape[2:]).astype(np.float32)
     return np.clip(gel, 0, 255).astype(np.uint8), fields.astype(np.float16), state
+
+
+def write_synthetic_dataset(root, tasks=("waffles", "carton", "egg"), kinds=("nominal", "nominal", "failure"),
+                            tactile_grid=(48, 36), rgb_size=(64, 64), val_fraction: float = 0.11):
+    """A small finalized dataset of synthetic episodes in ``root`` (tests, model development);
+    episode ``i`` of each task has kind ``kinds[i]`` and seed ``i``.  Returns ``root``."""
+    from hapticwam.data.manifest import DatasetWriter
+    w = DatasetWriter(root, {"name": "synthetic", "collect": {"val_fraction": val_fraction}}, ["synthetic"])
+    for task in tasks:
+        for i, kind in enumerate(kinds):
+            a, m = synthetic_episode(task, i, kind, tactile_grid=tactile_grid, rgb_size=rgb_size)
+            w.add(f"{task}-{kind}-{i:03d}", a, m)
+    w.finalize()
+    return root

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from hapticwam.configs import DistillConfig, ModelConfig, WindowConfig
 from hapticwam.data.episode import Episode
 from hapticwam.data.manifest import DatasetWriter, episode_paths
-from hapticwam.data.synthetic import synthetic_episode
+from hapticwam.data.synthetic import synthetic_episode, write_synthetic_dataset
 from hapticwam.data.windows import WindowSampler, collate, make_window
 from hapticwam.models.contact_codec import SUMMARY_DIM
 from hapticwam.models.dit import DiT, DiTConfig
@@ -256,12 +256,7 @@ def test_merged_teacher_gives_the_same_targets(teacher, batch):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("distill") / "data"
-    w = DatasetWriter(root, {"name": "test", "collect": {"val_fraction": 0.11}}, ["test"])
-    for task in ("waffles", "carton", "egg"):
-        for i, kind in enumerate(("nominal", "nominal", "failure")):
-            a, m = synthetic_episode(task, i, kind, tactile_grid=GRID)
-            w.add(f"{task}-{kind}-{i:03d}", a, m)
-    w.finalize()
+    write_synthetic_dataset(root, tactile_grid=GRID)
     return root
 
 

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from hapticwam.configs import WindowConfig
-from hapticwam.data.manifest import DatasetWriter, episode_paths
-from hapticwam.data.synthetic import synthetic_episode
+from hapticwam.data.manifest import episode_paths
+from hapticwam.data.synthetic import write_synthetic_dataset
 from hapticwam.data.windows import WindowSampler
 from hapticwam.models.diffusion_policy import DiffusionPolicy, dp_config, load_dp
 from hapticwam.train.checkpoint import load_checkpoint
@@ -28,12 +28,7 @@ def _one_thread():
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("dp") / "data"
-    w = DatasetWriter(root, {"name": "test", "collect": {"val_fraction": 0.11}}, ["test"])
-    for task in ("waffles", "carton", "egg"):
-        for i, kind in enumerate(("nominal", "nominal", "failure")):
-            a, m = synthetic_episode(task, i, kind, tactile_grid=(12, 9))
-            w.add(f"{task}-{kind}-{i:03d}", a, m)
-    w.finalize()
+    write_synthetic_dataset(root, tactile_grid=(12, 9))
     return root
 
 

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hapticwam.data.manifest import DatasetWriter
-from hapticwam.data.synthetic import synthetic_episode
+from hapticwam.data.synthetic import write_synthetic_dataset
 from hapticwam.data.windows import WindowSampler
 from hapticwam.data.manifest import episode_paths
 from hapticwam.models.dit import DiT, DiTConfig
@@ -32,12 +31,7 @@ def _one_thread():
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("teacher") / "data"
-    w = DatasetWriter(root, {"name": "test", "collect": {"val_fraction": 0.11}}, ["test"])
-    for task in ("waffles", "carton", "egg"):
-        for i, kind in enumerate(("nominal", "nominal", "failure")):
-            a, m = synthetic_episode(task, i, kind, tactile_grid=GRID)
-            w.add(f"{task}-{kind}-{i:03d}", a, m)
-    w.finalize()
+    write_synthetic_dataset(root, tactile_grid=GRID)
     return root
 
 
