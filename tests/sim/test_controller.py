@@ -63,7 +63,13 @@ def test_an_action_is_interpolated_linearly_over_the_100_ms_period(env):
     # point p0 + dpos / 2, so 50 ms later the TCP is half way from there to the new target p0
     ex.set_action(np.concatenate([-dpos, np.zeros(3), [0.05]]), t=0.05)
     assert np.allclose(ex.target_pos, p0, atol=1e-12)
+    # the jump back from the end of the first segment exceeds the joint speed limit, so the
+    # joint targets move at most MAX_JOINT_SPEED * CONTROL_DT per tick and arrive a few ticks later
+    q_before = ex.q_des.copy()
     ex.control_tick(d, 0.1, pinch_force=0.0)
+    assert np.all(np.abs(ex.q_des - q_before) <= ctl.MAX_JOINT_SPEED * ctl.CONTROL_DT + 1e-12)
+    for _ in range(10):
+        ex.control_tick(d, 0.1, pinch_force=0.0)
     p, _ = ex.ik.fk(ex.q_des)
     assert np.linalg.norm(p - (p0 + 0.25 * dpos)) < 1e-4
 
