@@ -391,3 +391,15 @@ def video_pretrain_loss(backbone: VideoBackbone, latents: torch.Tensor, text: to
     v, _ = backbone(frames, tau_f, ft, text)
     loss = Fn.mse_loss(v[:, 1:], flow.target(x0, noise))
     return loss, {"loss": loss.detach().item(), "tau_mean": tau.mean().item()}
+
+
+def perturb_zero_init(model: DiT, generator: torch.Generator | None = None, std: float = 0.05) -> DiT:
+    """Give the adaLN-Zero and final-layer weights small random values, as after training, so an
+    untrained DiT is not the zero map (tests, benchmarks).  In place; returns ``model``."""
+    layers = [b.adaLN_modulation[-1] for b in model.blocks] + [model.final_layer.adaLN_modulation[-1],
+                                                               model.final_layer.linear]
+    with torch.no_grad():
+        for m in layers:
+            m.weight.copy_(torch.randn(m.weight.shape, generator=generator) * std)
+            m.bias.copy_(torch.randn(m.bias.shape, generator=generator) * std)
+    return model

@@ -17,7 +17,7 @@ from hapticwam.eval.protocol import (TRIAL_COLUMNS, EvalConfig, eval_config, eva
                                      trial_stem)
 from hapticwam.eval.report import render_report
 from hapticwam.models.diffusion_policy import DiffusionPolicy, DPNormalizer, dp_config
-from hapticwam.models.dit import DiT, DiTConfig
+from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import HapticWAM, student_from_teacher
 from hapticwam.train.checkpoint import save_checkpoint
@@ -31,12 +31,7 @@ def tiny_student(seed: int = 0) -> HapticWAM:
     """A tiny random student (as tests/policy/conftest.py builds its teacher, then HID-initialised)."""
     torch.manual_seed(seed)
     dit = DiT(DiTConfig(width=32, depth=2, heads=2, text_dim=32))
-    g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for m in [b.adaLN_modulation[-1] for b in dit.blocks] + [dit.final_layer.adaLN_modulation[-1],
-                                                                  dit.final_layer.linear]:
-            m.weight.copy_(torch.randn(m.weight.shape, generator=g) * 0.05)
-            m.bias.copy_(torch.randn(m.bias.shape, generator=g) * 0.05)
+    perturb_zero_init(dit, torch.Generator().manual_seed(seed + 1), std=0.05)
     cfg = ModelConfig(text_dim=32, hht_width=16, acc_hidden=16, lora_rank=4, lora_alpha=4.0)
     teacher = HapticWAM(cfg, student=False, vae=CausalVideoVAE(VAEConfig(base_channels=8)), dit=dit).eval()
     return student_from_teacher(teacher).eval()

@@ -3,7 +3,7 @@ import torch
 
 from hapticwam.models import layout as L
 from hapticwam.models.dit import (DIT_SIZES, DiT, DiTConfig, VideoBackbone, dit_config, frame_times,
-                                  video_pretrain_loss)
+                                  perturb_zero_init, video_pretrain_loss)
 from hapticwam.models.flow import RectifiedFlow
 
 TINY = DIT_SIZES["tiny"]
@@ -31,12 +31,7 @@ def _inputs(layout: L.Layout, B=2, text_dim=32, seed=0):
 
 def _randomize_zero_init(model: DiT, std=0.05, seed=1):
     """Give the adaLN-Zero / final weights values, as after training."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in [b.adaLN_modulation[-1] for b in model.blocks] + [model.final_layer.adaLN_modulation[-1],
-                                                                    model.final_layer.linear]:
-            m.weight.copy_(torch.randn(m.weight.shape, generator=g) * std)
-            m.bias.copy_(torch.randn(m.bias.shape, generator=g) * std)
+    perturb_zero_init(model, torch.Generator().manual_seed(seed), std=std)
     return model
 
 

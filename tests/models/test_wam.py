@@ -12,7 +12,7 @@ from hapticwam.data.synthetic import synthetic_episode
 from hapticwam.data.windows import collate, make_window
 from hapticwam.configs import WindowConfig
 from hapticwam.models.contact_codec import SUMMARY_DIM
-from hapticwam.models.dit import DiT, DiTConfig
+from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.lora import LoRALinear
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import (LOSS_TERMS, HapticWAM, load_wam, obs_to_batch, save_backbone,
@@ -36,12 +36,7 @@ def tiny_backbone(seed: int = 0):
     """A tiny VAE + DiT whose adaLN-Zero / final layers are randomised (as after pretraining)."""
     torch.manual_seed(seed)
     dit = DiT(DiTConfig(width=32, depth=2, heads=2, text_dim=32))
-    g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for m in [b.adaLN_modulation[-1] for b in dit.blocks] + [dit.final_layer.adaLN_modulation[-1],
-                                                                  dit.final_layer.linear]:
-            m.weight.copy_(torch.randn(m.weight.shape, generator=g) * 0.05)
-            m.bias.copy_(torch.randn(m.bias.shape, generator=g) * 0.05)
+    perturb_zero_init(dit, torch.Generator().manual_seed(seed + 1), std=0.05)
     return CausalVideoVAE(VAEConfig(base_channels=8)), dit
 
 

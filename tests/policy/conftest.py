@@ -8,7 +8,7 @@ from hapticwam.configs import ModelConfig, WindowConfig
 from hapticwam.data.episode import Episode
 from hapticwam.data.synthetic import synthetic_episode
 from hapticwam.data.windows import make_window
-from hapticwam.models.dit import DiT, DiTConfig
+from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import HapticWAM, student_from_teacher
 
@@ -21,12 +21,7 @@ def tiny_teacher(seed: int = 0) -> HapticWAM:
     samples depend on their inputs."""
     torch.manual_seed(seed)
     dit = DiT(DiTConfig(width=32, depth=2, heads=2, text_dim=32))
-    g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for m in [b.adaLN_modulation[-1] for b in dit.blocks] + [dit.final_layer.adaLN_modulation[-1],
-                                                                  dit.final_layer.linear]:
-            m.weight.copy_(torch.randn(m.weight.shape, generator=g) * 0.05)
-            m.bias.copy_(torch.randn(m.bias.shape, generator=g) * 0.05)
+    perturb_zero_init(dit, torch.Generator().manual_seed(seed + 1), std=0.05)
     return HapticWAM(TINY, student=False, vae=CausalVideoVAE(VAEConfig(base_channels=8)), dit=dit).eval()
 
 

@@ -16,7 +16,7 @@ from hapticwam.data.manifest import DatasetWriter, episode_paths
 from hapticwam.data.synthetic import synthetic_episode, write_synthetic_dataset
 from hapticwam.data.windows import WindowSampler, collate, make_window
 from hapticwam.models.contact_codec import SUMMARY_DIM
-from hapticwam.models.dit import DiT, DiTConfig
+from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam, student_from_teacher
 from hapticwam.train.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
@@ -43,11 +43,7 @@ def tiny_teacher(codec_scales=None, hht_norm=None, seed: int = 0) -> HapticWAM:
     torch.manual_seed(seed)
     dit = DiT(DiTConfig(width=32, depth=2, heads=2, text_dim=32))
     g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for m in [b.adaLN_modulation[-1] for b in dit.blocks] + [dit.final_layer.adaLN_modulation[-1],
-                                                                  dit.final_layer.linear]:
-            m.weight.copy_(torch.randn(m.weight.shape, generator=g) * 0.05)
-            m.bias.copy_(torch.randn(m.bias.shape, generator=g) * 0.05)
+    perturb_zero_init(dit, g, std=0.05)
     model = HapticWAM(CFG, student=False, codec_scales=codec_scales, hht_norm=hht_norm,
                       vae=CausalVideoVAE(VAEConfig(base_channels=8)), dit=dit)
     with torch.no_grad():
