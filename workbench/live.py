@@ -47,7 +47,7 @@ from hapticwam.configs import get_profile
 from hapticwam.data.schema import EVENTS, N_EVENTS
 from hapticwam.sim.env import HapticEnv, make_env
 from hapticwam.sim.expert import ScriptedExpert
-from workbench.overlay_geometry import pad_point_to_world, sphere_mesh, to_uint8_colors
+from workbench.overlay_geometry import frame_points, pad_point_to_world, sphere_mesh, to_uint8_colors
 from workbench.overlays import (
     FORCE_SCALE,
     ChunkPolylines,
@@ -73,6 +73,9 @@ APERTURE = 6                         # action column of the gripper aperture
 WRENCH_TORQUE_SCALE = 0.02          # m per N m: the arm's torques reach a few N m, overlays.TORQUE_SCALE would draw 0.4 m
 OBJECT_OPACITY = 0.4                # the grasped object is drawn see-through so the contact overlays inside show
 CAMERA = dict(position=(0.78, -0.50, 0.46), look_at=(0.28, -0.02, 0.06))
+FRAME_DIRECTION = (0.30, -0.26, 0.14)   # camera - look_at of a view framed on the overlays (front right, above)
+FRAME_FOV = 0.6                         # rad, vertical field of view of a framed view (Viser's default: 1.31)
+FRAME_MIN_DISTANCE = 0.15               # m, a framed camera stays this far from what it looks at
 assert len(EVENT_COLORS) == N_EVENTS
 
 
@@ -139,10 +142,57 @@ def see_through_object(scene: MujocoViserScene, geom_id: int, opacity: float | N
         scene.geom_handles[geom_id].opacity = float(opacity)
 
 
+def draw_record_chunks(chunks: ChunkPolylines, rec) -> None:
+    """Candidate paths of a ReplanRecord(-like) ``rec`` (polylines (K, 16, 3), chosen, vetoed,
+    actions (K, 16, 7)) on ``chunks``; ``None`` hides them."""
+    if rec is None:
+        with chunks.server.atomic():
+            for h in (chunks.candidates, chunks.chosen, chunks.vetoed):
+                h.visible = False
+        return
+    steps = close_steps(rec.actions) if getattr(rec, "actions", None) is not None else None
+    chunks.set(np.asarray(rec.polylines), int(rec.chosen), np.asarray(rec.vetoed, bool), steps)
+
+
 def pad_poses(env: HapticEnv) -> list[tuple[np.ndarray, np.ndarray]]:
     """World ``(pos (3,), rot (3, 3))`` of each pad face site (pad frame, z into the object)."""
     d = env.data
     return [(d.site_xpos[s].copy(), d.site_xmat[s].reshape(3, 3).copy()) for s in env.scene.pad_sites]
+
+
+def overlay_points(session) -> np.ndarray:
+    """``(N, 3)`` world points of what a :class:`LiveSession` or a
+    :class:`~workbench.replay.ReplaySession` draws around the gripper: the TCP, the pads, the
+    measured force arrows, the predicted arrows (origins and tips) and the drawn record's
+    candidate end-effector paths."""
+    env = getattr(session, "env", None)
+    data, sc = (env.data, env.scene) if env is not None else (session.data, session.scene_info)
+    pts = [data.site_xpos[sc.tcp_site]] + [data.site_xpos[s] for s in sc.pad_sites]
+    m = session.measured.forces.geometry
+    pts += list(m.shaft_start) + list(m.head_tip)
+    g = session.predicted.geometry
+    if g is not None:
+        pts += list(g.origins.reshape(-1, 3)) + list((g.origins + FORCE_SCALE * g.forces).reshape(-1, 3))
+    rec = session._drawn_record
+    if rec is not None:
+        pts += list(np.asarray(rec.polylines, np.float64).reshape(-1, 3))
+    return np.asarray(pts, np.float64).reshape(-1, 3)
+
+
+def frame_overlays(session, window: tuple[int, int] = (960, 420), panel_px: int = 0,
+                   direction: Sequence[float] = FRAME_DIRECTION, fov: float = FRAME_FOV,
+                   min_distance: float = FRAME_MIN_DISTANCE) -> tuple[np.ndarray, np.ndarray]:
+    """Set ``session.server.initial_camera`` (field of view ``fov``) to look along ``-direction`` at
+    :func:`overlay_points`, as close as a ``window`` (w, h px; a ``panel_px`` wide GUI panel on the
+    right) shows them all but ``min_distance`` away at least
+    (:func:`~workbench.overlay_geometry.frame_points`); returns ``(position, look_at)``.  A narrow
+    field of view keeps the camera out of the gripper when it frames a few centimetres."""
+    cam = session.server.initial_camera
+    pos, look = frame_points(overlay_points(session), direction, fov, window, panel_px=panel_px,
+                             min_distance=min_distance)
+    cam.fov = float(fov)
+    cam.look_at, cam.position = tuple(look), tuple(pos)
+    return pos, look
 
 
 # --- drawing ----------------------------------------------------------------------------------
@@ -433,16 +483,9 @@ class LiveSession:
                                    f"t = {self.time:.1f} s" + (" · done" if self.done else ""))
 
     def draw_chunks(self, rec) -> None:
-        """Candidate paths of a ReplanRecord(-like) ``rec`` (polylines (K, 16, 3), chosen, vetoed,
-        actions (K, 16, 7)); ``None`` hides them."""
+        """Candidate paths of a ReplanRecord(-like) ``rec`` (:func:`draw_record_chunks`)."""
         self._drawn_record = rec
-        if rec is None:
-            with self.server.atomic():
-                for h in (self.chunks.candidates, self.chunks.chosen, self.chunks.vetoed):
-                    h.visible = False
-            return
-        steps = close_steps(rec.actions) if getattr(rec, "actions", None) is not None else None
-        self.chunks.set(np.asarray(rec.polylines), int(rec.chosen), np.asarray(rec.vetoed, bool), steps)
+        draw_record_chunks(self.chunks, rec)
 
     def _log(self) -> None:
         st = np.asarray(self.obs["contact_state"], np.float64)
@@ -468,5 +511,6 @@ class LiveSession:
 
 
 __all__ = ["EVENTS", "EVENT_COLORS", "HORIZON_FADE", "HORIZON_OPACITY", "LiveSession", "PredictedContact",
-           "PredictedContactGeometry", "TrialSeries", "close_steps", "faded_color", "pad_poses",
+           "PredictedContactGeometry", "TrialSeries", "close_steps", "draw_record_chunks", "faded_color",
+           "frame_overlays", "overlay_points", "pad_poses",
            "predicted_contact_geometry", "resolve_policy"]

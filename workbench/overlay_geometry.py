@@ -1,4 +1,4 @@
-"""Viewer-free geometry behind the 3D view: rotations, arrows, pad frames, unit meshes.
+"""Viewer-free geometry behind the 3D view: rotations, arrows, camera framing, pad frames, unit meshes.
 
 Everything here is plain numpy (plus ``mujoco`` for :func:`contact_forces`), so the
 numbers the Viser overlays draw can be tested without a browser or a server.
@@ -20,7 +20,7 @@ Conventions
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -136,6 +136,71 @@ def arrow_geometry(origin: Array, vector: Array, scale: float,
     """
     g = arrows_geometry(origin, vector, scale, head_length)
     return g.shaft_start[0], g.shaft_end[0], g.head_tip[0], float(g.length[0])
+
+
+# --- camera framing ------------------------------------------------------------------
+
+
+def project(points: np.ndarray, position: Sequence[float], look_at: Sequence[float], fov: float,
+            window: tuple[int, int]) -> np.ndarray:
+    """``(N, 2)`` pixel coordinates (x right, y down) of world ``points`` seen by a camera at
+    ``position`` looking at ``look_at`` with +z up and vertical field of view ``fov`` (rad);
+    NaN for points behind the camera."""
+    p = np.asarray(points, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
+    f = np.asarray(look_at, np.float64) - np.asarray(position, np.float64)
+    f /= np.linalg.norm(f)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    depth = p @ f
+    depth = np.where(depth > 1e-6, depth, np.nan)
+    w, h = window
+    tan = np.tan(fov / 2)
+    x = (p @ r) / depth / (tan * w / h)
+    y = (p @ u) / depth / tan
+    return np.stack([(x + 1) * w / 2, (1 - y) * h / 2], axis=-1)
+
+
+def frame_points(points: np.ndarray, direction: Sequence[float], fov: float, window: tuple[int, int],
+                 panel_px: int = 0, border_px: int = 40, min_distance: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(position, look_at)`` of a camera looking along ``-direction`` (+z up, vertical field of
+    view ``fov``) as close as it can be (but ``min_distance`` from the look-at point at least) with
+    every one of ``points (N, 3)`` at least ``border_px`` inside the part of the ``window``
+    (w, h px) left of a ``panel_px`` wide panel, centred there."""
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    p = p[np.isfinite(p).all(-1)]
+    d = np.asarray(direction, np.float64)
+    d /= np.linalg.norm(d)
+    right = np.cross(-d, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, -d)
+    w, h = window
+    x_lo, x_hi, y_lo, y_hi = border_px, w - panel_px - border_px, border_px, h - border_px
+    centre = (p.min(0) + p.max(0)) / 2
+
+    def camera(dist: float) -> tuple[np.ndarray, np.ndarray, bool]:
+        look = centre.copy()
+        for _ in range(8):                       # centre the points' pixel box in the free part
+            xy = project(p, look + dist * d, look, fov, window)
+            if not np.isfinite(xy).all():
+                return look + dist * d, look, False
+            ex = ((xy[:, 0].min() + xy[:, 0].max()) - (x_lo + x_hi)) / 2      # px right of centre
+            ey = ((xy[:, 1].min() + xy[:, 1].max()) - (y_lo + y_hi)) / 2      # px below centre
+            m_per_px = 2 * dist * np.tan(fov / 2) / h
+            look = look + m_per_px * (ex * right - ey * up)
+        xy = project(p, look + dist * d, look, fov, window)
+        fits = (np.isfinite(xy).all() and xy[:, 0].min() >= x_lo and xy[:, 0].max() <= x_hi
+                and xy[:, 1].min() >= y_lo and xy[:, 1].max() <= y_hi)
+        return look + dist * d, look, bool(fits)
+
+    lo, hi = 0.01, 0.1
+    while not camera(hi)[2] and hi < 100:
+        lo, hi = hi, 2 * hi
+    for _ in range(30):                          # the closest distance at which everything fits
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if camera(mid)[2] else (mid, hi)
+    pos, look, _ = camera(max(hi, min_distance))
+    return pos, look
 
 
 # --- pad frame -----------------------------------------------------------------------

@@ -3,6 +3,7 @@
     replay = ReplaySession(server, "data_samples/dataset/episodes/waffles_nominal_01000.npz")
     replay.seek(4.2)                 # or drag the GUI time slider ("time (s)")
     replay.export_html("snap.html")  # standalone HTML snapshot of the current scene
+    ReplaySession(server, "runs/eval/trials/student__intact__waffles__101.npz")   # + its replan records
 
 The task's scene is built once (``build_scene`` with the episode's tactile grid); a frame at time
 ``t`` uses the latest sample of each stream at or before ``t``: the arm joints from ``robot/q``,
@@ -10,15 +11,25 @@ each finger slide at half the measured aperture ``robot/gripper``, the object's 
 ``object/pos`` + ``object/quat`` (then ``mj_kinematics``), the measured contact overlays from
 ``tactile/state`` and the ``force_z`` channel of ``tactile/fields`` (node names as in
 :mod:`workbench.live`), the arm-side wrench ``wrench/est`` at the TCP, and the RGB / gel images.
-Replay shows measured data only; predicted contact belongs to live trials.
+
+Predicted contact comes from replan records: an evaluation trial ``<stem>.npz`` has its policy's
+records in ``<stem>.records.json`` beside it (:mod:`hapticwam.eval.protocol`), which the replay
+loads when present (``records=None``, the default; ``True``: it must be there; a path: another
+file; a list of ``ReplanRecord`` s or their dicts; ``False``: none).  At time ``t`` the latest
+record with ``record.t <= t`` is drawn as a live trial draws its last replan
+(:mod:`workbench.live`): the chosen candidate's predicted package on the pads' recorded poses
+(``/overlays/predicted``) and the candidate end-effector paths (``/overlays/chunks``); before the
+first replan, and for a dataset episode, they are hidden.
 """
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any, Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -27,14 +38,42 @@ import viser
 from hapticwam.configs import SimConfig
 from hapticwam.data.episode import Episode, load_episode
 from hapticwam.sim.scene import build_scene
-from workbench.live import CAMERA, FIELD_VMAX_FLOOR, OBJECT_OPACITY, WRENCH_TORQUE_SCALE, see_through_object
-from workbench.overlays import ImagePanel, TactileOverlay, WrenchArrow
+from workbench.live import (
+    CAMERA,
+    FIELD_VMAX_FLOOR,
+    OBJECT_OPACITY,
+    WRENCH_TORQUE_SCALE,
+    PredictedContact,
+    draw_record_chunks,
+    see_through_object,
+)
+from workbench.overlays import ChunkPolylines, ImagePanel, TactileOverlay, WrenchArrow
 from workbench.viser_scene import MujocoViserScene
 
 
 def sample_index(times: np.ndarray, t: float) -> int:
     """Index of the latest sample at or before ``t`` (the first sample before the stream starts)."""
     return int(np.clip(np.searchsorted(times, t + 1e-9, side="right") - 1, 0, len(times) - 1))
+
+
+def records_path(episode_path: str | Path) -> Path:
+    """Where an evaluation trial keeps its replan records: ``<stem>.records.json`` beside ``<stem>.npz``."""
+    p = Path(episode_path)
+    return p.with_name(p.stem + ".records.json")
+
+
+def load_records(records: str | Path | Mapping | Sequence[Any]) -> list:
+    """Replan records, sorted by time, from a ``.records.json`` file (or its parsed dict), or a
+    list of ``ReplanRecord`` s / their ``to_dict()`` dicts."""
+    if isinstance(records, (str, Path)):
+        records = json.loads(Path(records).read_text())
+    if isinstance(records, Mapping):
+        records = records.get("records", [])
+    records = list(records)
+    if any(isinstance(r, Mapping) for r in records):
+        from hapticwam.policy.replan import ReplanRecord       # (imports torch: only when needed)
+        records = [ReplanRecord.from_dict(r) if isinstance(r, Mapping) else r for r in records]
+    return sorted(records, key=lambda r: float(r.t))
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
@@ -60,11 +99,13 @@ class ReplaySession:
 
     Attributes: ``episode`` (:class:`~hapticwam.data.episode.Episode`), ``scene_info`` (the task's
     :class:`~hapticwam.sim.scene.Scene`), ``data`` (the posed MjData), ``time`` (the shown time),
-    ``slider``, ``playing``.
+    ``records`` (replan records, by time), ``record`` (the one drawn, or None), ``slider``,
+    ``play_toggle`` and the overlays ``measured``, ``wrench``, ``predicted``, ``chunks``.
     """
 
     def __init__(self, server: viser.ViserServer, episode: str | Path | Episode, *, images: bool = True,
-                 set_camera: bool = True, object_opacity: float | None = OBJECT_OPACITY):
+                 set_camera: bool = True, object_opacity: float | None = OBJECT_OPACITY,
+                 records: str | Path | Mapping | Sequence[Any] | bool | None = None):
         self.server = server
         self.episode = episode if isinstance(episode, Episode) else load_episode(episode)
         ep, meta = self.episode, self.episode.meta
@@ -74,6 +115,14 @@ class ReplaySession:
         self.model = self.scene_info.model
         self.data = mujoco.MjData(self.model)
         self.duration = float(ep.duration)
+        if records is None or records is True:                # an evaluation trial's own records
+            sibling = records_path(ep.path) if ep.path else None
+            if records is True and (sibling is None or not sibling.is_file()):
+                raise FileNotFoundError(f"ReplaySession: no replan records beside {ep.path or ep.name}")
+            records = sibling if sibling is not None and sibling.is_file() else []
+        self.records = [] if records is False else load_records(records)
+        self._record_t = np.array([float(r.t) for r in self.records])
+        self.record = self._drawn_record = None
         self.streams = {name: ep.stream(name) for name in ("robot", "object", "tactile", "wrench", "rgb")
                         if ep.has(name)}
         if "robot" not in self.streams:
@@ -86,6 +135,8 @@ class ReplaySession:
         see_through_object(self.scene, self.scene_info.object_geom, object_opacity)
         self.measured = TactileOverlay(server, "/overlays/measured")
         self.wrench = WrenchArrow(server, "/overlays/wrench", torque_scale=WRENCH_TORQUE_SCALE)
+        self.predicted = PredictedContact(server, "/overlays/predicted")
+        self.chunks = ChunkPolylines(server, "/overlays/chunks")
         self.rgb_panel = self.gel_panel = None
         if images and "rgb" in self.streams:
             self.rgb_panel = ImagePanel(server, "scene camera", shape=tuple(meta["rgb_size"]))
@@ -93,7 +144,8 @@ class ReplaySession:
             gw, gh = meta["tactile_grid"]
             self.gel_panel = ImagePanel(server, "gels (left | right)", shape=(gh, 2 * gw + 2))
         step = float(np.median(np.diff(self.streams["robot"]["t"]))) if len(self.streams["robot"]["t"]) > 1 else 0.01
-        self.status = server.gui.add_markdown(f"**{ep.name}** · {self.task} · {meta.get('kind', '')}")
+        n_rec = f" · {len(self.records)} replan records" if self.records else ""
+        self.status = server.gui.add_markdown(f"**{ep.name}** · {self.task} · {meta.get('kind', '')}{n_rec}")
         self.slider = server.gui.add_slider("time (s)", min=0.0, max=round(self.duration, 3),
                                             step=round(step, 6), initial_value=0.0)
         self.play_toggle = server.gui.add_checkbox("play", initial_value=False)
@@ -123,17 +175,32 @@ class ReplaySession:
         mujoco.mj_kinematics(self.model, d)
         return idx
 
+    def record_at(self, t: float):
+        """The latest replan record with ``record.t <= t`` (None before the first, or without records)."""
+        if not len(self._record_t):
+            return None
+        i = int(np.searchsorted(self._record_t, t + 1e-9, side="right")) - 1
+        return self.records[i] if i >= 0 else None
+
     def seek(self, t: float) -> float:
         """Show the recorded frame at ``t`` (s, clipped to the episode); returns the time shown."""
         t = float(np.clip(t, 0.0, self.duration))
         with self._lock:
             idx = self._pose(t)
             s, d, sc = self.streams, self.data, self.scene_info
+            poses = [(d.site_xpos[i].copy(), d.site_xmat[i].reshape(3, 3).copy()) for i in sc.pad_sites]
+            rec = self.record_at(t)
             with self.server.atomic():
                 self.scene.update(d)
+                if rec is not None and getattr(rec, "package", None):
+                    self.predicted.set(rec.package, poses)
+                else:
+                    self.predicted.clear()
+                if rec is not self._drawn_record:
+                    draw_record_chunks(self.chunks, rec)
+                    self._drawn_record = rec
                 if "tactile" in s:
                     k = idx["tactile"]
-                    poses = [(d.site_xpos[i].copy(), d.site_xmat[i].reshape(3, 3).copy()) for i in sc.pad_sites]
                     fields = np.asarray(s["tactile"]["fields"][k], np.float64)
                     fz = fields[:, self.measured.channel]
                     vmax = max(float(np.nanmax(fz)) if np.isfinite(fz).any() else 0.0, FIELD_VMAX_FLOOR)
@@ -146,6 +213,7 @@ class ReplaySession:
                     self.rgb_panel.set(s["rgb"]["frames"][idx["rgb"]])
             self.time = t
             self.index = idx
+            self.record = rec
         return t
 
     def object_pose(self) -> tuple[np.ndarray, np.ndarray]:

@@ -4,13 +4,16 @@
     hapticwam view --policy runs/teacher         live, another teacher / student / dp checkpoint
     hapticwam view --policy expert --task egg --seed 7
     hapticwam view --replay data_samples/dataset/episodes/egg_nominal_01000.npz
+    hapticwam view --replay runs/eval/trials/student__intact__waffles__101.npz   with its .records.json
     hapticwam view --seconds 30 --port 8090      stop by itself after 30 s
 
 The Viser server listens on localhost (``--port``, default 8080; a busy port falls back to the
 next free one) and its URL is printed.  It runs until Ctrl-C or ``--seconds`` and the server
 is stopped on the way out -- also at interpreter exit (``atexit``).  Live trials run at 10 Hz
 wall-clock; a finished trial restarts on the next seed.  The Viser GUI has "pause" and
-"reset trial" controls (live) or a time slider and "play" (replay).
+"reset trial" controls (live) or a time slider and "play" (replay).  An evaluation trial replays
+with the replan records beside it (``<stem>.records.json``): the predicted package and candidate
+chunks of the latest replan at each moment (:mod:`workbench.replay`).
 """
 from __future__ import annotations
 

@@ -54,6 +54,40 @@ def test_arrow_tip_and_length_follow_the_scale():
     assert zero[3] == 0.0 and np.allclose(zero[2], origin)
 
 
+def test_project_puts_the_look_at_point_in_the_middle():
+    w, h, fov = 960, 420, 0.6
+    pos, look = np.array([0.5, -0.4, 0.3]), np.array([0.0, 0.0, 0.02])
+    xy = og.project([look, pos + 2 * (look - pos)], pos, look, fov, (w, h))
+    np.testing.assert_allclose(xy, [[w / 2, h / 2]] * 2, atol=1e-9)
+    fwd = (look - pos) / np.linalg.norm(look - pos)
+    up = np.cross(np.cross(fwd, [0, 0, 1.0]), fwd)
+    up /= np.linalg.norm(up)
+    top = look + np.linalg.norm(look - pos) * np.tan(fov / 2) * up      # on the upper edge of the view
+    np.testing.assert_allclose(og.project(top, pos, look, fov, (w, h)), [[w / 2, 0.0]], atol=1e-6)
+    assert np.isnan(og.project(pos - fwd, pos, look, fov, (w, h))).all()  # behind the camera
+
+
+def test_frame_points_fits_the_points_left_of_the_panel_as_close_as_it_can():
+    pts = RNG.uniform([0.2, -0.2, 0.0], [0.4, 0.1, 0.15], size=(40, 3))
+    window, fov, border, panel = (1024, 768), 0.6, 40, 340
+    pos, look = og.frame_points(pts, (0.3, -0.26, 0.14), fov, window, panel_px=panel, border_px=border)
+    d = (pos - look) / np.linalg.norm(pos - look)
+    np.testing.assert_allclose(d, np.array([0.3, -0.26, 0.14]) / np.linalg.norm([0.3, -0.26, 0.14]), atol=1e-9)
+    xy = og.project(pts, pos, look, fov, window)
+    lo, hi = xy.min(0), xy.max(0)
+    left, right = lo[0] - border, window[0] - panel - border - hi[0]      # free margins (px)
+    top, bottom = lo[1] - border, window[1] - border - hi[1]
+    assert min(left, right, top, bottom) >= -1e-6                        # inside the free part ...
+    assert min(left, right, top, bottom) < 1.0                           # ... touching it on one side
+    assert abs(left - right) < 2.0 and abs(top - bottom) < 2.0           # and centred in it
+    closer = look + 0.9 * (pos - look)                  # any closer and some point leaves the free part
+    xy_c = og.project(pts, closer, look, fov, window)
+    assert (xy_c.min(0) < border).any() or xy_c[:, 0].max() > window[0] - panel - border \
+        or xy_c[:, 1].max() > window[1] - border
+    far, look_far = og.frame_points(pts, (0.3, -0.26, 0.14), fov, window, min_distance=5.0)
+    assert np.linalg.norm(far - look_far) == pytest.approx(5.0)
+
+
 def test_quaternion_helpers():
     d = RNG.normal(size=(20, 3))
     d = np.concatenate([d / np.linalg.norm(d, axis=1, keepdims=True), [[0, 0, 1], [0, 0, -1]]])

@@ -1,4 +1,5 @@
-"""ReplaySession: a shipped dataset episode replayed through the GUI time slider, and its HTML snapshot."""
+"""ReplaySession: a shipped dataset episode replayed through the GUI time slider, its HTML snapshot, and an
+evaluation trial's replan records drawn as the predicted package and candidate chunks."""
 from pathlib import Path
 
 import numpy as np
@@ -6,8 +7,9 @@ import pytest
 
 from hapticwam.data.schema import CONTACT_STATE
 from workbench import overlay_geometry as og
+from workbench.live import predicted_contact_geometry
 from workbench.overlays import FORCE_SCALE
-from workbench.replay import ReplaySession, sample_index
+from workbench.replay import ReplaySession, load_records, records_path, sample_index
 
 ROOT = Path(__file__).resolve().parents[2]
 EPISODE = ROOT / "data_samples/dataset/episodes/waffles_nominal_01000.npz"
@@ -70,3 +72,50 @@ def test_export_html_writes_a_standalone_snapshot(replay, tmp_path):
     assert out.stat().st_size > 100_000
     assert text.lstrip().lower().startswith("<!doctype html") and "__VISER_EMBED_DATA__" in text
     assert not [p for p in out.parent.iterdir() if p.name != "replay.html"]   # no temporary left behind
+
+
+def test_trial_records_draw_the_latest_replan(server, recorded_trial):
+    path, records = recorded_trial
+    r = ReplaySession(server, path)                       # loads trial.records.json beside it
+    try:
+        assert [rec.t for rec in r.records] == [1.0, 3.0, 5.0]
+        assert "3 replan records" in r.status.content
+        r.seek(0.5)                                       # before the first replan: nothing predicted
+        assert r.record is None and r.predicted.geometry is None
+        assert not r.chunks.chosen.visible and not r.predicted.arrows[0].shaft.visible
+        for t, k in ((1.0, 0), (4.2, 1), (9.0, 2)):
+            r.slider.value = t                            # as dragging the slider does
+            rec = r.record
+            assert rec.index == records[k].index and rec.t == records[k].t
+            poses = [(r.data.site_xpos[s].copy(), r.data.site_xmat[s].reshape(3, 3).copy())
+                     for s in r.scene_info.pad_sites]
+            want = predicted_contact_geometry(rec.package, poses)
+            np.testing.assert_allclose(r.predicted.geometry.origins, want.origins, atol=1e-9)
+            np.testing.assert_allclose(r.predicted.geometry.forces, want.forces, atol=1e-9)
+            np.testing.assert_array_equal(r.predicted.geometry.events, [2, 2, 3])
+            assert [a.count for a in r.predicted.arrows] == [2, 2, 2]
+            np.testing.assert_allclose(r.chunks.chosen.points, r.chunks.segments(records[k].polylines[rec.chosen]),
+                                       atol=1e-6)
+            np.testing.assert_allclose(r.chunks.veto_points, records[k].polylines[2, 8:9], atol=1e-6)
+            assert r.chunks.chosen.visible and r.chunks.candidates.visible
+    finally:
+        r.close()
+
+
+def test_records_can_be_given_or_switched_off(server, recorded_trial):
+    path, records = recorded_trial
+    r = ReplaySession(server, path, records=False)
+    r.seek(4.0)
+    assert r.records == [] and r.record is None and r.predicted.geometry is None
+    r.close()
+    r = ReplaySession(server, EPISODE, records=records[:1])   # ReplanRecord objects for a dataset episode
+    r.seek(4.0)
+    assert r.record is records[0] and r.chunks.chosen.visible
+    r.close()
+    r = ReplaySession(server, EPISODE)                        # a dataset episode has no records
+    assert r.records == []
+    r.close()
+    with pytest.raises(FileNotFoundError, match="no replan records"):
+        ReplaySession(server, EPISODE, records=True)
+    assert records_path(path).name == "trial.records.json"
+    assert [rec.t for rec in load_records(path.with_name("trial.records.json"))] == [1.0, 3.0, 5.0]
