@@ -6,7 +6,8 @@
     y = W x + b + (alpha / r) * B (A x),    A (r, in) Kaiming-uniform, B (out, r) zeros
 
 so the adapted module computes exactly the same function right after wrapping; only A and B
-train.  The default targets are the linear layers of :mod:`hapticwam.models.dit`:
+train.  Without autograd (inference, ``torch.no_grad``) the forward is one matmul with the merged
+weight ``W + (alpha / r) B A``, cached until A, B or W change (the replan-latency path).  The default targets are the linear layers of :mod:`hapticwam.models.dit`:
 self-attention ``qkv``/``proj``, cross-attention ``q``/``kv``/``proj`` and MLP ``fc1``/``fc2``
 (adaLN modulation, embeddings and the final layer stay frozen).
 """
@@ -16,6 +17,7 @@ import math
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 DIT_TARGETS = ("qkv", "proj", "q", "kv", "fc1", "fc2")
@@ -34,6 +36,7 @@ class LoRALinear(nn.Module):
         self.lora_A = nn.Parameter(torch.empty(rank, base.in_features, dtype=p.dtype, device=p.device))
         self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank, dtype=p.dtype, device=p.device))
         nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
+        self._merged: tuple | None = None          # (key, merged weight), see merged_weight()
 
     @property
     def in_features(self) -> int:
@@ -50,7 +53,19 @@ class LoRALinear(nn.Module):
     def delta_weight(self) -> torch.Tensor:  # (out, in)
         return self.scaling * self.lora_B @ self.lora_A
 
+    def merged_weight(self) -> torch.Tensor:
+        """``W + (alpha / r) B A`` (out, in), cached until any of the three tensors changes
+        (their version counters; in-place EMA updates and ``load_state_dict`` bump them)."""
+        key = (id(self.lora_A), id(self.lora_B), id(self.base.weight), self.lora_A._version,
+               self.lora_B._version, self.base.weight._version, self.base.weight.device, self.base.weight.dtype)
+        if self._merged is None or self._merged[0] != key:
+            with torch.no_grad():
+                self._merged = (key, self.base.weight + self.delta_weight().to(self.base.weight.dtype))
+        return self._merged[1]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (..., in) -> (..., out)
+        if not torch.is_grad_enabled():     # inference: one matmul with the merged weight
+            return F.linear(x, self.merged_weight(), self.base.bias)
         return self.base(x) + self.scaling * ((x @ self.lora_A.t()) @ self.lora_B.t())
 
     def extra_repr(self) -> str:

@@ -103,3 +103,27 @@ def test_custom_targets_and_errors():
     assert isinstance(mlp.head, nn.Linear) and not mlp.head.weight.requires_grad
     with pytest.raises(ValueError, match="found no nn.Linear"):
         apply_lora(nn.Sequential(nn.ReLU()), targets=DIT_TARGETS)
+
+
+def test_inference_uses_the_merged_weight_and_follows_updates():
+    torch.manual_seed(0)
+    lin = LoRALinear(nn.Linear(12, 8), rank=4, alpha=8.0)
+    with torch.no_grad():
+        lin.lora_B.normal_()
+    x = torch.randn(5, 12)
+    train_out = lin(x)                                     # autograd path: W x + s B A x
+    with torch.no_grad():
+        merged = lin(x)
+        assert torch.allclose(merged, train_out, atol=1e-5)
+        assert torch.allclose(lin.merged_weight(), lin.base.weight + lin.delta_weight())
+        first = lin.merged_weight()
+        assert lin.merged_weight() is first                # cached while nothing changes
+        lin.lora_B.mul_(2.0)                               # an in-place update (as the EMA does)
+        assert lin.merged_weight() is not first
+        assert torch.allclose(lin(x), lin.base(x) + 2 * (train_out - lin.base(x)), atol=1e-5)
+    # load_state_dict invalidates too
+    other = LoRALinear(nn.Linear(12, 8), rank=4, alpha=8.0)
+    with torch.no_grad():
+        _ = other(x)
+        other.load_state_dict(lin.state_dict())
+        assert torch.allclose(other(x), lin(x), atol=1e-6)
