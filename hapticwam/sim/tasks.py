@@ -167,7 +167,13 @@ class TaskMonitor:
         return f
 
     def tactile_tick(self, state: np.ndarray) -> None:
-        """Sensor-based pinch peak: mean over fingers of the resultant force norm (N)."""
+        """Sensor-based pinch peak: mean over fingers of the resultant force norm (N), counted
+        only while both fingertips measure a normal force above ``CONTACT_N`` -- a pinch needs
+        two fingers; one pad pressed into the table or the bin (a failing policy's push, which
+        read 200-500 N) is not a pinch of the object."""
+        state = np.nan_to_num(np.asarray(state, dtype=np.float64))
+        if state[:, 2].min() <= CONTACT_N:
+            return
         pinch = float(np.linalg.norm(state[:, :3], axis=1).mean())
         self.out.pinch_peak_n = max(self.out.pinch_peak_n, pinch)
 

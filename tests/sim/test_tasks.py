@@ -156,3 +156,23 @@ def test_a_damaged_object_never_counts_as_placed(waffles_env):
     assert not np.allclose(tinted, OBJECTS["waffles"]["rgba"])
     env.reset(seed=101)
     assert np.allclose(env.model.geom_rgba[env.scene.object_geom], OBJECTS["waffles"]["rgba"])
+
+
+def test_pinch_peak_counts_only_two_finger_squeezes(waffles_env):
+    env = waffles_env
+    env.reset(seed=3)
+    mon = env.monitor
+    state = np.zeros((2, schema.N_CONTACT_STATE))
+    state[0, 2], state[1, 2] = 300.0, -180.0          # one pad pressed into the table, the other pulled
+    mon.tactile_tick(state)
+    assert mon.out.pinch_peak_n == 0.0
+    state[1, 2] = 0.2                                   # the second pad only grazes (below CONTACT_N)
+    mon.tactile_tick(state)
+    assert mon.out.pinch_peak_n == 0.0
+    state[0, :3], state[1, :3] = (3.0, 0.0, 4.0), (0.0, 0.0, 6.0)    # a squeeze: norms 5 and 6 N
+    mon.tactile_tick(state)
+    assert mon.out.pinch_peak_n == pytest.approx(5.5)
+    state[0, 2] = 300.0
+    state[1, 2] = -1.0
+    mon.tactile_tick(state)                             # a later one-pad press leaves the peak alone
+    assert mon.out.pinch_peak_n == pytest.approx(5.5)
