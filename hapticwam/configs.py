@@ -96,6 +96,9 @@ class ModelConfig:
     lambda_sigma: float = 0.01
     n_candidates: int = 4             # inference: candidate chunks per replan
     flow_steps: int = 10              # inference: Euler steps
+    # training noise levels of the WAM: tau = sigmoid(tau_logit_mean + N(0, 1)) (0: SD3 / Cosmos;
+    # > 0 shifts updates towards high noise, where the chunk is predicted from the observations)
+    tau_logit_mean: float = 0.0
 
     def __post_init__(self):
         _check(self.lora_rank >= 1, f"ModelConfig.lora_rank must be >= 1, got {self.lora_rank}")
@@ -193,14 +196,27 @@ def _ci() -> ExperimentConfig:
     )
 
 
+# The quick profile trains 50x fewer teacher updates (400) and 5x fewer HID updates (200) than
+# the paper.  Measured on the quick dataset (48 validation windows, sampled chunk MSE vs
+# repeating the last action, 3.08e-5): at the paper's learning rates (1e-4 LoRA / 3e-4 new
+# modules) 400 updates gave 3.08e-5 (no better); 5e-4 / 1.5e-3 2.90e-5; 2e-3 for both groups
+# 2.83e-5; and with the training noise levels shifted towards high noise (tau_logit_mean 1)
+# 2.76e-5 and event macro-F1 0.66 (vs 0.16 at the paper's rates).  The paper profile keeps the
+# paper's rates and the SD3 / Cosmos noise-level distribution.
+QUICK_LR = 2e-3
+
+
 def _quick() -> ExperimentConfig:
     return ExperimentConfig(
         name="quick",
         collect=CollectConfig(nominal=16, failures=3, seed=0, workers=2),
+        # 4 Euler steps per replan (the paper gives no count): a quick evaluation is ~120 trials
+        model=ModelConfig(flow_steps=4, tau_logit_mean=1.0),
         pretrain=PretrainConfig(vae_steps=400, vae_batch=4, backbone_steps=500, backbone_batch=8),
-        train=TrainConfig(steps=400, batch_size=8, warmup=40, log_every=10, eval_every=200, ckpt_every=100,
-                          eval_batches=3, finetune_steps=100),
-        distill=DistillConfig(steps=200, batch_size=8, warmup=20, eval_every=100, ckpt_every=100),
+        train=TrainConfig(steps=400, batch_size=8, lr_lora=QUICK_LR, lr_new=QUICK_LR, warmup=40, log_every=10,
+                          eval_every=200, ckpt_every=100, eval_batches=6, finetune_steps=100),
+        distill=DistillConfig(steps=200, batch_size=8, lr_lora=QUICK_LR, lr_new=QUICK_LR, warmup=20,
+                              eval_every=100, ckpt_every=100),
     )
 
 

@@ -123,9 +123,15 @@ class CodecScales:
 
     @staticmethod
     def fit(windows: Mapping[str, torch.Tensor] | Iterable[Mapping[str, torch.Tensor]],
-            quantile: float = 0.99) -> "CodecScales":
+            quantile: float = 0.99, action_residual: bool = False) -> "CodecScales":
         """Scales from data: the ``quantile`` of |value| per group (fields after area resizing,
         tactile targets only where ``has_tactile``), rounded to a power of two.
+
+        ``action_residual``: the action frames carry the chunk minus the last executed action
+        (``prev_chunk[:, -1]``, see :class:`~hapticwam.models.wam.HapticWAM`); the action scales
+        are then the root mean square of those residuals, so that the action frames have about
+        the unit variance of the flow's noise (a 99 % quantile of the absolute actions leaves
+        the residuals at ~0.1-0.2 of the noise, below what a short run resolves).
 
         ``windows`` is a batch (dict of tensors with a leading B) or an iterable of windows or
         batches.  A group whose values are all zero keeps its default.
@@ -139,8 +145,12 @@ class CodecScales:
             if b["actions"].ndim == 2:                     # a single window: add B
                 b = {k: v[None] for k, v in b.items()}
             keep = b["has_tactile"].reshape(-1) > 0 if "has_tactile" in b else None
+            if action_residual and "prev_chunk" not in b:
+                raise ValueError("CodecScales.fit(action_residual=True) needs 'prev_chunk' in the windows")
             for k in ("c_dD", "c_dFz", "c_wrench", "c_arm_wrench", "actions"):
                 v = torch.nan_to_num(b[k].double())
+                if k == "actions" and action_residual:
+                    v = v - torch.nan_to_num(b["prev_chunk"].double())[:, -1:]
                 if k in ("c_dD", "c_dFz", "c_wrench") and keep is not None:
                     v = v[keep]
                 if k in ("c_dD", "c_dFz"):
@@ -158,6 +168,12 @@ class CodecScales:
             v = v if v > 0 else float(x.max())
             return _pow2(v) if v > 0 else getattr(default, name)
 
+        def rms(x: torch.Tensor, name: str) -> float:
+            v = float(x.pow(2).mean().sqrt()) if x.numel() else 0.0
+            return _pow2(v) if v > 0 else getattr(default, name)
+
+        qa = rms if action_residual else q
+
         return dataclasses.replace(
             default,
             deform_mm=q(cat["c_dD"], "deform_mm"), force_z_n=q(cat["c_dFz"], "force_z_n"),
@@ -165,9 +181,9 @@ class CodecScales:
             tip_torque_nm=q(cat["c_wrench"][..., 3:], "tip_torque_nm"),
             arm_force_n=q(cat["c_arm_wrench"][..., :3], "arm_force_n"),
             arm_torque_nm=q(cat["c_arm_wrench"][..., 3:], "arm_torque_nm"),
-            action_pos_m=q(cat["actions"][..., :3], "action_pos_m"),
-            action_rot_rad=q(cat["actions"][..., 3:6], "action_rot_rad"),
-            action_grip_m=q(cat["actions"][..., 6], "action_grip_m"))
+            action_pos_m=qa(cat["actions"][..., :3], "action_pos_m"),
+            action_rot_rad=qa(cat["actions"][..., 3:6], "action_rot_rad"),
+            action_grip_m=qa(cat["actions"][..., 6], "action_grip_m"))
 
 
 def area_matrix(n_in: int, n_out: int, dtype=torch.float32, device=None) -> torch.Tensor:

@@ -209,7 +209,7 @@ class HapticWAM(nn.Module):
         self.student, self.acc_inner_steps, self.action_residual = student, acc_inner_steps, action_residual
         self.codec_scales, self.hht_norm = codec_scales or CodecScales(), hht_norm or HHTNorm()
         self.codec = ContactCodec(self.codec_scales)
-        self.flow = flow or RectifiedFlow()
+        self.flow = flow or RectifiedFlow(logit_mean=cfg.tau_logit_mean)
         self.layout = L.Layout.student() if student else L.Layout.teacher()
         self.n_obs = len(self.layout.obs)
 

@@ -75,11 +75,13 @@ class StepBatches:
                 for k, v in batch.items()}
 
 
-def fit_normalizers(sampler: WindowSampler, n: int = NORM_WINDOWS) -> tuple[CodecScales, HHTNorm]:
-    """Codec scales and HHT input statistics from up to ``n`` evenly spread training windows."""
+def fit_normalizers(sampler: WindowSampler, n: int = NORM_WINDOWS,
+                    action_residual: bool = True) -> tuple[CodecScales, HHTNorm]:
+    """Codec scales and HHT input statistics from up to ``n`` evenly spread training windows
+    (action scales of the residual chunk when ``action_residual``, as the model packs it)."""
     batch = collate([sampler[int(i)] for i in evaluation_indices(len(sampler), n)])
     batch = {k: v for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype.kind in "biuf"}
-    return CodecScales.fit(batch), HHTNorm.fit(batch)
+    return CodecScales.fit(batch, action_residual=action_residual), HHTNorm.fit(batch)
 
 
 def _normalizers_from(ckpt_dir) -> tuple[CodecScales, HHTNorm]:

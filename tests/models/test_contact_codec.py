@@ -1,4 +1,5 @@
 """Contact/action codec: channel map, round trips, undefined CoP, scales."""
+import dataclasses
 import math
 
 import pytest
@@ -234,3 +235,24 @@ def test_action_round_trip_property(seed, B, mag):
     codec = ContactCodec()
     actions = torch.randn(B, 16, 7, generator=torch.Generator().manual_seed(seed)) * mag
     assert torch.equal(codec.unpack_actions(codec.pack_actions(actions)), actions)
+
+
+def test_fit_action_residual_scales_are_the_residual_rms():
+    # chunks that move by a constant 0.04 m step from the last executed action: the residual
+    # (what the model packs) has RMS 0.04 -> 2^-5 (nearest power of two), the absolute actions
+    # a 99 % quantile near 1.0 -> 1.0
+    g = torch.Generator().manual_seed(1)
+    prev = torch.rand(8, 16, 7, generator=g)
+    signs = torch.randint(0, 2, (8, 16, 7), generator=g) * 2 - 1
+    actions = prev[:, -1:] + 0.04 * signs
+    pkg = make_package(3, B=8)
+    batch = dict(pkg, actions=actions, prev_chunk=prev, has_tactile=torch.ones(8))
+    res = CodecScales.fit(batch, action_residual=True)
+    assert (res.action_pos_m, res.action_rot_rad, res.action_grip_m) == (2 ** -5,) * 3
+    absolute = CodecScales.fit(batch)
+    assert absolute.action_pos_m == 1.0
+    # the non-action groups do not depend on the switch
+    assert dataclasses.replace(res, action_pos_m=1.0, action_rot_rad=1.0, action_grip_m=1.0) == \
+        dataclasses.replace(absolute, action_pos_m=1.0, action_rot_rad=1.0, action_grip_m=1.0)
+    with pytest.raises(ValueError, match="prev_chunk"):
+        CodecScales.fit({k: v for k, v in batch.items() if k != "prev_chunk"}, action_residual=True)
