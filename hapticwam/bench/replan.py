@@ -12,7 +12,9 @@ Models: the checkpoints in ``--checkpoints`` (``teacher/``, ``student/``) when p
 randomly initialised model of ``--size`` (default tiny: DiT width 128, 6 blocks) and its student
 (:func:`hapticwam.models.wam.student_from_teacher`); random weights cost the same time.  When
 :mod:`hapticwam.models.diffusion_policy` exists its tiny ``predict_action_chunk`` is timed in the
-same run (``dp_ms_median``).
+same run (``dp_ms_median``), and the student once more with the unmerged LoRA forward
+(``student_unmerged_lora_ms_median``, ``student_merge_speedup``: the merged-weight inference path
+of :mod:`hapticwam.models.lora` against the two-path one).
 
 Targets (reported, never asserted): student <= 100 ms median on 2 CPU cores at tiny size with 4
 candidates (``student_within_target``) and not slower than DP (``student_not_slower_than_dp``).
@@ -99,6 +101,7 @@ def add_parser(sub, parents) -> argparse.ArgumentParser:
 
 
 def run(args) -> dict:
+    from hapticwam.models import lora
     from hapticwam.policy.config import PolicyConfig
     from hapticwam.policy.replan import HapticWAMPolicy
     if args.n < 10:
@@ -117,6 +120,14 @@ def run(args) -> dict:
                        f"{name}_first_ms": first, f"{name}_ms": ms,
                        f"{name}_params": model.report_params()[1],
                        f"{name}_dit": dataclasses.asdict(model.backbone.cfg)})
+    # reference: the same student replan with the unmerged (two-path) LoRA forward
+    lora.MERGE_AT_INFERENCE = False
+    try:
+        _, ms = replan_times_ms(HapticWAMPolicy(student, cfg), obs, args.n, args.warmup)
+    finally:
+        lora.MERGE_AT_INFERENCE = True
+    result["student_unmerged_lora_ms_median"] = float(np.median(ms))
+    result["student_merge_speedup"] = result["student_unmerged_lora_ms_median"] / result["student_ms_median"]
     if not args.no_dp and importlib.util.find_spec("hapticwam.models.diffusion_policy") is not None:
         from hapticwam.bench.dp import chunk_times_ms
         from hapticwam.models.diffusion_policy import DiffusionPolicy, dp_config

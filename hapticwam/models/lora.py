@@ -21,6 +21,9 @@ import torch.nn.functional as F
 from torch import nn
 
 DIT_TARGETS = ("qkv", "proj", "q", "kv", "fc1", "fc2")
+# inference (no autograd) uses the merged weight; False restores the two-path forward (the
+# latency reference that ``python -m hapticwam.bench replan`` measures in the same run)
+MERGE_AT_INFERENCE = True
 
 
 class LoRALinear(nn.Module):
@@ -64,7 +67,7 @@ class LoRALinear(nn.Module):
         return self._merged[1]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (..., in) -> (..., out)
-        if not torch.is_grad_enabled():     # inference: one matmul with the merged weight
+        if MERGE_AT_INFERENCE and not torch.is_grad_enabled():     # inference: one merged matmul
             return F.linear(x, self.merged_weight(), self.base.bias)
         return self.base(x) + self.scaling * ((x @ self.lora_A.t()) @ self.lora_B.t())
 
