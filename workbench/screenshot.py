@@ -10,9 +10,9 @@ The pictures in docs/ (from the repository root; Chromium from ``.ci/install_chr
 POLICY: "expert" or a checkpoint dir (default: the shipped student, else the expert).  The trial
 (waffles, seed 101, ci profile) runs until both fingers press with > 3 N or MAX_STEPS steps, then
 three more.  MAX_STEPS defaults to 140 for the expert (it presses at ~5 s) and to
-``REPLAN_MAX_STEPS`` (50) for a replanning policy: the shipped student does not reach the object
-(it descends towards the table away from it), and by step 50 it has made several replans with the
-gripper low in the workspace.
+``REPLAN_MAX_STEPS`` (30) for a replanning policy: the shipped student does not grasp the object
+(from about 4 s on it pushes the pads into the box at a few hundred newtons, whose measured arrows
+would dwarf the rest), and by step 30 it has made five replans with the gripper low over the box.
 
 Camera: the expert is shot close up on the fingers (``wide``: the workspace around them); a
 policy with replan records is framed on what its overlays draw -- the TCP, the pads, the
@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 TASK, SEED, PROFILE = "waffles", 101, "ci"
-EXPERT_MAX_STEPS, REPLAN_MAX_STEPS = 140, 50
+EXPERT_MAX_STEPS, REPLAN_MAX_STEPS = 140, 30
 WIDE_OFFSET = np.array([0.30, -0.26, 0.14])        # camera - look_at of the wide view (m) (live.FRAME_DIRECTION)
 PANEL_PX = 340                                     # width of Viser's control panel on the right (px)
 MIN_PIXELS = 30                                    # an overlay group counts as visible from this many pixels
