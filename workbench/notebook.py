@@ -16,6 +16,8 @@ exit at the latest) and frame the initial camera on the overlays around the grip
 """
 from __future__ import annotations
 
+import contextlib
+
 import html
 from pathlib import Path
 from typing import Any
@@ -93,9 +95,19 @@ class NotebookViewer:
                 stop_server(self.server)
 
 
-def _start(server):
-    from workbench.view import start_server
-    return (start_server(log=None), True) if server is None else (server, False)
+@contextlib.contextmanager
+def _owned_server(server):
+    """``(server, owned)``: the given server, or a new one that is stopped again if building the
+    view fails."""
+    from workbench.view import start_server, stop_server
+    own = server is None
+    server = start_server(log=None) if own else server
+    try:
+        yield server, own
+    except BaseException:
+        if own:
+            stop_server(server)
+        raise
 
 
 def live_viewer(task: str = "waffles", seed: int = 101, policy: Any = "expert", profile: str = "ci",
@@ -105,19 +117,13 @@ def live_viewer(task: str = "waffles", seed: int = 101, policy: Any = "expert", 
     more than ``until_pinch`` N (None: straight to ``max_steps``) or ``max_steps`` 10 Hz steps,
     with the measured (and, for a replanning policy, predicted) overlays drawn."""
     from workbench.live import LiveSession, frame_overlays
-    server, own = _start(server)
-    try:
+    with _owned_server(server) as (server, own):
         session = LiveSession(server, task, seed, policy, profile=profile)
         while not session.done and session.n_steps < max_steps and (
                 until_pinch is None or session.obs["contact_state"][:, _FZ].min() <= until_pinch):
             session.step()
         if frame:
             frame_overlays(session, SNAPSHOT_WINDOW)
-    except BaseException:
-        if own:
-            from workbench.view import stop_server
-            stop_server(server)
-        raise
     pinch = session.obs["contact_state"][:, _FZ]
     caption = (f"{task} seed {seed} · {session.policy_name} · live, t = {session.time:.1f} s "
                f"(step {session.n_steps}), pinch {pinch[0]:.1f} / {pinch[1]:.1f} N")
@@ -152,17 +158,11 @@ def replay_viewer(episode: Any, t: float | str | None = None, records: Any = Non
     trial's replan records when ``<stem>.records.json`` lies beside it) shown at :func:`replay_time`."""
     from workbench.live import frame_overlays
     from workbench.replay import ReplaySession
-    server, own = _start(server)
-    try:
+    with _owned_server(server) as (server, own):
         session = ReplaySession(server, episode, records=records)
         session.seek(replay_time(session, t))
         if frame:
             frame_overlays(session, SNAPSHOT_WINDOW)
-    except BaseException:
-        if own:
-            from workbench.view import stop_server
-            stop_server(server)
-        raise
     if caption is None:
         rec = session.record
         drawn = (f", replan {rec.index + 1} of {len(session.records)} (t = {rec.t:.1f} s) drawn"
