@@ -127,13 +127,30 @@ STAGES = [
 ]
 
 
+# Stages that step the simulator and replan with tiny networks: one torch thread is faster there
+# (`python -m hapticwam.bench replan`: student 300 ms with 1 thread vs 342 ms with 2, DP 47 vs
+# 96 ms); training stages use torch's default (teacher updates 1.46/s with 2 threads vs 0.90/s).
+ONE_THREAD_STAGES = ("tour", "collect", "validate", "rollouts", "evaluate", "ablate", "report")
+
+
+def stage_threads(name: str, default: int, env: dict | None = None) -> int:
+    """Torch intra-op threads for stage ``name``: the user's ``OMP_NUM_THREADS`` when set, else
+    1 for :data:`ONE_THREAD_STAGES` and ``default`` for the rest."""
+    env = os.environ if env is None else env
+    if env.get("OMP_NUM_THREADS", "").strip():
+        return default
+    return 1 if name in ONE_THREAD_STAGES else default
+
+
 def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[str] | None = None) -> int:
+    import torch
     os.environ.setdefault("MUJOCO_GL", "egl")
     cfg = get_profile(profile)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.time()
-    timings = {}
+    timings, threads = {}, {}
+    default_threads = torch.get_num_threads()
     for name, fn in STAGES:
         if stages is not None and name not in stages:
             continue
@@ -141,16 +158,25 @@ def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[s
         if prev is not None:
             print(f"[quickstart] {name}: done earlier (delete {out / 'stages' / (name + '.json')} to redo)")
             continue
+        threads[name] = stage_threads(name, default_threads)
         print(f"[quickstart] {name} ...", flush=True)
+        torch.set_num_threads(threads[name])
         t0 = time.time()
-        summary = fn(out, cfg)
-        summary = {"seconds": time.time() - t0, **(summary or {})}
+        try:
+            summary = fn(out, cfg)
+        finally:
+            torch.set_num_threads(default_threads)
+        summary = {"seconds": time.time() - t0, "torch_threads": threads[name], **(summary or {})}
         timings[name] = summary["seconds"]
         _mark(out, name, summary)
         print(f"[quickstart] {name}: {summary['seconds']:.0f} s", flush=True)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     peak_children_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    every = {name: (_done(out, name) or {}).get("seconds") for name, _ in STAGES}
+    every = {k: v for k, v in every.items() if v is not None}
     summary = {"profile": profile, "wall_s_this_run": time.time() - t_all, "stage_s": timings,
+               "torch_threads": threads, "stage_s_all_runs": every,
+               "stage_s_total": sum(every.values()),
                "peak_rss_mb": peak_mb, "peak_rss_children_mb": peak_children_mb}
     (out / "quickstart.json").write_text(json.dumps(summary, indent=1))
     print("\nDone. Outputs:")

@@ -1,0 +1,39 @@
+import json
+
+import torch
+
+from hapticwam import quickstart as qs
+
+
+def _fake_stages(seen):
+    def make(name):
+        def fn(out, cfg):
+            seen.append((name, torch.get_num_threads()))
+            return {"ok": name}
+        return fn
+    return [(n, make(n)) for n in ("collect", "teacher", "evaluate")]
+
+
+def test_stage_threads_policy():
+    assert qs.stage_threads("evaluate", 4, env={}) == 1
+    assert qs.stage_threads("teacher", 4, env={}) == 4
+    assert qs.stage_threads("evaluate", 4, env={"OMP_NUM_THREADS": "2"}) == 4   # the user's choice wins
+    assert set(qs.ONE_THREAD_STAGES) <= {n for n, _ in qs.STAGES}
+
+
+def test_quickstart_runs_stages_resumes_and_sums_every_run(tmp_path, monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    seen = []
+    monkeypatch.setattr(qs, "STAGES", _fake_stages(seen))
+    default = torch.get_num_threads()
+    assert qs.quickstart(tmp_path, "ci", stages=["collect", "teacher"]) == 0
+    assert seen == [("collect", 1), ("teacher", default)]
+    assert torch.get_num_threads() == default                       # restored after each stage
+    first = json.loads((tmp_path / "stages" / "teacher.json").read_text())
+    assert first["ok"] == "teacher" and first["torch_threads"] == default and first["seconds"] >= 0
+    assert qs.quickstart(tmp_path, "ci") == 0                       # resumes: only evaluate runs
+    assert seen[2:] == [("evaluate", 1)]
+    summary = json.loads((tmp_path / "quickstart.json").read_text())
+    assert set(summary["stage_s"]) == {"evaluate"}
+    assert set(summary["stage_s_all_runs"]) == {"collect", "teacher", "evaluate"}
+    assert summary["stage_s_total"] == sum(summary["stage_s_all_runs"].values())
