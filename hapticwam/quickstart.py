@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from hapticwam.configs import get_profile
+from hapticwam.fileio import write_json
 
 
 def _done(out: Path, stage: str) -> dict | None:
@@ -21,11 +22,7 @@ def _done(out: Path, stage: str) -> dict | None:
 
 
 def _mark(out: Path, stage: str, summary: dict) -> None:
-    d = out / "stages"
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f".{stage}.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1, default=str))
-    tmp.replace(d / f"{stage}.json")
+    write_json(out / "stages" / f"{stage}.json", summary, indent=1, default=str)
 
 
 def _stage_tour(out: Path, cfg) -> dict:

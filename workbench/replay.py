@@ -24,8 +24,6 @@ first replan, and for a dataset episode, they are hidden.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -38,6 +36,7 @@ import viser
 from hapticwam.configs import SimConfig
 from hapticwam.data.episode import Episode, load_episode
 from hapticwam.sim.scene import build_scene
+from hapticwam.fileio import write_text
 from workbench.live import (
     CAMERA,
     FIELD_VMAX_FLOOR,
@@ -74,24 +73,6 @@ def load_records(records: str | Path | Mapping | Sequence[Any]) -> list:
         from hapticwam.policy.replan import ReplanRecord       # (imports torch: only when needed)
         records = [ReplanRecord.from_dict(r) if isinstance(r, Mapping) else r for r in records]
     return sorted(records, key=lambda r: float(r.t))
-
-
-def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 class ReplaySession:
@@ -257,7 +238,7 @@ class ReplaySession:
         """Write a standalone HTML snapshot of the current scene (``server.scene.as_html``) atomically."""
         with self._lock:
             html = self.server.scene.as_html(dark_mode=dark_mode)
-        return write_text_atomic(path, html)
+        return write_text(path, html)
 
     def close(self) -> None:
         """Stop playing and remove every node and GUI element of the replay."""

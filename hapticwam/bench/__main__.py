@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
 import sys
-from pathlib import Path
+
+from hapticwam import fileio
 
 SUBCOMMANDS = ("train", "sim", "dp", "replan")
 
@@ -30,11 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def write_json(path, result: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, path)
+    fileio.write_json(path, result, indent=1)
 
 
 def main(argv: list[str] | None = None) -> int:

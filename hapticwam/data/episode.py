@@ -12,7 +12,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from hapticwam.data import schema
+from hapticwam.fileio import atomic_write, fsync_dir
 
 STREAMS = tuple(schema.RATES)                      # robot, wrench, object, action, rgb, tactile
 REQUIRED_STREAMS = ("robot", "wrench", "action")   # every episode has these
@@ -89,33 +89,9 @@ def save_episode(path, arrays: dict[str, np.ndarray], meta: dict) -> str:
         raise EpisodeError(f"{path}: meta: pass meta as its own argument, not inside arrays")
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     meta_json = canonical_meta_json(meta)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, meta=np.array(meta_json), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
+    atomic_write(path, lambda f: np.savez_compressed(f, meta=np.array(meta_json), **arrays))
+    fsync_dir(path.parent)
     return checksum_episode(arrays, json.loads(meta_json))
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 # --- episode --------------------------------------------------------------------------------

@@ -18,15 +18,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import re
 import shlex
-import tempfile
 from pathlib import Path
 
 from hapticwam.configs import CollectConfig
 from hapticwam.data import schema
 from hapticwam.data.episode import checksum_episode, canonical_meta_json, save_episode, validate_episode
+from hapticwam.fileio import write_json
 
 MANIFEST = "manifest.json"
 EPISODE_DIR = "episodes"
@@ -73,21 +72,6 @@ def write_episode(out_dir, name: str, arrays: dict, meta: dict) -> dict:
     validate_episode(arrays, meta, source=str(path))
     checksum = save_episode(path, arrays, meta)
     return make_entry(name, meta, checksum)
-
-
-def _write_json_atomic(path: Path, obj: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, sort_keys=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def read_manifest(directory) -> dict:
@@ -248,5 +232,5 @@ class DatasetWriter:
             "rates": dict(schema.RATES),
             "episodes": self.entries,
         }
-        _write_json_atomic(self.manifest_path, manifest)
+        write_json(self.manifest_path, manifest, indent=1)
         return manifest

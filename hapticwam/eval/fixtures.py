@@ -157,10 +157,11 @@ def fixture_force_reference(rows: list[dict]) -> float:
 
 def write_fixture(eval_dir: str | Path, zero_acc: bool = False, probe: bool = True) -> Path:
     """Write the fixture as ``eval_dir/trials.csv`` (and ``probe.json``); returns ``eval_dir``."""
-    from hapticwam.eval.report import _atomic_write_bytes, write_trials_csv
+    from hapticwam.eval.report import write_trials_csv
+    from hapticwam.fileio import write_bytes
     eval_dir = Path(eval_dir)
     eval_dir.mkdir(parents=True, exist_ok=True)
     write_trials_csv(paper_trials(zero_acc=zero_acc), eval_dir / "trials.csv")
     if probe:
-        _atomic_write_bytes(eval_dir / "probe.json", (json.dumps(PAPER_PROBE, indent=1) + "\n").encode())
+        write_bytes(eval_dir / "probe.json", (json.dumps(PAPER_PROBE, indent=1) + "\n").encode())
     return eval_dir

@@ -52,7 +52,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +60,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from hapticwam.data import schema
+from hapticwam.fileio import write_json, write_text
 
 CONDITIONS = ("intact", "zero_contact", "zero_acc")
 HAPTICWAM_KINDS = ("teacher", "student")
@@ -147,24 +147,6 @@ def _check_model_name(name: str) -> None:
         raise ValueError(f"model name {name!r} must match {_NAME.pattern} without '__' (it names the trial files)")
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        mask = os.umask(0o022)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)             # mkstemp makes 0600 files; give the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _jsonable(x):
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
@@ -182,7 +164,7 @@ def _jsonable(x):
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    _write_atomic(Path(path), (json.dumps(_jsonable(obj), indent=1, allow_nan=False) + "\n").encode())
+    write_json(path, _jsonable(obj), indent=1, allow_nan=False)
 
 
 def checkpoint_kind(ckpt_dir) -> str:
@@ -304,7 +286,7 @@ def write_trials_csv(out_dir) -> Path:
     for r in rows:
         w.writerow({k: _csv_value(v) for k, v in _row(r).items()})
     path = Path(out_dir) / TRIALS_CSV
-    _write_atomic(path, buf.getvalue().encode())
+    write_text(path, buf.getvalue())
     return path
 
 

@@ -28,7 +28,6 @@ import io
 import itertools
 import json
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -36,6 +35,7 @@ import numpy as np
 
 from hapticwam.eval.stats import (FORCE_REFERENCE_TASKS, force_reference, grasp_label, paired_sign_test,
                                   wilson_interval_percent)
+from hapticwam.fileio import write_bytes
 
 REQUIRED_COLUMNS = ("model", "task", "seed", "outcome_level", "success", "pinch_peak_n", "grasp_label",
                     "cracked", "replan_ms_median")
@@ -124,14 +124,6 @@ def read_trials(path: str | Path) -> list[dict]:
     return rows
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _csv_text(rows: list[dict], columns: list[str] | None = None) -> str:
@@ -147,7 +139,7 @@ def write_trials_csv(rows: list[dict], path: str | Path) -> Path:
     """Write trial rows as a trials.csv (required columns first), atomically."""
     path = Path(path)
     extra = [c for c in OPTIONAL_COLUMNS if any(c in r for r in rows)]
-    _atomic_write_bytes(path, _csv_text(rows, list(REQUIRED_COLUMNS) + extra).encode())
+    write_bytes(path, _csv_text(rows, list(REQUIRED_COLUMNS) + extra).encode())
     return path
 
 
@@ -313,7 +305,7 @@ def read_probe(path: Path) -> dict[str, float] | None:
 def _save(fig, path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    _atomic_write_bytes(path, buf.getvalue())
+    write_bytes(path, buf.getvalue())
 
 
 def _bars(ax, groups, series, get, colors=None):
@@ -531,14 +523,14 @@ def render_report(eval_dir: str | Path, out_dir: str | Path | None = None) -> di
     for name, table in (("success", succ), ("force", force), ("grasp", grasp), ("sign_tests", signs),
                         ("ablation", abl)):
         files[f"{name}_csv"] = out / f"{name}.csv"
-        _atomic_write_bytes(files[f"{name}_csv"], _csv_text(table).encode())
+        write_bytes(files[f"{name}_csv"], _csv_text(table).encode())
     if probe:
         files["probe_csv"] = out / "probe.csv"
-        _atomic_write_bytes(files["probe_csv"],
+        write_bytes(files["probe_csv"],
                             _csv_text([dict(condition=k, endpoint_error_mm=v) for k, v in probe.items()]).encode())
     files.update(_plots(rows, succ, f_ref, abl, probe, out))
     files["report_md"] = out / "report.md"
-    _atomic_write_bytes(files["report_md"],
+    write_bytes(files["report_md"],
                         _markdown(rows, succ, force, grasp, signs, abl, probe, f_ref, len(peaks), eval_dir).encode())
     return dict(report=files["report_md"], files=files, f_ref=f_ref, f_ref_samples=len(peaks),
                 success=succ, force=force, grasp=grasp, sign_tests=signs, ablation=abl, probe=probe)

@@ -21,9 +21,7 @@ import argparse
 import dataclasses
 import json
 import warnings
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Iterable
@@ -36,6 +34,7 @@ from hapticwam.data.episode import EpisodeError
 from hapticwam.data.manifest import DatasetWriter
 from hapticwam.policy.config import PolicyConfig
 from hapticwam.policy.replan import HapticWAMPolicy, load_policy
+from hapticwam.fileio import write_json
 
 RECORDS_DIR = "records"
 
@@ -48,18 +47,6 @@ def records_path(out_dir, name: str) -> Path:
     return Path(out_dir) / RECORDS_DIR / f"{name}.json"
 
 
-def _write_json_atomic(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _summary_row(name: str, seed: int, outcome: dict, replans: int, skipped: bool, seconds: float) -> dict:
@@ -115,9 +102,9 @@ def rollout(policy_dir, task: str, seeds: Iterable[int], out_dir, profile: str =
             arrays, meta = record_episode(env, seed, kind="nominal", source="rollout",
                                           policy_fn=policy.select_action)
             meta["policy"] = info
-            _write_json_atomic(rpath, {"episode": name, "task": task, "seed": seed, "policy": info,
-                                       "outcome": meta["outcome"],
-                                       "records": [r.to_dict() for r in policy.records]})
+            write_json(rpath, {"episode": name, "task": task, "seed": seed, "policy": info,
+                               "outcome": meta["outcome"],
+                               "records": [r.to_dict() for r in policy.records]}, allow_nan=False)
             try:
                 writer.add(name, arrays, meta)
             except EpisodeError as err:

@@ -24,6 +24,7 @@ import numpy as np
 
 from hapticwam.configs import ExperimentConfig, SimConfig
 from hapticwam.data import schema
+from hapticwam.fileio import atomic_write
 
 CH = {n: i for i, n in enumerate(schema.MECH_CHANNELS)}
 ST = {n: i for i, n in enumerate(schema.CONTACT_STATE)}
@@ -136,10 +137,7 @@ def write_tour(out_dir, cfg: ExperimentConfig | None = None, task: str = "waffle
     for name, fig in (("scene.png", plot_scene(env, arrays)),
                       ("tactile_modalities.png", plot_tactile_modalities(arrays)),
                       ("contact_state.png", plot_contact_state(arrays, meta))):
-        p = out / name
-        tmp = p.with_suffix(".tmp.png")
-        fig.savefig(tmp, dpi=90)
-        tmp.replace(p)
+        p = atomic_write(out / name, lambda f: fig.savefig(f, format="png", dpi=90))
         plt.close(fig)
         paths.append(p)
     env.close()

@@ -61,7 +61,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -86,6 +85,7 @@ from hapticwam.train.checkpoint import CONFIG, CheckpointError, read_checkpoint_
 from hapticwam.train.evaluation import baseline_comparisons, evaluate_teacher, evaluation_batches, window_samplers
 from hapticwam.train.teacher import StepBatches
 from hapticwam.train.trainer import Trainer
+from hapticwam.fileio import write_json
 
 KIND = "student"
 TEACHER_KIND = "teacher"
@@ -377,9 +377,7 @@ def merge_lora_(module: nn.Module) -> int:
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=float) + "\n")
-    os.replace(tmp, path)
+    write_json(path, obj, indent=1, default=float)
 
 
 def _split_eval(flat: dict) -> tuple[dict, dict]:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +44,7 @@ from hapticwam.train.checkpoint import load_checkpoint, read_checkpoint_config
 from hapticwam.train.evaluation import evaluation_batches, evaluation_indices
 from hapticwam.train.teacher import StepBatches
 from hapticwam.train.trainer import Trainer
+from hapticwam.fileio import write_json
 
 REPORT = "report.json"
 INITIAL_EVAL = "eval_initial.json"
@@ -189,9 +189,7 @@ def evaluate_dp(policy: DiffusionPolicy, batches: list[dict], seed: int = 0) -> 
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=float) + "\n")
-    os.replace(tmp, path)
+    write_json(path, obj, indent=1, default=float)
 
 
 # --- training ------------------------------------------------------------------------------

@@ -32,8 +32,6 @@ warm-up), logging / checkpoint / eval intervals and bf16 from ``TrainConfig``.
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import time
 import warnings
 from pathlib import Path
@@ -52,6 +50,7 @@ from hapticwam.train import ddp
 from hapticwam.train.checkpoint import (CheckpointError, load_checkpoint, load_into, read_checkpoint_config,
                                         save_checkpoint)
 from hapticwam.train.trainer import Trainer
+from hapticwam.fileio import write_json
 
 VAE_KIND = "vae"
 BACKBONE_KIND = "backbone"
@@ -307,9 +306,7 @@ def pretrain(data_dir, out_dir, profile: str | ExperimentConfig = "quick", resum
                          "total": _count(vae_) + _count(dit) + _count(text)},
               "seconds": time.time() - t0}
     if ddp.is_main():
-        tmp = out / f".{REPORT}.tmp"
-        tmp.write_text(json.dumps(report, indent=1) + "\n")
-        os.replace(tmp, out / REPORT)
+        write_json(out / REPORT, report, indent=1)
     ddp.barrier()
     return report
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
@@ -37,6 +36,7 @@ from hapticwam.train.checkpoint import load_checkpoint, read_checkpoint_config
 from hapticwam.train.evaluation import (baseline_comparisons, evaluate_teacher, evaluation_batches,
                                         evaluation_indices, window_samplers)
 from hapticwam.train.trainer import Trainer
+from hapticwam.fileio import write_json
 
 KIND = "teacher"
 NORM_WINDOWS = 64
@@ -90,9 +90,7 @@ def _normalizers_from(ckpt_dir) -> tuple[CodecScales, HHTNorm]:
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=float) + "\n")
-    os.replace(tmp, path)
+    write_json(path, obj, indent=1, default=float)
 
 
 def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resume: bool = False,

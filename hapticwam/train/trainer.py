@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import random
 import shutil
 import time
@@ -60,6 +59,7 @@ from hapticwam.train.checkpoint import (STATE_DIR, CheckpointError, cpu_state_di
                                         load_train_state, save_checkpoint)
 from hapticwam.train.ema import EMA
 from hapticwam.train.schedule import make_scheduler
+from hapticwam.fileio import write_text
 
 METRICS_FILE = "metrics.jsonl"
 STATE_FORMAT = 1
@@ -286,9 +286,7 @@ class Trainer:
         if not path.is_file():
             return
         keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text("".join(ln + "\n" for ln in keep))
-        os.replace(tmp, path)
+        write_text(path, "".join(ln + "\n" for ln in keep))
 
     def _write_record(self, record: dict) -> None:
         if self.is_main and record:
