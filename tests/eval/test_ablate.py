@@ -9,41 +9,17 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
-from hapticwam.configs import ModelConfig, get_profile
+from hapticwam.configs import get_profile
 from hapticwam.data.episode import Episode, load_episode
 from hapticwam.data.manifest import episode_paths
 from hapticwam.eval.ablate import (SAMPLE_DATASET, ablate, anchor_seed, first_close_time, main, probe_anchors,
                                    probe_observation)
 from hapticwam.eval.protocol import eval_config
-from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
-from hapticwam.models.vae import CausalVideoVAE, VAEConfig
-from hapticwam.models.wam import HapticWAM, student_from_teacher
 from hapticwam.policy.config import PolicyConfig
 from hapticwam.policy.replan import load_policy
-from hapticwam.train.checkpoint import save_checkpoint
-
-
-
-def tiny_student(seed: int = 0) -> HapticWAM:
-    """A tiny random student (as tests/policy/conftest.py builds its teacher, then HID-initialised)."""
-    torch.manual_seed(seed)
-    dit = DiT(DiTConfig(width=32, depth=2, heads=2, text_dim=32))
-    perturb_zero_init(dit, torch.Generator().manual_seed(seed + 1), std=0.05)
-    cfg = ModelConfig(text_dim=32, hht_width=16, acc_hidden=16, lora_rank=4, lora_alpha=4.0)
-    teacher = HapticWAM(cfg, student=False, vae=CausalVideoVAE(VAEConfig(base_channels=8)), dit=dit).eval()
-    return student_from_teacher(teacher).eval()
 
 CONDS = {"intact", "zero_contact", "zero_acc", "no_move"}
-
-
-@pytest.fixture(scope="module")
-def student_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ckpt") / "student"
-    s = tiny_student()
-    save_checkpoint(d, s, "student", s.checkpoint_config(), s.normalizers())
-    return d
 
 
 @pytest.fixture(scope="module")

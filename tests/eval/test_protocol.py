@@ -10,31 +10,17 @@ import numpy as np
 import pytest
 import torch
 
-from hapticwam.configs import ModelConfig
 from hapticwam.data.episode import load_episode
 from hapticwam.eval import protocol
 from hapticwam.eval.protocol import (TRIAL_COLUMNS, EvalConfig, eval_config, evaluate, launch_order, main,
                                      trial_stem)
 from hapticwam.eval.report import render_report
 from hapticwam.models.diffusion_policy import DiffusionPolicy, DPNormalizer, dp_config
-from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
-from hapticwam.models.vae import CausalVideoVAE, VAEConfig
-from hapticwam.models.wam import HapticWAM, student_from_teacher
 from hapticwam.train.checkpoint import save_checkpoint
 
 TASK, SEEDS = "egg", [101, 102]
 BRIEF_COLUMNS = ("model", "condition", "task", "seed", "order", "outcome_level", "success", "pinch_peak_n",
                  "grasp_label", "cracked", "touched", "replan_ms_median", "replans", "duration")
-
-
-def tiny_student(seed: int = 0) -> HapticWAM:
-    """A tiny random student (as tests/policy/conftest.py builds its teacher, then HID-initialised)."""
-    torch.manual_seed(seed)
-    dit = DiT(DiTConfig(width=32, depth=2, heads=2, text_dim=32))
-    perturb_zero_init(dit, torch.Generator().manual_seed(seed + 1), std=0.05)
-    cfg = ModelConfig(text_dim=32, hht_width=16, acc_hidden=16, lora_rank=4, lora_alpha=4.0)
-    teacher = HapticWAM(cfg, student=False, vae=CausalVideoVAE(VAEConfig(base_channels=8)), dit=dit).eval()
-    return student_from_teacher(teacher).eval()
 
 
 def tiny_dp() -> DiffusionPolicy:
@@ -45,12 +31,11 @@ def tiny_dp() -> DiffusionPolicy:
 
 
 @pytest.fixture(scope="module")
-def ckpts(tmp_path_factory):
+def ckpts(student_dir, tmp_path_factory):
     d = tmp_path_factory.mktemp("ckpts")
-    s, dp = tiny_student(), tiny_dp()
-    save_checkpoint(d / "student", s, "student", s.checkpoint_config(), s.normalizers())
+    dp = tiny_dp()
     save_checkpoint(d / "dp", dp, "dp", dp.checkpoint_config(), dp.normalizers())
-    return {"student": d / "student", "dp": d / "dp"}
+    return {"student": student_dir, "dp": d / "dp"}
 
 
 @pytest.fixture(scope="module")

@@ -17,13 +17,6 @@ from hapticwam.models.diffusion_policy import (DDPMSchedule, DiffusionPolicy, DP
 from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 @pytest.fixture(scope="module")
 def window_batch():

@@ -11,14 +11,6 @@ SMALL_TEST = DiTConfig(width=64, depth=3, heads=4, text_dim=32)
 
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny networks: one intra-op thread is as fast and immune to CPU oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 def _inputs(layout: L.Layout, B=2, text_dim=32, seed=0):
     g = torch.Generator().manual_seed(seed)
     F = layout.n_frames

@@ -8,14 +8,6 @@ from hapticwam.models.lora import DIT_TARGETS, LoRALinear, apply_lora, lora_para
 
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny networks: one intra-op thread is as fast and immune to CPU oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 def _trained_like_dit(seed=0):
     torch.manual_seed(seed)
     model = DiT(DiTConfig(width=64, depth=2, heads=4, text_dim=32))

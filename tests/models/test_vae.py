@@ -6,15 +6,6 @@ from hapticwam.models.vae import CausalVideoVAE, VAEConfig, psnr
 CFG = VAEConfig(base_channels=16)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small convolutions: one intra-op thread is as fast, and immune to CPU oversubscription
-    (measured 0.07 s vs 0.6-1.5 s per overfit step with 2 threads on a loaded 2-core box)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def _vae(seed=0):
     torch.manual_seed(seed)

@@ -23,14 +23,6 @@ CFG = ModelConfig(text_dim=32, hht_width=16, acc_hidden=16, lora_rank=4, lora_al
 GRID = (12, 9)     # small tactile grid (W, H): resized to 36 x 48 inside the model
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread (shared machine); module scope so module fixtures run under it too."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def tiny_backbone(seed: int = 0):
     """A tiny VAE + DiT whose adaLN-Zero / final layers are randomised (as after pretraining)."""

@@ -28,14 +28,6 @@ CFG = ModelConfig(text_dim=32, hht_width=16, acc_hidden=16, lora_rank=4, lora_al
 GRID = (12, 9)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread (shared machine); module scope so module fixtures run under it too."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def tiny_teacher(codec_scales=None, hht_norm=None, seed: int = 0) -> HapticWAM:
     """A tiny teacher whose zero-initialised parts (adaLN-Zero, LoRA B, ψ_σ, μ) are perturbed, as

@@ -19,14 +19,6 @@ from hapticwam.train.teacher import REPORT, StepBatches, train_teacher
 GRID = (12, 9)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread (shared machine); module scope so module fixtures run under it too."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
