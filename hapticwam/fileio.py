@@ -48,8 +48,9 @@ def write_json(path: str | Path, obj: Any, **dumps_kwargs) -> Path:
     return write_text(path, json.dumps(obj, **dumps_kwargs) + "\n")
 
 
-def fsync_dir(d: str | Path) -> None:
-    """Make a rename inside ``d`` durable (best effort: some file systems refuse)."""
+def fsync_path(d: str | Path) -> None:
+    """fsync a file or a folder (a folder: makes a rename inside it durable); best effort, as
+    some file systems refuse."""
     try:
         fd = os.open(d, os.O_RDONLY)
     except OSError:

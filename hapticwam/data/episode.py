@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from hapticwam.data import schema
-from hapticwam.fileio import atomic_write, fsync_dir
+from hapticwam.fileio import atomic_write, fsync_path
 
 STREAMS = tuple(schema.RATES)                      # robot, wrench, object, action, rgb, tactile
 REQUIRED_STREAMS = ("robot", "wrench", "action")   # every episode has these
@@ -90,7 +90,7 @@ def save_episode(path, arrays: dict[str, np.ndarray], meta: dict) -> str:
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     meta_json = canonical_meta_json(meta)
     atomic_write(path, lambda f: np.savez_compressed(f, meta=np.array(meta_json), **arrays))
-    fsync_dir(path.parent)
+    fsync_path(path.parent)
     return checksum_episode(arrays, json.loads(meta_json))
 
 

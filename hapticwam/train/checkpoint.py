@@ -34,6 +34,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from hapticwam.fileio import fsync_path
+
 CHECKPOINT_SCHEMA_VERSION = 1
 WEIGHTS = "weights.safetensors"
 CONFIG = "config.json"
@@ -87,16 +89,6 @@ def _read_json(path: Path, what: str) -> dict:
 
 
 # --- atomic directory writes ------------------------------------------------------------------
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _write_bytes_file(path: Path, write) -> None:
     with open(path, "wb") as f:
         write(f)
@@ -176,7 +168,7 @@ def _swap_in(tmp: Path, out_dir: Path) -> None:
             shutil.rmtree(old)
     else:
         os.rename(tmp, out_dir)
-    _fsync_path(out_dir.parent)
+    fsync_path(out_dir.parent)
 
 
 # --- save -------------------------------------------------------------------------------------
@@ -218,21 +210,21 @@ def save_checkpoint(out_dir, model: torch.nn.Module, kind: str, config: dict, no
     try:
         save_file(tensors, str(tmp / WEIGHTS),
                   metadata={"kind": kind, "schema_version": str(CHECKPOINT_SCHEMA_VERSION)})
-        _fsync_path(tmp / WEIGHTS)
+        fsync_path(tmp / WEIGHTS)
         _write_json(tmp / CONFIG, doc)
         _write_json(tmp / NORMALIZERS, norms)
         owned = {WEIGHTS, CONFIG, NORMALIZERS}
         if train_state is not None:
             (tmp / STATE_DIR).mkdir()
             _write_bytes_file(tmp / STATE_DIR / TRAIN_STATE, lambda f: torch.save(train_state, f))
-            _fsync_path(tmp / STATE_DIR)
+            fsync_path(tmp / STATE_DIR)
             owned.add(STATE_DIR)
         if out_dir.is_dir():
             _carry_over(out_dir, tmp, owned)
         elif out_dir.exists():
             raise CheckpointError(f"{out_dir}: exists and is not a directory; refusing to replace it")
         _set_default_modes(tmp)
-        _fsync_path(tmp)
+        fsync_path(tmp)
         _swap_in(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
