@@ -39,7 +39,10 @@ Pad frame: x along the 36 mm length, y along the 27 mm width, z the outward face
 * resultant wrench ``fx .. tz``: the force and torque the pad applies to the touching
   object(s), in the pad frame, torque about the face centre (so a squeeze gives fz > 0 and a
   held object's weight shows as a tangential force opposing gravity).  Exact (calibrated):
-  it is ``mj_contactForce`` summed over the pad geom's contacts.
+  it is ``mj_contactForce`` summed over the pad geom's contacts *on the sensing face*
+  (outward contact normal within :data:`FACE_CONE_DEG` of pad +z, see
+  :func:`pad_contact_wrench`); contacts on the back, the sides or the fingertip end of the
+  pad box hit the rigid housing and are not sensed.  ``fz >= 0`` always.
 * ``depth`` (mm): native penetration depth per taxel; ``mask = depth > depth_threshold``.
 * ``force_x, force_y, force_z`` (N per taxel): the resultant force distributed over the
   taxels in proportion to depth (Hertz-like pressure ~ indentation), then multiplied by a
@@ -83,6 +86,9 @@ from hapticwam.sim.gel import GelRenderer
 SKIN_GROUP = 5            # hidden geom group of the skin meshes (never render it)
 _SKIN_SCALE_Z = 1e-3      # plate mesh z scale; the taxels sit at z = -_SKIN_SCALE_Z of the skin geom
 _MIN_FORCE = 1e-9         # N; below this a pad counts as out of contact
+FACE_CONE_DEG = 45.0      # a contact whose outward normal is within this of the face normal
+                          # presses on the gel; others hit the back/sides (housing)
+FACE_COS = float(np.cos(np.radians(FACE_CONE_DEG)))
 
 # ----------------------------------------------------------------------------- model side
 
@@ -222,8 +228,22 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def pad_contact_wrench(model: mujoco.MjModel, data: mujoco.MjData, pad_geom: int,
-                       face_site: int) -> PadWrench:
-    """Sum ``mj_contactForce`` over the contacts of geom ``pad_geom``, in the pad frame."""
+                       face_site: int, face_cos: float = FACE_COS) -> PadWrench:
+    """Sum ``mj_contactForce`` over the *sensing-face* contacts of geom ``pad_geom``, pad frame.
+
+    The pad geom is a box, but only its outer face carries the gel.  A contact counts when
+    its normal, oriented out of the pad (towards the object), makes an angle of at most
+    ``arccos(face_cos)`` (default :data:`FACE_CONE_DEG`) with the face normal (pad +z):
+    then the object pushes the pad along -z, i.e. compresses the gel.  Contacts on the
+    back (outward normal ~ -z: the object pushes the finger towards its face, through the
+    rigid backing) and on the four sides / the fingertip end (normal ~ in the face plane,
+    e.g. the tip pushed into a box or the table) load the rigid housing, not the gel, and
+    are left out of the whole reading: force, torque, CoP and touching bodies.  Counting
+    them made ``fz`` negative (back) or gave it a spurious sign from the tilt and friction
+    of a tip contact.  With the cone at 45 deg a counted contact's own z force
+    ``f_n cos(a) + f_t . z`` is >= 0 for friction coefficients up to 1; the summed ``fz`` is
+    clamped at 0 on top of that (solver noise), so the normal force is never negative.
+    """
     nan_cop = np.full(2, np.nan)
     if not data.ncon:
         return PadWrench(np.zeros(6), nan_cop, {})
@@ -233,20 +253,26 @@ def pad_contact_wrench(model: mujoco.MjModel, data: mujoco.MjData, pad_geom: int
                           & (con.efc_address >= 0))                      # constrained contacts only
     if hits.size == 0:
         return PadWrench(np.zeros(6), nan_cop, {})
+    rot = data.site_xmat[face_site].reshape(3, 3)                        # columns: pad axes
+    frames = con.frame[hits].reshape(-1, 3, 3)                           # rows: normal, t1, t2
+    # the contact normal points from geom1 to geom2; out of the pad when the pad is geom1
+    pad_first = geoms[hits, 0] == pad_geom
+    sign = np.where(pad_first, 1.0, -1.0)
+    on_face = sign * (frames[:, 0] @ rot[:, 2]) >= face_cos             # sensing-face contacts
+    if not on_face.any():
+        return PadWrench(np.zeros(6), nan_cop, {})
+    hits, frames, pad_first, sign = hits[on_face], frames[on_face], pad_first[on_face], sign[on_face, None]
     res = np.zeros((hits.size, 6))
     for j, i in enumerate(hits):
         mujoco.mj_contactForce(model, data, int(i), res[j])
-    frames = con.frame[hits].reshape(-1, 3, 3)                           # rows: normal, t1, t2
     # the contact-frame force acts on geom2; the pad's force on the object:
-    pad_first = geoms[hits, 0] == pad_geom
-    sign = np.where(pad_first, 1.0, -1.0)[:, None]
     f_w = sign * np.einsum("nji,nj->ni", frames, res[:, :3])             # [n, 3] world
     t_w = sign * np.einsum("nji,nj->ni", frames, res[:, 3:])
     t_w[con.dim[hits] <= 3] = 0.0
-    rot = data.site_xmat[face_site].reshape(3, 3)                        # columns: pad axes
     r_w = con.pos[hits] - data.site_xpos[face_site]                      # [n, 3]
     f_p = f_w @ rot                                                      # [n, 3] pad frame
     force = f_p.sum(axis=0)
+    force[2] = max(force[2], 0.0)
     torque = (_cross(r_w, f_w) + t_w).sum(axis=0) @ rot
     fn = np.maximum(f_p[:, 2], 0.0)
     fn_sum = float(fn.sum())

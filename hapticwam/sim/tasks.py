@@ -96,8 +96,17 @@ def place_object(scene: Scene, data: mujoco.MjData, pose: StartPose) -> None:
     data.qvel[scene.object_dof:scene.object_dof + 6] = 0.0
 
 
-def pad_object_forces(scene: Scene, data: mujoco.MjData) -> np.ndarray:
-    """Normal force (N) between each pad and the object, (2,), from ``mj_contactForce``."""
+def pad_object_forces(scene: Scene, data: mujoco.MjData, face_only: bool = True) -> np.ndarray:
+    """Normal force (N) between each pad and the object, (2,), from ``mj_contactForce``.
+
+    ``face_only`` (default): only contacts on a pad's sensing face count -- outward contact
+    normal within :data:`hapticwam.sim.tactile.FACE_CONE_DEG` of the face normal, the rule of
+    the tactile sensor (:func:`hapticwam.sim.tactile.pad_contact_wrench`).  A fingertip end or
+    the back of a pad pushed into the object is not a grip: counted, two fingertips pressed
+    into a box read 130-320 N and scored it "held".  ``face_only=False`` counts every
+    pad-object contact (is the object touched / free at all).
+    """
+    from hapticwam.sim.tactile import FACE_COS
     out = np.zeros(2)
     n = data.ncon
     if n == 0:
@@ -108,7 +117,13 @@ def pad_object_forces(scene: Scene, data: mujoco.MjData) -> np.ndarray:
     for k in range(2):
         pad = scene.pad_geoms[k]
         hit = ((g[:, 0] == og) & (g[:, 1] == pad)) | ((g[:, 1] == og) & (g[:, 0] == pad))
+        face_z = data.site_xmat[scene.pad_sites[k]].reshape(3, 3)[:, 2]     # outward face normal
         for i in np.flatnonzero(hit):
+            if face_only:
+                # the contact normal points from geom1 to geom2: out of the pad when it is geom1
+                outward = data.contact.frame[i][:3] * (1.0 if g[i, 0] == pad else -1.0)
+                if float(outward @ face_z) < FACE_COS:
+                    continue
             mujoco.mj_contactForce(scene.model, data, int(i), f6)
             out[k] += f6[0]
     return out
@@ -150,7 +165,7 @@ class TaskMonitor:
         """Controller-rate update; returns the privileged per-pad normal forces (2,)."""
         f = pad_object_forces(self.scene, data)
         o = self.out
-        if f.max() > CONTACT_N:
+        if f.max() > CONTACT_N or pad_object_forces(self.scene, data, face_only=False).max() > CONTACT_N:
             o.touched = True
         both = bool(f.min() > CONTACT_N)
         o.held_s = o.held_s + dt if both else 0.0 if not o.lifted else o.held_s
@@ -169,8 +184,9 @@ class TaskMonitor:
     def tactile_tick(self, state: np.ndarray) -> None:
         """Sensor-based pinch peak: mean over fingers of the resultant force norm (N), counted
         only while both fingertips measure a normal force above ``CONTACT_N`` -- a pinch needs
-        two fingers; one pad pressed into the table or the bin (a failing policy's push, which
-        read 200-500 N) is not a pinch of the object."""
+        two fingers; one pad's face pressed onto the table or the bin is not a pinch of the
+        object (the sensor reads face contacts only, so fingertip ends pushed into a box read
+        nothing at all)."""
         state = np.nan_to_num(np.asarray(state, dtype=np.float64))
         if state[:, 2].min() <= CONTACT_N:
             return
@@ -184,7 +200,7 @@ class TaskMonitor:
         tgt = s.target
         inside = bool(np.all(np.abs(pos[:2] - tgt["center"]) < tgt["half"] - 0.005))
         low = bool(pos[2] < tgt["wall_top"] + OBJECTS[s.task]["size"][2] + 0.01)
-        free = bool(pad_object_forces(s, data).max() < CONTACT_N)
+        free = bool(pad_object_forces(s, data, face_only=False).max() < CONTACT_N)
         o.placed = inside and low and free and vel < 0.05
         held = o.held_s >= HOLD_S or o.lifted
         level = 3 if (o.placed and (o.lifted or held)) else 2 if o.lifted else 1 if held else 0

@@ -196,6 +196,66 @@ def test_slip_rises_when_the_object_slides_and_stays_low_in_a_static_hold():
     assert scores[-1] < 0.1 and scores[0] < slide.state[:, 9].max()
 
 
+def _pad_with_pushed_boxes(pushes: dict) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """A pad welded to the world (pad frame = world frame: face at z = 0, 4 mm thick below
+    it, +x end at x = 18 mm) and small boxes on slide joints pushed onto it, no gravity.
+
+    ``pushes`` maps ``"face"`` (box on the face, pushed along -z), ``"back"`` (under the
+    pad, pushed along +z) and ``"end"`` (against the +x end face, mid-thickness, pushed
+    along -x) to the push in N.
+    """
+    spec = mujoco.MjSpec()
+    spec.option.timestep = DT
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.gravity = [0.0, 0.0, 0.0]
+    add_tactile_pad(spec, spec.worldbody, "left", pos=[0, 0, 0], quat=[1, 0, 0, 0], grid=(8, 6))
+    add_tactile_pad(spec, spec.worldbody, "right", pos=[0, 0.2, 0], quat=[1, 0, 0, 0], grid=(8, 6))
+    layout = {   # centre, half size, push direction (= slide axis)
+        "face": ([-0.008, 0.0, 0.005 + 1e-4], [0.005, 0.005, 0.005], [0, 0, -1]),
+        "back": ([0.0, 0.0, -0.004 - 0.005 - 1e-4], [0.005, 0.005, 0.005], [0, 0, 1]),
+        "end": ([0.018 + 0.005 + 1e-4, 0.0, -0.002], [0.005, 0.005, 0.0015], [-1, 0, 0]),
+    }
+    for name in pushes:
+        pos, half, axis = layout[name]
+        body = spec.worldbody.add_body(name=name, pos=pos)
+        body.add_joint(name=f"{name}_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=axis)
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=half, mass=0.05, condim=4,
+                      solref=[0.004, 1.0])
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    for name, force in pushes.items():
+        data.xfrc_applied[model.body(name).id, :3] = force * np.asarray(layout[name][2], float)
+    mujoco.mj_step(model, data, nstep=250)
+    evaluate_sensors(model, data)
+    return model, data
+
+
+def test_only_the_sensing_face_counts_back_and_end_contacts_do_not():
+    """A press on the face reads its force; the pad's back and its end face are the rigid
+    housing, not the gel: contacts there neither add to nor subtract from the reading (they
+    used to: a push on the back read as a negative normal force)."""
+    model, data = _pad_with_pushed_boxes({"face": 4.0, "back": 12.0, "end": 12.0})
+    sensor = TactileSensor(model, grid=(8, 6), noise_std=0.0, bias=0.0)
+    r = sensor.read(model, data)
+    st = r.state[0]
+    assert st[2] == pytest.approx(4.0, rel=0.02), st[:3]           # the face press, positive
+    assert np.all(r.state[:, 2] >= 0.0)
+    np.testing.assert_allclose(st[[0, 1]], 0.0, atol=0.05)        # no end-face push in fx
+    np.testing.assert_allclose(st[7:9], [-0.008, 0.0], atol=1.5e-3)  # CoP under the face box
+    assert r.fields[0, 7].sum() == pytest.approx(st[2], rel=1e-4)
+    assert np.all(r.fields[0, 7] >= 0.0)
+    pw = pad_contact_wrench(model, data, model.geom("left_pad").id, model.site("left_face").id)
+    np.testing.assert_allclose(pw.wrench, st[:6], rtol=1e-5, atol=1e-6)
+    assert set(pw.bodies) == {model.body("face").id}
+    # back and end alone: out of contact, not a negative force
+    model, data = _pad_with_pushed_boxes({"back": 12.0, "end": 12.0})
+    r = TactileSensor(model, grid=(8, 6), noise_std=0.0, bias=0.0).read(model, data)
+    assert data.ncon > 0
+    assert not np.any(r.fields) and np.all(np.isnan(r.state[:, 7:9]))
+    pw = pad_contact_wrench(model, data, model.geom("left_pad").id, model.site("left_face").id)
+    assert not np.any(pw.wrench) and not pw.bodies
+
+
 def test_no_contact_gives_zero_fields_and_undefined_cop():
     rig = make_squeeze_rig(object="ellipsoid")
     rig.data.ctrl[list(rig.actuators)] = -0.02     # open the fingers: the object falls freely

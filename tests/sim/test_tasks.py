@@ -176,3 +176,35 @@ def test_pinch_peak_counts_only_two_finger_squeezes(waffles_env):
     state[1, 2] = -1.0
     mon.tactile_tick(state)                             # a later one-pad press leaves the peak alone
     assert mon.out.pinch_peak_n == pytest.approx(5.5)
+
+
+def test_fingertips_pushed_into_the_box_read_no_pad_force(waffles_env):
+    """A policy that pushes the closed fingertips down into the box (seed 101) drives the pads'
+    tip ends ~10 mm into it with a few hundred N.  The tip end is the pad's housing, not its
+    sensing face: the tactile resultant stays ~0 and never goes negative (it read fz = -44 N
+    on one pad and |f| ~ 300 N when every pad-box contact was summed)."""
+    env = waffles_env
+    env.reset(seed=101)
+    above = np.r_[env.privileged()["object_pos"][:2], 0.12]
+    aperture = 0.03                                        # well inside the 55 mm wide box
+    readings, pushed, gripped = [], [], []
+
+    def step_to(target):
+        d = np.clip(target - env.executor.target_pos, -0.05, 0.05)
+        env.step(np.r_[d, 0, 0, 0, aperture].astype(np.float32))
+        readings.append(env.tactile_last.state.copy())
+        pushed.append(tasks.pad_object_forces(env.scene, env.data, face_only=False))
+        gripped.append(tasks.pad_object_forces(env.scene, env.data))
+
+    for _ in range(10):
+        step_to(above)
+    for _ in range(7):
+        step_to(np.r_[above[:2], 0.02])                    # TCP target 20 mm above the table
+    state, pushed = np.array(readings), np.array(pushed)   # (T, 2, 11), (T, 2)
+    assert pushed.max() > 100.0                            # the tips really are pressed in
+    assert np.all(state[:, :, 2] >= 0.0), state[:, :, 2].min()
+    assert np.abs(state[:, :, :6]).max() < 1.0, np.abs(state[:, :, :3]).max()
+    # the task monitor's grip forces use the same face rule: touched, but neither held nor crushed
+    assert np.max(gripped) < tasks.CONTACT_N, np.max(gripped)
+    out = env.monitor.out
+    assert out.touched and out.held_s == 0.0 and not out.damaged
