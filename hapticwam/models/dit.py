@@ -37,6 +37,10 @@ from hapticwam.models.flow import RectifiedFlow
 # Frame times in latent steps of 1 s (4 video frames at 4 Hz); actions pack 4 steps at 10 Hz.
 ACTION_FRAME_S = L.ACTIONS_PER_FRAME / 10.0
 TIME_RESOLUTION = 10.0   # sin-cos positions are times in units of 0.1 s
+# inference (no autograd) takes the in-place block path (:meth:`DiTBlock._forward_inference`,
+# :func:`gelu_tanh_inference`) and reuses attention biases across Euler steps; False restores the
+# training-path forward under no_grad (the reference ``python -m hapticwam.bench replan`` times)
+FAST_INFERENCE = True
 
 
 @dataclass(frozen=True)
@@ -197,6 +201,18 @@ class CrossAttention(nn.Module):
         return self.proj(out.transpose(1, 2).reshape(B, N, W))                    # (B, N, W)
 
 
+_GELU_C0 = math.sqrt(2.0 / math.pi)
+_GELU_C1 = _GELU_C0 * 0.044715
+
+
+def gelu_tanh_inference(x: torch.Tensor) -> torch.Tensor:
+    """``gelu(x, approximate="tanh")`` = 0.5 x (1 + tanh(c0 x + c1 x^3)) by in-place ops on one new
+    buffer: the same function (to float rounding, ~5e-7) but about 1.7x faster on CPU than
+    torch's kernel at the DiT's sizes (``python -m hapticwam.bench replan``).  No autograd."""
+    u = torch.addcmul(torch.full((), _GELU_C0, dtype=x.dtype, device=x.device), x, x, value=_GELU_C1)
+    return u.mul_(x).tanh_().add_(1.0).mul_(x).mul_(0.5)
+
+
 class Mlp(nn.Module):
     def __init__(self, width: int, hidden: int):
         super().__init__()
@@ -205,7 +221,20 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden, width)
 
     def forward(self, x):
+        if FAST_INFERENCE and not torch.is_grad_enabled():    # inference: the in-place GELU
+            return self.fc2(gelu_tanh_inference(self.fc1(x)))
         return self.fc2(self.act(self.fc1(x)))
+
+
+_UNIT_AFFINE: dict = {}
+
+
+def _unit_affine(width: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    key = (width, dtype, device)
+    if key not in _UNIT_AFFINE:
+        _UNIT_AFFINE[key] = (torch.ones(width, dtype=dtype, device=device),
+                             torch.zeros(width, dtype=dtype, device=device))
+    return _UNIT_AFFINE[key]
 
 
 class DiTBlock(nn.Module):
@@ -227,12 +256,31 @@ class DiTBlock(nn.Module):
         B, F, T, W = x.shape
         mod = self.adaLN_modulation(c)[:, :, None].chunk(9, dim=-1)               # 9 x (B, F, 1, W)
         sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mod
+        if FAST_INFERENCE and not (torch.is_grad_enabled() or return_attn):
+            return self._forward_inference(x, mod, text, bias), None
         h, attn = self.attn(modulate(self.norm1(x), sh1, sc1).reshape(B, F * T, W), bias, return_attn)
         x = x + g1 * h.view(B, F, T, W)
         h = self.cross(modulate(self.norm2(x), sh2, sc2).reshape(B, F * T, W), text)
         x = x + g2 * h.view(B, F, T, W)
         x = x + g3 * self.mlp(modulate(self.norm3(x), sh3, sc3))
         return x, attn                                                            # (B, F, T, W)
+
+    def _forward_inference(self, x, mod, text, bias):
+        """The same function without autograd: modulation as one ``addcmul``, residual updates
+        in place on ``x`` (a tensor this block's caller owns)."""
+        B, F, T, W = x.shape
+        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mod
+        one, zero = _unit_affine(W, x.dtype, x.device)
+
+        def norm(y):  # = norm1/2/3(y): the affine kernel with unit weights is the faster one on CPU
+            return Fn.layer_norm(y, (W,), one, zero, self.norm1.eps)
+
+        h, _ = self.attn(torch.addcmul(sh1, norm(x), 1 + sc1).view(B, F * T, W), bias)
+        x.addcmul_(g1, h.view(B, F, T, W))
+        h = self.cross(torch.addcmul(sh2, norm(x), 1 + sc2).view(B, F * T, W), text)
+        x.addcmul_(g2, h.view(B, F, T, W))
+        x.addcmul_(g3, self.mlp(torch.addcmul(sh3, norm(x), 1 + sc3)))
+        return x                                                                  # (B, F, T, W)
 
 
 class FinalLayer(nn.Module):
@@ -267,6 +315,7 @@ class DiT(nn.Module):
         self.blocks = nn.ModuleList([DiTBlock(cfg) for _ in range(cfg.depth)])
         self.final_layer = FinalLayer(cfg)
         self._time_code_cache: dict = {}                                          # frame-time sin-cos codes
+        self._bias_cache: tuple | None = None                                     # see _cached_attn_biases
         self.initialize_weights()
 
     def initialize_weights(self):
@@ -312,6 +361,22 @@ class DiT(nn.Module):
         typ = self.type_embed(frame_types)                                        # (F, W)
         return self.pos_spatial[None] + (pos_t + typ)[:, None]                    # (F, T, W)
 
+    def _cached_attn_biases(self, B, N, attn_mask, key_bias, key_bias_scale, dtype, device):
+        """:meth:`_attn_biases`, reused without autograd while the same mask / key-bias tensors come
+        back unchanged (every Euler step of a replan passes the same ones).  The cache holds the
+        tensors themselves, so an identity match cannot be a freed tensor's recycled id."""
+        if torch.is_grad_enabled() or not FAST_INFERENCE:
+            self._bias_cache = None
+            return self._attn_biases(B, N, attn_mask, key_bias, key_bias_scale, dtype, device)
+        inputs = (attn_mask, key_bias, key_bias_scale)
+        versions = tuple(None if t is None else t._version for t in inputs) + (B, N, dtype, device)
+        hit = getattr(self, "_bias_cache", None)
+        if hit is not None and hit[1] == versions and all(a is b for a, b in zip(hit[0], inputs)):
+            return hit[2]
+        biases = self._attn_biases(B, N, attn_mask, key_bias, key_bias_scale, dtype, device)
+        self._bias_cache = (inputs, versions, biases)
+        return biases
+
     def _attn_biases(self, B, N, attn_mask, key_bias, key_bias_scale, dtype, device):
         """Per-block additive score terms, each (B|1, 1, N, N) or None."""
         base = None
@@ -351,7 +416,7 @@ class DiT(nn.Module):
         T, N = self.tokens_per_frame, F * self.tokens_per_frame
         x = self.patchify(frames) + self.embed_positions(frame_types)[None]       # (B, F, T, W)
         c = self.t_embedder(tau.reshape(-1)).view(B, F, self.width)               # (B, F, W)
-        biases = self._attn_biases(B, N, attn_mask, key_bias, key_bias_scale, x.dtype, x.device)
+        biases = self._cached_attn_biases(B, N, attn_mask, key_bias, key_bias_scale, x.dtype, x.device)
         attns = []
         for block, bias in zip(self.blocks, biases):
             x, attn = block(x, c, text, bias, return_attn)                        # (B, F, T, W)

@@ -177,3 +177,55 @@ def test_video_pretrain_loss_trains():
     assert sum(losses[-4:]) / 4 < 0.75 * losses[0]
     with pytest.raises(ValueError, match="latent frames"):
         video_pretrain_loss(model, latents[:, :3], text, flow)
+
+
+# --- the inference fast path (no autograd) ------------------------------------------------------
+
+def _reference_forward(model, *args, **kw):
+    """The training-path forward, evaluated without autograd (FAST_INFERENCE off)."""
+    from hapticwam.models import dit as D
+    D.FAST_INFERENCE = False
+    try:
+        with torch.no_grad():
+            return model(*args, **kw)
+    finally:
+        D.FAST_INFERENCE = True
+
+
+def test_gelu_tanh_inference_is_torchs_tanh_gelu():
+    from hapticwam.models.dit import gelu_tanh_inference
+    x = torch.linspace(-8, 8, 4001) * torch.ones(3, 1)
+    ref = torch.nn.functional.gelu(x, approximate="tanh")
+    torch.testing.assert_close(gelu_tanh_inference(x.clone()), ref, atol=2e-6, rtol=1e-6)
+    assert not torch.allclose(gelu_tanh_inference(x), torch.nn.functional.gelu(x), atol=1e-5)   # not erf-GELU
+
+
+def test_fast_inference_matches_training_path_with_mask_and_key_bias():
+    torch.manual_seed(0)
+    model = _randomize_zero_init(DiT(SMALL_TEST)).eval()
+    layout = L.Layout.student()
+    frames, tau, ft, text = _inputs(layout, B=3)
+    mask = L.structural_mask(layout, model.tokens_per_frame)
+    kb = torch.randn(3, layout.n_frames * model.tokens_per_frame)
+    scale = torch.tensor([0.5, -1.0, 2.0])
+    frames_before = frames.clone()
+    ref_v, ref_h = _reference_forward(model, frames, tau, ft, text, mask, kb, scale)
+    with torch.no_grad():
+        v, h = model(frames, tau, ft, text, mask, kb, scale)
+        assert torch.equal(frames, frames_before)                       # inputs are not written
+        torch.testing.assert_close(v, ref_v, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(h, ref_h, atol=1e-5, rtol=1e-5)
+        # the reused biases follow an in-place change of the key bias (version counter) ...
+        kb.mul_(-3.0)
+        v2, _ = model(frames, tau, ft, text, mask, kb, scale)
+        torch.testing.assert_close(v2, _reference_forward(model, frames, tau, ft, text, mask, kb, scale)[0],
+                                   atol=1e-5, rtol=1e-5)
+        assert not torch.allclose(v2, v, atol=1e-4)
+        # ... and a new key-bias tensor, and no key bias at all
+        v3, _ = model(frames, tau, ft, text, mask, torch.zeros_like(kb), scale)
+        torch.testing.assert_close(v3, _reference_forward(model, frames, tau, ft, text, mask)[0], atol=1e-5, rtol=1e-5)
+    # with autograd the training path runs and gradients flow
+    frames.requires_grad_(True)
+    v, _ = model(frames, tau, ft, text, mask, kb, scale)
+    v.square().mean().backward()
+    assert frames.grad is not None and frames.grad.abs().sum() > 0
