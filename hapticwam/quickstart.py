@@ -124,10 +124,13 @@ STAGES = [
 ]
 
 
-# Stages that step the simulator and replan with tiny networks: one torch thread is faster there
-# (`python -m hapticwam.bench replan`: student 300 ms with 1 thread vs 342 ms with 2, DP 47 vs
-# 96 ms); training stages use torch's default (teacher updates 1.46/s with 2 threads vs 0.90/s).
-ONE_THREAD_STAGES = ("tour", "collect", "validate", "rollouts", "evaluate", "ablate", "report")
+# Stages that only step the simulator (or write files) run torch on one thread; the training and
+# the replanning stages (rollouts, evaluate, ablate) use torch's default: on 2 idle cores the
+# student's replan takes 203 ms with 2 threads against 262 ms with 1 (4 candidates, 4 Euler steps,
+# `python -m hapticwam.bench replan`), three student rollouts 16.2-17.1 s against 21.2-22.2 s,
+# teacher updates 1.46/s against 0.90/s.  (An earlier measurement that favoured one thread was
+# taken with another job on the second core.)
+ONE_THREAD_STAGES = ("tour", "collect", "validate", "report")
 
 
 def stage_threads(name: str, default: int, env: dict | None = None) -> int:

@@ -15,9 +15,10 @@ def _fake_stages(seen):
 
 
 def test_stage_threads_policy():
-    assert qs.stage_threads("evaluate", 4, env={}) == 1
+    assert qs.stage_threads("collect", 4, env={}) == 1
     assert qs.stage_threads("teacher", 4, env={}) == 4
-    assert qs.stage_threads("evaluate", 4, env={"OMP_NUM_THREADS": "2"}) == 4   # the user's choice wins
+    assert qs.stage_threads("evaluate", 4, env={}) == 4                         # replanning: 2 threads are faster
+    assert qs.stage_threads("collect", 4, env={"OMP_NUM_THREADS": "2"}) == 4    # the user's choice wins
     assert set(qs.ONE_THREAD_STAGES) <= {n for n, _ in qs.STAGES}
 
 
@@ -32,7 +33,7 @@ def test_quickstart_runs_stages_resumes_and_sums_every_run(tmp_path, monkeypatch
     first = json.loads((tmp_path / "stages" / "teacher.json").read_text())
     assert first["ok"] == "teacher" and first["torch_threads"] == default and first["seconds"] >= 0
     assert qs.quickstart(tmp_path, "ci") == 0                       # resumes: only evaluate runs
-    assert seen[2:] == [("evaluate", 1)]
+    assert seen[2:] == [("evaluate", default)]
     summary = json.loads((tmp_path / "quickstart.json").read_text())
     assert set(summary["stage_s"]) == {"evaluate"}
     assert set(summary["stage_s_all_runs"]) == {"collect", "teacher", "evaluate"}

@@ -12,12 +12,17 @@ Models: the checkpoints in ``--checkpoints`` (``teacher/``, ``student/``) when p
 randomly initialised model of ``--size`` (default tiny: DiT width 128, 6 blocks) and its student
 (:func:`hapticwam.models.wam.student_from_teacher`); random weights cost the same time.  When
 :mod:`hapticwam.models.diffusion_policy` exists its tiny ``predict_action_chunk`` is timed in the
-same run (``dp_ms_median``), and the student once more with the unmerged LoRA forward
-(``student_unmerged_lora_ms_median``, ``student_merge_speedup``: the merged-weight inference path
-of :mod:`hapticwam.models.lora` against the two-path one).
+same run (``dp_ms_median``).  References for the student, same run: the training-path DiT
+forward under no_grad (``student_plain_ms_median``; ``student_fast_path_speedup`` is the in-place
+inference path of :mod:`hapticwam.models.dit` against it) and, on top of that, the unmerged
+two-path LoRA forward (``student_unmerged_lora_ms_median``, ``student_merge_speedup``).  With
+``--compile`` both models are timed again with compiled DiT kernels
+(:mod:`hapticwam.models.compiled`: ``*_compiled_ms_median``, ``*_compile_s``).
 
+``--flow-steps`` defaults to the models' configured ``flow_steps`` (what deployment uses).
 Targets (reported, never asserted): student <= 100 ms median on 2 CPU cores at tiny size with 4
-candidates (``student_within_target``) and not slower than DP (``student_not_slower_than_dp``).
+candidates (``student_within_target``) and not slower than DP (``student_not_slower_than_dp``);
+the same two for the compiled student.
 """
 from __future__ import annotations
 
@@ -88,7 +93,8 @@ def add_parser(sub, parents) -> argparse.ArgumentParser:
     p = sub.add_parser("replan", parents=parents, help="HapticWAM teacher/student (and DP) replan latency",
                        description=__doc__.splitlines()[0])
     p.add_argument("--candidates", type=int, default=4, help="candidate chunks per replan (default 4)")
-    p.add_argument("--flow-steps", type=int, default=10, help="Euler steps per replan (default 10)")
+    p.add_argument("--flow-steps", type=int, default=None,
+                   help="Euler steps per replan (default: the models' configured flow_steps)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--n", type=int, default=12, help="timed replans per model (default 12, at least 10)")
     p.add_argument("--warmup", type=int, default=2, help="untimed replans after the first (default 2)")
@@ -96,38 +102,63 @@ def add_parser(sub, parents) -> argparse.ArgumentParser:
     p.add_argument("--checkpoints", default=str(DEFAULT_CKPTS),
                    help="directory with teacher/ and student/ checkpoints to time instead (when present)")
     p.add_argument("--no-dp", action="store_true", help="skip the Diffusion Policy measurement")
+    p.add_argument("--compile", action="store_true",
+                   help="also time both models with compiled DiT kernels (PolicyConfig.compile; "
+                        "tens of seconds to compile each)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     return p
 
 
+def _timed(result: dict, name: str, policy, obs, args) -> None:
+    first, ms = replan_times_ms(policy, obs, args.n, args.warmup)
+    result.update({f"{name}_ms_median": float(np.median(ms)), f"{name}_ms_p90": float(np.percentile(ms, 90)),
+                   f"{name}_first_ms": first, f"{name}_ms": ms})
+
+
 def run(args) -> dict:
+    from hapticwam.models import dit as dit_mod
     from hapticwam.models import lora
     from hapticwam.policy.config import PolicyConfig
     from hapticwam.policy.replan import HapticWAMPolicy
     if args.n < 10:
         raise SystemExit(f"bench replan: --n must be >= 10 (medians over at least 10 replans), got {args.n}")
+    if args.flow_steps is not None and args.flow_steps < 1:
+        raise SystemExit(f"bench replan: --flow-steps must be >= 1, got {args.flow_steps}")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     teacher, student, source = build_models(args.size, args.checkpoints)
-    cfg = PolicyConfig(n_candidates=args.candidates, flow_steps=args.flow_steps)
+    steps = args.flow_steps or student.cfg.flow_steps
+    cfg = PolicyConfig(n_candidates=args.candidates, flow_steps=steps)
     obs = example_obs()
-    result = {"candidates": args.candidates, "flow_steps": args.flow_steps, "threads": torch.get_num_threads(),
+    result = {"candidates": args.candidates, "flow_steps": steps, "threads": torch.get_num_threads(),
               "models": source, "device": args.device, "n": args.n, "warmup": args.warmup}
     for name, model in (("teacher", teacher), ("student", student)):
         model = model.to(args.device)
-        first, ms = replan_times_ms(HapticWAMPolicy(model, cfg), obs, args.n, args.warmup)
-        result.update({f"{name}_ms_median": float(np.median(ms)), f"{name}_ms_p90": float(np.percentile(ms, 90)),
-                       f"{name}_first_ms": first, f"{name}_ms": ms,
-                       f"{name}_params": model.report_params()[1],
+        _timed(result, name, HapticWAMPolicy(model, cfg), obs, args)
+        result.update({f"{name}_params": model.report_params()[1],
                        f"{name}_dit": dataclasses.asdict(model.backbone.cfg)})
-    # reference: the same student replan with the unmerged (two-path) LoRA forward
-    lora.MERGE_AT_INFERENCE = False
+    # references, the same student replan: the training-path DiT forward under no_grad (no
+    # in-place inference path), and the unmerged (two-path) LoRA forward on top of that
+    dit_mod.FAST_INFERENCE = False
     try:
-        _, ms = replan_times_ms(HapticWAMPolicy(student, cfg), obs, args.n, args.warmup)
+        _timed(result, "student_plain", HapticWAMPolicy(student, cfg), obs, args)
+        lora.MERGE_AT_INFERENCE = False
+        try:
+            _timed(result, "student_unmerged_lora", HapticWAMPolicy(student, cfg), obs, args)
+        finally:
+            lora.MERGE_AT_INFERENCE = True
     finally:
-        lora.MERGE_AT_INFERENCE = True
-    result["student_unmerged_lora_ms_median"] = float(np.median(ms))
-    result["student_merge_speedup"] = result["student_unmerged_lora_ms_median"] / result["student_ms_median"]
+        dit_mod.FAST_INFERENCE = True
+    result["student_fast_path_speedup"] = result["student_plain_ms_median"] / result["student_ms_median"]
+    result["student_merge_speedup"] = result["student_unmerged_lora_ms_median"] / result["student_plain_ms_median"]
+    if args.compile:
+        ccfg = cfg.replace(compile=True)
+        for name, model in (("teacher", teacher), ("student", student)):
+            pol = HapticWAMPolicy(model, ccfg)
+            result[f"{name}_compile_s"] = pol.compiled.warmup_s
+            _timed(result, f"{name}_compiled", pol, obs, args)
+            result[f"{name}_compiled_calls"] = dict(pol.compiled.calls)
+        result["student_compiled_speedup"] = result["student_ms_median"] / result["student_compiled_ms_median"]
     if not args.no_dp and importlib.util.find_spec("hapticwam.models.diffusion_policy") is not None:
         from hapticwam.bench.dp import chunk_times_ms
         from hapticwam.models.diffusion_policy import DiffusionPolicy, dp_config
@@ -137,8 +168,11 @@ def run(args) -> dict:
         result.update(dp_ms_median=float(np.median(ms)), dp_ms_p90=float(np.percentile(ms, 90)), dp_ms=ms,
                       dp_num_inference_steps=dp.cfg.num_inference_steps, dp_params=dp.report_params()[1])
     result["target_ms"] = TARGET_MS
-    result["student_within_target"] = bool(result["student_ms_median"] <= TARGET_MS)
-    if "dp_ms_median" in result:
-        result["student_not_slower_than_dp"] = bool(result["student_ms_median"] <= result["dp_ms_median"])
+    for key in ("student", "student_compiled"):
+        if f"{key}_ms_median" not in result:
+            continue
+        result[f"{key}_within_target"] = bool(result[f"{key}_ms_median"] <= TARGET_MS)
+        if "dp_ms_median" in result:
+            result[f"{key}_not_slower_than_dp"] = bool(result[f"{key}_ms_median"] <= result["dp_ms_median"])
     result["torch"] = torch.__version__
     return result

@@ -221,8 +221,8 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden, width)
 
     def forward(self, x):
-        if FAST_INFERENCE and not torch.is_grad_enabled():    # inference: the in-place GELU
-            return self.fc2(gelu_tanh_inference(self.fc1(x)))
+        if FAST_INFERENCE and not torch.is_grad_enabled() and not torch.compiler.is_compiling():
+            return self.fc2(gelu_tanh_inference(self.fc1(x)))              # inference: in-place GELU
         return self.fc2(self.act(self.fc1(x)))
 
 
@@ -253,11 +253,16 @@ class DiTBlock(nn.Module):
 
     def forward(self, x, c, text, bias=None, return_attn=False):
         # x (B, F, T, W) tokens; c (B, F, W) per-frame conditioning; text (B, L, text_dim)
-        B, F, T, W = x.shape
         mod = self.adaLN_modulation(c)[:, :, None].chunk(9, dim=-1)               # 9 x (B, F, 1, W)
-        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mod
         if FAST_INFERENCE and not (torch.is_grad_enabled() or return_attn):
             return self._forward_inference(x, mod, text, bias), None
+        return self.forward_reference(x, mod, text, bias, return_attn)
+
+    def forward_reference(self, x, mod, text, bias=None, return_attn=False):
+        """The block as written (training path; what :mod:`hapticwam.models.compiled` traces);
+        ``mod``: the nine ``(B, F, 1, W)`` adaLN chunks."""
+        B, F, T, W = x.shape
+        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mod
         h, attn = self.attn(modulate(self.norm1(x), sh1, sc1).reshape(B, F * T, W), bias, return_attn)
         x = x + g1 * h.view(B, F, T, W)
         h = self.cross(modulate(self.norm2(x), sh2, sc2).reshape(B, F * T, W), text)

@@ -98,6 +98,8 @@ class PolicyConfig:
     zero_contact: bool = False         # ablation: zero contact package during sampling
     zero_acc: bool = False             # ablation: zero ACC previous-package input
     seed: int = 0                      # sampling noise seed (reset(seed) overrides it)
+    compile: bool = False              # compiled DiT kernels for the K-candidate sample (tens of
+                                       # seconds to build; hapticwam.models.compiled)
 
     def __post_init__(self):
         _check(isinstance(self.n_candidates, int) and self.n_candidates >= 1, "n_candidates",
@@ -127,7 +129,7 @@ class PolicyConfig:
                f"must be an integer in [1, {CHUNK}], got {self.continuity_steps!r}")
         for name in ("continuity_pos_m", "continuity_rot_rad", "continuity_grip_m"):
             _check(getattr(self, name) > 0.0, name, f"must be > 0, got {getattr(self, name)}")
-        for name in ("veto", "zero_contact", "zero_acc"):
+        for name in ("veto", "zero_contact", "zero_acc", "compile"):
             _check(isinstance(getattr(self, name), bool), name, f"must be a bool, got {getattr(self, name)!r}")
         _check(isinstance(self.seed, int) and not isinstance(self.seed, bool), "seed",
                f"must be an integer, got {self.seed!r}")

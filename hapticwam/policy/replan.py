@@ -13,7 +13,9 @@ continuity with the remainder of the previous plan, applies the contact-probabil
 and picks the playback length from the predicted uncertainty (rules and their reasons:
 :mod:`hapticwam.policy.config`).  The chosen candidate's packed contact package becomes the next
 replan's ``prev_package`` (ACC input); at the first replan it is None and the model self-generates
-one.  Every replan leaves a :class:`ReplanRecord` in ``policy.records``.
+one.  Every replan leaves a :class:`ReplanRecord` in ``policy.records``.  ``PolicyConfig.compile``
+runs the K-candidate sample on compiled DiT kernels (:mod:`hapticwam.models.compiled`, built when
+the policy is constructed).
 
 Observation: an environment observation dict (``hapticwam.sim.env``: ``rgb``, ``robot_state``,
 ``wrench_hist``, ``t``, ``task`` and, for the teacher, ``gel``, ``fields``, ``fields_prev``,
@@ -137,6 +139,10 @@ class HapticWAMPolicy:
         self.cfg = cfg or PolicyConfig(n_candidates=model.cfg.n_candidates, flow_steps=model.cfg.flow_steps)
         self.kind = "student" if model.student else "teacher"
         self.ckpt = ckpt
+        self.compiled = None                          # CompiledBackbone when cfg.compile
+        if self.cfg.compile:
+            from hapticwam.models.compiled import CompiledBackbone
+            self.compiled = CompiledBackbone(self.model, batch=self.cfg.n_candidates)
         self.reset()
 
     def describe(self) -> dict:
@@ -174,7 +180,7 @@ class HapticWAMPolicy:
         first = self._prev_package is None
         out = self.model.sample(obs_to_batch([obs]), n_candidates=K, n_steps=cfg.flow_steps,
                                 prev_package=self._prev_package, zero_contact=cfg.zero_contact,
-                                zero_acc=cfg.zero_acc, generator=self._generator)
+                                zero_acc=cfg.zero_acc, generator=self._generator, backbone=self.compiled)
         actions = out.actions[0].float().cpu().numpy().astype(np.float32)      # (K, 16, 7)
         event_probs = out.event_probs[0].float().cpu().numpy()                 # (K, 3, 5)
         log_sigma = out.log_sigma[0].float().cpu().numpy()                     # (K, 3, 7)

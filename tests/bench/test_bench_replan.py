@@ -1,11 +1,11 @@
 import json
 
 from hapticwam.bench.__main__ import main
-from hapticwam.models import lora
+from hapticwam.models import dit, lora
 
 KEYS = ("teacher_ms_median", "student_ms_median", "candidates", "flow_steps", "dp_ms_median",
         "student_unmerged_lora_ms_median", "student_merge_speedup", "student_within_target",
-        "student_not_slower_than_dp", "target_ms")
+        "student_not_slower_than_dp", "target_ms", "student_plain_ms_median", "student_fast_path_speedup")
 
 
 def test_bench_replan_random_tiny_models(tmp_path):
@@ -17,9 +17,12 @@ def test_bench_replan_random_tiny_models(tmp_path):
         assert k in r, k
     assert (r["candidates"], r["flow_steps"], r["threads"]) == (2, 1, 1)
     assert r["models"].startswith("random")
-    for k in ("teacher_ms_median", "student_ms_median", "dp_ms_median", "student_unmerged_lora_ms_median"):
+    for k in ("teacher_ms_median", "student_ms_median", "dp_ms_median", "student_unmerged_lora_ms_median",
+              "student_plain_ms_median"):
         assert r[k] > 0, k
     assert len(r["student_ms"]) == 10
     assert r["student_within_target"] == (r["student_ms_median"] <= r["target_ms"])
     assert r["student_not_slower_than_dp"] == (r["student_ms_median"] <= r["dp_ms_median"])
-    assert lora.MERGE_AT_INFERENCE is True            # the reference measurement restores the switch
+    assert lora.MERGE_AT_INFERENCE is True            # the reference measurements restore the switches
+    assert dit.FAST_INFERENCE is True
+    assert "student_compiled_ms_median" not in r      # only with --compile

@@ -260,6 +260,6 @@ def test_action_frames_are_relative_to_the_last_executed_action(backbone, batch)
     torch.testing.assert_close(unpacked + ref, b["actions"], atol=1e-6, rtol=0)
     # a sampler that returns all-zero frames gives exactly the repeat-last-action chunk
     zeros_h = torch.zeros(4 * 2, 3, model.backbone.tokens_per_frame, model.backbone.width)
-    model.integrate = lambda obs, acc, noise, n, zero_contact=False: (torch.zeros_like(noise), zeros_h[:noise.shape[0]])
+    model.integrate = lambda obs, acc, noise, n, zero_contact=False, backbone=None: (torch.zeros_like(noise), zeros_h[:noise.shape[0]])
     out = model.sample(batch, n_candidates=2, n_steps=2, prev_package=torch.zeros(4, 3, 16, 8, 8))
     assert torch.equal(out.actions, ref[:, None].expand(4, 2, 16, 7))
