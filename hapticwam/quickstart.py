@@ -178,7 +178,7 @@ def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[s
                "torch_threads": threads, "stage_s_all_runs": every,
                "stage_s_total": sum(every.values()),
                "peak_rss_mb": peak_mb, "peak_rss_children_mb": peak_children_mb}
-    (out / "quickstart.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "quickstart.json", summary, indent=1)
     print("\nDone. Outputs:")
     for label, rel in (("rig tour plots", "tour"), ("dataset + outcomes.md", "dataset"),
                        ("backbone report", "backbone/report.json"), ("teacher report", "teacher/report.json"),

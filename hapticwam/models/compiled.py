@@ -54,8 +54,8 @@ class _FrozenDiT(nn.Module):
         self.dit = merged_copy(dit)
         with torch.no_grad():
             pos = self.dit.embed_positions(frame_types)                            # (F, T, W)
-            base = torch.zeros(attn_mask.shape, dtype=pos.dtype, device=pos.device)
-            base = base.masked_fill(~attn_mask, float("-inf"))[None, None]         # (1, 1, N, N)
+            N = attn_mask.shape[0]
+            base = self.dit._attn_biases(1, N, attn_mask, None, None, pos.dtype, pos.device)[0]  # (1, 1, N, N)
         self.register_buffer("pos", pos, persistent=False)
         self.register_buffer("mask_bias", base, persistent=False)
 
@@ -66,8 +66,7 @@ class _FrozenDiT(nn.Module):
         c = d.t_embedder(tau.reshape(-1)).view(B, F, d.width)                      # (B, F, W)
         kb = key_bias[:, None, None, :]                                            # (B, 1, 1, N)
         for l, block in enumerate(d.blocks):
-            mod = block.adaLN_modulation(c)[:, :, None].chunk(9, dim=-1)
-            x, _ = block.forward_reference(x, mod, text, self.mask_bias + key_bias_scale[l] * kb)
+            x, _ = block.forward_reference(x, block.modulation(c), text, self.mask_bias + key_bias_scale[l] * kb)
         return d.unpatchify(d.final_layer(x, c)), x                                # velocity, hidden
 
 
@@ -107,15 +106,12 @@ class CompiledBackbone:
         with torch.no_grad():
             self._call(*args)
         self.warmup_s = time.perf_counter() - t0
-        self.calls["compiled"] -= 1
         return self.warmup_s
 
     def _call(self, frames, tau, text, key_bias, key_bias_scale):
         import torch._inductor.config as inductor_config
         with inductor_config.patch(freezing=True):
-            out = self._fn(frames, tau, text, key_bias, key_bias_scale)
-        self.calls["compiled"] += 1
-        return out
+            return self._fn(frames, tau, text, key_bias, key_bias_scale)
 
     def __call__(self, frames, tau, frame_types, text, attn_mask=None, key_bias=None, key_bias_scale=None,
                  return_attn=False):
@@ -130,4 +126,5 @@ class CompiledBackbone:
             self.calls["eager"] += 1
             return self.eager(frames, tau, frame_types, text, attn_mask=attn_mask, key_bias=key_bias,
                               key_bias_scale=key_bias_scale, return_attn=return_attn)
+        self.calls["compiled"] += 1
         return self._call(frames, tau, text, key_bias, key_bias_scale)

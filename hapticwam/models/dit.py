@@ -253,10 +253,13 @@ class DiTBlock(nn.Module):
 
     def forward(self, x, c, text, bias=None, return_attn=False):
         # x (B, F, T, W) tokens; c (B, F, W) per-frame conditioning; text (B, L, text_dim)
-        mod = self.adaLN_modulation(c)[:, :, None].chunk(9, dim=-1)               # 9 x (B, F, 1, W)
+        mod = self.modulation(c)
         if FAST_INFERENCE and not (torch.is_grad_enabled() or return_attn):
             return self._forward_inference(x, mod, text, bias), None
         return self.forward_reference(x, mod, text, bias, return_attn)
+
+    def modulation(self, c):  # (B, F, W) -> 9 x (B, F, 1, W): shift, scale, gate of SA, CA, MLP
+        return self.adaLN_modulation(c)[:, :, None].chunk(9, dim=-1)
 
     def forward_reference(self, x, mod, text, bias=None, return_attn=False):
         """The block as written (training path; what :mod:`hapticwam.models.compiled` traces);

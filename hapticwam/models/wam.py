@@ -335,8 +335,9 @@ class HapticWAM(nn.Module):
         kb = ks = None
         if acc_out is not None:
             kb, ks = acc_out.key_bias, acc_out.key_bias_scale
-        v, hidden = (backbone or self.backbone)(frames, tau_f.to(frames.dtype), self.frame_types, obs.text,
-                                                attn_mask=self.attn_mask, key_bias=kb, key_bias_scale=ks)
+        net = self.backbone if backbone is None else backbone
+        v, hidden = net(frames, tau_f.to(frames.dtype), self.frame_types, obs.text,
+                        attn_mask=self.attn_mask, key_bias=kb, key_bias_scale=ks)
         c = self.n_obs + L.N_VIDEO
         return v[:, self.n_obs:], hidden[:, c:c + L.N_CONTACT]
 

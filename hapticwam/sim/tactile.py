@@ -227,6 +227,18 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
+def on_sensing_face(data: mujoco.MjData, contacts: np.ndarray, pad_geom: int, face_site: int,
+                    face_cos: float = FACE_COS) -> np.ndarray:
+    """``(n,)`` bool: which of the contacts ``contacts`` (indices into ``data.contact``, each
+    involving geom ``pad_geom``) lie on the pad's sensing face -- the contact normal, oriented
+    out of the pad, within ``arccos(face_cos)`` of the face normal (pad +z of ``face_site``)."""
+    contacts = np.asarray(contacts, dtype=np.int64)
+    # the contact normal points from geom1 to geom2: out of the pad when the pad is geom1
+    sign = np.where(data.contact.geom[contacts, 0] == pad_geom, 1.0, -1.0)
+    normals = data.contact.frame[contacts, :3]                           # (n, 3) world
+    return sign * (normals @ data.site_xmat[face_site].reshape(3, 3)[:, 2]) >= face_cos
+
+
 def pad_contact_wrench(model: mujoco.MjModel, data: mujoco.MjData, pad_geom: int,
                        face_site: int, face_cos: float = FACE_COS) -> PadWrench:
     """Sum ``mj_contactForce`` over the *sensing-face* contacts of geom ``pad_geom``, pad frame.
@@ -253,22 +265,20 @@ def pad_contact_wrench(model: mujoco.MjModel, data: mujoco.MjData, pad_geom: int
                           & (con.efc_address >= 0))                      # constrained contacts only
     if hits.size == 0:
         return PadWrench(np.zeros(6), nan_cop, {})
-    rot = data.site_xmat[face_site].reshape(3, 3)                        # columns: pad axes
-    frames = con.frame[hits].reshape(-1, 3, 3)                           # rows: normal, t1, t2
-    # the contact normal points from geom1 to geom2; out of the pad when the pad is geom1
-    pad_first = geoms[hits, 0] == pad_geom
-    sign = np.where(pad_first, 1.0, -1.0)
-    on_face = sign * (frames[:, 0] @ rot[:, 2]) >= face_cos             # sensing-face contacts
-    if not on_face.any():
+    hits = hits[on_sensing_face(data, hits, pad_geom, face_site, face_cos)]
+    if hits.size == 0:
         return PadWrench(np.zeros(6), nan_cop, {})
-    hits, frames, pad_first, sign = hits[on_face], frames[on_face], pad_first[on_face], sign[on_face, None]
     res = np.zeros((hits.size, 6))
     for j, i in enumerate(hits):
         mujoco.mj_contactForce(model, data, int(i), res[j])
+    frames = con.frame[hits].reshape(-1, 3, 3)                           # rows: normal, t1, t2
     # the contact-frame force acts on geom2; the pad's force on the object:
+    pad_first = geoms[hits, 0] == pad_geom
+    sign = np.where(pad_first, 1.0, -1.0)[:, None]
     f_w = sign * np.einsum("nji,nj->ni", frames, res[:, :3])             # [n, 3] world
     t_w = sign * np.einsum("nji,nj->ni", frames, res[:, 3:])
     t_w[con.dim[hits] <= 3] = 0.0
+    rot = data.site_xmat[face_site].reshape(3, 3)                        # columns: pad axes
     r_w = con.pos[hits] - data.site_xpos[face_site]                      # [n, 3]
     f_p = f_w @ rot                                                      # [n, 3] pad frame
     force = f_p.sum(axis=0)

@@ -99,34 +99,36 @@ def place_object(scene: Scene, data: mujoco.MjData, pose: StartPose) -> None:
 def pad_object_forces(scene: Scene, data: mujoco.MjData, face_only: bool = True) -> np.ndarray:
     """Normal force (N) between each pad and the object, (2,), from ``mj_contactForce``.
 
-    ``face_only`` (default): only contacts on a pad's sensing face count -- outward contact
-    normal within :data:`hapticwam.sim.tactile.FACE_CONE_DEG` of the face normal, the rule of
-    the tactile sensor (:func:`hapticwam.sim.tactile.pad_contact_wrench`).  A fingertip end or
-    the back of a pad pushed into the object is not a grip: counted, two fingertips pressed
-    into a box read 130-320 N and scored it "held".  ``face_only=False`` counts every
+    ``face_only`` (default): only contacts on a pad's sensing face count
+    (:func:`hapticwam.sim.tactile.on_sensing_face`, the rule of the tactile sensor).  A fingertip
+    end or the back of a pad pushed into the object is not a grip: counted, two fingertips
+    pressed into a box read 130-320 N and scored it "held".  ``face_only=False`` counts every
     pad-object contact (is the object touched / free at all).
     """
-    from hapticwam.sim.tactile import FACE_COS
-    out = np.zeros(2)
-    n = data.ncon
-    if n == 0:
-        return out
+    face, every = pad_object_contact_forces(scene, data)
+    return face if face_only else every
+
+
+def pad_object_contact_forces(scene: Scene, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+    """``(face, every)``: :func:`pad_object_forces` with and without ``face_only``, in one pass."""
+    from hapticwam.sim.tactile import on_sensing_face
+    face, every = np.zeros(2), np.zeros(2)
+    if data.ncon == 0:
+        return face, every
     g = data.contact.geom                                                    # (n, 2)
     og = scene.object_geom
     f6 = np.zeros(6)
     for k in range(2):
         pad = scene.pad_geoms[k]
-        hit = ((g[:, 0] == og) & (g[:, 1] == pad)) | ((g[:, 1] == og) & (g[:, 0] == pad))
-        face_z = data.site_xmat[scene.pad_sites[k]].reshape(3, 3)[:, 2]     # outward face normal
-        for i in np.flatnonzero(hit):
-            if face_only:
-                # the contact normal points from geom1 to geom2: out of the pad when it is geom1
-                outward = data.contact.frame[i][:3] * (1.0 if g[i, 0] == pad else -1.0)
-                if float(outward @ face_z) < FACE_COS:
-                    continue
+        hit = np.flatnonzero(((g[:, 0] == og) & (g[:, 1] == pad)) | ((g[:, 1] == og) & (g[:, 0] == pad)))
+        if hit.size == 0:
+            continue
+        for i, sensed in zip(hit, on_sensing_face(data, hit, pad, scene.pad_sites[k])):
             mujoco.mj_contactForce(scene.model, data, int(i), f6)
-            out[k] += f6[0]
-    return out
+            every[k] += f6[0]
+            if sensed:
+                face[k] += f6[0]
+    return face, every
 
 
 @dataclass
@@ -163,9 +165,9 @@ class TaskMonitor:
 
     def tick(self, data: mujoco.MjData, t: float, dt: float) -> np.ndarray:
         """Controller-rate update; returns the privileged per-pad normal forces (2,)."""
-        f = pad_object_forces(self.scene, data)
+        f, every = pad_object_contact_forces(self.scene, data)
         o = self.out
-        if f.max() > CONTACT_N or pad_object_forces(self.scene, data, face_only=False).max() > CONTACT_N:
+        if every.max() > CONTACT_N:
             o.touched = True
         both = bool(f.min() > CONTACT_N)
         o.held_s = o.held_s + dt if both else 0.0 if not o.lifted else o.held_s
