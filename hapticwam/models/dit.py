@@ -378,7 +378,7 @@ class DiT(nn.Module):
             return self._attn_biases(B, N, attn_mask, key_bias, key_bias_scale, dtype, device)
         inputs = (attn_mask, key_bias, key_bias_scale)
         versions = tuple(None if t is None else t._version for t in inputs) + (B, N, dtype, device)
-        hit = getattr(self, "_bias_cache", None)
+        hit = self._bias_cache
         if hit is not None and hit[1] == versions and all(a is b for a, b in zip(hit[0], inputs)):
             return hit[2]
         biases = self._attn_biases(B, N, attn_mask, key_bias, key_bias_scale, dtype, device)

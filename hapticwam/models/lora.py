@@ -39,7 +39,7 @@ class LoRALinear(nn.Module):
         self.lora_A = nn.Parameter(torch.empty(rank, base.in_features, dtype=p.dtype, device=p.device))
         self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank, dtype=p.dtype, device=p.device))
         nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
-        self._merged: tuple | None = None          # (key, merged weight), see merged_weight()
+        self._merged: tuple | None = None          # (tensors, versions, merged weight), see merged_weight()
 
     @property
     def in_features(self) -> int:
@@ -58,13 +58,17 @@ class LoRALinear(nn.Module):
 
     def merged_weight(self) -> torch.Tensor:
         """``W + (alpha / r) B A`` (out, in), cached until any of the three tensors changes
-        (their version counters; in-place EMA updates and ``load_state_dict`` bump them)."""
-        key = (id(self.lora_A), id(self.lora_B), id(self.base.weight), self.lora_A._version,
-               self.lora_B._version, self.base.weight._version, self.base.weight.device, self.base.weight.dtype)
-        if self._merged is None or self._merged[0] != key:
+        (their version counters; in-place EMA updates and ``load_state_dict`` bump them) or is
+        replaced (the cache holds the tensors, so a freed tensor's recycled id cannot match)."""
+        tensors = (self.lora_A, self.lora_B, self.base.weight)
+        # device / dtype too: Module.to() swaps .data without bumping the version
+        versions = tuple((t._version, t.device, t.dtype) for t in tensors)
+        hit = self._merged
+        if hit is None or hit[1] != versions or not all(a is b for a, b in zip(hit[0], tensors)):
             with torch.no_grad():
-                self._merged = (key, self.base.weight + self.delta_weight().to(self.base.weight.dtype))
-        return self._merged[1]
+                merged = self.base.weight + self.delta_weight().to(self.base.weight.dtype)
+            self._merged = hit = (tensors, versions, merged)
+        return hit[2]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (..., in) -> (..., out)
         if MERGE_AT_INFERENCE and not torch.is_grad_enabled():     # inference: one merged matmul
