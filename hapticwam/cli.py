@@ -13,6 +13,7 @@
     hapticwam report    DIR [--out DIR]
     hapticwam evaluate  --model NAME=DIR ... [--tasks ...] [--seeds A-B] [--profile P] --out DIR
     hapticwam ablate    --student DIR --out DIR
+    hapticwam ladder    --data DIR --out DIR [--model NAME=DIR ...] [--seeds A-B]   the learning ladder
     hapticwam view      [--replay PATH] [--policy DIR] [--port N]   (the UI lives in workbench/)
     hapticwam quickstart [--out DIR]          the README's main job
 
@@ -235,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, module, help_ in (
             ("evaluate", "hapticwam.eval.protocol", "closed-loop evaluation on shared starts (trials.csv)"),
             ("ablate", "hapticwam.eval.ablate", "contact-imagination ablation and endpoint-error probe"),
+            ("ladder", "hapticwam.eval.ladder", "the learning ladder: replay, BC rungs and the models on shared starts"),
             ("view", "workbench.view", "Viser 3D view of the rig (live or replay); prints the URL")):
         sp = sub.add_parser(name, help=help_, add_help=False)
         sp.add_argument("rest", nargs=argparse.REMAINDER)
@@ -247,7 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-PASSTHROUGH = {"evaluate": "hapticwam.eval.protocol", "ablate": "hapticwam.eval.ablate", "view": "workbench.view"}
+PASSTHROUGH = {"evaluate": "hapticwam.eval.protocol", "ablate": "hapticwam.eval.ablate", "view": "workbench.view",
+               "ladder": "hapticwam.eval.ladder"}
 
 
 def main(argv=None) -> int:

@@ -14,9 +14,14 @@ with ``source="eval"`` and the arm's ``policy_fn``: the same rig, safety guard (
 cutoff), gripper timing and episode cap for every model; what differs per model is its own
 policy config.  The loader dispatches on the checkpoint kind: ``"teacher"`` / ``"student"`` ->
 :class:`hapticwam.policy.replan.HapticWAMPolicy` with a :class:`PolicyConfig` whose
-``zero_contact`` / ``zero_acc`` switches carry the condition; ``"dp"`` ->
-:func:`hapticwam.models.diffusion_policy.load_dp` (Diffusion Policy has no contact package:
-only the ``"intact"`` condition applies to it; other conditions are skipped for it).
+``zero_contact`` / ``zero_acc`` switches carry the condition; every other
+kind (``dp``, the ladder's ``bc_state`` / ``bc_image`` / ``replay``) ->
+:func:`hapticwam.policy.base.load_any_policy` (no contact package: only the ``"intact"``
+condition applies; other conditions are skipped for it).
+
+Diagnostics (:mod:`hapticwam.eval.diagnostics`) in every trial: the phase reached, the TCP's
+distance from the scripted expert's path from the same start (its trace cached in
+``out_dir/expert/``), and the policy's input monitor (inputs beyond 5 sigma of training).
 
 Shared starts are never replaced: a start whose simulation diverges (MuJoCo's instability
 warning; collection would swap such a start) stays a trial of that arm, scored as the rig left
@@ -68,9 +73,10 @@ DP_KIND = "dp"
 TRIALS_DIR = "trials"
 TRIALS_CSV = "trials.csv"
 PLAN_JSON = "evaluation.json"
+EXPERT_DIR = "expert"          # the scripted expert's trace per start (diagnostics: distance from its path)
 TRIAL_COLUMNS = ("model", "condition", "task", "seed", "order", "outcome_level", "success", "pinch_peak_n",
                  "grasp_label", "cracked", "touched", "replan_ms_median", "replans", "duration", "kind", "wall_s",
-                 "sim_unstable")
+                 "sim_unstable", "phase", "input_flags", "expert_dist_mm")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 PAPER_SEEDS = {"waffles": tuple(range(101, 121)), "carton": tuple(range(101, 121)), "egg": tuple(range(101, 111))}
@@ -181,56 +187,55 @@ def _median(xs) -> float:
 # --- policies ---------------------------------------------------------------------------------
 
 class EvalPolicy:
-    """One evaluated arm: a loaded policy behind ``reset(seed)`` / ``act(obs)`` plus its records."""
+    """One evaluated arm: a policy of :mod:`hapticwam.policy.base`'s interface plus its name and
+    condition; the harness never branches on the policy's kind."""
 
     def __init__(self, name: str, condition: str, ckpt: str, kind: str, policy, describe: dict):
         self.name, self.condition, self.ckpt, self.kind = name, condition, ckpt, kind
         self.policy, self.describe = policy, describe
-        self._replan_ms: list[float] = []
 
     def reset(self, seed: int) -> None:
-        self._replan_ms = []
-        if self.kind == DP_KIND:
-            self.policy.reset(seed=int(seed))
-        else:
-            self.policy.reset(seed=self.policy.cfg.seed * 1_000_003 + int(seed))
+        """Reset for start ``seed``; a HapticWAM policy seeds its sampling noise from its config
+        seed and the start (``PolicyConfig.seed * 1_000_003 + seed``), every other one gets the start."""
+        cfg_seed = getattr(getattr(self.policy, "cfg", None), "seed", None)
+        self.policy.reset(seed=int(seed) if cfg_seed is None else cfg_seed * 1_000_003 + int(seed))
 
     def act(self, obs) -> np.ndarray:
-        if self.kind != DP_KIND:
-            return self.policy.select_action(obs)
-        n0 = self.policy.n_replans
-        t0 = time.perf_counter()
-        a = self.policy.select_action(obs)
-        if self.policy.n_replans != n0:
-            self._replan_ms.append(1e3 * (time.perf_counter() - t0))
-        return np.asarray(a, np.float32)
+        return np.asarray(self.policy.select_action(obs), np.float32)
 
     def records(self) -> list[dict]:
-        return [] if self.kind == DP_KIND else [r.to_dict() for r in self.policy.records]
+        return self.policy.record_dicts()
 
     def replan_ms(self) -> list[float]:
-        return list(self._replan_ms) if self.kind == DP_KIND else [float(r.wall_ms) for r in self.policy.records]
+        return [float(x) for x in self.policy.replan_ms]
+
+    @property
+    def needs_privileged(self) -> bool:
+        return bool(getattr(self.policy, "needs_privileged", False))
+
+    def monitor_summary(self) -> dict:
+        return self.policy.monitor.summary()
 
 
 def load_eval_policies(name: str, ckpt_dir, conditions: Sequence[str], cfg: EvalConfig,
                        device: str = "cpu") -> dict[str, EvalPolicy]:
-    """``{condition: EvalPolicy}`` for one checkpoint, dispatching on its kind (module docstring).
+    """``{condition: EvalPolicy}`` for one checkpoint, whatever its kind
+    (:func:`hapticwam.policy.base.load_any_policy`).
 
     The HapticWAM model is loaded once and shared by the conditions (each has its own
-    :class:`PolicyConfig`); Diffusion Policy gets only ``"intact"``.
+    :class:`PolicyConfig`); every other kind has no contact package and gets only ``"intact"``.
     """
     kind = checkpoint_kind(ckpt_dir)
     ckpt = str(ckpt_dir)
-    if kind == DP_KIND:
-        from hapticwam.models.diffusion_policy import load_dp
+    if kind not in HAPTICWAM_KINDS:
+        from hapticwam.policy.base import LOADERS, load_any_policy
+        if kind not in LOADERS:
+            raise ValueError(f"{ckpt_dir}: a {kind!r} checkpoint cannot be evaluated; expected one of "
+                             f"{tuple(LOADERS)}")
         if "intact" not in conditions:
             return {}
-        dp = load_dp(ckpt_dir).to(device)
-        desc = {"kind": DP_KIND, "ckpt": ckpt, "config": {"dp": dataclasses.asdict(dp.cfg)}}
-        return {"intact": EvalPolicy(name, "intact", ckpt, DP_KIND, dp, desc)}
-    if kind not in HAPTICWAM_KINDS:
-        raise ValueError(f"{ckpt_dir}: a {kind!r} checkpoint cannot be evaluated; expected one of "
-                         f"{HAPTICWAM_KINDS + (DP_KIND,)}")
+        pol = load_any_policy(ckpt_dir)
+        return {"intact": EvalPolicy(name, "intact", ckpt, kind, pol, pol.describe())}
     from hapticwam.models.wam import load_wam
     from hapticwam.policy.config import PolicyConfig
     from hapticwam.policy.replan import HapticWAMPolicy
@@ -295,7 +300,7 @@ def trial_finished(out_dir, stem: str) -> bool:
     return all((d / f"{stem}{ext}").is_file() for ext in (".npz", ".records.json", ".json"))
 
 
-def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir) -> dict:
+def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir, experts=None) -> dict:
     """Run one start with one arm on ``env`` (a ``record=True`` rig of ``task``); write its files."""
     from hapticwam.data.episode import EpisodeError, save_episode, validate_episode
     from hapticwam.sim.collect import record_episode
@@ -303,8 +308,16 @@ def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir) -
     d = Path(out_dir) / TRIALS_DIR
     t0 = time.perf_counter()
     arm.reset(seed)
-    arrays, meta = record_episode(env, seed, kind="nominal", source="eval", policy_fn=arm.act)
+    env.privileged_obs = arm.needs_privileged
+    try:
+        arrays, meta = record_episode(env, seed, kind="nominal", source="eval", policy_fn=arm.act)
+    finally:
+        env.privileged_obs = False
     wall = time.perf_counter() - t0
+    from hapticwam.eval.diagnostics import expert_path_distance, phase_reached
+    diag = {"phase": phase_reached(arrays, meta["outcome"]), "inputs": arm.monitor_summary()}
+    if experts is not None:
+        diag["expert_path"] = expert_path_distance(arrays, experts.get(task, seed))
     meta["policy"] = arm.describe
     meta["eval"] = {"model": arm.name, "condition": arm.condition, "order": int(order), "trial": stem}
     # shared starts are never replaced: a start whose simulation diverged stays a trial of the
@@ -317,10 +330,10 @@ def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir) -
     save_episode(d / f"{stem}.npz", arrays, meta)
     records = arm.records()
     ms = arm.replan_ms()
-    n_replans = len(records) if arm.kind != DP_KIND else int(arm.policy.n_replans)
+    n_replans = len(ms)
     write_json_atomic(d / f"{stem}.records.json",
                       {"trial": stem, "policy": arm.describe, "outcome": meta["outcome"], "n_replans": n_replans,
-                       "replan_ms": ms, "records": records})
+                       "replan_ms": ms, "diagnostics": diag, "records": records})
     o = meta["outcome"]
     summary = {"model": arm.name, "condition": arm.condition, "task": task, "seed": int(seed), "order": int(order),
                "outcome_level": int(o["level"]), "success": bool(o["success"]),
@@ -328,6 +341,8 @@ def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir) -
                "cracked": bool(o["cracked"]), "touched": bool(o.get("touched", False)),
                "replan_ms_median": _median(ms), "replans": n_replans, "duration": float(meta["duration"]),
                "kind": arm.kind, "wall_s": round(wall, 3), "sim_unstable": bool(meta.get("sim_unstable", False)),
+               "phase": diag["phase"]["phase"], "input_flags": diag["inputs"]["n_flags"],
+               "expert_dist_mm": diag.get("expert_path", {}).get("mean_mm"),
                "episode_error": episode_error, "ckpt": arm.ckpt,
                "episode_seconds": float(env.cfg.episode_seconds), "outcome": o, "policy": arm.describe}
     write_json_atomic(d / f"{stem}.json", summary)
@@ -352,7 +367,7 @@ def _resolve_seeds(tasks, seeds, cfg: EvalConfig) -> dict[str, list[int]]:
 def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[str] = ("waffles", "carton", "egg"),
              seeds: Mapping[str, Sequence[int]] | None = None, profile: str = "quick",
              conditions: Sequence[str] = ("intact",), progress: bool = True,
-             cfg: EvalConfig | None = None, device: str = "cpu") -> dict:
+             cfg: EvalConfig | None = None, device: str = "cpu", diagnostics: bool = True) -> dict:
     """Evaluate ``models`` (``{name: checkpoint dir}``) closed-loop on shared starts (module docstring).
 
     ``seeds``: ``{task: [seed, ...]}`` overriding the profile's starts per task; ``profile``: the
@@ -384,7 +399,7 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
     (out_dir / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
 
     kinds = {name: checkpoint_kind(ckpt) for name, ckpt in models.items()}
-    arms = [(m, c) for m in models for c in conditions if kinds[m] != DP_KIND or c == "intact"]
+    arms = [(m, c) for m in models for c in conditions if kinds[m] in HAPTICWAM_KINDS or c == "intact"]
     orders = {t: {s: [f"{m}/{c}" for m, c in launch_order(arms, i)] for i, s in enumerate(seeds_by_task[t])}
               for t in tasks}
     write_json_atomic(out_dir / PLAN_JSON, {
@@ -393,6 +408,8 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
         "episode_seconds": sim.episode_seconds, "orders": orders,
         "order_rule": "arms (model, condition) in the given order on even start indices, reversed on odd ones"})
 
+    from hapticwam.eval.diagnostics import ExpertReferences
+    experts = ExpertReferences(out_dir / EXPERT_DIR, sim) if diagnostics else None
     policies: dict[str, dict[str, EvalPolicy]] = {}
     rows, ran, skipped, wall = [], 0, 0, []
     total = sum(len(seeds_by_task[t]) for t in tasks) * len(arms)
@@ -416,7 +433,7 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
                         if env is None:
                             from hapticwam.sim.env import make_env
                             env = make_env(task, sim, record=True)
-                        s = run_trial(env, policies[m][c], task, seed, pos, out_dir)
+                        s = run_trial(env, policies[m][c], task, seed, pos, out_dir, experts)
                         write_trials_csv(out_dir)
                         rows.append(s)
                         ran += 1
@@ -428,6 +445,8 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
                     env.close()
     finally:
         bar.close()
+        if experts is not None:
+            experts.close()
     csv_path = write_trials_csv(out_dir)
     return {"out_dir": str(out_dir), "trials_csv": str(csv_path), "rows": rows, "ran": ran, "skipped": skipped,
             "orders": orders, "seconds_per_trial": float(np.mean(wall)) if wall else float("nan")}

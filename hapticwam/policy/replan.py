@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam, obs_to_batch
+from hapticwam.policy.base import PolicyBase
 from hapticwam.policy.config import CHUNK, PolicyConfig
 
 ACTION_DIM = 7
@@ -131,7 +132,7 @@ class ReplanRecord:
 
 # --- the policy -----------------------------------------------------------------------------------
 
-class HapticWAMPolicy:
+class HapticWAMPolicy(PolicyBase):
     """Replanning policy around a :class:`HapticWAM` teacher or student (module docstring)."""
 
     def __init__(self, model: HapticWAM, cfg: PolicyConfig | None = None, ckpt: str | None = None):
@@ -152,6 +153,7 @@ class HapticWAMPolicy:
     def reset(self, seed: int | None = None) -> None:
         """Forget the plan, the previous package, the action history and the records; reseed the
         sampling noise (``seed``, else ``cfg.seed``).  Call on every ``env.reset``."""
+        super().reset(seed)
         self.records: list[ReplanRecord] = []
         self._plan: np.ndarray | None = None          # (16, 7) current plan
         self._executed = 0                            # rows of the plan already returned
@@ -234,9 +236,21 @@ class HapticWAMPolicy:
             playback=playback, chunk=chunk.copy(), package=package)
         rec.wall_ms = 1e3 * (time.perf_counter() - t0)
         self.records.append(rec)
+        self.replan_ms.append(rec.wall_ms)
+        self._monitor(obs)
         return chunk.copy()
 
     # --- helpers -----------------------------------------------------------------------------
+    def _monitor(self, obs: Mapping) -> None:
+        """Model inputs in the units the tokenizer standardises them to (HHTNorm)."""
+        n = self.model.hht_norm
+        z = {"robot_state": (np.asarray(obs["robot_state"], np.float64) - n.robot_offset) / n.robot_scale,
+             "prev_chunk": (np.asarray(obs["prev_chunk"], np.float64) - n.action_offset) / n.action_scale,
+             "wrench_hist": np.asarray(obs["wrench_hist"], np.float64) / n.wrench_scale}
+        if not self.model.student and "contact_state" in obs:
+            z["contact_state"] = np.nan_to_num(np.asarray(obs["contact_state"], np.float64)) / n.state_scale
+        self.monitor.check(z)
+
     def _prev_chunk(self, obs: Mapping) -> np.ndarray:
         """The last 16 executed rows ``(16, 7)`` (see the module docstring)."""
         if "prev_chunk" in obs:

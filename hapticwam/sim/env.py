@@ -9,9 +9,12 @@ scene RGB at 15 Hz.
 Observations (dict):
 
 * student keys: ``rgb`` uint8 (H, W, 3), ``robot_state`` float32 (16,), ``wrench_hist``
-  float32 (k, 6), ``prev_action`` float32 (7,), ``t`` float, ``task`` str
+  float32 (k, 6), ``prev_action`` float32 (7,), ``ee_target`` float32 (3,) (the commanded TCP
+  position the next action's delta is added to), ``t`` float, ``task`` str
 * teacher extras: ``gel`` uint8 (2, Hg, Wg, 3), ``fields`` float32 (2, 8, Hg, Wg),
   ``fields_prev`` (the previous tactile tick), ``contact_state`` float32 (2, 11)
+* privileged extras (only with ``env.privileged_obs = True``: the ladder's state-based rung):
+  ``object_pos`` float32 (3,), ``object_quat`` float32 (4,)
 
 With ``record=True`` every stream is kept and :meth:`HapticEnv.episode_arrays` returns
 them in the dataset format of :mod:`hapticwam.data.schema`.
@@ -94,6 +97,7 @@ class HapticEnv:
             self.renderer = mujoco.Renderer(self.model, h, w)
         self._spec = schema.stream_spec(tuple(self.cfg.tactile_grid), tuple(self.cfg.rgb_size))
         self.seed = None
+        self.privileged_obs = False    # True: observations also carry object_pos / object_quat (ladder rung 1)
         self.action_space, self.observation_space = _spaces(self.cfg)
 
     # --- gym API --------------------------------------------------------------------
@@ -244,13 +248,20 @@ class HapticEnv:
             "robot_state": self.robot_state(),
             "wrench_hist": np.stack(self.wrench_hist).astype(np.float32),
             "prev_action": self.prev_action.copy(),
+            "ee_target": self.executor.target_pos.astype(np.float32),
             "t": self.time,
             "task": self.task,
             "gel": r.gel if r.gel is not None else np.zeros(self._spec["tactile/gel"][0], np.uint8),
             "fields": r.fields.astype(np.float32),
             "fields_prev": rp.fields.astype(np.float32),
             "contact_state": r.state.astype(np.float32),
+            **(self._privileged_obs() if self.privileged_obs else {}),
         }
+
+    def _privileged_obs(self) -> dict:
+        d, s = self.data, self.scene
+        return {"object_pos": d.xpos[s.object_body].astype(np.float32),
+                "object_quat": d.xquat[s.object_body].astype(np.float32)}
 
     def _info(self) -> dict:
         return {"t": self.time, "guard_tripped": self.executor.guard.tripped, "seed": self.seed,
@@ -293,6 +304,7 @@ def _spaces(cfg: SimConfig):
         "robot_state": spaces.Box(-inf, inf, (schema.ROBOT_STATE_DIM,), np.float32),
         "wrench_hist": spaces.Box(-inf, inf, (32, 6), np.float32),
         "prev_action": spaces.Box(-inf, inf, (schema.ACTION_DIM,), np.float32),
+        "ee_target": spaces.Box(-inf, inf, (3,), np.float32),
         "gel": spaces.Box(0, 255, (2, gh, gw, 3), np.uint8),
         "fields": spaces.Box(-inf, inf, (2, schema.N_MECH, gh, gw), np.float32),
         "fields_prev": spaces.Box(-inf, inf, (2, schema.N_MECH, gh, gw), np.float32),

@@ -184,8 +184,17 @@ def run_expert_episode(env: HapticEnv, seed: int, kind: str = "nominal", failure
     expert = ScriptedExpert(env, kind, failure_mode, seed=seed, fixed_squeeze=fixed_squeeze)
     limit = max_steps or int(env.cfg.episode_seconds * schema.RATES["action"])
     n = 0
+    expert.trace = {"t": [], "action": [], "tcp": []}   # what it issued, and where the TCP was then
+
+    def step(a):
+        tr = expert.trace
+        tr["t"].append(env.time)
+        tr["action"].append(np.asarray(a, np.float32))
+        tr["tcp"].append(env.data.site_xpos[env.scene.tcp_site].astype(np.float32))
+        return env.step(a)
+
     while not expert.done and n < limit:
-        _, _, term, trunc, _ = env.step(expert.act())
+        _, _, term, trunc, _ = step(expert.act())
         n += 1
         if term or trunc:
             break
@@ -193,6 +202,16 @@ def run_expert_episode(env: HapticEnv, seed: int, kind: str = "nominal", failure
     for _ in range(3):
         if env.time >= env.cfg.episode_seconds - 1e-9:
             break
-        env.step(np.concatenate([np.zeros(6), [expert.aperture]]).astype(np.float32))
+        step(np.concatenate([np.zeros(6), [expert.aperture]]).astype(np.float32))
         n += 1
     return env.outcome(), n, expert
+
+
+def expert_trace(env: HapticEnv, seed: int) -> dict[str, np.ndarray]:
+    """The nominal expert's episode from start ``seed``: ``{"t" (n,), "actions" (n, 7), "tcp" (n, 3),
+    "success" ()}`` -- the rows it issued, the TCP position when each was issued, and its outcome.
+    Replaying ``actions`` from the same start reproduces the episode (ladder rung 0)."""
+    outcome, _, expert = run_expert_episode(env, seed)
+    tr = expert.trace
+    return {"t": np.asarray(tr["t"], np.float64), "actions": np.stack(tr["action"]).astype(np.float32),
+            "tcp": np.stack(tr["tcp"]).astype(np.float32), "success": np.asarray(bool(outcome.success))}

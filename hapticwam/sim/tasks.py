@@ -162,6 +162,7 @@ class TaskMonitor:
     def reset(self, data: mujoco.MjData) -> None:
         self.z0 = float(data.xpos[self.scene.object_body][2])
         self.out = Outcome()
+        self.gripping = False
 
     def tick(self, data: mujoco.MjData, t: float, dt: float) -> np.ndarray:
         """Controller-rate update; returns the privileged per-pad normal forces (2,)."""
@@ -170,6 +171,7 @@ class TaskMonitor:
         if every.max() > CONTACT_N:
             o.touched = True
         both = bool(f.min() > CONTACT_N)
+        self.gripping = both
         o.held_s = o.held_s + dt if both else 0.0 if not o.lifted else o.held_s
         # crushing needs a squeeze between both pads (a pinch, mean of the two normal forces)
         pinch = float(f.mean()) if both else 0.0
@@ -188,9 +190,10 @@ class TaskMonitor:
         only while both fingertips measure a normal force above ``CONTACT_N`` -- a pinch needs
         two fingers; one pad's face pressed onto the table or the bin is not a pinch of the
         object (the sensor reads face contacts only, so fingertip ends pushed into a box read
-        nothing at all)."""
+        nothing at all), and only while the object is between the pads (both sensing faces touch
+        it, privileged): two pads closed on each other read a squeeze of tens of newtons."""
         state = np.nan_to_num(np.asarray(state, dtype=np.float64))
-        if state[:, 2].min() <= CONTACT_N:
+        if state[:, 2].min() <= CONTACT_N or not self.gripping:
             return
         pinch = float(np.linalg.norm(state[:, :3], axis=1).mean())
         self.out.pinch_peak_n = max(self.out.pinch_peak_n, pinch)

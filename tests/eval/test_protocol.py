@@ -98,7 +98,13 @@ def test_trial_files_hold_the_episode_and_replan_records(first, ckpts):
             np.testing.assert_array_equal(ep.arrays["action/value"], played[:30])
             assert doc["policy"]["config"]["flow_steps"] == 2          # the ci profile's override
         else:
-            assert doc["records"] == [] and doc["policy"]["kind"] == "dp"
+            assert doc["policy"]["kind"] == "dp" and len(doc["records"]) == s["replans"]
+            assert [r["index"] for r in doc["records"]] == list(range(s["replans"]))
+        # diagnostics in every trial: phase reached, input monitor, distance from the expert's path
+        diag = doc["diagnostics"]
+        assert diag["phase"]["phase"] == s["phase"] and diag["inputs"]["n_flags"] == s["input_flags"]
+        assert diag["inputs"]["replans_checked"] == s["replans"]
+        assert len(diag["expert_path"]["dist_mm"]) == len(diag["expert_path"]["t"]) > 0
 
 
 def test_rerun_skips_finished_trials_and_resumes_interrupted_ones(first, ckpts, monkeypatch):

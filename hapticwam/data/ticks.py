@@ -1,0 +1,79 @@
+"""Dense per-action-tick samples of an episode: what a policy saw at each 10 Hz tick and the
+chunk the demonstrator issued from there (the ladder's behaviour-cloning data).
+
+    s = tick_samples(load_episode(path), n_actions=16)
+    s["robot_state"].shape   # (T, 16): one row per recorded action tick
+
+At action tick ``t_i`` (the time the i-th action row was issued) the keys hold, with "at t" the
+latest sample at or before t as everywhere in :mod:`hapticwam.data.windows`:
+
+===============  ==================  ====================================================
+key              shape, dtype        content
+===============  ==================  ====================================================
+t                (T,) float64        t_i
+robot_state      (T, 16) float32     robot/state at t_i
+ee_target        (T, 3) float32      robot/target_pos < t_i (the commanded TCP target)
+wrench           (T, 6) float32      wrench/est < t_i
+contact_state    (T, 2, 11) float32  tactile/state < t_i (NaN CoP kept; zeros without tactile)
+prev_action      (T, 7) float32      the row issued at t_{i-1} (before the first: zero deltas
+                                     and the first row's aperture, as the env reports)
+object_pos       (T, 3) float32      object/pos at t_i (privileged)
+object_quat      (T, 4) float32      object/quat at t_i (privileged)
+rgb              (T, H, W, 3) uint8  rgb/frames < t_i (only if the episode has rgb)
+actions          (T, N, 7) float32   rows issued at t_i .. t_{i+N-1}; past the end: zero
+                                     deltas and the last aperture
+===============  ==================  ====================================================
+
+Wrench, tactile and RGB are the latest samples strictly before ``t_i`` (a sample due at ``t_i``
+itself is taken after the env returns its observation).  The env's observation after ``step`` carries the same quantities at the same instants
+(``hapticwam.sim.env``), so a policy trained on these samples sees in closed loop what it saw
+in training.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from hapticwam.data import schema
+from hapticwam.data.episode import Episode
+from hapticwam.data.events import tick_at
+
+
+def _at(t_stream: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return values[np.clip(tick_at(t_stream, t), 0, len(t_stream) - 1)]
+
+
+def _before(t_stream: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The latest sample strictly before ``t``: in the env a stream due at the very instant of an
+    observation is sampled at the start of the next physics step, after the policy has acted."""
+    return _at(t_stream, values, t - 0.5 * schema.PHYSICS_DT)
+
+
+def tick_samples(ep: Episode, n_actions: int = 16, with_rgb: bool = True) -> dict[str, np.ndarray]:
+    """Per-action-tick samples of ``ep`` (module docstring)."""
+    a = ep.arrays
+    t = a["action/t"].astype(np.float64)
+    acts = a["action/value"].astype(np.float32)                     # (T, 7)
+    T = len(t)
+    out = {"t": t,
+           "robot_state": _at(a["robot/t"], a["robot/state"], t).astype(np.float32),
+           "ee_target": _before(a["robot/t"], a["robot/target_pos"], t).astype(np.float32),
+           "wrench": _before(a["wrench/t"], a["wrench/est"], t).astype(np.float32),
+           "object_pos": _at(a["object/t"], a["object/pos"], t).astype(np.float32),
+           "object_quat": _at(a["object/t"], a["object/quat"], t).astype(np.float32)}
+    if ep.has("tactile"):
+        out["contact_state"] = _before(a["tactile/t"], a["tactile/state"], t).astype(np.float32)
+    else:
+        out["contact_state"] = np.zeros((T, schema.N_FINGERS, schema.N_CONTACT_STATE), np.float32)
+    prev = np.zeros_like(acts)
+    prev[1:] = acts[:-1]
+    prev[0, 6] = acts[0, 6]
+    out["prev_action"] = prev
+    idx = np.arange(T)[:, None] + np.arange(n_actions)[None]       # (T, N)
+    chunk = acts[np.minimum(idx, T - 1)].copy()
+    past = idx >= T
+    chunk[past, :6] = 0.0
+    chunk[past, 6] = acts[-1, 6]
+    out["actions"] = chunk
+    if with_rgb and ep.has("rgb"):
+        out["rgb"] = _before(a["rgb/t"], a["rgb/frames"], t)
+    return out

@@ -1,0 +1,234 @@
+"""The learning ladder: from the simplest learner that must succeed up to the full model, every
+rung a policy evaluated by the same closed-loop protocol, so a failure is located, not guessed.
+
+    res = run_ladder("runs/dataset", "runs/ladder", models={"teacher": "...", "student": "..."})
+    hapticwam ladder --data runs/dataset --out runs/ladder [--model dp=DIR ...] [--seeds 101-120]
+
+=====  ===========  ============================================================================
+rung   name         what it tells
+=====  ===========  ============================================================================
+0      replay       the expert's own rows replayed open-loop from its start: executor and
+                    success monitor are sound
+1      bc_state     cloning from privileged low-dimensional state (object pose, robot state,
+                    tactile contact state, wrench): data, action representation, executor
+                    are learnable at this size
+2      bc_image     the same head on the scene image and proprioception, no object pose:
+                    perception
+3      dp           Diffusion Policy (given checkpoint)
+4      teacher      the tactile HapticWAM teacher (given checkpoint)
+5      student      the tactile-free student (given checkpoint)
+=====  ===========  ============================================================================
+
+Rungs 1 and 2 are trained here (:mod:`hapticwam.train.bc`; reused when already trained with
+the same config and data).  Every rung runs through :func:`hapticwam.eval.protocol.evaluate`
+(``out_dir/eval``: trial files, diagnostics, resumable), then ``out_dir/report.md``,
+``ladder.csv`` and ``ladder.png`` give per rung and task: placed / n with Wilson intervals, the
+share of trials reaching each phase, the mean distance from the expert's path and the input
+monitor's flags.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import sys
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from hapticwam.data import schema
+from hapticwam.eval.diagnostics import PHASES
+from hapticwam.fileio import write_json, write_text
+
+RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1, "BC on privileged state"),
+         ("bc_image", 2, "BC on image + proprioception"), ("dp", 3, "Diffusion Policy"),
+         ("teacher", 4, "HapticWAM teacher"), ("student", 5, "HapticWAM student"))
+RUNG_OF = {name: (i, desc) for name, i, desc in RUNGS}
+LADDER_SEEDS = tuple(range(101, 121))
+COLUMNS = ("rung", "model", "task", "n", "placed", "success_rate", "ci_low", "ci_high", "expert_placed",
+           *(f"reached_{p}" for p in PHASES[1:]), "expert_dist_mm", "input_flags", "flagged_trials")
+
+
+def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
+                  rungs: Sequence[str] = ("replay", "bc_state", "bc_image")) -> dict[str, str]:
+    """Write / train the ladder's own rungs in ``out_dir``; ``{name: checkpoint dir}``."""
+    from hapticwam.models.bc import BCConfig
+    from hapticwam.policy.replay import write_replay_checkpoint
+    from hapticwam.train.bc import BCTrainConfig, train_bc
+    out_dir = Path(out_dir)
+    ckpts = {}
+    if "replay" in rungs:
+        if not (out_dir / "replay" / "config.json").is_file():
+            write_replay_checkpoint(out_dir / "replay")
+        ckpts["replay"] = str(out_dir / "replay")
+    tcfg = bc_train or BCTrainConfig()
+    for name, mcfg in (("bc_state", BCConfig(privileged=True)), ("bc_image", BCConfig(privileged=False, image=True))):
+        if name in rungs:
+            train_bc(data_dir, out_dir / name, tcfg, mcfg, progress=progress)
+            ckpts[name] = str(out_dir / name)
+    return ckpts
+
+
+def ladder_table(rows: list[dict], experts: Mapping | None = None) -> list[dict]:
+    """Per (rung, task) and pooled rows of :data:`COLUMNS` from trial summaries."""
+    from hapticwam.eval.stats import wilson_interval
+    out = []
+    models = sorted({r["model"] for r in rows}, key=lambda m: (RUNG_OF.get(m, (99,))[0], m))
+    for m in models:
+        for task in [*(t for t in schema.TASKS if any(r["task"] == t for r in rows)), "pooled"]:
+            sel = [r for r in rows if r["model"] == m and (task == "pooled" or r["task"] == task)
+                   and r.get("condition", "intact") == "intact"]
+            if not sel:
+                continue
+            k, n = sum(bool(r["success"]) for r in sel), len(sel)
+            lo, hi = wilson_interval(k, n)
+            reach = {p: 0 for p in PHASES[1:]}
+            for r in sel:
+                ph = r.get("phase") or "none"
+                for p in PHASES[1:PHASES.index(ph) + 1] if ph in PHASES else ():
+                    reach[p] += 1
+            d = [r["expert_dist_mm"] for r in sel if r.get("expert_dist_mm") is not None]
+            ex = None
+            if experts is not None:
+                ex = sum(bool(experts.get((r["task"], int(r["seed"])), False)) for r in sel)
+            out.append({"rung": RUNG_OF.get(m, (None,))[0], "model": m, "task": task, "n": n, "placed": k,
+                        "success_rate": k / n, "ci_low": lo, "ci_high": hi, "expert_placed": ex,
+                        **{f"reached_{p}": reach[p] / n for p in reach},
+                        "expert_dist_mm": float(np.mean(d)) if d else None,
+                        "input_flags": int(sum(int(r.get("input_flags") or 0) for r in sel)),
+                        "flagged_trials": int(sum(int(r.get("input_flags") or 0) > 0 for r in sel))})
+    return out
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def write_ladder_report(table: list[dict], out_dir, eval_dir) -> dict:
+    out_dir = Path(out_dir)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for r in table:
+        w.writerow({k: _fmt(r.get(k)) for k in COLUMNS})
+    csv_path = write_text(out_dir / "ladder.csv", buf.getvalue())
+    png = _plot(table, out_dir / "ladder.png")
+    lines = ["# Learning ladder", "",
+             "Every rung on the same closed-loop protocol and shared starts (placement success, 95 % Wilson "
+             "interval). *Reached* columns: share of trials that got at least that far. *Expert dist*: mean "
+             "distance (mm) of the TCP from the scripted expert's path from the same start. *Input flags*: "
+             "replans at which some model input lay beyond 5 sigma of its training scale.", "",
+             "| rung | model | task | placed | 95 % CI | expert placed | approached | touched | grasped | lifted | "
+             "expert dist (mm) | input flags (trials) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in table:
+        ex = "" if r["expert_placed"] is None else f"{r['expert_placed']}/{r['n']}"
+        dist = "" if r["expert_dist_mm"] is None else f"{r['expert_dist_mm']:.0f}"
+        lines.append(f"| {_fmt(r['rung'])} | {r['model']} | {r['task']} | {r['placed']}/{r['n']} "
+                     f"({100 * r['success_rate']:.0f} %) | {100 * r['ci_low']:.0f}–{100 * r['ci_high']:.0f} % | {ex} | "
+                     + " | ".join(f"{100 * r[f'reached_{p}']:.0f} %" for p in ("approached", "touched", "grasped", "lifted"))
+                     + f" | {dist} | {r['input_flags']} ({r['flagged_trials']}) |")
+    lines += ["", f"![ladder](ladder.png)", "", f"Trials, records and diagnostics: `{eval_dir}`; table: `ladder.csv`.", ""]
+    md = write_text(out_dir / "report.md", "\n".join(lines))
+    return {"report": str(md), "csv": str(csv_path), "plot": str(png) if png else None}
+
+
+def _plot(table: list[dict], path: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    models = list(dict.fromkeys(r["model"] for r in table))
+    tasks = list(dict.fromkeys(r["task"] for r in table))
+    if not models:
+        return None
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(models), 3.4))
+    wdt = 0.8 / len(tasks)
+    for j, t in enumerate(tasks):
+        ys, lo, hi = [], [], []
+        for m in models:
+            r = next((r for r in table if r["model"] == m and r["task"] == t), None)
+            ys.append(100 * r["success_rate"] if r else 0.0)
+            lo.append(100 * (r["success_rate"] - r["ci_low"]) if r else 0.0)
+            hi.append(100 * (r["ci_high"] - r["success_rate"]) if r else 0.0)
+        x = np.arange(len(models)) + (j - (len(tasks) - 1) / 2) * wdt
+        ax.bar(x, ys, wdt, yerr=[lo, hi], capsize=2, label=t, color="k" if t == "pooled" else None,
+               alpha=0.85 if t == "pooled" else 0.7)
+    ax.set_xticks(np.arange(len(models)))
+    ax.set_xticklabels([f"{RUNG_OF.get(m, ('?',))[0]}: {m}" for m in models], fontsize=8)
+    ax.set_ylabel("placed (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title("Learning ladder: closed-loop placement on shared starts")
+    ax.legend(fontsize=7, ncol=len(tasks))
+    fig.tight_layout()
+    from hapticwam.fileio import atomic_write
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+    return path
+
+
+def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks: Sequence[str] = schema.TASKS,
+               seeds: Sequence[int] = LADDER_SEEDS, profile: str = "quick", episode_seconds: float | None = 14.0,
+               bc_train=None, rungs: Sequence[str] = ("replay", "bc_state", "bc_image"), progress: bool = True) -> dict:
+    """Train the cheap rungs, evaluate every rung on the shared starts, write the table (module docstring)."""
+    from hapticwam.eval.protocol import eval_config, evaluate
+    out_dir = Path(out_dir)
+    ckpts = prepare_rungs(data_dir, out_dir, bc_train, progress, rungs) if data_dir is not None else {}
+    ckpts.update(models or {})
+    if not ckpts:
+        raise ValueError("run_ladder: no rungs to evaluate")
+    cfg = eval_config(profile, **({} if episode_seconds is None else {"episode_seconds": episode_seconds}))
+    eval_dir = out_dir / "eval"
+    res = evaluate(ckpts, eval_dir, tasks=list(tasks), seeds={t: list(seeds) for t in tasks}, profile=profile,
+                   progress=progress, cfg=cfg)
+    experts = {}
+    for p in (eval_dir / "expert").glob("*.npz"):
+        task, seed = p.stem.split("__")
+        with np.load(p) as z:
+            experts[(task, int(seed))] = bool(z["success"])
+    table = ladder_table(res["rows"], experts)
+    paths = write_ladder_report(table, out_dir, eval_dir)
+    write_json(out_dir / "ladder.json", {"rungs": ckpts, "tasks": list(tasks), "seeds": list(seeds),
+                                          "profile": profile, "table": table, **paths}, indent=1)
+    return {"table": table, "rungs": ckpts, "eval": res, **paths}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hapticwam.eval.protocol import _parse_models, _parse_tasks
+    from hapticwam.policy.rollout import parse_seeds
+    p = argparse.ArgumentParser(prog="hapticwam ladder", description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True, help="demonstration dataset the BC rungs are trained on")
+    p.add_argument("--out", required=True, help="ladder directory (resumed when it exists)")
+    p.add_argument("--model", action="append", default=[], metavar="NAME=DIR",
+                   help="a further rung: dp=DIR, teacher=DIR, student=DIR (repeat)")
+    p.add_argument("--tasks", nargs="+", default=None)
+    p.add_argument("--seeds", default="101-120", help="shared starts per task (default 101-120)")
+    p.add_argument("--profile", default="quick", help="rig / evaluation profile (default quick)")
+    p.add_argument("--episode-seconds", type=float, default=14.0, help="episode cap (default 14 s)")
+    p.add_argument("--bc-steps", type=int, default=None, help="updates per BC rung (default 4000)")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        models = _parse_models(args.model)
+        tasks = _parse_tasks(args.tasks)
+        seeds = parse_seeds(args.seeds)
+    except ValueError as e:
+        raise SystemExit(f"hapticwam ladder: {e}")
+    from hapticwam.train.bc import BCTrainConfig
+    bc = BCTrainConfig() if args.bc_steps is None else BCTrainConfig(steps=args.bc_steps)
+    res = run_ladder(args.data, args.out, models, tasks, seeds, args.profile, args.episode_seconds, bc,
+                     progress=not args.quiet)
+    for r in res["table"]:
+        if r["task"] == "pooled":
+            print(f"rung {_fmt(r['rung']):>2} {r['model']:>10}: {r['placed']}/{r['n']} placed "
+                  f"({100 * r['success_rate']:.0f} %)")
+    print(f"report -> {res['report']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,201 @@
+"""Behaviour-cloning heads of the learning ladder (rungs 1 and 2): observation -> action chunk.
+
+    feats = obs_features(batch, privileged=True)        # (B, F) float32, numpy
+    net = BCNet(BCConfig(privileged=True), norm)         # norm: BCNorm fitted on training data
+    chunk = net.predict(feats, rgb=None)                 # (B, 16, 7) env action rows
+
+Rung 1 (``privileged=True``) sees low-dimensional state: the robot state (TCP position, tool
+rotation, aperture), the commanded TCP target, the last commanded aperture, each pad's
+tactile contact state (normal force, area, slip, mask fraction), the arm-side wrench, the task
+and the *object pose* (privileged).  Rung 2 (``privileged=False``, ``image=True``) replaces the
+object pose by a small CNN over the 64 x 64 scene image: the same head, so a drop from rung 1
+to rung 2 is what perception costs.
+
+Action representation (UMI-like, not relative to the last action): the chunk's TCP positions
+and summed rotation vectors *relative to the current commanded target* (the cumulative sums of
+the env's delta rows) and the absolute aperture.  :func:`chunk_to_target` /
+:func:`target_to_chunk` convert exactly.  Every input and output dimension is standardised with
+a *floored* standard deviation (:class:`BCNorm`): a dimension that is constant in the
+demonstrations stays near zero instead of turning a 1e-4 deviation into 100 sigma.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from hapticwam.data import schema
+
+CHUNK = 16
+_CS = {k: i for i, k in enumerate(schema.CONTACT_STATE)}
+PAD_COLS = [_CS["fz"], _CS["area"], _CS["slip"], _CS["mask_frac"]]
+# (name, width, std floor in the feature's unit)
+STATE_FEATURES = (("tcp_pos", 3, 1e-3), ("tcp_rot6d", 6, 1e-2), ("aperture", 1, 1e-3),
+                  ("target_minus_tcp", 3, 1e-3), ("aperture_cmd", 1, 1e-3),
+                  ("pad_fz_area_slip_mask", 2 * len(PAD_COLS), 0.1), ("wrench", 6, 0.1),
+                  ("task", len(schema.TASKS), 1.0))
+PRIVILEGED_FEATURES = (("object_pos", 3, 1e-3), ("object_minus_tcp", 3, 1e-3), ("object_xaxis_xy", 2, 1e-2))
+TARGET_FLOORS = (1e-3,) * 3 + (1e-2,) * 3 + (1e-3,)     # m, rad, m per action column
+
+
+def feature_layout(privileged: bool) -> tuple[tuple[str, int, float], ...]:
+    return STATE_FEATURES + (PRIVILEGED_FEATURES if privileged else ())
+
+
+def _quat_xaxis(q: np.ndarray) -> np.ndarray:
+    """(B, 4) wxyz -> (B, 2): x, y of the body's x axis in the world."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z)], axis=1)
+
+
+def obs_features(b: Mapping, privileged: bool) -> np.ndarray:
+    """(B, F) float32 features from a batch of observations (keys of
+    :func:`hapticwam.data.ticks.tick_samples` or env observations stacked; ``task`` as names
+    or ``task_id`` ints)."""
+    rs = np.asarray(b["robot_state"], np.float32)
+    B = rs.shape[0]
+    tcp = rs[:, :3]
+    cs = np.nan_to_num(np.asarray(b["contact_state"], np.float32)).reshape(B, schema.N_FINGERS, -1)
+    if "task_id" in b:
+        tid = np.asarray(b["task_id"], np.int64).reshape(B)
+    else:
+        tid = np.asarray([schema.TASKS.index(t) for t in b["task"]], np.int64)
+    parts = [tcp, rs[:, 3:9], rs[:, 9:10], np.asarray(b["ee_target"], np.float32) - tcp,
+             np.asarray(b["prev_action"], np.float32)[:, 6:7], cs[:, :, PAD_COLS].reshape(B, -1),
+             np.asarray(b["wrench"], np.float32), np.eye(len(schema.TASKS), dtype=np.float32)[tid]]
+    if privileged:
+        op = np.asarray(b["object_pos"], np.float32)
+        parts += [op, op - tcp, _quat_xaxis(np.asarray(b["object_quat"], np.float32))]
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def target_to_chunk(target: np.ndarray) -> np.ndarray:
+    """(..., 16, 7) cumulative targets -> env delta rows (first differences of columns 0..5)."""
+    out = target.copy()
+    out[..., 1:, :6] = target[..., 1:, :6] - target[..., :-1, :6]
+    return out
+
+
+def chunk_to_target(chunk: np.ndarray) -> np.ndarray:
+    """(..., 16, 7) env delta rows -> targets relative to the current commanded pose."""
+    out = chunk.copy()
+    out[..., :6] = np.cumsum(chunk[..., :6], axis=-2)
+    return out
+
+
+@dataclass(frozen=True)
+class BCNorm:
+    """Standardisation with floored scales: ``(x - mean) / max(std, floor)`` for the features
+    ``(F,)`` and the targets ``(16, 7)``."""
+    feat_mean: tuple[float, ...]
+    feat_std: tuple[float, ...]
+    target_mean: tuple[tuple[float, ...], ...]
+    target_std: tuple[tuple[float, ...], ...]
+
+    @staticmethod
+    def fit(feats: np.ndarray, targets: np.ndarray, privileged: bool) -> "BCNorm":
+        floors = np.concatenate([np.full(w, f) for _, w, f in feature_layout(privileged)])
+        if floors.shape[0] != feats.shape[1]:
+            raise ValueError(f"BCNorm.fit: {feats.shape[1]} features, layout has {floors.shape[0]}")
+        fs = np.maximum(feats.std(0), floors)
+        ts = np.maximum(targets.std(0), np.asarray(TARGET_FLOORS)[None])
+        return BCNorm(tuple(map(float, feats.mean(0))), tuple(map(float, fs)),
+                      tuple(tuple(map(float, r)) for r in targets.mean(0)),
+                      tuple(tuple(map(float, r)) for r in ts))
+
+    def to_dict(self) -> dict:
+        return {k: np.asarray(v).tolist() for k, v in dataclasses.asdict(self).items()}
+
+    @staticmethod
+    def from_dict(d: Mapping) -> "BCNorm":
+        return BCNorm(tuple(d["feat_mean"]), tuple(d["feat_std"]),
+                      tuple(map(tuple, d["target_mean"])), tuple(map(tuple, d["target_std"])))
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    privileged: bool = True         # rung 1: object pose in the features
+    image: bool = False             # rung 2: a CNN over the scene image
+    hidden: int = 512
+    layers: int = 3
+    image_dim: int = 128
+    crop: int = 4                   # training: random shift of the image by up to this many pixels
+
+    def __post_init__(self):
+        if not (self.privileged or self.image):
+            raise ValueError("BCConfig: a rung needs the object pose (privileged) or the image")
+        if self.hidden < 1 or self.layers < 1:
+            raise ValueError(f"BCConfig.hidden and layers must be >= 1, got {self.hidden}, {self.layers}")
+
+
+class ImageEncoder(nn.Module):
+    """(B, 3, 64, 64) uint8-range -> (B, image_dim): two stride-2 convs to 16 x 16, then spatial
+    soft-argmax keypoints (x, y and peak of each of ``keypoints`` maps), as robomimic's visual BC."""
+
+    def __init__(self, out_dim: int = 128, keypoints: int = 32):
+        super().__init__()
+        self.conv = nn.Sequential(
+            nn.Conv2d(3, 16, 5, 2, 2), nn.GELU(), nn.Conv2d(16, 32, 3, 2, 1), nn.GELU(),
+            nn.Conv2d(32, 32, 3, 1, 1), nn.GELU(), nn.Conv2d(32, keypoints, 3, 1, 1))
+        self.proj = nn.Sequential(nn.Linear(2 * keypoints + keypoints, out_dim), nn.GELU())
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        x = self.conv(rgb / 127.5 - 1.0)                                # (B, K, 16, 16)
+        B, K, H, W = x.shape
+        p = torch.softmax(x.flatten(2), -1).view(B, K, H, W)
+        ys = torch.linspace(-1, 1, H, device=x.device)
+        xs = torch.linspace(-1, 1, W, device=x.device)
+        kx = (p.sum(2) * xs).sum(-1)                                    # (B, K)
+        ky = (p.sum(3) * ys).sum(-1)
+        peak = x.flatten(2).amax(-1)                                    # (B, K) keypoint presence
+        return self.proj(torch.cat([kx, ky, peak], 1))
+
+
+class BCNet(nn.Module):
+    """Features (+ image) -> normalised targets (B, 16, 7)."""
+
+    def __init__(self, cfg: BCConfig, norm: BCNorm):
+        super().__init__()
+        self.cfg = cfg
+        n_feat = len(norm.feat_mean)
+        self.register_buffer("feat_mean", torch.tensor(norm.feat_mean, dtype=torch.float32))
+        self.register_buffer("feat_std", torch.tensor(norm.feat_std, dtype=torch.float32))
+        self.register_buffer("target_mean", torch.tensor(norm.target_mean, dtype=torch.float32))
+        self.register_buffer("target_std", torch.tensor(norm.target_std, dtype=torch.float32))
+        self.image = ImageEncoder(cfg.image_dim) if cfg.image else None
+        d = n_feat + (cfg.image_dim if cfg.image else 0)
+        mods = []
+        for _ in range(cfg.layers):
+            mods += [nn.Linear(d, cfg.hidden), nn.LayerNorm(cfg.hidden), nn.GELU()]
+            d = cfg.hidden
+        mods.append(nn.Linear(d, CHUNK * schema.ACTION_DIM))
+        self.mlp = nn.Sequential(*mods)
+
+    def normalize_features(self, feats: torch.Tensor) -> torch.Tensor:
+        return (feats - self.feat_mean) / self.feat_std
+
+    def forward(self, feats: torch.Tensor, rgb: torch.Tensor | None = None) -> torch.Tensor:
+        """feats (B, F) raw; rgb (B, 3, H, W) float 0..255 or None -> (B, 16, 7) normalised targets."""
+        x = self.normalize_features(feats).clamp(-10.0, 10.0)
+        if self.image is not None:
+            if rgb is None:
+                raise ValueError("BCNet: this rung needs the scene image (rgb)")
+            x = torch.cat([x, self.image(rgb)], 1)
+        return self.mlp(x).view(-1, CHUNK, schema.ACTION_DIM)
+
+    def loss(self, feats, rgb, targets) -> torch.Tensor:
+        """L1 on standardised targets (as ACT)."""
+        y = (targets - self.target_mean) / self.target_std
+        return (self(feats, rgb) - y).abs().mean()
+
+    @torch.no_grad()
+    def predict(self, feats: np.ndarray, rgb: np.ndarray | None = None) -> np.ndarray:
+        """(B, F) features and (B, H, W, 3) uint8 images -> (B, 16, 7) env delta rows."""
+        f = torch.as_tensor(feats, dtype=torch.float32)
+        im = None if rgb is None else torch.as_tensor(np.asarray(rgb)).permute(0, 3, 1, 2).float()
+        y = self(f, im) * self.target_std + self.target_mean
+        return target_to_chunk(y.numpy().astype(np.float32))

@@ -1,0 +1,82 @@
+"""The ladder's behaviour-cloning rungs as closed-loop policies (:class:`BCPolicy`).
+
+    policy = load_bc_policy("runs/ladder/bc_state")
+    policy.reset(seed=101)
+    row = policy.select_action(obs)      # (7,): replans every ``n_execute`` rows
+
+A replan predicts one 16-row chunk from the current observation (features of
+:func:`hapticwam.models.bc.obs_features`; rung 1 needs the env's privileged object pose,
+``needs_privileged``), executes its first ``n_execute`` rows and replans.  Every replan leaves a
+record ``{"index", "t", "wall_ms", "ee_pos", "chunk", "polyline"}`` in ``policy.records``.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from hapticwam.models.bc import BCConfig, BCNet, BCNorm, feature_layout, obs_features
+from hapticwam.policy.base import PolicyBase
+from hapticwam.train.checkpoint import load_checkpoint, load_into
+
+KINDS = ("bc_state", "bc_image")
+
+
+class BCPolicy(PolicyBase):
+    """Rung 1 (``bc_state``) or rung 2 (``bc_image``) behind the policy interface."""
+
+    def __init__(self, net: BCNet, kind: str, ckpt: str | None = None, n_execute: int = 4):
+        if not 1 <= n_execute <= 16:
+            raise ValueError(f"BCPolicy: n_execute must be in 1..16, got {n_execute}")
+        self.net, self.kind, self.ckpt, self.n_execute = net.eval(), kind, ckpt, int(n_execute)
+        self.needs_privileged = bool(net.cfg.privileged)
+        self._slices, i = [], 0
+        for name, w, _ in feature_layout(net.cfg.privileged):
+            self._slices.append((name, slice(i, i + w)))
+            i += w
+        self.reset()
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "ckpt": self.ckpt,
+                "config": {"n_execute": self.n_execute, "model": self.net.cfg.__dict__}}
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._plan, self._i = None, 0
+
+    def select_action(self, obs: Mapping) -> np.ndarray:
+        if self._plan is None or self._i >= self.n_execute:
+            self.predict_action_chunk(obs)
+        row = self._plan[self._i].copy()
+        self._i += 1
+        return row
+
+    def predict_action_chunk(self, obs: Mapping) -> np.ndarray:
+        t0 = time.perf_counter()
+        b = {"robot_state": obs["robot_state"][None], "ee_target": obs["ee_target"][None],
+             "contact_state": obs["contact_state"][None], "wrench": np.asarray(obs["wrench_hist"])[-1:],
+             "prev_action": obs["prev_action"][None], "task": [obs["task"]]}
+        if self.needs_privileged:
+            b["object_pos"], b["object_quat"] = obs["object_pos"][None], obs["object_quat"][None]
+        rgb = np.asarray(obs["rgb"])[None] if self.net.cfg.image else None
+        feats = obs_features(b, self.net.cfg.privileged)
+        z = (feats[0] - self.net.feat_mean.numpy()) / self.net.feat_std.numpy()
+        self.monitor.check({name: z[s] for name, s in self._slices})
+        chunk = self.net.predict(feats, rgb)[0]
+        self._plan, self._i = chunk, 0
+        ee = np.asarray(obs["robot_state"], np.float32)[:3]
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.replan_ms.append(ms)
+        self.records.append({"index": len(self.records), "t": float(obs.get("t", float("nan"))), "wall_ms": ms,
+                             "ee_pos": ee.tolist(), "chunk": chunk.tolist(),
+                             "polyline": (np.asarray(obs["ee_target"]) + np.cumsum(chunk[:, :3], 0)).tolist()})
+        return chunk.copy()
+
+
+def load_bc_policy(ckpt_dir, n_execute: int = 4, **_) -> BCPolicy:
+    state, config, norms, meta = load_checkpoint(ckpt_dir, KINDS)
+    net = BCNet(BCConfig(**config["model"]), BCNorm.from_dict(norms["bc"]))
+    load_into(net, state, source=str(Path(ckpt_dir)))
+    return BCPolicy(net, meta["kind"], ckpt=str(ckpt_dir), n_execute=n_execute)

@@ -1,0 +1,169 @@
+"""Train the ladder's behaviour-cloning rungs (:mod:`hapticwam.models.bc`) on a dataset.
+
+    report = train_bc("runs/dataset", "runs/ladder/bc_state", BCTrainConfig(), BCConfig(privileged=True))
+    hapticwam ladder --data runs/dataset --out runs/ladder        # trains both rungs, then evaluates
+
+Samples: every action tick of every successful nominal training episode
+(:func:`hapticwam.data.ticks.tick_samples`), so a 12 s demonstration gives ~120 samples.
+Validation: the dataset's ``val`` episodes, L1 on standardised targets and the chunk's
+position error in mm.  The checkpoint (``kind`` ``bc_state`` or ``bc_image``) holds the
+weights, the floored normaliser (inside the weights as buffers and in ``normalizers.json``),
+the configs and a fingerprint of the data; a finished run with the same configs and data is
+reused, a different one in the same directory is refused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from hapticwam.data.episode import load_episode
+from hapticwam.fileio import write_json
+from hapticwam.data.manifest import read_manifest
+from hapticwam.data.ticks import tick_samples
+from hapticwam.models.bc import BCConfig, BCNet, BCNorm, chunk_to_target, obs_features
+from hapticwam.train.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
+
+KINDS = ("bc_state", "bc_image")
+
+
+def bc_kind(cfg: BCConfig) -> str:
+    return "bc_image" if cfg.image else "bc_state"
+
+
+@dataclass(frozen=True)
+class BCTrainConfig:
+    steps: int = 4000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    feature_noise: float = 0.05     # Gaussian noise on standardised features (robustness to drift)
+    seed: int = 0
+    max_episodes: int | None = None  # cap on training episodes (tests)
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch_size < 1 or not self.lr > 0:
+            raise ValueError(f"BCTrainConfig: steps, batch_size >= 1 and lr > 0 required, got {self}")
+
+
+def _episodes(data_dir, split: str, limit: int | None) -> list[dict]:
+    m = read_manifest(data_dir)
+    root = Path(data_dir).resolve()
+    ents = [e for e in m["episodes"] if e.get("split") == split and e["kind"] == "nominal"
+            and e.get("outcome", {}).get("success", False)]
+    return ents[:limit] if limit else ents
+
+
+def load_samples(data_dir, split: str, image: bool, limit: int | None = None) -> dict[str, np.ndarray]:
+    """Every action tick of the split's successful nominal episodes, concatenated."""
+    root = Path(data_dir).resolve()
+    parts = []
+    for e in _episodes(data_dir, split, limit):
+        ep = load_episode(root / e["file"])
+        s = tick_samples(ep, with_rgb=image)
+        s["task"] = np.asarray([ep.meta["task"]] * len(s["t"]))
+        parts.append(s)
+    if not parts:
+        raise ValueError(f"{Path(data_dir) / 'manifest.json'}: no successful nominal {split!r} episodes to clone")
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def data_fingerprint(data_dir) -> str:
+    m = read_manifest(data_dir)
+    h = hashlib.sha256()
+    for e in m["episodes"]:
+        h.update(f"{e['name']}:{e.get('checksum')}:{e.get('split')};".encode())
+    return h.hexdigest()[:16]
+
+
+def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfig | None = None,
+             progress: bool = True) -> dict:
+    """Train one rung; returns its report (also ``out_dir/report.json``)."""
+    tcfg, mcfg = tcfg or BCTrainConfig(), mcfg or BCConfig()
+    kind = bc_kind(mcfg)
+    out_dir = Path(out_dir)
+    run = {"train": dataclasses.asdict(tcfg), "model": dataclasses.asdict(mcfg), "data": str(data_dir),
+           "data_fingerprint": data_fingerprint(data_dir)}
+    if (out_dir / "config.json").is_file():
+        doc = read_checkpoint_config(out_dir, kind)
+        same = {k: doc["config"].get(k) for k in ("train", "model", "data_fingerprint")}
+        if same == {k: json.loads(json.dumps(run[k])) for k in same}:
+            return json.loads((out_dir / "report.json").read_text())
+        raise CheckpointError(f"{out_dir}: holds a {kind} run with another config or dataset; "
+                              f"use another --out or delete it")
+    torch.manual_seed(tcfg.seed)
+    rng = np.random.default_rng(tcfg.seed)
+    t0 = time.perf_counter()
+    tr = load_samples(data_dir, "train", mcfg.image, tcfg.max_episodes)
+    try:
+        va = load_samples(data_dir, "val", mcfg.image, tcfg.max_episodes)
+    except ValueError:
+        va = None
+    f_tr = obs_features(tr, mcfg.privileged)
+    y_tr = chunk_to_target(tr["actions"])
+    norm = BCNorm.fit(f_tr, y_tr, mcfg.privileged)
+    net = BCNet(mcfg, norm)
+    opt = torch.optim.AdamW(net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, tcfg.steps) / tcfg.steps)))
+    F = torch.as_tensor(f_tr)
+    Y = torch.as_tensor(y_tr)
+    img = torch.as_tensor(tr["rgb"]) if mcfg.image else None               # (N, H, W, 3) uint8
+    fstd = net.feat_std
+    losses = []
+    bar = tqdm(range(tcfg.steps), desc=f"train {kind}", disable=not progress)
+    net.train()
+    for step in bar:
+        idx = torch.as_tensor(rng.integers(0, len(F), tcfg.batch_size))
+        f = F[idx] + tcfg.feature_noise * fstd * torch.as_tensor(rng.standard_normal((len(idx), F.shape[1])),
+                                                                  dtype=torch.float32)
+        im = _augment(img[idx], mcfg.crop, rng) if img is not None else None
+        loss = net.loss(f, im, Y[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+    net.eval()
+    report = {"kind": kind, "steps": tcfg.steps, "train_samples": int(len(F)),
+              "train_loss_first": float(np.mean(losses[:50])), "train_loss_last": float(np.mean(losses[-50:])),
+              "seconds": round(time.perf_counter() - t0, 1)}
+    if va is not None:
+        report.update(validate_bc(net, va))
+    save_checkpoint(out_dir, net, kind, run, {"bc": norm.to_dict()}, extra={"report": report})
+    write_json(out_dir / "report.json", report, indent=1)
+    return report
+
+
+def _augment(im: torch.Tensor, crop: int, rng) -> torch.Tensor:
+    """(B, H, W, 3) uint8 -> (B, 3, H, W) float, each image shifted by up to ``crop`` px (edge pad)."""
+    x = im.permute(0, 3, 1, 2).float()
+    if crop <= 0:
+        return x
+    B, _, H, W = x.shape
+    pad = torch.nn.functional.pad(x, (crop,) * 4, mode="replicate")
+    dx, dy = rng.integers(0, 2 * crop + 1, size=(2, B))
+    return torch.stack([pad[i, :, dy[i]:dy[i] + H, dx[i]:dx[i] + W] for i in range(B)])
+
+
+@torch.no_grad()
+def validate_bc(net: BCNet, va: dict) -> dict:
+    f = obs_features(va, net.cfg.privileged)
+    pred = net.predict(f, va.get("rgb") if net.cfg.image else None)
+    y = va["actions"]
+    pos_err = np.linalg.norm(np.cumsum(pred[..., :3], 1) - np.cumsum(y[..., :3], 1), axis=-1)   # (N, 16)
+    still = np.linalg.norm(np.cumsum(y[..., :3], 1), axis=-1)
+    return {"val_samples": int(len(f)), "val_pos_err_mm": float(1e3 * pos_err.mean()),
+            "val_pos_err_no_move_mm": float(1e3 * still.mean()),
+            "val_aperture_err_mm": float(1e3 * np.abs(pred[..., 6] - y[..., 6]).mean())}

@@ -1,0 +1,78 @@
+"""The ladder's BC heads: floored normaliser, action representation, a fit that learns."""
+import numpy as np
+import pytest
+import torch
+
+from hapticwam.models.bc import (BCConfig, BCNet, BCNorm, chunk_to_target, feature_layout, obs_features,
+                                 target_to_chunk)
+
+
+def _batch(n, rng):
+    return {"robot_state": rng.normal(size=(n, 16)).astype(np.float32),
+            "ee_target": rng.normal(size=(n, 3)).astype(np.float32),
+            "contact_state": np.where(rng.random((n, 2, 11)) < 0.1, np.nan, rng.normal(size=(n, 2, 11))),
+            "wrench": rng.normal(size=(n, 6)), "prev_action": rng.normal(size=(n, 7)),
+            "task": ["waffles", "carton", "egg"] * (n // 3) + ["egg"] * (n % 3),
+            "object_pos": rng.normal(size=(n, 3)), "object_quat": np.tile([1.0, 0, 0, 0], (n, 1))}
+
+
+def test_features_match_layout_and_have_no_nan():
+    rng = np.random.default_rng(0)
+    for priv in (True, False):
+        f = obs_features(_batch(7, rng), priv)
+        assert f.shape == (7, sum(w for _, w, _ in feature_layout(priv)))
+        assert np.isfinite(f).all()
+
+
+def test_target_chunk_round_trip():
+    c = np.random.default_rng(1).normal(size=(5, 16, 7)).astype(np.float32)
+    np.testing.assert_allclose(target_to_chunk(chunk_to_target(c)), c, atol=1e-5)
+    # cumulative positions: the last row of the target is the sum of the deltas
+    np.testing.assert_allclose(chunk_to_target(c)[:, -1, :3], c[..., :3].sum(1), atol=1e-5)
+    np.testing.assert_array_equal(chunk_to_target(c)[..., 6], c[..., 6])
+
+
+def test_norm_floors_a_constant_input():
+    """A dimension constant in the demonstrations gets its floor, not 1e-6: a 1e-4 deviation at
+    deployment stays far below the input monitor's 5 sigma."""
+    rng = np.random.default_rng(2)
+    f = obs_features(_batch(30, rng), True)
+    f[:, 3] = 0.25                        # a rotation term the demonstrations never change
+    y = chunk_to_target(rng.normal(size=(30, 16, 7)).astype(np.float32))
+    y[:, :, 4] = 0.0                      # a rotation delta never used
+    n = BCNorm.fit(f, y, True)
+    assert n.feat_std[3] == pytest.approx(1e-2)
+    assert np.asarray(n.target_std)[:, 4] == pytest.approx(1e-2)
+    assert (0.25 + 1e-4 - n.feat_mean[3]) / n.feat_std[3] < 0.1
+    assert BCNorm.from_dict(n.to_dict()) == n
+
+
+def test_net_learns_a_state_to_chunk_map():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(3)
+    b = _batch(96, rng)
+    f = obs_features(b, True)
+    y = np.repeat(f[:, None, :7], 16, 1).astype(np.float32) * 0.01     # a learnable target
+    net = BCNet(BCConfig(hidden=64, layers=2), BCNorm.fit(f, y, True))
+    opt = torch.optim.Adam(net.parameters(), 3e-3)
+    F, Y = torch.as_tensor(f), torch.as_tensor(y)
+    first = float(net.loss(F, None, Y))
+    for _ in range(150):
+        loss = net.loss(F, None, Y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.3 * first
+    assert net.predict(f[:2]).shape == (2, 16, 7)
+
+
+def test_image_rung_needs_an_image():
+    rng = np.random.default_rng(4)
+    f = obs_features(_batch(6, rng), False)
+    net = BCNet(BCConfig(privileged=False, image=True, hidden=32, layers=1), BCNorm.fit(f, np.zeros((6, 16, 7)), False))
+    out = net.predict(f, np.zeros((6, 64, 64, 3), np.uint8))
+    assert out.shape == (6, 16, 7)
+    with pytest.raises(ValueError, match="scene image"):
+        net.predict(f)
+    with pytest.raises(ValueError, match="object pose"):
+        BCConfig(privileged=False, image=False)

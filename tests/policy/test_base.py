@@ -1,0 +1,84 @@
+"""The one policy interface: loader by kind, input monitor, the ladder's rung policies."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hapticwam.models.bc import BCConfig, BCNet, BCNorm, feature_layout
+from hapticwam.policy.base import InputMonitor, load_any_policy, policy_kind
+from hapticwam.policy.bc import BCPolicy
+from hapticwam.policy.replay import ReplayPolicy, write_replay_checkpoint
+from hapticwam.train.checkpoint import save_checkpoint
+
+
+def test_input_monitor_counts_replans_beyond_threshold():
+    m = InputMonitor(threshold=5.0)
+    m.check({"a": np.array([0.1, -6.0]), "b": np.zeros(3)})
+    m.check({"a": np.array([1.0]), "b": np.array([np.nan, 7.0])})
+    s = m.summary()
+    assert s["replans_checked"] == 2 and s["flagged_replans"] == {"a": 1, "b": 1} and s["n_flags"] == 2
+    assert s["max_sigma"]["a"] == 6.0
+
+
+def _bc_dir(tmp_path, privileged=True):
+    n_f = sum(w for _, w, _ in feature_layout(privileged))
+    norm = BCNorm((0.0,) * n_f, (1.0,) * n_f, ((0.0,) * 7,) * 16, ((0.01,) * 7,) * 16)
+    cfg = BCConfig(privileged=privileged, image=not privileged, hidden=16, layers=1)
+    net = BCNet(cfg, norm)
+    kind = "bc_state" if privileged else "bc_image"
+    d = tmp_path / kind
+    save_checkpoint(d, net, kind, {"model": cfg.__dict__, "train": {}, "data_fingerprint": "x"}, {"bc": norm.to_dict()})
+    return d
+
+
+def _obs(rng, privileged=True):
+    o = {"robot_state": rng.normal(size=16).astype(np.float32), "ee_target": np.zeros(3, np.float32),
+         "contact_state": np.full((2, 11), np.nan, np.float32), "wrench_hist": np.zeros((32, 6), np.float32),
+         "prev_action": np.zeros(7, np.float32), "task": "egg", "t": 0.0, "rgb": np.zeros((64, 64, 3), np.uint8)}
+    if privileged:
+        o.update(object_pos=np.ones(3, np.float32) * 100.0, object_quat=np.array([1, 0, 0, 0], np.float32))
+    return o
+
+
+def test_loader_dispatches_on_kind_and_bc_replans_every_n_rows(tmp_path):
+    rng = np.random.default_rng(0)
+    d = _bc_dir(tmp_path)
+    pol = load_any_policy(d)
+    assert isinstance(pol, BCPolicy) and pol.kind == "bc_state" and pol.needs_privileged
+    pol.reset(seed=3)
+    rows = [pol.select_action(_obs(rng)) for _ in range(9)]
+    assert all(r.shape == (7,) for r in rows)
+    assert len(pol.records) == 3 and len(pol.replan_ms) == 3          # n_execute = 4
+    json.dumps(pol.record_dicts())
+    # an object 100 m away is far outside the training scale: the monitor flags it
+    assert pol.monitor.summary()["flagged_replans"].get("object_pos") == 3
+    img = load_any_policy(_bc_dir(tmp_path, privileged=False))
+    assert img.kind == "bc_image" and not img.needs_privileged
+    img.reset(0)
+    assert img.select_action(_obs(rng, privileged=False)).shape == (7,)
+
+
+def test_loader_refuses_a_kind_it_cannot_run(tmp_path):
+    save_checkpoint(tmp_path / "bb", torch.nn.Linear(1, 1), "backbone", {}, {})
+    assert policy_kind(tmp_path / "bb") == "backbone"
+    with pytest.raises(ValueError, match="kind 'backbone'"):
+        load_any_policy(tmp_path / "bb")
+
+
+def test_replay_reproduces_the_expert(tmp_path):
+    """Rung 0: the expert's own rows replayed from its start place the object."""
+    from hapticwam.configs import SimConfig
+    from hapticwam.sim.env import make_env
+    write_replay_checkpoint(tmp_path / "replay")
+    pol = load_any_policy(tmp_path / "replay")
+    assert isinstance(pol, ReplayPolicy)
+    env = make_env("carton", SimConfig(render=False))
+    obs, _ = env.reset(seed=102)
+    pol.reset(seed=102)
+    while env.time < env.cfg.episode_seconds - 1e-9:
+        obs, *_ = env.step(pol.select_action(obs))
+    assert env.outcome().success
+    tr = pol.trace("carton", 102)
+    assert bool(tr["success"]) and tr["actions"].shape[1] == 7
+    env.close()
