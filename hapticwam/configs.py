@@ -69,6 +69,10 @@ class WindowConfig:
     contact_force_n: float = 0.5       # resultant normal force above which a finger is in contact
     slip_threshold: float = 0.3        # slip score above which a held contact is "slip"
     windows_per_episode: int = 8       # paper: eight windows per episode
+    # anchors lie in [0, duration - anchor_tail_s]; None: duration - horizon (3 s), which leaves
+    # the last 3 s of every demonstration (lowering, release, retreat) without a single anchor.
+    # Targets past the end are padded (last frame / tactile tick, zero deltas, last aperture).
+    anchor_tail_s: float | None = None
 
     def __post_init__(self):
         _check(self.n_future_frames % 4 == 0, "WindowConfig.n_future_frames must be a multiple of 4 (VAE temporal groups)")
@@ -99,8 +103,14 @@ class ModelConfig:
     # training noise levels of the WAM: tau = sigmoid(tau_logit_mean + N(0, 1)) (0: SD3 / Cosmos;
     # > 0 shifts updates towards high noise, where the chunk is predicted from the observations)
     tau_logit_mean: float = 0.0
+    # what the action frames carry (hapticwam.models.contact_codec.encode_action_rows): "residual"
+    # (chunk minus the last executed row: collapses to "repeat the last action"), "delta" or
+    # "target" (pose targets relative to the commanded pose, as UMI; the paper predicts no residual)
+    action_repr: str = "residual"
 
     def __post_init__(self):
+        _check(self.action_repr in ("residual", "delta", "target"),
+               f"ModelConfig.action_repr must be 'residual', 'delta' or 'target', got {self.action_repr!r}")
         _check(self.lora_rank >= 1, f"ModelConfig.lora_rank must be >= 1, got {self.lora_rank}")
         _check(0.0 <= self.nu <= 1.0, f"ModelConfig.nu must be in [0, 1], got {self.nu}")
         _check(self.n_candidates >= 1 and self.flow_steps >= 1, "ModelConfig.n_candidates and flow_steps must be >= 1")
@@ -220,6 +230,24 @@ def _quick() -> ExperimentConfig:
     )
 
 
+# The standard profile: what the learning ladder showed the WAMs need to act in closed loop, on
+# 2 CPU cores in under two hours.  More demonstrations (40 nominal per task, ~1 s each), anchors
+# that cover whole demonstrations (32 per episode, up to the end: release and retreat included),
+# action frames that carry pose targets relative to the commanded pose instead of residuals
+# against the last action, and 5x the quick profile's updates.
+def _standard() -> ExperimentConfig:
+    q = _quick()
+    return ExperimentConfig(
+        name="standard",
+        collect=CollectConfig(nominal=40, failures=3, seed=0, workers=2),
+        window=WindowConfig(windows_per_episode=32, anchor_tail_s=0.2),
+        model=dataclasses.replace(q.model, action_repr="target"),
+        pretrain=q.pretrain,
+        train=dataclasses.replace(q.train, steps=2000, warmup=100, eval_every=500, ckpt_every=250),
+        distill=dataclasses.replace(q.distill, steps=800, warmup=50, eval_every=400, ckpt_every=200),
+    )
+
+
 def _paper() -> ExperimentConfig:
     return ExperimentConfig(
         name="paper",
@@ -228,7 +256,7 @@ def _paper() -> ExperimentConfig:
     )
 
 
-PROFILES = {"ci": _ci, "quick": _quick, "paper": _paper}
+PROFILES = {"ci": _ci, "quick": _quick, "standard": _standard, "paper": _paper}
 
 
 def get_profile(name: str) -> ExperimentConfig:

@@ -38,7 +38,7 @@ anchor_t           float                       a (s)
 
 Anchors: ``cfg.windows_per_episode`` per episode, stratified uniform over
 ``[0, duration - horizon]`` (horizon = the longest of the video, contact and action spans,
-3 s by default), deterministic per ``(seed, episode name)``.
+3 s by default; ``cfg.anchor_tail_s`` replaces the horizon there, so anchors reach the end), deterministic per ``(seed, episode name)``.
 """
 from __future__ import annotations
 
@@ -237,7 +237,8 @@ class WindowSampler:
         n = self.cfg.windows_per_episode
         digest = hashlib.sha256(f"{self.seed}:{name}".encode()).digest()
         rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
-        span = duration - horizon(self.cfg)
+        tail = horizon(self.cfg) if self.cfg.anchor_tail_s is None else float(self.cfg.anchor_tail_s)
+        span = duration - tail
         a = (np.arange(n) + rng.random(n)) / n * span              # stratified, sorted
         # snap to the action clock: a replan happens on an action tick
         return np.clip(np.round(a * self.cfg.action_hz) / self.cfg.action_hz, 0.0, max(span, 0.0))

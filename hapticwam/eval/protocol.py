@@ -124,6 +124,8 @@ EVAL_PROFILES = {
     # the README's main job: half the paper's starts, full-length episodes
     "quick": dict(seeds={"waffles": tuple(range(101, 111)), "carton": tuple(range(101, 111)),
                          "egg": tuple(range(101, 106))}, ablation_starts=5),
+    # the standard profile (the ladder's protocol): 20 starts on every task, 14 s episodes
+    "standard": dict(seeds={t: tuple(range(101, 121)) for t in schema.TASKS}, ablation_starts=10),
     # the paper's protocol: 20 / 20 / 10 starts, ten ablation starts, every validation episode
     "paper": dict(),
 }

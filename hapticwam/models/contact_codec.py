@@ -123,7 +123,8 @@ class CodecScales:
 
     @staticmethod
     def fit(windows: Mapping[str, torch.Tensor] | Iterable[Mapping[str, torch.Tensor]],
-            quantile: float = 0.99, action_residual: bool = False) -> "CodecScales":
+            quantile: float = 0.99, action_residual: bool = False,
+            action_repr: str | None = None) -> "CodecScales":
         """Scales from data: the ``quantile`` of |value| per group (fields after area resizing,
         tactile targets only where ``has_tactile``), rounded to a power of two.
 
@@ -133,9 +134,14 @@ class CodecScales:
         the unit variance of the flow's noise (a 99 % quantile of the absolute actions leaves
         the residuals at ~0.1-0.2 of the noise, below what a short run resolves).
 
+        ``action_repr`` (:data:`ACTION_REPRS`; overrides ``action_residual``): scales of the
+        rows as :func:`encode_action_rows` packs them, by root mean square as above.
+
         ``windows`` is a batch (dict of tensors with a leading B) or an iterable of windows or
         batches.  A group whose values are all zero keeps its default.
         """
+        if action_repr is None:
+            action_repr = "residual" if action_residual else None
         batches = [windows] if isinstance(windows, Mapping) else list(windows)
         if not batches:
             raise ValueError("CodecScales.fit needs at least one window")
@@ -145,12 +151,12 @@ class CodecScales:
             if b["actions"].ndim == 2:                     # a single window: add B
                 b = {k: v[None] for k, v in b.items()}
             keep = b["has_tactile"].reshape(-1) > 0 if "has_tactile" in b else None
-            if action_residual and "prev_chunk" not in b:
-                raise ValueError("CodecScales.fit(action_residual=True) needs 'prev_chunk' in the windows")
+            if action_repr is not None and "prev_chunk" not in b:
+                raise ValueError(f"CodecScales.fit(action_repr={action_repr!r}) needs 'prev_chunk' in the windows")
             for k in ("c_dD", "c_dFz", "c_wrench", "c_arm_wrench", "actions"):
                 v = torch.nan_to_num(b[k].double())
-                if k == "actions" and action_residual:
-                    v = v - torch.nan_to_num(b["prev_chunk"].double())[:, -1:]
+                if k == "actions" and action_repr is not None:
+                    v = encode_action_rows(v, torch.nan_to_num(b["prev_chunk"].double()), action_repr)
                 if k in ("c_dD", "c_dFz", "c_wrench") and keep is not None:
                     v = v[keep]
                 if k in ("c_dD", "c_dFz"):
@@ -172,7 +178,7 @@ class CodecScales:
             v = float(x.pow(2).mean().sqrt()) if x.numel() else 0.0
             return _pow2(v) if v > 0 else getattr(default, name)
 
-        qa = rms if action_residual else q
+        qa = rms if action_repr is not None else q
 
         return dataclasses.replace(
             default,
@@ -184,6 +190,46 @@ class CodecScales:
             action_pos_m=qa(cat["actions"][..., :3], "action_pos_m"),
             action_rot_rad=qa(cat["actions"][..., 3:6], "action_rot_rad"),
             action_grip_m=qa(cat["actions"][..., 6], "action_grip_m"))
+
+
+ACTION_REPRS = ("residual", "delta", "target")
+
+
+def encode_action_rows(actions: torch.Tensor, prev_chunk: torch.Tensor, repr_: str) -> torch.Tensor:
+    """``(B, 16, 7)`` env rows -> what the action frames carry (``prev_chunk (B, 16, 7)``, the
+    rows executed before the anchor):
+
+    * ``"residual"`` -- each row minus the last executed row (the workbench's first choice; it
+      rewards copying the previous chunk: "stay where you are" is its fixed point);
+    * ``"delta"`` -- the rows themselves (per-step pose deltas, absolute aperture);
+    * ``"target"`` -- UMI-like: position and summed rotation of each row's pose target relative
+      to the current commanded pose (cumulative sums of the deltas), aperture relative to the
+      last commanded aperture.
+    """
+    if repr_ == "residual":
+        return actions - prev_chunk[:, -1:]
+    if repr_ == "delta":
+        return actions
+    if repr_ == "target":
+        out = actions.clone()
+        out[..., :6] = torch.cumsum(actions[..., :6], dim=1)
+        out[..., 6] = actions[..., 6] - prev_chunk[:, -1:, 6]
+        return out
+    raise ValueError(f"action representation must be one of {ACTION_REPRS}, got {repr_!r}")
+
+
+def decode_action_rows(rep: torch.Tensor, prev_chunk: torch.Tensor, repr_: str) -> torch.Tensor:
+    """Inverse of :func:`encode_action_rows`."""
+    if repr_ == "residual":
+        return rep + prev_chunk[:, -1:]
+    if repr_ == "delta":
+        return rep
+    if repr_ == "target":
+        out = rep.clone()
+        out[:, 1:, :6] = rep[:, 1:, :6] - rep[:, :-1, :6]
+        out[..., 6] = rep[..., 6] + prev_chunk[:, -1:, 6]
+        return out
+    raise ValueError(f"action representation must be one of {ACTION_REPRS}, got {repr_!r}")
 
 
 def area_matrix(n_in: int, n_out: int, dtype=torch.float32, device=None) -> torch.Tensor:

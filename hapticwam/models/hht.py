@@ -74,21 +74,42 @@ class HHTNorm:
         return HHTNorm(**{k: tuple(float(x) for x in v) for k, v in d.items()})
 
     @staticmethod
-    def fit(batch: Mapping[str, torch.Tensor], eps: float = 1e-6) -> "HHTNorm":
+    def fit(batch: Mapping[str, torch.Tensor], floors: Mapping[str, tuple[float, ...]] | None = None) -> "HHTNorm":
         """Statistics from a batch of windows: per-channel std for the scales (mean for the
-        robot/action offsets); tactile entries only where ``has_tactile``."""
+        robot/action offsets); tactile entries only where ``has_tactile``.
+
+        Every scale is floored (:data:`SCALE_FLOORS`, in the input's physical unit): a channel
+        that is constant in the demonstrations (a tool-rotation term, an unused rotation delta)
+        would otherwise get a scale of ~1e-6, and the first 1e-4 rad the policy's own rows add
+        in closed loop would reach the network as a ~100-sigma input."""
+        fl = {**SCALE_FLOORS, **(floors or {})}
         b = {k: torch.nan_to_num(torch.as_tensor(v).double()) for k, v in batch.items()}
         keep = (b["has_tactile"].reshape(-1) > 0 if "has_tactile" in b
                 else torch.ones(b["robot_state"].shape[0], dtype=torch.bool))
-        std = lambda x, dims: tuple(float(s) for s in x.std(dims).clamp(min=eps))  # noqa: E731
+
+        def std(x, dims, name):
+            f = torch.as_tensor(fl[name], dtype=torch.float64)
+            return tuple(float(s) for s in torch.maximum(x.std(dims), f))
+
         mean = lambda x, dims: tuple(float(s) for s in x.mean(dims))              # noqa: E731
-        out = {"wrench_scale": std(b["wrench_hist"], (0, 1)),
-               "robot_offset": mean(b["robot_state"], 0), "robot_scale": std(b["robot_state"], 0),
-               "action_offset": mean(b["prev_chunk"], (0, 1)), "action_scale": std(b["prev_chunk"], (0, 1))}
+        out = {"wrench_scale": std(b["wrench_hist"], (0, 1), "wrench_scale"),
+               "robot_offset": mean(b["robot_state"], 0), "robot_scale": std(b["robot_state"], 0, "robot_scale"),
+               "action_offset": mean(b["prev_chunk"], (0, 1)),
+               "action_scale": std(b["prev_chunk"], (0, 1), "action_scale")}
         if "fields" in b and int(keep.sum()) > 1:
-            out["mech_scale"] = std(b["fields"][keep], (0, 1, 3, 4))
-            out["state_scale"] = std(b["contact_state"][keep], (0, 1))
+            out["mech_scale"] = std(b["fields"][keep], (0, 1, 3, 4), "mech_scale")
+            out["state_scale"] = std(b["contact_state"][keep], (0, 1), "state_scale")
         return dataclasses.replace(HHTNorm(), **out)
+
+
+# Floors of HHTNorm.fit's scales, per channel in physical units (m, rad, N, N m, m^2, mm)
+SCALE_FLOORS = {
+    "robot_scale": (0.01,) * 3 + (0.05,) * 6 + (0.002,) + (0.02,) * 6,
+    "action_scale": (1e-3,) * 3 + (1e-2,) * 3 + (1e-3,),
+    "wrench_scale": (0.1,) * 3 + (0.01,) * 3,
+    "state_scale": (0.1,) * 3 + (1e-3,) * 3 + (1e-6, 1e-3, 1e-3, 0.01, 0.01),
+    "mech_scale": (1e-3,) * 8,
+}
 
 
 def _buf(x: tuple[float, ...]) -> torch.Tensor:

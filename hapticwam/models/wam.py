@@ -52,8 +52,8 @@ from hapticwam.data import schema
 from hapticwam.models import layout as L
 from hapticwam.models.acc import (ACC, ACCOutput, acc_loss, mean_abs_field_change, noisy_package_summary,
                                   package_summary)
-from hapticwam.models.contact_codec import (GROUPS, PACKAGE_KEYS, SUMMARY_DIM, CodecScales, ContactCodec,
-                                            split_groups)
+from hapticwam.models.contact_codec import (ACTION_REPRS, GROUPS, PACKAGE_KEYS, SUMMARY_DIM, CodecScales,
+                                            ContactCodec, decode_action_rows, encode_action_rows, split_groups)
 from hapticwam.models.dit import DiT, DiTConfig, dit_config
 from hapticwam.models.flow import RectifiedFlow
 from hapticwam.models.heads import (ContactHeads, band_loss, event_loss, heteroscedastic_contact_loss,
@@ -190,14 +190,16 @@ class HapticWAM(nn.Module):
 
     ``vae`` / ``dit`` / ``text``: the pretrained frozen backbone and its text encoder (copied;
     default: freshly built from ``cfg`` for a later ``load_state_dict``).  ``cfg.text_dim``
-    follows the DiT's text width.  ``action_residual``: the action frames carry the chunk minus
-    the last executed action (``prev_chunk[:, -1]`` repeated), added back when sampling.
+    follows the DiT's text width.  ``action_repr`` (default ``cfg.action_repr``; the legacy
+    ``action_residual=True`` means ``"residual"``): what the action frames carry, see
+    :func:`~hapticwam.models.contact_codec.encode_action_rows`.
     """
 
     def __init__(self, cfg: ModelConfig, student: bool, codec_scales: CodecScales | None = None,
                  hht_norm: HHTNorm | None = None, vae: CausalVideoVAE | None = None,
                  dit: DiT | None = None, text: TextEncoder | None = None, acc_inner_steps: int = 2,
-                 flow: RectifiedFlow | None = None, action_residual: bool = True):
+                 flow: RectifiedFlow | None = None, action_residual: bool | None = None,
+                 action_repr: str | None = None):
         super().__init__()
         if acc_inner_steps < 1:
             raise ValueError(f"HapticWAM: acc_inner_steps must be >= 1, got {acc_inner_steps}")
@@ -206,7 +208,11 @@ class HapticWAM(nn.Module):
         if (dit.latent_channels, tuple(dit.latent_hw)) != (L.LATENT_C, (L.LATENT_H, L.LATENT_W)):
             raise ValueError(f"HapticWAM needs a DiT over ({L.LATENT_C}, {L.LATENT_H}, {L.LATENT_W}) latents")
         self.cfg = dataclasses.replace(cfg, text_dim=dit.cfg.text_dim)
-        self.student, self.acc_inner_steps, self.action_residual = student, acc_inner_steps, action_residual
+        if action_repr is None:
+            action_repr = cfg.action_repr if action_residual is None else ("residual" if action_residual else "delta")
+        if action_repr not in ACTION_REPRS:
+            raise ValueError(f"HapticWAM: action_repr must be one of {ACTION_REPRS}, got {action_repr!r}")
+        self.student, self.acc_inner_steps, self.action_repr = student, acc_inner_steps, action_repr
         self.codec_scales, self.hht_norm = codec_scales or CodecScales(), hht_norm or HHTNorm()
         self.codec = ContactCodec(self.codec_scales)
         self.flow = flow or RectifiedFlow(logit_mean=cfg.tau_logit_mean)
@@ -216,6 +222,9 @@ class HapticWAM(nn.Module):
         self.vae = vae.requires_grad_(False)
         self.backbone = dit
         apply_lora(self.backbone, rank=cfg.lora_rank, alpha=cfg.lora_alpha)   # freezes the base
+        # the frame-type embeddings of the frames the backbone never saw in pretraining (proprio,
+        # gel, mechanics, contact, action) would otherwise stay at their random init: trained
+        self.backbone.type_embed.weight.requires_grad_(True)
         self.text = copy.deepcopy(text) if text is not None else TextEncoder(dim=self.cfg.text_dim)
         if self.text.dim != self.cfg.text_dim:
             raise ValueError(f"HapticWAM: text encoder dim {self.text.dim} != DiT text_dim {self.cfg.text_dim}")
@@ -254,7 +263,8 @@ class HapticWAM(nn.Module):
 
     def checkpoint_config(self) -> dict:
         return {"model": dataclasses.asdict(self.cfg), "student": self.student,
-                "acc_inner_steps": self.acc_inner_steps, "action_residual": self.action_residual, "flow": dataclasses.asdict(self.flow),
+                "acc_inner_steps": self.acc_inner_steps, "action_repr": self.action_repr,
+                "action_residual": self.action_repr == "residual", "flow": dataclasses.asdict(self.flow),
                 "backbone": {"vae": dataclasses.asdict(self.vae.cfg), "dit": dataclasses.asdict(self.backbone.cfg),
                              "text": text_config(self.text)}}
 
@@ -359,11 +369,9 @@ class HapticWAM(nn.Module):
             x = self.flow.step(x, v * keep[None, :, None, None, None], tau, taus[i + 1].expand(x.shape[0]))
         return x, h
 
-    def action_reference(self, prev_chunk: torch.Tensor) -> torch.Tensor:
-        """``(B, 16, 7)`` the chunk the action frames are relative to: the last executed action
-        repeated (``action_residual``) or zeros."""
-        ref = prev_chunk.float()[:, -1:].expand(-1, L.N_ACTION * L.ACTIONS_PER_FRAME, -1)
-        return ref if self.action_residual else torch.zeros_like(ref)
+    @property
+    def action_residual(self) -> bool:
+        return self.action_repr == "residual"
 
     # --- training -------------------------------------------------------------------------
     def targets(self, b: Mapping) -> tuple[torch.Tensor, torch.Tensor]:
@@ -375,7 +383,8 @@ class HapticWAM(nn.Module):
         contact = self.codec.pack({k: b[k] for k in PACKAGE_KEYS})            # (B, 3, 16, 8, 8)
         has_t = b["has_tactile"].float().reshape(-1, 1, 1, 1, 1) > 0
         contact = torch.where(has_t, contact, torch.zeros_like(contact))
-        actions = self.codec.pack_actions(b["actions"].float() - self.action_reference(b["prev_chunk"]))
+        actions = self.codec.pack_actions(encode_action_rows(b["actions"].float(), b["prev_chunk"].float(),
+                                                             self.action_repr))
         return torch.cat([lat[:, 1:], contact, actions], 1), lat[:, 0]
 
     def forward(self, batch: Mapping, generator: torch.Generator | None = None):
@@ -476,8 +485,8 @@ class HapticWAM(nn.Module):
         contact = x[:, self.sl_contact]
         split = lambda t: t.unflatten(0, (B, K))                               # noqa: E731
         package = {k: split(v) for k, v in self.codec.unpack(contact).items()}
-        ref = self.action_reference(obs.prev_chunk).repeat_interleave(K, 0)              # (BK, 16, 7)
-        actions = self.codec.unpack_actions(x[:, self.sl_action]) + ref
+        prev_rows = obs.prev_chunk.float().repeat_interleave(K, 0)             # (BK, 16, 7)
+        actions = decode_action_rows(self.codec.unpack_actions(x[:, self.sl_action]), prev_rows, self.action_repr)
         return SampleOutput(actions=split(actions), package=package,
                             event_probs=split(ev_logits.softmax(-1)), log_sigma=split(log_sigma),
                             contact_frames=split(contact), video=split(x[:, self.sl_video]),
@@ -520,7 +529,7 @@ def student_from_teacher(teacher: HapticWAM) -> HapticWAM:
     student = HapticWAM(teacher.cfg, student=True, codec_scales=teacher.codec_scales, hht_norm=teacher.hht_norm,
                         vae=CausalVideoVAE(teacher.vae.cfg), dit=DiT(teacher.backbone.cfg),
                         text=TextEncoder(**text_config(teacher.text)), acc_inner_steps=teacher.acc_inner_steps,
-                        flow=teacher.flow, action_residual=teacher.action_residual).to(teacher.device)
+                        flow=teacher.flow, action_repr=teacher.action_repr).to(teacher.device)
     t_state = teacher.state_dict()
     s_state = student.state_dict()
     missing = [k for k in s_state if k not in t_state or t_state[k].shape != s_state[k].shape]
@@ -541,7 +550,7 @@ def wam_from_checkpoint(state_dict: Mapping[str, torch.Tensor], config: Mapping,
                       text=TextEncoder(**bb["text"]) if "text" in bb else None,
                       acc_inner_steps=int(config.get("acc_inner_steps", 2)),
                       # a checkpoint without the key predates relative actions: absolute ones
-                      action_residual=bool(config.get("action_residual", False)),
+                      action_repr=config.get("action_repr") or ("residual" if config.get("action_residual") else "delta"),
                       flow=_dataclass_from_dict(RectifiedFlow, config["flow"]) if "flow" in config else None)
     model.load_state_dict(dict(state_dict), strict=True)
     return model

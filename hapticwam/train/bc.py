@@ -42,7 +42,7 @@ def bc_kind(cfg: BCConfig) -> str:
 @dataclass(frozen=True)
 class BCTrainConfig:
     steps: int = 4000
-    batch_size: int = 256
+    batch_size: int | None = None   # None: 256 for the state rung, 64 for the image rung
     lr: float = 1e-3
     weight_decay: float = 1e-4
     feature_noise: float = 0.05     # Gaussian noise on standardised features (robustness to drift)
@@ -50,7 +50,7 @@ class BCTrainConfig:
     max_episodes: int | None = None  # cap on training episodes (tests)
 
     def __post_init__(self):
-        if self.steps < 1 or self.batch_size < 1 or not self.lr > 0:
+        if self.steps < 1 or (self.batch_size is not None and self.batch_size < 1) or not self.lr > 0:
             raise ValueError(f"BCTrainConfig: steps, batch_size >= 1 and lr > 0 required, got {self}")
 
 
@@ -88,6 +88,8 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
              progress: bool = True) -> dict:
     """Train one rung; returns its report (also ``out_dir/report.json``)."""
     tcfg, mcfg = tcfg or BCTrainConfig(), mcfg or BCConfig()
+    if tcfg.batch_size is None:
+        tcfg = dataclasses.replace(tcfg, batch_size=64 if mcfg.image else 256)
     kind = bc_kind(mcfg)
     out_dir = Path(out_dir)
     run = {"train": dataclasses.asdict(tcfg), "model": dataclasses.asdict(mcfg), "data": str(data_dir),

@@ -76,12 +76,12 @@ class StepBatches:
 
 
 def fit_normalizers(sampler: WindowSampler, n: int = NORM_WINDOWS,
-                    action_residual: bool = True) -> tuple[CodecScales, HHTNorm]:
+                    action_repr: str = "residual") -> tuple[CodecScales, HHTNorm]:
     """Codec scales and HHT input statistics from up to ``n`` evenly spread training windows
-    (action scales of the residual chunk when ``action_residual``, as the model packs it)."""
+    (action scales of the chunk as the model packs it, ``action_repr``)."""
     batch = collate([sampler[int(i)] for i in evaluation_indices(len(sampler), n)])
     batch = {k: v for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype.kind in "biuf"}
-    return CodecScales.fit(batch, action_residual=action_residual), HHTNorm.fit(batch)
+    return CodecScales.fit(batch, action_repr=action_repr), HHTNorm.fit(batch)
 
 
 def _normalizers_from(ckpt_dir) -> tuple[CodecScales, HHTNorm]:
@@ -115,7 +115,7 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
     else:
         if backbone_dir is None:
             raise ValueError("train_teacher needs backbone_dir (or finetune_from)")
-        codec, norm = _normalizers_from(out_dir) if resuming else fit_normalizers(train_s)
+        codec, norm = _normalizers_from(out_dir) if resuming else fit_normalizers(train_s, action_repr=exp.model.action_repr)
         vae, dit, text = load_backbone(backbone_dir)
         model = HapticWAM(exp.model, student=False, codec_scales=codec, hht_norm=norm, vae=vae, dit=dit, text=text)
     if finetune:

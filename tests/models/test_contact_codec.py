@@ -256,3 +256,22 @@ def test_fit_action_residual_scales_are_the_residual_rms():
         dataclasses.replace(absolute, action_pos_m=1.0, action_rot_rad=1.0, action_grip_m=1.0)
     with pytest.raises(ValueError, match="prev_chunk"):
         CodecScales.fit({k: v for k, v in batch.items() if k != "prev_chunk"}, action_residual=True)
+
+
+def test_action_representations_round_trip_and_target_is_cumulative():
+    from hapticwam.models.contact_codec import ACTION_REPRS, decode_action_rows, encode_action_rows
+    g = torch.Generator().manual_seed(5)
+    a, prev = torch.randn(3, 16, 7, generator=g), torch.randn(3, 16, 7, generator=g)
+    for r in ACTION_REPRS:
+        torch.testing.assert_close(decode_action_rows(encode_action_rows(a, prev, r), prev, r), a, atol=1e-5, rtol=0)
+    t = encode_action_rows(a, prev, "target")
+    torch.testing.assert_close(t[:, -1, :3], a[:, :, :3].sum(1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(t[..., 6], a[..., 6] - prev[:, -1:, 6])
+    # "stay where you are" is the zero of the residual representation only when the last row moved
+    moving = torch.zeros(1, 16, 7)
+    moving[..., 0] = 0.01
+    stay = torch.zeros(1, 16, 7)
+    assert encode_action_rows(moving, moving, "residual").abs().max() == 0
+    assert encode_action_rows(moving, stay, "target")[0, -1, 0] == pytest.approx(0.16)
+    with pytest.raises(ValueError, match="action representation"):
+        encode_action_rows(a, prev, "absolute")

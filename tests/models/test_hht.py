@@ -140,3 +140,19 @@ def test_norm_round_trip_fit_and_validation():
     # a ProprioEncoder built on the fitted norm sees unit-scale wrenches
     enc = ProprioEncoder(fit, hidden=16, wrench_dim=8)
     torch.testing.assert_close(enc.wrench.scale, torch.tensor(fit.wrench_scale, dtype=torch.float32))
+
+
+def test_fit_floors_constant_channels():
+    """A channel constant in the demonstrations gets its physical floor, not 1e-6."""
+    from hapticwam.models.hht import SCALE_FLOORS
+    g = torch.Generator().manual_seed(0)
+    b = {"robot_state": torch.randn(32, 16, generator=g), "wrench_hist": torch.randn(32, 8, 6, generator=g),
+         "prev_chunk": torch.randn(32, 16, 7, generator=g) * 0.01}
+    b["robot_state"][:, 4] = 0.3          # a rotation-matrix term the expert never changes
+    b["prev_chunk"][..., 3:5] = 0.0       # rotation deltas it never uses
+    n = HHTNorm.fit(b)
+    assert n.robot_scale[4] == pytest.approx(SCALE_FLOORS["robot_scale"][4])
+    assert n.action_scale[3] == pytest.approx(1e-2) and n.action_scale[4] == pytest.approx(1e-2)
+    # a 1e-4 rad deviation of the policy's own rows stays a fraction of a sigma
+    assert 1e-4 / n.action_scale[3] < 0.05
+    assert n.robot_scale[0] == pytest.approx(float(b["robot_state"][:, 0].double().std()), rel=1e-6)

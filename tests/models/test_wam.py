@@ -88,10 +88,12 @@ def test_backward_reaches_trainable_modules_not_frozen_ones(backbone, batch):
                    "acc.phi.", "acc.react.", "acc.w_alpha.", "acc.mu", "heads.event.", "heads.sigma."):
         grads = [named[k].grad.abs().sum() for k in trainable if k.startswith(prefix)]
         assert grads and sum(grads) > 0, prefix
+    # the backbone trains its LoRA factors and the frame-type embeddings (types it never saw), nothing else
+    own = ("lora_A", "lora_B", "type_embed.weight")
     lora = [k for k in trainable if k.startswith("backbone.")]
-    assert lora and all(k.endswith(("lora_A", "lora_B")) for k in lora)
+    assert lora and all(k.endswith(own) for k in lora) and "backbone.type_embed.weight" in lora
     for k, p in named.items():
-        if k.startswith(("vae.", "backbone.")) and not k.endswith(("lora_A", "lora_B")):
+        if k.startswith(("vae.", "backbone.")) and not k.endswith(own):
             assert not p.requires_grad and p.grad is None, k
     assert not list(model.text.parameters())
 

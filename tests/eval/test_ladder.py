@@ -1,0 +1,62 @@
+"""The learning ladder end to end on tiny sizes: rungs trained, evaluated, tabled."""
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from hapticwam.eval.ladder import COLUMNS, ladder_table, run_ladder
+from hapticwam.train.bc import BCTrainConfig
+
+DATA = Path(__file__).resolve().parents[2] / "data_samples" / "dataset"
+
+
+@pytest.fixture(scope="module")
+def ladder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ladder")
+    res = run_ladder(DATA, out, tasks=["carton"], seeds=[101], episode_seconds=14.0,
+                     bc_train=BCTrainConfig(steps=20), progress=False)
+    return out, res
+
+
+def test_every_rung_runs_and_the_replay_rung_places(ladder):
+    out, res = ladder
+    pooled = {r["model"]: r for r in res["table"] if r["task"] == "pooled"}
+    assert set(pooled) == {"replay", "bc_state", "bc_image"}
+    assert [pooled[m]["rung"] for m in ("replay", "bc_state", "bc_image")] == [0, 1, 2]
+    # rung 0: the expert's rows replayed from its own start place what the expert placed
+    assert pooled["replay"]["placed"] == pooled["replay"]["expert_placed"] == 1
+    assert pooled["replay"]["reached_placed"] == 1.0 and pooled["replay"]["expert_dist_mm"] < 1.0
+    for r in res["table"]:
+        assert 0.0 <= r["ci_low"] <= r["success_rate"] <= r["ci_high"] <= 1.0
+
+
+def test_report_csv_plot_and_resume(ladder):
+    out, res = ladder
+    text = (out / "report.md").read_text()
+    assert "| 0 | replay | carton | 1/1" in text and "ladder.png" in text
+    rows = list(csv.DictReader((out / "ladder.csv").open()))
+    assert tuple(rows[0]) == COLUMNS and len(rows) == len(res["table"])
+    assert (out / "ladder.png").stat().st_size > 1000
+    assert json.loads((out / "ladder.json").read_text())["rungs"].keys() == {"replay", "bc_state", "bc_image"}
+    again = run_ladder(DATA, out, tasks=["carton"], seeds=[101], episode_seconds=14.0,
+                       bc_train=BCTrainConfig(steps=20), progress=False)
+    assert again["eval"]["ran"] == 0 and again["eval"]["skipped"] == 3
+
+
+def test_bc_refuses_a_different_run_in_the_same_directory(ladder):
+    from hapticwam.train.checkpoint import CheckpointError
+    out, _ = ladder
+    with pytest.raises(CheckpointError, match="another config or dataset"):
+        run_ladder(DATA, out, tasks=["carton"], seeds=[101], bc_train=BCTrainConfig(steps=21), progress=False)
+
+
+def test_table_counts_phases_cumulatively():
+    rows = [{"model": "bc_state", "task": "egg", "seed": 1, "success": False, "phase": "touched",
+             "expert_dist_mm": 10.0, "input_flags": 2},
+            {"model": "bc_state", "task": "egg", "seed": 2, "success": True, "phase": "placed",
+             "expert_dist_mm": 30.0, "input_flags": 0}]
+    t = {r["task"]: r for r in ladder_table(rows, {("egg", 1): True, ("egg", 2): True})}
+    assert t["egg"]["reached_approached"] == 1.0 and t["egg"]["reached_touched"] == 1.0
+    assert t["egg"]["reached_grasped"] == 0.5 and t["egg"]["expert_dist_mm"] == 20.0
+    assert t["egg"]["input_flags"] == 2 and t["egg"]["flagged_trials"] == 1 and t["egg"]["expert_placed"] == 2
