@@ -90,11 +90,35 @@ def _stage_dp(out: Path, cfg) -> dict:
     return train_dp(out / "dataset", out / "dp", profile=cfg.name, resume=True)
 
 
+LADDER_RUNGS = ("replay", "bc_state", "bc_image")
+
+
+def _stage_ladder_rungs(out: Path, cfg) -> dict:
+    """The learning ladder's own rungs (replay, BC on state, BC on image), trained on the dataset."""
+    from hapticwam.eval.ladder import prepare_rungs
+    return prepare_rungs(out / "dataset", out / "ladder", rungs=LADDER_RUNGS)
+
+
+def _eval_models(out: Path) -> dict[str, str]:
+    models = {"teacher": out / "teacher", "student": out / "student", "action_only": out / "action_only",
+              "dp": out / "dp", **{r: out / "ladder" / r for r in LADDER_RUNGS}}
+    return {k: str(v) for k, v in models.items()}
+
+
 def _stage_evaluate(out: Path, cfg) -> dict:
     from hapticwam.eval.protocol import evaluate
-    models = {"teacher": out / "teacher", "student": out / "student", "action_only": out / "action_only",
-              "dp": out / "dp"}
-    return evaluate({k: str(v) for k, v in models.items()}, out / "eval", profile=cfg.name)
+    return evaluate(_eval_models(out), out / "eval", profile=cfg.name)
+
+
+def _stage_ladder(out: Path, cfg) -> dict:
+    """The ladder table (``ladder/report.md``) from the evaluation's trials (none are re-run)."""
+    from hapticwam.eval.ladder import run_ladder
+    from hapticwam.eval.protocol import eval_config
+    models = {k: v for k, v in _eval_models(out).items() if k != "action_only"}
+    res = run_ladder(None, out / "ladder", models=models, seeds=dict(eval_config(cfg.name).seeds),
+                     profile=cfg.name, episode_seconds=None, eval_dir=out / "eval")
+    return {"report": res["report"], "pooled": {r["model"]: f"{r['placed']}/{r['n']}" for r in res["table"]
+                                                if r["task"] == "pooled"}}
 
 
 def _stage_ablate(out: Path, cfg) -> dict:
@@ -118,7 +142,9 @@ STAGES = [
     ("student", _stage_student),
     ("action_only", _stage_action_only),
     ("dp", _stage_dp),
+    ("ladder_rungs", _stage_ladder_rungs),
     ("evaluate", _stage_evaluate),
+    ("ladder", _stage_ladder),
     ("ablate", _stage_ablate),
     ("report", _stage_report),
 ]
@@ -184,6 +210,7 @@ def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[s
                        ("backbone report", "backbone/report.json"), ("teacher report", "teacher/report.json"),
                        ("student report", "student/report.json"), ("DP report", "dp/report.json"),
                        ("evaluation report", "eval/report.md"), ("evaluation plots", "eval"),
+                       ("learning ladder", "ladder/report.md"),
                        ("ablation report", "ablation/report.md"), ("timings and memory", "quickstart.json")):
         p = out / rel
         if p.exists():

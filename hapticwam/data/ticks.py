@@ -19,6 +19,8 @@ prev_action      (T, 7) float32      the row issued at t_{i-1} (before the first
                                      and the first row's aperture, as the env reports)
 object_pos       (T, 3) float32      object/pos at t_i (privileged)
 object_quat      (T, 4) float32      object/quat at t_i (privileged)
+min_grip_n       (T,) float32        the hidden physics' holding force (meta; privileged)
+crush_n          (T,) float32        and crushing force (N)
 rgb              (T, H, W, 3) uint8  rgb/frames < t_i (only if the episode has rgb)
 actions          (T, N, 7) float32   rows issued at t_i .. t_{i+N-1}; past the end: zero
                                      deltas and the last aperture
@@ -74,6 +76,9 @@ def tick_samples(ep: Episode, n_actions: int = 16, with_rgb: bool = True) -> dic
     chunk[past, :6] = 0.0
     chunk[past, 6] = acts[-1, 6]
     out["actions"] = chunk
+    hidden = ep.meta.get("hidden") or {}
+    for k in ("min_grip_n", "crush_n"):
+        out[k] = np.full(T, float(hidden.get(k, np.nan)), np.float32)
     if with_rgb and ep.has("rgb"):
         out["rgb"] = _before(a["rgb/t"], a["rgb/frames"], t)
     return out

@@ -161,9 +161,10 @@ def _plot(table: list[dict], path: Path):
     ax.set_xticks(np.arange(len(models)))
     ax.set_xticklabels([f"{RUNG_OF.get(m, ('?',))[0]}: {m}" for m in models], fontsize=8)
     ax.set_ylabel("placed (%)")
-    ax.set_ylim(0, 105)
+    ax.set_ylim(0, 120)
+    ax.set_yticks(range(0, 101, 20))
     ax.set_title("Learning ladder: closed-loop placement on shared starts")
-    ax.legend(fontsize=7, ncol=len(tasks))
+    ax.legend(fontsize=7, ncol=len(tasks), loc="upper center", frameon=False)
     fig.tight_layout()
     from hapticwam.fileio import atomic_write
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
@@ -172,9 +173,16 @@ def _plot(table: list[dict], path: Path):
 
 
 def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks: Sequence[str] = schema.TASKS,
-               seeds: Sequence[int] = LADDER_SEEDS, profile: str = "quick", episode_seconds: float | None = 14.0,
-               bc_train=None, rungs: Sequence[str] = ("replay", "bc_state", "bc_image"), progress: bool = True) -> dict:
-    """Train the cheap rungs, evaluate every rung on the shared starts, write the table (module docstring)."""
+               seeds: Sequence[int] | Mapping[str, Sequence[int]] = LADDER_SEEDS, profile: str = "quick",
+               episode_seconds: float | None = 14.0, bc_train=None,
+               rungs: Sequence[str] = ("replay", "bc_state", "bc_image"), progress: bool = True,
+               eval_dir=None) -> dict:
+    """Train the cheap rungs, evaluate every rung on the shared starts, write the table (module docstring).
+
+    ``data_dir`` None: no rungs are trained here, only ``models`` are evaluated; ``seeds``: one
+    list for every task or ``{task: seeds}``; ``eval_dir`` (default ``out_dir/eval``): where the
+    trials go -- the main job passes its evaluation directory, so rungs 3-5 are not run twice.
+    """
     from hapticwam.eval.protocol import eval_config, evaluate
     out_dir = Path(out_dir)
     ckpts = prepare_rungs(data_dir, out_dir, bc_train, progress, rungs) if data_dir is not None else {}
@@ -182,17 +190,19 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     if not ckpts:
         raise ValueError("run_ladder: no rungs to evaluate")
     cfg = eval_config(profile, **({} if episode_seconds is None else {"episode_seconds": episode_seconds}))
-    eval_dir = out_dir / "eval"
-    res = evaluate(ckpts, eval_dir, tasks=list(tasks), seeds={t: list(seeds) for t in tasks}, profile=profile,
+    eval_dir = out_dir / "eval" if eval_dir is None else Path(eval_dir)
+    per_task = {t: list(seeds[t]) for t in tasks} if isinstance(seeds, Mapping) else {t: list(seeds) for t in tasks}
+    res = evaluate(ckpts, eval_dir, tasks=list(tasks), seeds=per_task, profile=profile,
                    progress=progress, cfg=cfg)
     experts = {}
     for p in (eval_dir / "expert").glob("*.npz"):
         task, seed = p.stem.split("__")
         with np.load(p) as z:
             experts[(task, int(seed))] = bool(z["success"])
-    table = ladder_table(res["rows"], experts)
+    rows = [r for r in res["rows"] if r["model"] in ckpts]
+    table = ladder_table(rows, experts)
     paths = write_ladder_report(table, out_dir, eval_dir)
-    write_json(out_dir / "ladder.json", {"rungs": ckpts, "tasks": list(tasks), "seeds": list(seeds),
+    write_json(out_dir / "ladder.json", {"rungs": ckpts, "tasks": list(tasks), "seeds": per_task,
                                           "profile": profile, "table": table, **paths}, indent=1)
     return {"table": table, "rungs": ckpts, "eval": res, **paths}
 

@@ -7,14 +7,16 @@
 Rung 1 (``privileged=True``) sees low-dimensional state: the robot state (TCP position, tool
 rotation, aperture), the commanded TCP target, the last commanded aperture, each pad's
 tactile contact state (normal force, area, slip, mask fraction), the arm-side wrench, the task
-and the *object pose* (privileged).  Rung 2 (``privileged=False``, ``image=True``) replaces the
+and what the scripted expert knows that no camera or sensor shows: the *object pose* and
+the hidden physics' holding and crushing forces (privileged).  Rung 2 (``privileged=False``, ``image=True``) replaces the
 object pose by a small CNN over the 64 x 64 scene image: the same head, so a drop from rung 1
 to rung 2 is what perception costs.
 
 Action representation (UMI-like, not relative to the last action): the chunk's TCP positions
 and summed rotation vectors *relative to the current commanded target* (the cumulative sums of
-the env's delta rows) and the absolute aperture.  :func:`chunk_to_target` /
-:func:`target_to_chunk` convert exactly.  Every input and output dimension is standardised with
+the env's delta rows) and the aperture relative to the current commanded aperture (closing on
+force is then "a little more" or "stop", not an absolute width to regress to a tenth of a
+millimetre).  :func:`chunk_to_target` / :func:`target_to_chunk` convert exactly.  Every input and output dimension is standardised with
 a *floored* standard deviation (:class:`BCNorm`): a dimension that is constant in the
 demonstrations stays near zero instead of turning a 1e-4 deviation into 100 sigma.
 """
@@ -38,8 +40,10 @@ STATE_FEATURES = (("tcp_pos", 3, 1e-3), ("tcp_rot6d", 6, 1e-2), ("aperture", 1, 
                   ("target_minus_tcp", 3, 1e-3), ("aperture_cmd", 1, 1e-3),
                   ("pad_fz_area_slip_mask", 2 * len(PAD_COLS), 0.1), ("wrench", 6, 0.1),
                   ("task", len(schema.TASKS), 1.0))
-PRIVILEGED_FEATURES = (("object_pos", 3, 1e-3), ("object_minus_tcp", 3, 1e-3), ("object_xaxis_xy", 2, 1e-2))
+PRIVILEGED_FEATURES = (("object_pos", 3, 1e-3), ("object_minus_tcp", 3, 1e-3), ("object_xaxis_xy", 2, 1e-2),
+                       ("log_min_grip_crush_n", 2, 0.05))
 TARGET_FLOORS = (1e-3,) * 3 + (1e-2,) * 3 + (1e-3,)     # m, rad, m per action column
+APERTURE_CMD = 3 + 6 + 1 + 3                            # feature column of the commanded aperture
 
 
 def feature_layout(privileged: bool) -> tuple[tuple[str, int, float], ...]:
@@ -69,21 +73,25 @@ def obs_features(b: Mapping, privileged: bool) -> np.ndarray:
              np.asarray(b["wrench"], np.float32), np.eye(len(schema.TASKS), dtype=np.float32)[tid]]
     if privileged:
         op = np.asarray(b["object_pos"], np.float32)
-        parts += [op, op - tcp, _quat_xaxis(np.asarray(b["object_quat"], np.float32))]
+        hid = np.stack([np.asarray(b["min_grip_n"], np.float32).reshape(B), np.asarray(b["crush_n"], np.float32).reshape(B)], 1)
+        parts += [op, op - tcp, _quat_xaxis(np.asarray(b["object_quat"], np.float32)), np.log(np.maximum(hid, 1e-3))]
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
-def target_to_chunk(target: np.ndarray) -> np.ndarray:
-    """(..., 16, 7) cumulative targets -> env delta rows (first differences of columns 0..5)."""
+def target_to_chunk(target: np.ndarray, aperture_cmd: np.ndarray | float = 0.0) -> np.ndarray:
+    """(B, 16, 7) targets -> env delta rows (first differences of columns 0..5; the aperture
+    plus the current commanded aperture ``aperture_cmd`` (B,))."""
     out = target.copy()
     out[..., 1:, :6] = target[..., 1:, :6] - target[..., :-1, :6]
+    out[..., 6] = target[..., 6] + np.asarray(aperture_cmd, np.float32).reshape(-1, 1)
     return out
 
 
-def chunk_to_target(chunk: np.ndarray) -> np.ndarray:
-    """(..., 16, 7) env delta rows -> targets relative to the current commanded pose."""
+def chunk_to_target(chunk: np.ndarray, aperture_cmd: np.ndarray | float = 0.0) -> np.ndarray:
+    """(B, 16, 7) env delta rows -> targets relative to the current commanded pose and aperture."""
     out = chunk.copy()
     out[..., :6] = np.cumsum(chunk[..., :6], axis=-2)
+    out[..., 6] = chunk[..., 6] - np.asarray(aperture_cmd, np.float32).reshape(-1, 1)
     return out
 
 
@@ -124,6 +132,7 @@ class BCConfig:
     layers: int = 3
     image_dim: int = 128
     crop: int = 4                   # training: random shift of the image by up to this many pixels
+    n_execute: int = 4              # deployment: rows executed before the next replan (of 16)
 
     def __post_init__(self):
         if not (self.privileged or self.image):
@@ -198,4 +207,4 @@ class BCNet(nn.Module):
         f = torch.as_tensor(feats, dtype=torch.float32)
         im = None if rgb is None else torch.as_tensor(np.asarray(rgb)).permute(0, 3, 1, 2).float()
         y = self(f, im) * self.target_std + self.target_mean
-        return target_to_chunk(y.numpy().astype(np.float32))
+        return target_to_chunk(y.numpy().astype(np.float32), feats[:, APERTURE_CMD])

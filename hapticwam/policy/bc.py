@@ -59,7 +59,8 @@ class BCPolicy(PolicyBase):
              "contact_state": obs["contact_state"][None], "wrench": np.asarray(obs["wrench_hist"])[-1:],
              "prev_action": obs["prev_action"][None], "task": [obs["task"]]}
         if self.needs_privileged:
-            b["object_pos"], b["object_quat"] = obs["object_pos"][None], obs["object_quat"][None]
+            for k in ("object_pos", "object_quat", "min_grip_n", "crush_n"):
+                b[k] = np.asarray(obs[k])[None]
         rgb = np.asarray(obs["rgb"])[None] if self.net.cfg.image else None
         feats = obs_features(b, self.net.cfg.privileged)
         z = (feats[0] - self.net.feat_mean.numpy()) / self.net.feat_std.numpy()
@@ -75,8 +76,10 @@ class BCPolicy(PolicyBase):
         return chunk.copy()
 
 
-def load_bc_policy(ckpt_dir, n_execute: int = 4, **_) -> BCPolicy:
+def load_bc_policy(ckpt_dir, n_execute: int | None = None, **_) -> BCPolicy:
+    """A ``bc_state`` / ``bc_image`` checkpoint -> its policy (``n_execute``: default the config's)."""
     state, config, norms, meta = load_checkpoint(ckpt_dir, KINDS)
-    net = BCNet(BCConfig(**config["model"]), BCNorm.from_dict(norms["bc"]))
+    cfg = BCConfig(**config["model"])
+    net = BCNet(cfg, BCNorm.from_dict(norms["bc"]))
     load_into(net, state, source=str(Path(ckpt_dir)))
-    return BCPolicy(net, meta["kind"], ckpt=str(ckpt_dir), n_execute=n_execute)
+    return BCPolicy(net, meta["kind"], ckpt=str(ckpt_dir), n_execute=n_execute or cfg.n_execute)

@@ -14,7 +14,8 @@ Observations (dict):
 * teacher extras: ``gel`` uint8 (2, Hg, Wg, 3), ``fields`` float32 (2, 8, Hg, Wg),
   ``fields_prev`` (the previous tactile tick), ``contact_state`` float32 (2, 11)
 * privileged extras (only with ``env.privileged_obs = True``: the ladder's state-based rung):
-  ``object_pos`` float32 (3,), ``object_quat`` float32 (4,)
+  ``object_pos`` float32 (3,), ``object_quat`` float32 (4,), the hidden physics' ``min_grip_n`` and
+  ``crush_n`` (N)
 
 With ``record=True`` every stream is kept and :meth:`HapticEnv.episode_arrays` returns
 them in the dataset format of :mod:`hapticwam.data.schema`.
@@ -261,7 +262,8 @@ class HapticEnv:
     def _privileged_obs(self) -> dict:
         d, s = self.data, self.scene
         return {"object_pos": d.xpos[s.object_body].astype(np.float32),
-                "object_quat": d.xquat[s.object_body].astype(np.float32)}
+                "object_quat": d.xquat[s.object_body].astype(np.float32),
+                "min_grip_n": np.float32(self.hidden.min_grip_n), "crush_n": np.float32(self.hidden.crush_n)}
 
     def _info(self) -> dict:
         return {"t": self.time, "guard_tripped": self.executor.guard.tripped, "seed": self.seed,

@@ -17,7 +17,7 @@
    repeat-last-action baseline (the last row of ``prev_chunk`` repeated 16 times).
 
 The experiment configs (:mod:`hapticwam.configs`) have no DP section yet, so the per-profile
-training settings live here in :data:`DP_TRAIN_PROFILES` (``ci`` / ``quick`` / ``paper``; the
+training settings live here in :data:`DP_TRAIN_PROFILES` (``ci`` / ``quick`` / ``standard`` / ``paper``; the
 paper: 100,000 updates at batch 64, all parameters trained from scratch, 263.0 M there and
 265.0 M for the ``paper`` size here); the window timing comes from the experiment profile of
 the same name.
@@ -89,6 +89,9 @@ DP_TRAIN_PROFILES: dict[str, DPTrainConfig] = {
     "ci": DPTrainConfig(steps=40, batch_size=8, lr=1e-3, warmup=4, ema_decay=0.99, log_every=5, eval_every=20,
                         ckpt_every=20, eval_batches=2, eval_batch_size=8, norm_windows=64),
     "quick": DPTrainConfig(),
+    # the standard profile: the same model, 4000 updates (DP trains thousands of epochs; 1500
+    # updates at batch 16 are ~4 passes over the standard dataset's windows)
+    "standard": DPTrainConfig(steps=4000, eval_every=1000, ckpt_every=500),
     "paper": DPTrainConfig(size="paper", steps=100_000, batch_size=64, lr=1e-4, warmup=500, ema_decay=0.9999,
                            log_every=50, eval_every=5000, ckpt_every=5000, eval_batches=16, eval_batch_size=16,
                            norm_windows=4096),

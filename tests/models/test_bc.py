@@ -13,7 +13,8 @@ def _batch(n, rng):
             "contact_state": np.where(rng.random((n, 2, 11)) < 0.1, np.nan, rng.normal(size=(n, 2, 11))),
             "wrench": rng.normal(size=(n, 6)), "prev_action": rng.normal(size=(n, 7)),
             "task": ["waffles", "carton", "egg"] * (n // 3) + ["egg"] * (n % 3),
-            "object_pos": rng.normal(size=(n, 3)), "object_quat": np.tile([1.0, 0, 0, 0], (n, 1))}
+            "object_pos": rng.normal(size=(n, 3)), "object_quat": np.tile([1.0, 0, 0, 0], (n, 1)),
+            "min_grip_n": rng.uniform(1, 5, n), "crush_n": rng.uniform(5, 15, n)}
 
 
 def test_features_match_layout_and_have_no_nan():
@@ -26,10 +27,18 @@ def test_features_match_layout_and_have_no_nan():
 
 def test_target_chunk_round_trip():
     c = np.random.default_rng(1).normal(size=(5, 16, 7)).astype(np.float32)
-    np.testing.assert_allclose(target_to_chunk(chunk_to_target(c)), c, atol=1e-5)
+    ap = np.array([0.01, 0.02, 0.03, 0.04, 0.05], np.float32)
+    np.testing.assert_allclose(target_to_chunk(chunk_to_target(c, ap), ap), c, atol=1e-5)
     # cumulative positions: the last row of the target is the sum of the deltas
-    np.testing.assert_allclose(chunk_to_target(c)[:, -1, :3], c[..., :3].sum(1), atol=1e-5)
-    np.testing.assert_array_equal(chunk_to_target(c)[..., 6], c[..., 6])
+    np.testing.assert_allclose(chunk_to_target(c, ap)[:, -1, :3], c[..., :3].sum(1), atol=1e-5)
+    # the aperture relative to the commanded one: "keep closing" / "stop" instead of a width
+    np.testing.assert_allclose(chunk_to_target(c, ap)[..., 6], c[..., 6] - ap[:, None], atol=1e-6)
+
+
+def test_aperture_command_column():
+    from hapticwam.models.bc import APERTURE_CMD
+    b = _batch(4, np.random.default_rng(7))
+    np.testing.assert_array_equal(obs_features(b, True)[:, APERTURE_CMD], b["prev_action"][:, 6].astype(np.float32))
 
 
 def test_norm_floors_a_constant_input():

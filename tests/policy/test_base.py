@@ -37,7 +37,8 @@ def _obs(rng, privileged=True):
          "contact_state": np.full((2, 11), np.nan, np.float32), "wrench_hist": np.zeros((32, 6), np.float32),
          "prev_action": np.zeros(7, np.float32), "task": "egg", "t": 0.0, "rgb": np.zeros((64, 64, 3), np.uint8)}
     if privileged:
-        o.update(object_pos=np.ones(3, np.float32) * 100.0, object_quat=np.array([1, 0, 0, 0], np.float32))
+        o.update(object_pos=np.ones(3, np.float32) * 100.0, object_quat=np.array([1, 0, 0, 0], np.float32),
+                 min_grip_n=np.float32(2.0), crush_n=np.float32(6.0))
     return o
 
 

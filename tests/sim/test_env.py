@@ -10,7 +10,7 @@ from hapticwam.data.episode import validate_episode
 from hapticwam.sim.collect import record_episode
 from hapticwam.sim.env import HOME_APERTURE, HOME_TCP, STEPS_PER_ACTION, make_env, tool_down_rotation
 
-STUDENT_KEYS = {"rgb", "robot_state", "wrench_hist", "prev_action"}
+STUDENT_KEYS = {"rgb", "robot_state", "wrench_hist", "prev_action", "ee_target"}
 TEACHER_KEYS = {"gel", "fields", "fields_prev", "contact_state"}
 WRENCH_K = 32
 HOLD = np.array([0, 0, 0, 0, 0, 0, HOME_APERTURE], np.float32)
@@ -23,6 +23,7 @@ def expected_shapes(grid=(48, 36), rgb=(64, 64)) -> dict:
         "robot_state": ((schema.ROBOT_STATE_DIM,), np.float32),
         "wrench_hist": ((WRENCH_K, schema.WRENCH_DIM), np.float32),
         "prev_action": ((schema.ACTION_DIM,), np.float32),
+        "ee_target": ((3,), np.float32),
         "gel": ((schema.N_FINGERS, gh, gw, 3), np.uint8),
         "fields": ((schema.N_FINGERS, schema.N_MECH, gh, gw), np.float32),
         "fields_prev": ((schema.N_FINGERS, schema.N_MECH, gh, gw), np.float32),

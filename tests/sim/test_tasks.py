@@ -171,6 +171,9 @@ def test_pinch_peak_counts_only_two_finger_squeezes(waffles_env):
     assert mon.out.pinch_peak_n == 0.0
     state[0, :3], state[1, :3] = (3.0, 0.0, 4.0), (0.0, 0.0, 6.0)    # a squeeze: norms 5 and 6 N
     mon.tactile_tick(state)
+    assert mon.out.pinch_peak_n == 0.0                  # ... but the object is not between the pads
+    mon.gripping = True                                 # (both sensing faces on the object: privileged)
+    mon.tactile_tick(state)
     assert mon.out.pinch_peak_n == pytest.approx(5.5)
     state[0, 2] = 300.0
     state[1, 2] = -1.0

@@ -32,7 +32,7 @@ def trained(dataset, tmp_path_factory):
 
 
 def test_profiles_and_config_checks():
-    assert set(DP_TRAIN_PROFILES) == {"ci", "quick", "paper"}
+    assert set(DP_TRAIN_PROFILES) == {"ci", "quick", "standard", "paper"}
     paper = dp_train_config("paper")
     assert (paper.steps, paper.batch_size, paper.size) == (100_000, 64, "paper")
     with pytest.raises(ValueError, match="unknown profile"):
