@@ -289,8 +289,11 @@ def describe_policy(policy: Any) -> str:
     if kind in ("teacher", "student"):
         ckpt = getattr(policy, "ckpt", None)
         return f"HapticWAM {kind}" + (f" ({ckpt})" if ckpt else "")
-    if type(policy).__name__ == "DiffusionPolicy":
+    if type(policy).__name__ in ("DiffusionPolicy", "DPPolicy"):
         return "Diffusion Policy"
+    if kind is not None:
+        ckpt = getattr(policy, "ckpt", None)
+        return f"{kind}" + (f" ({ckpt})" if ckpt else "")
     return getattr(policy, "__name__", type(policy).__name__)
 
 
@@ -301,15 +304,8 @@ def resolve_policy(policy: Any) -> Any:
     if isinstance(policy, str) and policy == "expert":
         return policy
     if isinstance(policy, (str, Path)):
-        from hapticwam.train.checkpoint import read_checkpoint_config
-        kind = read_checkpoint_config(policy)["kind"]
-        if kind == "dp":
-            from hapticwam.models.diffusion_policy import load_dp
-            return load_dp(policy)
-        if kind in ("teacher", "student"):
-            from hapticwam.policy.replan import load_policy
-            return load_policy(policy)
-        raise ValueError(f"LiveSession: {policy} is a {kind!r} checkpoint; expected teacher, student or dp")
+        from hapticwam.policy.base import load_any_policy        # any kind: teacher, student, dp, ladder rungs
+        return load_any_policy(policy)
     if hasattr(policy, "select_action") or callable(policy):
         return policy
     raise ValueError(f"LiveSession: policy must be 'expert', a checkpoint directory, a policy with "
@@ -388,6 +384,7 @@ class LiveSession:
             self.task = task
             self.scene = None
         self.seed = int(self.seed if seed is None else seed)
+        self.env.privileged_obs = bool(getattr(self.policy, "needs_privileged", False))   # ladder rung 1
         self.obs, self.info = self.env.reset(seed=self.seed)
         if self.scene is None:
             self.scene = MujocoViserScene(self.server, self.env.model, root="/world", data=self.env.data)

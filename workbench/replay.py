@@ -71,7 +71,10 @@ def load_records(records: str | Path | Mapping | Sequence[Any]) -> list:
     records = list(records)
     if any(isinstance(r, Mapping) for r in records):
         from hapticwam.policy.replan import ReplanRecord       # (imports torch: only when needed)
-        records = [ReplanRecord.from_dict(r) if isinstance(r, Mapping) else r for r in records]
+        # only HapticWAM replans carry candidates and a predicted package; the other policies'
+        # records (Diffusion Policy, the ladder's rungs: time and latency) have nothing to draw
+        records = [ReplanRecord.from_dict(r) if isinstance(r, Mapping) else r for r in records
+                   if not isinstance(r, Mapping) or "package" in r]
     return sorted(records, key=lambda r: float(r.t))
 
 

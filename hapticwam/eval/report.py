@@ -39,7 +39,8 @@ from hapticwam.fileio import write_bytes
 
 REQUIRED_COLUMNS = ("model", "task", "seed", "outcome_level", "success", "pinch_peak_n", "grasp_label",
                     "cracked", "replan_ms_median")
-OPTIONAL_COLUMNS = ("condition", "touched", "sensor_placed")
+OPTIONAL_COLUMNS = ("condition", "touched", "sensor_placed", "phase", "input_flags", "expert_dist_mm")
+PHASE_ORDER = ("none", "approached", "touched", "grasped", "lifted", "placed")
 INTACT = "intact"
 TASK_ORDER = ("waffles", "carton", "egg")
 MODEL_ORDER = ("teacher", "student", "action_only", "dp")          # Table rigpairs row order
@@ -116,6 +117,14 @@ def read_trials(path: str | Path) -> list[dict]:
         for col in ("touched", "sensor_placed"):
             if col in header and (r.get(col) or "").strip():
                 row[col] = _parse_bool(r[col], path, col, line)
+        if (r.get("phase") or "").strip():
+            row["phase"] = r["phase"].strip()
+            if row["phase"] not in PHASE_ORDER:
+                raise TrialsError(f"{path}: column 'phase', line {line}: {row['phase']!r} is not one of {PHASE_ORDER}")
+        if (r.get("input_flags") or "").strip():
+            row["input_flags"] = _parse_num(r["input_flags"], path, "input_flags", line, int)
+        if (r.get("expert_dist_mm") or "").strip():
+            row["expert_dist_mm"] = _parse_num(r["expert_dist_mm"], path, "expert_dist_mm", line)
         key = (row["model"], row["task"], row["seed"], row["condition"])
         if key in seen:
             raise TrialsError(f"{path}: line {line} repeats model/task/seed/condition {key} of line {seen[key]}")
@@ -416,6 +425,30 @@ def _md_table(header: list[str], body: list[list]) -> str:
     return "\n".join(lines)
 
 
+def _diagnostics_md(intact: list[dict], models: list[str]) -> list[str]:
+    """Closed-loop diagnostics per model (trials recorded with them): how far trials got, the
+    distance from the expert's path and the input monitor's flags."""
+    have = [r for r in intact if "phase" in r]
+    if not have:
+        return []
+    body = []
+    for m in models:
+        sel = [r for r in have if r["model"] == m]
+        if not sel:
+            continue
+        reach = [sum(PHASE_ORDER.index(r["phase"]) >= PHASE_ORDER.index(p) for r in sel) for p in PHASE_ORDER[1:5]]
+        d = [r["expert_dist_mm"] for r in sel if "expert_dist_mm" in r]
+        flagged = sum(r.get("input_flags", 0) > 0 for r in sel)
+        body.append([_name(m)] + [f"{100 * k / len(sel):.0f}%" for k in reach]
+                    + [f"{np.mean(d):.0f}" if d else "---", f"{flagged}/{len(sel)}"])
+    return ["## Closed-loop diagnostics", "",
+            "Share of trials that got at least as far as each phase; mean distance (mm) of the TCP from the "
+            "scripted expert's path from the same start; trials in which some model input lay beyond 5 sigma "
+            "of its training scale (the input monitor).", "",
+            _md_table(["Model", "Approached", "Touched", "Grasped", "Lifted", "Expert dist (mm)",
+                       "Input-flagged trials"], body), ""]
+
+
 def _markdown(rows, succ, force, grasp, signs, abl, probe, f_ref, n_ref, eval_dir) -> str:
     models = _ordered({r["model"] for r in succ}, MODEL_ORDER)
     tasks = _ordered({r["task"] for r in succ} - {"pooled", "per_task_mean"}, TASK_ORDER)
@@ -438,6 +471,7 @@ def _markdown(rows, succ, force, grasp, signs, abl, probe, f_ref, n_ref, eval_di
     if any(replan.values()):
         md += ["Median replan time (ms, median over trials of the per-trial median): "
                + ", ".join(f"{_name(m)} {np.median(v):.1f}" for m, v in replan.items() if v) + ".", ""]
+    md += _diagnostics_md(intact, models)
 
     md += ["## Paired sign tests", "",
            "Exact two-sided sign tests over shared starts on the four-level outcome (0 no held grasp, 1 held, "

@@ -133,6 +133,7 @@ class BCConfig:
     image_dim: int = 128
     crop: int = 4                   # training: random shift of the image by up to this many pixels
     n_execute: int = 4              # deployment: rows executed before the next replan (of 16)
+    relative_aperture: bool = True  # aperture targets relative to the commanded aperture (else absolute)
 
     def __post_init__(self):
         if not (self.privileged or self.image):
@@ -207,4 +208,8 @@ class BCNet(nn.Module):
         f = torch.as_tensor(feats, dtype=torch.float32)
         im = None if rgb is None else torch.as_tensor(np.asarray(rgb)).permute(0, 3, 1, 2).float()
         y = self(f, im) * self.target_std + self.target_mean
-        return target_to_chunk(y.numpy().astype(np.float32), feats[:, APERTURE_CMD])
+        return target_to_chunk(y.numpy().astype(np.float32), self.aperture_reference(feats))
+
+    def aperture_reference(self, feats: np.ndarray) -> np.ndarray:
+        """(B,) what the aperture targets are relative to: the commanded aperture, or 0 (absolute)."""
+        return feats[:, APERTURE_CMD] if self.cfg.relative_aperture else np.zeros(len(feats), np.float32)

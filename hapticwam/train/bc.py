@@ -110,7 +110,8 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     except ValueError:
         va = None
     f_tr = obs_features(tr, mcfg.privileged)
-    y_tr = chunk_to_target(tr["actions"], tr["prev_action"][:, 6])
+    ap_ref = tr["prev_action"][:, 6] if mcfg.relative_aperture else 0.0
+    y_tr = chunk_to_target(tr["actions"], ap_ref)
     norm = BCNorm.fit(f_tr, y_tr, mcfg.privileged)
     net = BCNet(mcfg, norm)
     opt = torch.optim.AdamW(net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)

@@ -165,3 +165,25 @@ def test_evaluation_without_placements_leaves_f_ref_undefined(tmp_path, capsys):
     assert (g["waffles"]["over_grasp"], g["egg"]["under_grasp"]) == (0, 1)
     assert "F_ref: not defined" in (tmp_path / "report.md").read_text()
     assert main([str(tmp_path)]) == 0 and "F_ref undefined" in capsys.readouterr().out
+
+
+def test_diagnostics_section_from_trial_columns(tmp_path):
+    """Trials recorded with diagnostics (phase, input flags, expert distance) get their own table."""
+    from hapticwam.eval.report import write_trials_csv
+    rows = [r for r in paper_trials() if r["condition"] == "intact" and r["model"] == "dp"]
+    for i, r in enumerate(rows):
+        r["phase"] = "placed" if r["success"] else ("touched" if i % 2 else "approached")
+        r["input_flags"] = i % 3
+        r["expert_dist_mm"] = 10.0
+    src = tmp_path / "ev"
+    src.mkdir()
+    write_trials_csv(rows, src / "trials.csv")
+    md = Path(render_report(src)["report"]).read_text()
+    assert "## Closed-loop diagnostics" in md
+    n = len(rows)
+    flagged = sum(r["input_flags"] > 0 for r in rows)
+    assert f"| Diffusion Policy | 100% |" in md and f"{flagged}/{n} |" in md
+    rows[0]["phase"] = "flying"
+    write_trials_csv(rows, src / "trials.csv")
+    with pytest.raises(TrialsError, match="column 'phase', line 2"):
+        read_trials(src / "trials.csv")
