@@ -132,8 +132,12 @@ class BCConfig:
     layers: int = 3
     image_dim: int = 128
     crop: int = 4                   # training: random shift of the image by up to this many pixels
-    n_execute: int = 4              # deployment: rows executed before the next replan (of 16)
+    n_execute: int = 16             # deployment: rows executed before the next replan (of 16; measured best)
     relative_aperture: bool = True  # aperture targets relative to the commanded aperture (else absolute)
+    # deployment: a chunk whose aperture stays within this of the commanded one holds it exactly
+    # (0: off).  With relative targets a hold predicted at -0.05 mm per replan integrates into a
+    # squeeze over a 5 s transport; the Robotiq 2F-85 itself resolves 85 mm / 255 = 0.33 mm.
+    aperture_deadband_m: float = 0.0
 
     def __post_init__(self):
         if not (self.privileged or self.image):

@@ -66,6 +66,10 @@ class BCPolicy(PolicyBase):
         z = (feats[0] - self.net.feat_mean.numpy()) / self.net.feat_std.numpy()
         self.monitor.check({name: z[s] for name, s in self._slices})
         chunk = self.net.predict(feats, rgb)[0]
+        band = self.net.cfg.aperture_deadband_m
+        ap_cmd = float(np.asarray(obs["prev_action"]).reshape(-1)[6])
+        if band > 0 and np.abs(chunk[:, 6] - ap_cmd).max() < band:
+            chunk[:, 6] = ap_cmd
         self._plan, self._i = chunk, 0
         ee = np.asarray(obs["robot_state"], np.float32)[:3]
         ms = 1e3 * (time.perf_counter() - t0)

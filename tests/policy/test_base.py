@@ -24,7 +24,7 @@ def test_input_monitor_counts_replans_beyond_threshold():
 def _bc_dir(tmp_path, privileged=True):
     n_f = sum(w for _, w, _ in feature_layout(privileged))
     norm = BCNorm((0.0,) * n_f, (1.0,) * n_f, ((0.0,) * 7,) * 16, ((0.01,) * 7,) * 16)
-    cfg = BCConfig(privileged=privileged, image=not privileged, hidden=16, layers=1)
+    cfg = BCConfig(privileged=privileged, image=not privileged, hidden=16, layers=1, n_execute=4)
     net = BCNet(cfg, norm)
     kind = "bc_state" if privileged else "bc_image"
     d = tmp_path / kind
