@@ -234,7 +234,7 @@ def _quick() -> ExperimentConfig:
 # 2 CPU cores in under two hours.  More demonstrations (40 nominal per task, ~1 s each), anchors
 # that cover whole demonstrations (32 per episode, up to the end: release and retreat included),
 # action frames that carry pose targets relative to the commanded pose instead of residuals
-# against the last action, and 5x the quick profile's updates.
+# against the last action, 5x the quick profile's teacher updates and 2x its HID updates.
 def _standard() -> ExperimentConfig:
     q = _quick()
     return ExperimentConfig(
@@ -244,7 +244,7 @@ def _standard() -> ExperimentConfig:
         model=dataclasses.replace(q.model, action_repr="target"),
         pretrain=q.pretrain,
         train=dataclasses.replace(q.train, steps=2000, warmup=100, eval_every=500, ckpt_every=250),
-        distill=dataclasses.replace(q.distill, steps=800, warmup=50, eval_every=400, ckpt_every=200),
+        distill=dataclasses.replace(q.distill, steps=400, warmup=40, eval_every=200, ckpt_every=100),
     )
 
 

@@ -10,9 +10,9 @@ The pictures in docs/ (from the repository root; Chromium from ``.ci/install_chr
 POLICY: "expert" or a checkpoint dir (default: the shipped student, else the expert).  The trial
 (waffles, seed 101, ci profile) runs until both fingers press with > 3 N or MAX_STEPS steps, then
 three more.  MAX_STEPS defaults to 140 for the expert (it presses at ~5 s) and to
-``REPLAN_MAX_STEPS`` (30) for a replanning policy: the shipped student does not grasp the object
-(from about 4 s on it pushes the pads into the box at a few hundred newtons, whose measured arrows
-would dwarf the rest), and by step 30 it has made five replans with the gripper low over the box.
+``REPLAN_MAX_STEPS`` (30) for a replanning policy (by step 30 it has made a few replans with the
+gripper low over the object); ``docs/viewer_student.png`` passes 60, where the shipped standard-profile
+student has reached the waffles.
 
 Camera: the expert is shot close up on the fingers (``wide``: the workspace around them); a
 policy with replan records is framed on what its overlays draw -- the TCP, the pads, the
