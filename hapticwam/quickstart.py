@@ -96,7 +96,8 @@ LADDER_RUNGS = ("replay", "bc_state", "bc_image")
 def _stage_ladder_rungs(out: Path, cfg) -> dict:
     """The learning ladder's own rungs (replay, BC on state, BC on image), trained on the dataset."""
     from hapticwam.eval.ladder import prepare_rungs
-    return prepare_rungs(out / "dataset", out / "ladder", rungs=LADDER_RUNGS)
+    from hapticwam.train.bc import bc_train_config
+    return prepare_rungs(out / "dataset", out / "ladder", bc_train=bc_train_config(cfg.name), rungs=LADDER_RUNGS)
 
 
 def _eval_models(out: Path) -> dict[str, str]:

@@ -38,3 +38,17 @@ def test_quickstart_runs_stages_resumes_and_sums_every_run(tmp_path, monkeypatch
     assert set(summary["stage_s"]) == {"evaluate"}
     assert set(summary["stage_s_all_runs"]) == {"collect", "teacher", "evaluate"}
     assert summary["stage_s_total"] == sum(summary["stage_s_all_runs"].values())
+
+
+def test_ladder_stages_train_profile_sized_rungs_and_evaluate_them_with_the_models(tmp_path, monkeypatch):
+    import hapticwam.eval.ladder as ladder
+    seen = {}
+    monkeypatch.setattr(ladder, "prepare_rungs", lambda data, out, bc_train=None, rungs=(), **k:
+                        seen.update(data=data, out=out, steps=bc_train.steps, rungs=rungs) or {})
+    qs._stage_ladder_rungs(tmp_path, qs.get_profile("ci"))
+    assert seen["steps"] == 50 and seen["rungs"] == ("replay", "bc_state", "bc_image")
+    assert seen["data"] == tmp_path / "dataset" and seen["out"] == tmp_path / "ladder"
+    models = qs._eval_models(tmp_path)
+    assert {"teacher", "student", "action_only", "dp", "replay", "bc_state", "bc_image"} == set(models)
+    assert [n for n, _ in qs.STAGES].index("ladder_rungs") < [n for n, _ in qs.STAGES].index("evaluate") \
+        < [n for n, _ in qs.STAGES].index("ladder")

@@ -54,6 +54,16 @@ class BCTrainConfig:
             raise ValueError(f"BCTrainConfig: steps, batch_size >= 1 and lr > 0 required, got {self}")
 
 
+# updates per profile (one code path: the ci profile only shrinks the count)
+BC_STEPS = {"ci": 50, "quick": 4000, "standard": 4000, "paper": 20000}
+
+
+def bc_train_config(profile: str) -> BCTrainConfig:
+    if profile not in BC_STEPS:
+        raise ValueError(f"unknown profile {profile!r}; expected one of {sorted(BC_STEPS)}")
+    return BCTrainConfig(steps=BC_STEPS[profile])
+
+
 def _episodes(data_dir, split: str, limit: int | None) -> list[dict]:
     m = read_manifest(data_dir)
     root = Path(data_dir).resolve()
