@@ -69,7 +69,6 @@ from hapticwam.fileio import write_json, write_text
 
 CONDITIONS = ("intact", "zero_contact", "zero_acc")
 HAPTICWAM_KINDS = ("teacher", "student")
-DP_KIND = "dp"
 TRIALS_DIR = "trials"
 TRIALS_CSV = "trials.csv"
 PLAN_JSON = "evaluation.json"

@@ -376,9 +376,8 @@ class HapticWAM(nn.Module):
     # --- training -------------------------------------------------------------------------
     def targets(self, b: Mapping) -> tuple[torch.Tensor, torch.Tensor]:
         """Clean generated frames ``x0 (B, 10, 16, 8, 8)`` (future video latents, packed
-        package -- the zero package where ``has_tactile`` is 0 --, packed actions relative to
-        :meth:`action_reference`) and the
-        conditioning latent ``(B, 16, 8, 8)``."""
+        package -- the zero package where ``has_tactile`` is 0 --, packed actions in the model's
+        ``action_repr``, :func:`encode_action_rows`) and the conditioning latent ``(B, 16, 8, 8)``."""
         lat = self.encode_video(b["rgb"])                                      # (B, 4, 16, 8, 8)
         contact = self.codec.pack({k: b[k] for k in PACKAGE_KEYS})            # (B, 3, 16, 8, 8)
         has_t = b["has_tactile"].float().reshape(-1, 1, 1, 1, 1) > 0

@@ -66,7 +66,6 @@ def bc_train_config(profile: str) -> BCTrainConfig:
 
 def _episodes(data_dir, split: str, limit: int | None) -> list[dict]:
     m = read_manifest(data_dir)
-    root = Path(data_dir).resolve()
     ents = [e for e in m["episodes"] if e.get("split") == split and e["kind"] == "nominal"
             and e.get("outcome", {}).get("success", False)]
     return ents[:limit] if limit else ents
