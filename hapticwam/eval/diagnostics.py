@@ -7,7 +7,7 @@
   same start, at every action tick (time-aligned), with its mean over the episode and the time
   at which it first exceeds 5 cm;
 * :class:`ExpertReferences` -- the expert's trace per (task, seed), computed once on a private,
-  non-rendering rig and cached as ``<dir>/<task>__<seed>.npz``.
+  non-rendering rig and cached as ``<dir>/<task>__<seed>__<cap>s.npz``.
 """
 from __future__ import annotations
 
@@ -62,8 +62,20 @@ class ExpertReferences:
         self.sim = dataclasses.replace(sim or SimConfig(), render=False)
         self._envs: dict = {}
 
+    def path(self, task: str, seed: int) -> Path:
+        """The cache file of a start; the episode cap is in the name (a 3 s expert never places)."""
+        return self.dir / f"{task}__{int(seed)}__{self.sim.episode_seconds:g}s.npz"
+
+    def cached_success(self, task: str, seed: int) -> bool | None:
+        """Whether the expert placed from this start, if its trace is cached (else None)."""
+        p = self.path(task, seed)
+        if not p.is_file():
+            return None
+        with np.load(p) as z:
+            return bool(z["success"])
+
     def get(self, task: str, seed: int) -> dict:
-        path = self.dir / f"{task}__{int(seed)}.npz"
+        path = self.path(task, seed)
         if path.is_file():
             with np.load(path) as z:
                 return {k: z[k] for k in z.files}

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import io
 import sys
 from pathlib import Path
@@ -194,11 +195,14 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     per_task = {t: list(seeds[t]) for t in tasks} if isinstance(seeds, Mapping) else {t: list(seeds) for t in tasks}
     res = evaluate(ckpts, eval_dir, tasks=list(tasks), seeds=per_task, profile=profile,
                    progress=progress, cfg=cfg)
-    experts = {}
-    for p in (eval_dir / "expert").glob("*.npz"):
-        task, seed = p.stem.split("__")
-        with np.load(p) as z:
-            experts[(task, int(seed))] = bool(z["success"])
+    from hapticwam.configs import get_profile
+    from hapticwam.eval.diagnostics import ExpertReferences
+    from hapticwam.eval.protocol import EXPERT_DIR
+    sim = get_profile(profile).sim
+    if cfg.episode_seconds is not None:
+        sim = dataclasses.replace(sim, episode_seconds=cfg.episode_seconds)
+    refs = ExpertReferences(eval_dir / EXPERT_DIR, sim)
+    experts = {(t, s): refs.cached_success(t, s) for t in per_task for s in per_task[t]}
     rows = [r for r in res["rows"] if r["model"] in ckpts]
     table = ladder_table(rows, experts)
     paths = write_ladder_report(table, out_dir, eval_dir)
