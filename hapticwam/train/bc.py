@@ -119,6 +119,10 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     except ValueError:
         va = None
     f_tr = obs_features(tr, mcfg.privileged)
+    if not np.isfinite(f_tr).all():
+        raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack what rung "
+                         f"{'1' if mcfg.privileged else '2'} reads (meta.hidden min_grip_n / crush_n or object "
+                         f"poses): non-finite features")
     ap_ref = tr["prev_action"][:, 6] if mcfg.relative_aperture else 0.0
     y_tr = chunk_to_target(tr["actions"], ap_ref)
     norm = BCNorm.fit(f_tr, y_tr, mcfg.privileged)
