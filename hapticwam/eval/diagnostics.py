@@ -11,13 +11,12 @@
 """
 from __future__ import annotations
 
-import dataclasses
-from pathlib import Path
 
 import numpy as np
 
 from hapticwam.configs import SimConfig
 from hapticwam.data.events import tick_at
+from hapticwam.sim.expert import ExpertTraces
 
 PHASES = ("none", "approached", "touched", "grasped", "lifted", "placed")
 APPROACH_XY_M = 0.03
@@ -54,40 +53,8 @@ def expert_path_distance(arrays: dict, trace: dict) -> dict:
             "diverge_t": float(t_e[over[0]]) if over.size else None}
 
 
-class ExpertReferences:
-    """Expert traces per (task, seed), cached on disk (module docstring)."""
+class ExpertReferences(ExpertTraces):
+    """Expert traces per (task, seed), cached on disk in ``cache_dir`` (module docstring)."""
 
     def __init__(self, cache_dir, sim: SimConfig | None = None):
-        self.dir = Path(cache_dir)
-        self.sim = dataclasses.replace(sim or SimConfig(), render=False)
-        self._envs: dict = {}
-
-    def path(self, task: str, seed: int) -> Path:
-        """The cache file of a start; the episode cap is in the name (a 3 s expert never places)."""
-        return self.dir / f"{task}__{int(seed)}__{self.sim.episode_seconds:g}s.npz"
-
-    def cached_success(self, task: str, seed: int) -> bool | None:
-        """Whether the expert placed from this start, if its trace is cached (else None)."""
-        p = self.path(task, seed)
-        if not p.is_file():
-            return None
-        with np.load(p) as z:
-            return bool(z["success"])
-
-    def get(self, task: str, seed: int) -> dict:
-        path = self.path(task, seed)
-        if path.is_file():
-            with np.load(path) as z:
-                return {k: z[k] for k in z.files}
-        from hapticwam.fileio import atomic_write
-        from hapticwam.sim.env import make_env
-        from hapticwam.sim.expert import expert_trace
-        env = self._envs.get(task) or self._envs.setdefault(task, make_env(task, self.sim))
-        tr = expert_trace(env, int(seed))
-        atomic_write(path, lambda f: np.savez(f, **tr))
-        return tr
-
-    def close(self) -> None:
-        for env in self._envs.values():
-            env.close()
-        self._envs = {}
+        super().__init__(sim, cache_dir)

@@ -27,10 +27,10 @@ class ReplayPolicy(PolicyBase):
     kind = KIND
 
     def __init__(self, sim: SimConfig | None = None, ckpt: str | None = None):
+        from hapticwam.sim.expert import ExpertTraces
         self.sim = dataclasses.replace(sim or SimConfig(), render=False)
         self.ckpt = ckpt
-        self._envs: dict = {}
-        self._cache: dict = {}
+        self._traces = ExpertTraces(self.sim)
         self.reset()
 
     def describe(self) -> dict:
@@ -42,13 +42,7 @@ class ReplayPolicy(PolicyBase):
 
     def trace(self, task: str, seed: int) -> dict:
         """The expert's trace from (task, seed), computed once."""
-        key = (task, int(seed))
-        if key not in self._cache:
-            from hapticwam.sim.env import make_env
-            from hapticwam.sim.expert import expert_trace
-            env = self._envs.get(task) or self._envs.setdefault(task, make_env(task, self.sim))
-            self._cache[key] = expert_trace(env, int(seed))
-        return self._cache[key]
+        return self._traces.get(task, seed)
 
     def select_action(self, obs: Mapping) -> np.ndarray:
         if self._rows is None:

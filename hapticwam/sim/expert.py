@@ -215,3 +215,52 @@ def expert_trace(env: HapticEnv, seed: int) -> dict[str, np.ndarray]:
     tr = expert.trace
     return {"t": np.asarray(tr["t"], np.float64), "actions": np.stack(tr["action"]).astype(np.float32),
             "tcp": np.stack(tr["tcp"]).astype(np.float32), "success": np.asarray(bool(outcome.success))}
+
+
+class ExpertTraces:
+    """:func:`expert_trace` per (task, seed), computed once on a private non-rendering rig per task;
+    kept in memory, and on disk as ``<cache_dir>/<task>__<seed>__<cap>s.npz`` when ``cache_dir`` is given
+    (the episode cap is in the name: a 3 s expert never places)."""
+
+    def __init__(self, sim=None, cache_dir=None):
+        import dataclasses
+        from pathlib import Path
+        from hapticwam.configs import SimConfig
+        self.sim = dataclasses.replace(sim or SimConfig(), render=False)
+        self.dir = None if cache_dir is None else Path(cache_dir)
+        self._envs: dict = {}
+        self._mem: dict = {}
+
+    def path(self, task: str, seed: int):
+        return None if self.dir is None else self.dir / f"{task}__{int(seed)}__{self.sim.episode_seconds:g}s.npz"
+
+    def cached_success(self, task: str, seed: int) -> bool | None:
+        """Whether the expert placed from this start, if its trace is cached on disk (else None)."""
+        p = self.path(task, seed)
+        if p is None or not p.is_file():
+            return None
+        with np.load(p) as z:
+            return bool(z["success"])
+
+    def get(self, task: str, seed: int) -> dict:
+        key = (task, int(seed))
+        if key in self._mem:
+            return self._mem[key]
+        p = self.path(task, seed)
+        if p is not None and p.is_file():
+            with np.load(p) as z:
+                tr = {k: z[k] for k in z.files}
+        else:
+            from hapticwam.sim.env import make_env
+            env = self._envs.get(task) or self._envs.setdefault(task, make_env(task, self.sim))
+            tr = expert_trace(env, int(seed))
+            if p is not None:
+                from hapticwam.fileio import atomic_write
+                atomic_write(p, lambda f: np.savez(f, **tr))
+        self._mem[key] = tr
+        return tr
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs = {}
