@@ -19,10 +19,16 @@
 
 Every long command shows a progress bar; output directories are written atomically and
 can be resumed.
+
+Errors: a bad argument, dataset, episode, checkpoint or trials table (argparse's errors and
+every :class:`hapticwam.errors.WorkbenchError`) is printed as one line on stderr naming the
+argument or file and what was expected, and the command exits with status 2; Ctrl-C exits
+with 130; anything else is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -30,11 +36,16 @@ import time
 from pathlib import Path
 
 from hapticwam.data import schema
+from hapticwam.errors import UsageError, WorkbenchError
 
 
 def _profile(name: str | None):
-    from hapticwam.configs import get_profile
-    return get_profile(name or os.environ.get("HAPTICWAM_PROFILE", "quick"))
+    from hapticwam.configs import PROFILES, get_profile
+    name = name or os.environ.get("HAPTICWAM_PROFILE", "quick")
+    if name not in PROFILES:
+        where = "--profile" if name else "HAPTICWAM_PROFILE"
+        raise UsageError(f"{where} {name!r}: unknown profile; expected one of {sorted(PROFILES)}")
+    return get_profile(name)
 
 
 def _tasks(value: str) -> list[str]:
@@ -42,19 +53,38 @@ def _tasks(value: str) -> list[str]:
         return list(schema.TASKS)
     tasks = [t.strip() for t in value.split(",") if t.strip()]
     bad = [t for t in tasks if t not in schema.TASKS]
-    if bad:
-        raise SystemExit(f"hapticwam: --task {value!r}: unknown task(s) {bad}; expected one of {schema.TASKS} or 'all'")
+    if bad or not tasks:
+        raise UsageError(f"--task {value!r}: unknown task(s) {bad}; expected one of {schema.TASKS} or 'all'")
     return tasks
 
 
 def _seed_range(value: str) -> list[int]:
+    """``"101-120"`` (A <= B) or ``"101,105"`` -> seeds; a :class:`UsageError` otherwise."""
     try:
         if "-" in value:
-            a, b = value.split("-", 1)
-            return list(range(int(a), int(b) + 1))
-        return [int(v) for v in value.split(",")]
+            a, b = (int(v) for v in value.split("-", 1))
+            seeds = list(range(a, b + 1))
+        else:
+            seeds = [int(v) for v in value.split(",") if v.strip()]
     except ValueError:
-        raise SystemExit(f"hapticwam: --seeds {value!r}: expected A-B or a comma-separated list of integers")
+        raise UsageError(f"--seeds {value!r}: expected A-B or a comma-separated list of integers") from None
+    if not seeds:
+        raise UsageError(f"--seeds {value!r}: no seeds; expected A-B with A <= B or a comma-separated list")
+    return seeds
+
+
+def _count(minimum: int):
+    """An argparse ``type``: an integer >= ``minimum``."""
+    def parse(value: str) -> int:
+        try:
+            n = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{value!r} is not an integer") from None
+        if n < minimum:
+            raise argparse.ArgumentTypeError(f"{n}: expected an integer >= {minimum}")
+        return n
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
 
 
 def cmd_collect(args) -> int:
@@ -162,11 +192,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("collect", help="collect scripted-expert demonstrations")
     c.add_argument("--task", default="all", help="waffles, carton, egg, a comma list, or all")
-    c.add_argument("--nominal", type=int, required=True, help="nominal demonstrations per task")
-    c.add_argument("--failures", type=int, default=0, help="deliberate failures per task")
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--nominal", type=_count(0), required=True, help="nominal demonstrations per task")
+    c.add_argument("--failures", type=_count(0), default=0, help="deliberate failures per task")
+    c.add_argument("--seed", type=_count(0), default=0)
     c.add_argument("--out", required=True)
-    c.add_argument("--workers", type=int, default=None)
+    c.add_argument("--workers", type=_count(1), default=None)
     c.add_argument("--profile", default=None, help="ci, quick or paper (sensor sizes)")
     c.set_defaults(fn=cmd_collect)
 
@@ -178,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("what", choices=["expert", "touch"])
     s.add_argument("--tasks", default="all")
     s.add_argument("--seeds", default="101-120")
-    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--workers", type=_count(1), default=2)
     s.add_argument("--json", default=None)
     s.set_defaults(fn=cmd_study)
 
@@ -253,15 +283,83 @@ PASSTHROUGH = {"evaluate": "hapticwam.eval.protocol", "ablate": "hapticwam.eval.
                "ladder": "hapticwam.eval.ladder"}
 
 
-def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _one_line(message: str, command: str | None) -> str:
+    message = " ".join(str(message).split())             # one line, whatever the message held
+    if message.startswith("hapticwam"):
+        return message
+    return f"hapticwam{' ' + command if command else ''}: error: {message}"
+
+
+def _argparse_error(self: argparse.ArgumentParser, message: str):
+    raise UsageError(f"{self.prog}: error: {message} (see {self.prog} --help)")
+
+
+@contextlib.contextmanager
+def _argparse_raises():
+    """Every argparse parser (ours and the passthrough modules') raises :class:`UsageError`
+    instead of printing its usage block and exiting, while the command parses its arguments."""
+    saved = argparse.ArgumentParser.error
+    argparse.ArgumentParser.error = _argparse_error
+    try:
+        yield
+    finally:
+        argparse.ArgumentParser.error = saved
+
+
+def _check_profile_option(argv: list[str]) -> None:
+    """``--profile P`` of a passthrough command names a known profile (they parse it themselves)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--profile", default=None)
+    known, _ = pre.parse_known_args(argv)
+    if known.profile is not None:
+        _profile(known.profile)
+
+
+def _check_model_options(argv: list[str]) -> None:
+    """Every ``--model NAME=DIR`` of ``evaluate`` / ``ladder`` is a checkpoint of a kind that can
+    be evaluated (a :class:`CheckpointError` naming the directory before any trial runs)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--model", action="append", default=[])
+    known, _ = pre.parse_known_args(argv)
+    if not known.model:
+        return
+    from hapticwam.policy.base import LOADERS
+    from hapticwam.train.checkpoint import read_checkpoint_config
+    for value in known.model:
+        if "=" in value:
+            read_checkpoint_config(value.split("=", 1)[1], expected_kind=tuple(LOADERS))
+
+
+def _run(argv: list[str]) -> int:
     if argv and argv[0] in PASSTHROUGH:          # these parse their own arguments
         import importlib
         os.environ.setdefault("MUJOCO_GL", "egl")
+        _check_profile_option(argv[1:])
+        if argv[0] in ("evaluate", "ladder"):
+            _check_model_options(argv[1:])
         return int(importlib.import_module(PASSTHROUGH[argv[0]]).main(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     return int(args.fn(args) or 0)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = argv[0] if argv and not argv[0].startswith("-") else None
+    try:
+        with _argparse_raises():
+            return _run(argv)
+    except WorkbenchError as e:
+        print(_one_line(str(e), command), file=sys.stderr)
+        return 2
+    except SystemExit as e:                      # a module's own ``raise SystemExit("message")``
+        if isinstance(e.code, str):
+            print(_one_line(e.code, command), file=sys.stderr)
+            return 2
+        raise
+    except KeyboardInterrupt:
+        print(f"hapticwam{' ' + command if command else ''}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -7,8 +7,8 @@
     hapticwam view --replay runs/eval/trials/student__intact__waffles__101.npz   with its .records.json
     hapticwam view --seconds 30 --port 8090      stop by itself after 30 s
 
-The Viser server listens on localhost (``--port``, default 8080; a busy port falls back to the
-next free one) and its URL is printed.  It runs until Ctrl-C or ``--seconds`` and the server
+The Viser server listens on 127.0.0.1 only (``--host`` to change; ``--port``, default 8080; a busy
+port falls back to the next free one) and its URL is printed.  It runs until Ctrl-C or ``--seconds`` and the server
 is stopped on the way out -- also at interpreter exit (``atexit``).  Live trials run at 10 Hz
 wall-clock; a finished trial restarts on the next seed.  The Viser GUI has "pause" and
 "reset trial" controls (live) or a time slider and "play" (replay).  An evaluation trial replays
@@ -32,6 +32,7 @@ from hapticwam.data import schema
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "data_samples" / "checkpoints"
 DEFAULT_PORT = 8080
+DEFAULT_HOST = "127.0.0.1"      # every Viser server listens on this machine only unless asked otherwise
 _stopped: set[int] = set()
 _stop_lock = threading.Lock()
 
@@ -54,7 +55,7 @@ def stop_server(server: viser.ViserServer) -> None:
     server.stop()
 
 
-def start_server(port: int = DEFAULT_PORT, host: str = "127.0.0.1", log=print) -> viser.ViserServer:
+def start_server(port: int = DEFAULT_PORT, host: str = DEFAULT_HOST, log=print) -> viser.ViserServer:
     """A Viser server on ``host``; a busy ``port`` falls back to the next free one (port 0: any
     free port).  Stopped at interpreter exit unless stopped before (:func:`stop_server`)."""
     busy = port != 0 and not port_is_free(port, host)
@@ -96,15 +97,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="waffles", choices=schema.TASKS)
     p.add_argument("--seed", type=int, default=101)
     p.add_argument("--port", type=int, default=DEFAULT_PORT)
+    p.add_argument("--host", default=DEFAULT_HOST,
+                   help=f"interface to listen on (default {DEFAULT_HOST}: this machine only; 0.0.0.0: every one)")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
     p.add_argument("--profile", default=os.environ.get("HAPTICWAM_PROFILE", "quick"),
                    help="experiment profile whose SimConfig runs the rig")
     return p
 
 
-def _live(server, args, deadline) -> None:
+def _live(server, args, deadline, policy, label: str) -> None:
     from workbench.live import LiveSession
-    policy, label = default_policy(args.policy)
     print(f"hapticwam view: live {args.task} seed {args.seed} with {label}", flush=True)
     session = LiveSession(server, args.task, args.seed, policy, profile=args.profile)
     pause = server.gui.add_checkbox("pause", initial_value=False)
@@ -145,11 +147,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.replay is not None and not Path(args.replay).is_file():
         print(f"hapticwam view: --replay {args.replay}: no such file", file=sys.stderr)
         return 2
-    server = start_server(args.port)
+    live = None
+    if args.replay is None:
+        live = default_policy(args.policy)             # a bad checkpoint fails before the server starts
+    server = start_server(args.port, args.host)
     print(f"hapticwam view: open {server_url(server)}", flush=True)
     deadline = time.monotonic() + args.seconds if args.seconds > 0 else None
     try:
-        (_replay if args.replay is not None else _live)(server, args, deadline)
+        if live is None:
+            _replay(server, args, deadline)
+        else:
+            _live(server, args, deadline, *live)
     except KeyboardInterrupt:
         print("hapticwam view: interrupted", flush=True)
     finally:

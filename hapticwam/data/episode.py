@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from hapticwam.data import schema
+from hapticwam.errors import WorkbenchError
 from hapticwam.fileio import atomic_write, fsync_path
 
 STREAMS = tuple(schema.RATES)                      # robot, wrench, object, action, rgb, tactile
@@ -31,7 +32,7 @@ GRASP_LABELS = ("clean",) + schema.FAILURE_MODES
 RATE_TOLERANCE = 0.02   # median dt may differ from 1 / rate by at most 2 %
 
 
-class EpisodeError(ValueError):
+class EpisodeError(WorkbenchError):
     """An episode file or in-memory episode breaks the data contract."""
 
 

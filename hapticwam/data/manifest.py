@@ -25,6 +25,7 @@ from pathlib import Path
 from hapticwam.configs import CollectConfig
 from hapticwam.data import schema
 from hapticwam.data.episode import checksum_episode, canonical_meta_json, save_episode, validate_episode
+from hapticwam.errors import WorkbenchError
 from hapticwam.fileio import write_json
 
 MANIFEST = "manifest.json"
@@ -36,7 +37,7 @@ ENTRY_META_KEYS = ("task", "seed", "kind", "failure_mode", "outcome", "duration"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
-class DatasetError(ValueError):
+class DatasetError(WorkbenchError):
     """A dataset directory or manifest is unusable (names the manifest and what is wrong)."""
 
 

@@ -258,10 +258,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         tasks = _parse_tasks(args.tasks)
-        res = ablate(args.student, args.out, data_dir=args.data, profile=args.profile, tasks=tasks,
-                     starts=args.starts, closed_loop=not args.probe_only, progress=not args.quiet)
     except ValueError as e:
         raise SystemExit(f"hapticwam ablate: {e}")
+    if args.starts is not None and args.starts < 1:
+        raise SystemExit(f"hapticwam ablate: --starts {args.starts}: expected an integer >= 1")
+    # a bad checkpoint or dataset raises a WorkbenchError (one line from the hapticwam command);
+    # anything else is a bug and keeps its traceback
+    res = ablate(args.student, args.out, data_dir=args.data, profile=args.profile, tasks=tasks,
+                 starts=args.starts, closed_loop=not args.probe_only, progress=not args.quiet)
     ev = res["evaluation"]
     if ev is not None:
         for c in CONDITIONS:

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hapticwam.errors import WorkbenchError
 from hapticwam.eval.stats import (FORCE_REFERENCE_TASKS, force_reference, grasp_label, paired_sign_test,
                                   wilson_interval_percent)
 from hapticwam.fileio import write_bytes
@@ -52,7 +53,7 @@ PI05_NOTE = ("π0.5 is not evaluated: its weights cannot be downloaded offline a
              "train a stand-in, so the paper's π0.5 rows have no counterpart here.")
 
 
-class TrialsError(ValueError):
+class TrialsError(WorkbenchError):
     """A trials.csv that cannot be read; the message names the file, the column and the line."""
 
 

@@ -34,6 +34,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from hapticwam.errors import WorkbenchError
 from hapticwam.fileio import fsync_path
 
 CHECKPOINT_SCHEMA_VERSION = 1
@@ -45,7 +46,7 @@ TRAIN_STATE = "train_state.pt"
 CONFIG_KEYS = ("kind", "schema_version", "config", "extra", "created")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(WorkbenchError):
     """A checkpoint directory is missing, incomplete, of another schema version or another kind."""
 
 

@@ -1,0 +1,98 @@
+"""``hapticwam``: every bad argument or input is one line on stderr with exit status 2; bugs keep
+their traceback."""
+import pytest
+
+from hapticwam import cli
+
+ROOT = cli.Path(__file__).resolve().parents[1]
+CKPTS = ROOT / "data_samples" / "checkpoints"
+DATA = ROOT / "data_samples" / "dataset"
+
+# (argv, a phrase the one line must hold); every case fails before any simulation or training runs
+BAD_ARGUMENTS = [
+    ([], "the following arguments are required: command"),
+    (["bogus"], "invalid choice: 'bogus'"),
+    (["collect"], "required: --nominal, --out"),
+    (["collect", "--nominal", "-1", "--out", "{tmp}/c"], "--nominal: -1: expected an integer >= 0"),
+    (["collect", "--nominal", "x", "--out", "{tmp}/c"], "--nominal: 'x' is not an integer"),
+    (["collect", "--nominal", "1", "--workers", "0", "--out", "{tmp}/c"], "--workers: 0: expected an integer >= 1"),
+    (["collect", "--nominal", "1", "--task", "eggs", "--out", "{tmp}/c"], "--task 'eggs': unknown task"),
+    (["collect", "--nominal", "1", "--profile", "nope", "--out", "{tmp}/c"], "--profile 'nope': unknown profile"),
+    (["validate"], "required: dir"),
+    (["study", "expert", "--seeds", "120-101"], "--seeds '120-101': no seeds"),
+    (["study", "expert", "--seeds", "a-b"], "--seeds 'a-b': expected A-B"),
+    (["study", "sideways"], "invalid choice: 'sideways'"),
+    (["tour", "--profile", "nope", "--out", "{tmp}/t"], "--profile 'nope': unknown profile"),
+    (["pretrain", "--data", "{tmp}/none", "--out", "{tmp}/p"], "none/manifest.json: no manifest"),
+    (["train-teacher", "--data", str(DATA), "--backbone", str(CKPTS / "teacher"), "--out", "{tmp}/t"],
+     "a 'teacher' checkpoint, but a 'backbone' checkpoint was expected"),
+    (["distill", "--teacher", "{tmp}/none", "--data", str(DATA), "--out", "{tmp}/s"], "none: no checkpoint directory"),
+    (["train-dp", "--data", "{tmp}/none", "--out", "{tmp}/d"], "none/manifest.json: no manifest"),
+    (["rollout", "--policy", str(CKPTS / "backbone"), "--task", "egg", "--seeds", "101", "--out", "{tmp}/r"],
+     "a 'backbone' checkpoint"),
+    (["rollout", "--policy", str(CKPTS / "student"), "--task", "egg", "--seeds", "120-101", "--out", "{tmp}/r"],
+     "--seeds '120-101': no seeds"),
+    (["report", "{tmp}"], "trials.csv: no such file"),
+    (["evaluate", "--model", f"student={CKPTS / 'backbone'}", "--out", "{tmp}/e"], "a 'backbone' checkpoint"),
+    (["evaluate", "--model", "a={tmp}/none", "--out", "{tmp}/e"], "none: no checkpoint directory here"),
+    (["evaluate", "--model", f"s={CKPTS / 'student'}", "--profile", "nope", "--out", "{tmp}/e"], "unknown profile"),
+    (["evaluate", "--model", f"s={CKPTS / 'student'}", "--seeds", "120-101", "--out", "{tmp}/e"], "no seeds"),
+    (["evaluate", "--out", "{tmp}/e"], "required: --model"),
+    (["ablate", "--student", "{tmp}/none", "--out", "{tmp}/a", "--probe-only"], "none"),
+    (["ablate", "--student", str(CKPTS / "student"), "--out", "{tmp}/a", "--starts", "0"], "--starts 0"),
+    (["ablate", "--student", str(CKPTS / "student"), "--out", "{tmp}/a", "--tasks", "x"], "unknown task"),
+    (["ladder", "--data", "{tmp}/none", "--out", "{tmp}/l"], "none/manifest.json: no manifest"),
+    (["ladder", "--data", str(DATA), "--out", "{tmp}/l", "--profile", "nope"], "unknown profile"),
+    (["ladder", "--data", str(DATA), "--out", "{tmp}/l", "--model", f"dp={CKPTS / 'backbone'}"], "a 'backbone'"),
+    (["view", "--replay", "{tmp}/none.npz"], "none.npz: no such file"),
+    (["view", "--policy", "{tmp}/none", "--seconds", "1"], "none"),
+    (["view", "--port", "eighty"], "invalid int value: 'eighty'"),
+    (["quickstart", "--profile", "nope", "--out", "{tmp}/q"], "--profile 'nope': unknown profile"),
+]
+
+
+@pytest.mark.parametrize("argv,phrase", BAD_ARGUMENTS, ids=[" ".join(a[:3]) or "(none)" for a, _ in BAD_ARGUMENTS])
+def test_every_bad_argument_is_one_line_and_status_2(argv, phrase, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("HAPTICWAM_PROFILE", "ci")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("hapticwam") and phrase in lines[0], lines[0]
+    assert "Traceback" not in err
+
+
+def test_a_bad_checkpoint_for_evaluate_is_refused_before_any_trial(tmp_path):
+    assert cli.main(["evaluate", "--model", f"student={CKPTS / 'backbone'}", "--out", str(tmp_path / "e")]) == 2
+    assert not (tmp_path / "e").exists()
+
+
+def test_a_bug_keeps_its_traceback(monkeypatch):
+    def broken(args):
+        raise ValueError("a bug, not bad input")
+    monkeypatch.setattr(cli, "cmd_validate", broken)
+    with pytest.raises(ValueError, match="a bug"):
+        cli.main(["validate", "x"])
+
+
+def test_help_still_exits_0(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["collect", "--help"])
+    assert e.value.code == 0 and "--nominal" in capsys.readouterr().out
+
+
+def test_argparse_is_left_as_it_was(capsys):
+    import argparse
+    cli.main(["bogus"])
+    with pytest.raises(SystemExit) as e:                     # outside the command, argparse exits as usual
+        argparse.ArgumentParser(prog="x").parse_args(["--nope"])
+    assert e.value.code == 2
+
+
+def test_seed_ranges():
+    assert cli._seed_range("101-103") == [101, 102, 103]
+    assert cli._seed_range("7,9") == [7, 9]
+    for bad in ("120-101", "", "1-", "a"):
+        with pytest.raises(cli.UsageError, match="--seeds"):
+            cli._seed_range(bad)
