@@ -12,7 +12,9 @@ import hashlib
 import json
 import math
 import os
+import struct
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -142,32 +144,62 @@ class Episode:
         return self._checksum
 
 
-def load_episode(path, validate: bool = True) -> Episode:
-    """Read and (by default) validate one episode file; raises :class:`EpisodeError`."""
-    path = str(path)
-    if not os.path.isfile(path):
-        _fail(path, "file", "does not exist")
-    arrays = {}
+# what reading a damaged archive raises: a bad zip directory or CRC, a bit-flip inside a deflated
+# member (zlib), a truncated member (EOF), a bad .npy header (ValueError / struct), a member
+# that needs pickle (ValueError), a wrong magic or a file that is no zip at all
+ARCHIVE_ERRORS = (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error, struct.error, KeyError)
+
+
+def _open_archive(path: str):
+    """The open ``NpzFile`` of ``path``; an :class:`EpisodeError` naming the file otherwise."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            for k in z.files:
-                try:
-                    arrays[k] = z[k]
-                except ValueError as e:          # object arrays need pickle, which we never allow
-                    _fail(path, k, f"unreadable array ({e}); expected a plain numeric or string array")
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        if isinstance(e, EpisodeError):
-            raise
+        z = np.load(path, allow_pickle=False)
+    except ARCHIVE_ERRORS as e:
         _fail(path, "file", f"is not a readable .npz archive ({type(e).__name__}: {e})")
-    if "meta" not in arrays:
+    if not isinstance(z, np.lib.npyio.NpzFile):        # a lone .npy (np.load returned its array)
+        _fail(path, "file", f"is a single .npy array ({getattr(z, 'dtype', '?')} {getattr(z, 'shape', '?')}), "
+                            f"expected a .npz archive of named arrays")
+    return z
+
+
+def _read_member(z, path: str, key: str) -> np.ndarray:
+    """One member of an open archive; an :class:`EpisodeError` naming the file and the member."""
+    try:
+        return z[key]
+    except ARCHIVE_ERRORS as e:
+        if isinstance(e, ValueError) and "pickle" in str(e):   # object arrays need pickle, never allowed
+            _fail(path, key, f"unreadable array ({e}); expected a plain numeric or string array")
+        _fail(path, key, f"unreadable member ({type(e).__name__}: {e}); the archive is corrupt or truncated")
+
+
+def _decode_meta(raw: np.ndarray | None, path: str) -> dict:
+    if raw is None:
         _fail(path, "meta", "missing (expected a JSON string under key 'meta')")
-    raw = arrays.pop("meta")
     if raw.shape != () or raw.dtype.kind != "U":
         _fail(path, "meta", f"expected a 0-d unicode JSON string, got dtype {raw.dtype} shape {raw.shape}")
     try:
         meta = json.loads(str(raw))
     except json.JSONDecodeError as e:
         _fail(path, "meta", f"is not valid JSON ({e})")
+    if not isinstance(meta, dict):
+        _fail(path, "meta", f"expected a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def load_episode(path, validate: bool = True) -> Episode:
+    """Read and (by default) validate one episode file; raises :class:`EpisodeError`.
+
+    Every way an archive can fail to read (not a zip, a lone ``.npy``, a truncated or
+    bit-flipped member, an object array, bad meta JSON) and every schema violation (dtype,
+    shape, NaN, rates, a future schema version) is an :class:`EpisodeError` naming the file
+    and the member or field.
+    """
+    path = str(path)
+    if not os.path.isfile(path):
+        _fail(path, "file", "does not exist")
+    with _open_archive(path) as z:
+        arrays = {k: _read_member(z, path, k) for k in z.files}
+    meta = _decode_meta(arrays.pop("meta", None), path)
     if validate:
         validate_episode(arrays, meta, source=path)
     return Episode(arrays=arrays, meta=meta, path=path)
@@ -176,17 +208,11 @@ def load_episode(path, validate: bool = True) -> Episode:
 def read_meta(path) -> dict:
     """Only the meta dict of an episode file (cheap: decodes no other array)."""
     path = str(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            raw = z["meta"] if "meta" in z.files else None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        _fail(path, "file", f"is not a readable .npz archive ({type(e).__name__}: {e})")
-    if raw is None:
-        _fail(path, "meta", "missing (expected a JSON string under key 'meta')")
-    try:
-        return json.loads(str(raw))
-    except json.JSONDecodeError as e:
-        _fail(path, "meta", f"is not valid JSON ({e})")
+    if not os.path.isfile(path):
+        _fail(path, "file", "does not exist")
+    with _open_archive(path) as z:
+        raw = _read_member(z, path, "meta") if "meta" in z.files else None
+    return _decode_meta(raw, path)
 
 
 # --- validation -----------------------------------------------------------------------------

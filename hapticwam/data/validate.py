@@ -1,7 +1,9 @@
 """Check a whole dataset directory: manifest, every episode, checksums, meta vs manifest.
 
 ``python -m hapticwam.data.validate DIR`` (or ``hapticwam validate DIR``) prints every
-problem, each naming the file and the field, and exits 1 when there is any.
+problem, each naming the file and the field, and exits 1 when there is any: every episode is
+read, so one run reports every damaged or invalid file (an unreadable archive is an
+:class:`~hapticwam.data.episode.EpisodeError` like any other).
 """
 from __future__ import annotations
 
@@ -49,6 +51,9 @@ def validate_dataset(directory) -> list[str]:
             continue
         name = entry["name"]
         where = f"{mpath}: episodes[{name!r}]"
+        if not isinstance(name, str) or not isinstance(entry["file"], str):
+            problems.append(f"{where}: name / file: expected strings, got {name!r} / {entry['file']!r}")
+            continue
         if name in seen:
             problems.append(f"{where}: name: listed more than once")
         seen.add(name)

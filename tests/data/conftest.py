@@ -54,3 +54,34 @@ def make_episode():
 @pytest.fixture(scope="session")
 def make_dataset():
     return build_dataset
+
+
+# --- damaged archives ---------------------------------------------------------------------
+
+def member_data_offset(path, member: str) -> tuple[int, int]:
+    """(offset, size) of ``member``'s compressed bytes inside the zip at ``path``."""
+    import struct
+    import zipfile
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo(member)
+    with open(path, "rb") as f:
+        f.seek(info.header_offset)
+        header = f.read(30)
+    name_len, extra_len = struct.unpack("<HH", header[26:30])
+    return info.header_offset + 30 + name_len + extra_len, info.compress_size
+
+
+def flip_member(path, member: str, n: int = 16, at: float = 0.5) -> None:
+    """Invert ``n`` bytes of a deflated member at fraction ``at`` of its length (bit rot, a bad
+    copy): mid-stream the CRC check fails (``BadZipFile``); at the start the deflate block header
+    becomes invalid (``zlib.error``)."""
+    off, size = member_data_offset(path, member)
+    raw = bytearray(path.read_bytes())
+    mid = off + int(size * at)
+    raw[mid:mid + n] = bytes(255 - b for b in raw[mid:mid + n])
+    path.write_bytes(bytes(raw))
+
+
+@pytest.fixture(scope="session")
+def flip():
+    return flip_member

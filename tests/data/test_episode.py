@@ -195,3 +195,53 @@ def test_object_array_is_named(tmp_path, episode_pair):
     np.savez(tmp_path / "obj.npz", meta=np.array(json.dumps(meta)), **bad)
     with pytest.raises(EpisodeError, match="obj.npz: robot/q: unreadable"):
         load_episode(tmp_path / "obj.npz")
+
+
+# --- damaged archives: every way a file can fail to read is an EpisodeError naming file and member ---
+
+def _damaged(kind: str, path, episode_pair, flip_member):
+    arrays, meta = episode_pair
+    save_episode(path, arrays, meta)
+    if kind == "bit-flip in a deflated member":
+        flip_member(path, "tactile/fields.npy")
+        return "tactile/fields"
+    if kind == "bad deflate block":
+        flip_member(path, "robot/q.npy", n=1, at=0.0)
+        return "robot/q"
+    if kind == "bit-flip in meta":
+        flip_member(path, "meta.npy", n=4)
+        return "meta"
+    if kind == "truncated":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+        return "file"
+    if kind == "empty":
+        path.write_bytes(b"")
+        return "file"
+    if kind == ".npy renamed .npz":
+        with open(path, "wb") as f:
+            np.save(f, arrays["robot/q"])
+        return "file"
+    if kind == "pickle renamed .npz":
+        import pickle
+        path.write_bytes(pickle.dumps({"robot/q": arrays["robot/q"]}))
+        return "file"
+    if kind == "meta not a JSON object":
+        np.savez(path, meta=np.array("[1, 2]"), **arrays)
+        return "meta"
+    raise AssertionError(kind)
+
+
+DAMAGE = ("bit-flip in a deflated member", "bad deflate block", "bit-flip in meta", "truncated", "empty", ".npy renamed .npz",
+          "pickle renamed .npz", "meta not a JSON object")
+
+
+@pytest.mark.parametrize("kind", DAMAGE)
+def test_a_damaged_archive_is_an_episode_error_naming_file_and_member(tmp_path, episode_pair, flip, kind):
+    path = tmp_path / "ep.npz"
+    member = _damaged(kind, path, episode_pair, flip)
+    with pytest.raises(EpisodeError) as err:
+        load_episode(path)
+    assert str(err.value).startswith(f"{path}: {member}:"), str(err.value)
+    if member in ("file", "meta"):
+        with pytest.raises(EpisodeError, match=f"{path}: "):
+            read_meta(path)

@@ -83,3 +83,26 @@ def test_failure_in_validation_is_flagged(sound):
                 return
     _edit_manifest(sound, move)
     assert any("nominal episodes only" in p for p in validate_dataset(sound))
+
+
+def test_every_damaged_file_is_reported_in_one_run(sound, flip, capsys):
+    """A bit-flipped member, a broken deflate stream, a .npy renamed .npz and a truncated file."""
+    names = [e["name"] for e in json.loads((sound / MANIFEST).read_text())["episodes"]][:4]
+    paths = [sound / "episodes" / f"{n}.npz" for n in names]
+    flip(paths[0], "tactile/fields.npy")
+    flip(paths[1], "robot/q.npy", n=1, at=0.0)
+    q = np.load(paths[2])["robot/q"]
+    with open(paths[2], "wb") as f:
+        np.save(f, q)
+    paths[3].write_bytes(paths[3].read_bytes()[:1000])
+    assert main([str(sound)]) == 1
+    out = sorted(capsys.readouterr().out.splitlines())
+    assert len(out) == 4, out
+    for path, member in sorted(zip(paths, ("tactile/fields", "robot/q", "file", "file"))):
+        assert any(line.startswith(f"{path}: {member}:") for line in out), (path, out)
+
+
+def test_entry_with_a_non_string_name_is_a_problem_not_a_crash(sound):
+    _edit_manifest(sound, lambda m: m["episodes"][0].update(name=7, file=7))
+    problems = validate_dataset(sound)
+    assert any("episodes[7]: name / file: expected strings" in p for p in problems)
