@@ -9,7 +9,8 @@ the stream rates and one entry per episode::
 
 One process writes a dataset (:class:`DatasetWriter`): workers either hand arrays + meta
 back to it (``add``) or write their own episode file with :func:`write_episode` and hand
-back the entry (``register``).  Every write is atomic, so an interrupted collection can
+back the entry (``register``).  The manifest lists episodes in a fixed order (task, kind,
+seed, name: :func:`entry_order`), whatever order they were registered in.  Every write is atomic, so an interrupted collection can
 be resumed: ``has(name)`` tells which episodes are finished.  ``finalize()`` assigns the
 train/validation split (validation only from nominal episodes).
 """
@@ -108,6 +109,17 @@ def episode_paths(directory, split: str | None = None, task: str | None = None,
     return out
 
 
+def entry_order(entry: dict) -> tuple:
+    """Where an episode goes in a manifest: task (``schema.TASKS`` order), kind (nominal first),
+    seed, name.  The order is fixed by the content, never by which worker finished first, so two
+    identical collections write byte-identical manifests (and samplers and fitted normalisers
+    that walk the manifest see the same order)."""
+    task, kind, seed = entry.get("task"), entry.get("kind"), entry.get("seed")
+    return (schema.TASKS.index(task) if task in schema.TASKS else len(schema.TASKS), str(task),
+            schema.KINDS.index(kind) if kind in schema.KINDS else len(schema.KINDS), str(kind),
+            seed if isinstance(seed, int) else -1, str(entry.get("name")))
+
+
 def _val_rank(entry: dict) -> str:
     return hashlib.sha256(f"{entry['task']}:{entry['seed']}:{entry['name']}".encode()).hexdigest()
 
@@ -146,8 +158,41 @@ def assign_splits(entries: list[dict], val_fraction: float) -> dict[str, str]:
     return split
 
 
+def first_difference(stored, now, where: str = "config") -> str | None:
+    """The first key path at which two JSON documents differ, with both values; None if equal."""
+    stored, now = json.loads(json.dumps(stored, sort_keys=True)), json.loads(json.dumps(now, sort_keys=True))
+    if isinstance(stored, dict) and isinstance(now, dict):
+        for k in sorted(set(stored) | set(now)):
+            if k not in stored or k not in now:
+                side = "stored run lacks it" if k not in stored else "this run lacks it"
+                return f"{where}.{k} ({side})"
+            d = first_difference(stored[k], now[k], f"{where}.{k}")
+            if d is not None:
+                return d
+        return None
+    if stored != now:
+        return f"{where}: stored {json.dumps(stored)[:80]}, now {json.dumps(now)[:80]}"
+    return None
+
+
+def _check_same_run(path: Path, manifest: dict, config: dict, profile) -> None:
+    """Resuming into a dataset: the stored profile and config must be this run's (never overwritten)."""
+    if manifest.get("profile") != profile:
+        raise DatasetError(f"{path}: profile: the dataset was written with profile {manifest.get('profile')!r}, "
+                           f"this run uses {profile!r}; resume with the same profile or write another directory")
+    diff = first_difference(manifest.get("config"), config)
+    if diff is not None:
+        raise DatasetError(f"{path}: the dataset was written with another config ({diff}); resume with the same "
+                           f"config or write another directory")
+
+
 class DatasetWriter:
-    """The single writer of a dataset directory (create, resume, add, finalize)."""
+    """The single writer of a dataset directory (create, resume, add, finalize).
+
+    Resuming (a manifest exists) refuses with a :class:`DatasetError` when the stored profile or
+    config differs from this run's, so a resumed dataset never mixes two rigs and its manifest
+    keeps describing every episode in it.
+    """
 
     def __init__(self, out_dir, config_dict: dict, command, profile: str | None = None):
         self.root = Path(out_dir)
@@ -161,6 +206,7 @@ class DatasetWriter:
             if found != schema.SCHEMA_VERSION:
                 raise DatasetError(f"{self.manifest_path}: dataset has schema version {found!r}, this code "
                                    f"writes version {schema.SCHEMA_VERSION}; use another output directory")
+            _check_same_run(self.manifest_path, manifest, self.config, profile)
             self._entries = {e["name"]: e for e in manifest["episodes"]}
         else:
             if self.root.exists() and any(self.root.iterdir()):
@@ -176,7 +222,8 @@ class DatasetWriter:
     # --- queries -------------------------------------------------------------------------
     @property
     def entries(self) -> list[dict]:
-        return list(self._entries.values())
+        """The registered episodes in the manifest's fixed order (:func:`entry_order`)."""
+        return sorted(self._entries.values(), key=entry_order)
 
     def episode_path(self, name: str) -> Path:
         _check_name(name)

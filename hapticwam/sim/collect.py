@@ -3,8 +3,11 @@
 ``collect(out_dir, tasks, nominal, failures, seed, workers, cfg)`` plans the episodes,
 runs them on worker processes (spawn; each keeps one environment per task) and writes
 them through :class:`hapticwam.data.manifest.DatasetWriter`: every episode file is written
-atomically by its worker, the manifest by the parent.  An interrupted collection resumes:
-episodes already in the manifest (with their files) are skipped, never rewritten.
+atomically by its worker, the manifest by the parent, which lists episodes in a fixed order
+(:func:`hapticwam.data.manifest.entry_order`), so ``--workers 1`` and ``--workers 2`` write the
+same manifest.  Ctrl-C cancels the queued episodes and registers every finished one; an
+interrupted collection resumes: episodes already in the manifest (with their files) are
+skipped, never rewritten.
 
 Seeds: nominal demonstration ``i`` of a run with base seed ``S`` uses start seed
 ``1000 + S + i``, deliberate failure ``j`` uses ``5000 + S + j`` (alternating over- and
@@ -141,13 +144,31 @@ def collect(out_dir, tasks, nominal: int, failures: int, seed: int = 0, workers:
             writer.register(_run_job((str(out_dir), job, sim_cfg)))
             bar.update(1)
     else:
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-            futs = [pool.submit(_run_job, (str(out_dir), job, sim_cfg)) for job in jobs]
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"))
+        futs = [pool.submit(_run_job, (str(out_dir), job, sim_cfg)) for job in jobs]
+        try:
             for f in as_completed(futs):
                 writer.register(f.result())
                 bar.update(1)
+        except BaseException:
+            # Ctrl-C (or a failed episode): queued episodes never start; those already running
+            # finish (or die with their own SIGINT, their temporary file removed) and every one that
+            # finished is registered, so the directory holds only complete, registered episodes
+            pool.shutdown(wait=True, cancel_futures=True)
+            _register_finished(writer, futs)
+            bar.close()
+            raise
+        pool.shutdown(wait=True)
     bar.close()
     return writer.finalize(cfg.collect.val_fraction)
+
+
+def _register_finished(writer: DatasetWriter, futs) -> None:
+    for f in futs:
+        if f.done() and not f.cancelled() and f.exception() is None:
+            entry = f.result()
+            if not writer.has(entry["name"], entry["checksum"]):
+                writer.register(entry)
 
 
 def outcome_table(manifest: dict) -> str:

@@ -154,3 +154,36 @@ def test_assign_splits_small_cases():
     assert set(assign_splits(_entries(5, 1), 0.0).values()) == {"train"}
     with pytest.raises(DatasetError):
         assign_splits(_entries(2, 1), 1.0)
+
+
+def test_manifest_order_is_fixed_whatever_the_registration_order(tmp_path, make_episode):
+    names = {("egg", 1, "failure"): "egg-f-1", ("waffles", 2, "nominal"): "waffles-n-2",
+             ("egg", 0, "nominal"): "egg-n-0", ("waffles", 1, "nominal"): "waffles-n-1",
+             ("carton", 0, "failure"): "carton-f-0"}
+    entries = {k: write_episode(tmp_path / "src", n, *make_episode(*k)) for k, n in names.items()}
+    manifests = []
+    for order in (list(entries), list(entries)[::-1], sorted(entries, key=str)):
+        root = tmp_path / f"ds{len(manifests)}"
+        w = DatasetWriter(root, CONFIG, "collect")
+        for k in order:
+            (root / "episodes" / f"{names[k]}.npz").write_bytes((tmp_path / "src" / entries[k]["file"]).read_bytes())
+            w.register(entries[k])
+        w.finalize()
+        manifests.append((root / MANIFEST).read_bytes())
+    assert manifests[0] == manifests[1] == manifests[2]
+    listed = [e["name"] for e in json.loads(manifests[0])["episodes"]]
+    assert listed == ["waffles-n-1", "waffles-n-2", "carton-f-0", "egg-n-0", "egg-f-1"]   # task, kind, seed
+
+
+def test_resume_refuses_another_profile_or_config_and_keeps_the_stored_one(tmp_path, make_episode):
+    root = tmp_path / "ds"
+    w = DatasetWriter(root, CONFIG, "collect", profile="ci")
+    w.add("egg-n-0", *make_episode("egg", 0))
+    with pytest.raises(DatasetError, match="profile: the dataset was written with profile 'ci', this run uses 'quick'"):
+        DatasetWriter(root, CONFIG, "collect", profile="quick")
+    with pytest.raises(DatasetError, match=r"another config \(config.collect.val_fraction: stored 0.11, now 0.2\)"):
+        DatasetWriter(root, {**CONFIG, "collect": {"val_fraction": 0.2}}, "collect", profile="ci")
+    with pytest.raises(DatasetError, match=r"config.sim \(stored run lacks it\)"):
+        DatasetWriter(root, {**CONFIG, "sim": {}}, "collect", profile="ci")
+    assert read_manifest(root)["config"] == CONFIG                    # never overwritten
+    assert DatasetWriter(root, CONFIG, "collect", profile="ci").has("egg-n-0")

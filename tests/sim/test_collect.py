@@ -108,8 +108,7 @@ def test_interrupted_collection_resumes_without_rewriting_finished_episodes(firs
         return real(job_args)
 
     monkeypatch.setattr(collect_mod, "_run_job", interrupt_on_second)
-    with pytest.raises(KeyboardInterrupt):
-        cli.main(collect_args(out))
+    assert cli.main(collect_args(out)) == 130                         # Ctrl-C: "hapticwam collect: interrupted"
     assert calls == [NOMINAL, FAILURE]
     m = manifest(out)
     assert [e["name"] for e in m["episodes"]] == [NOMINAL] and m["episodes"][0]["split"] is None
@@ -124,20 +123,23 @@ def test_interrupted_collection_resumes_without_rewriting_finished_episodes(firs
     assert cli.main(["validate", str(out)]) == 0
 
 
-def test_out_dir_holding_another_schema_is_refused(tmp_path):
+def test_out_dir_holding_another_schema_is_refused(tmp_path, capsys):
     out = tmp_path / "old"
     (out / "episodes").mkdir(parents=True)
     (out / "manifest.json").write_text(json.dumps({"schema_version": 999, "episodes": []}))
     with pytest.raises(DatasetError, match=r"manifest.json: dataset has schema version 999"):
-        cli.main(collect_args(out))
+        collect_mod.collect(out, ["egg"], 1, 0, cfg=cli._profile("ci"), progress=False)
+    capsys.readouterr()
+    assert cli.main(collect_args(out)) == 2                           # one line from the command
+    assert "manifest.json: dataset has schema version 999" in capsys.readouterr().err
     assert list((out / "episodes").iterdir()) == []
     assert json.loads((out / "manifest.json").read_text())["schema_version"] == 999
     # a non-empty directory that is no dataset is refused too
     other = tmp_path / "notes"
     other.mkdir()
     (other / "readme.txt").write_text("not a dataset")
-    with pytest.raises(DatasetError, match="not empty and has no manifest.json"):
-        cli.main(collect_args(other))
+    assert cli.main(collect_args(other)) == 2
+    assert "not empty and has no manifest.json" in capsys.readouterr().err
 
 
 def rewrite_episode(path: Path, **changes) -> None:
@@ -165,3 +167,39 @@ def test_validate_names_the_file_and_field_of_a_corruption(first, tmp_path, caps
     assert f"{nom}: robot/q: NaN or infinite value at index (10, 2)" in out
     assert f"{fail}: checksum: manifest says" in out
     assert "Traceback" not in out
+
+
+def test_workers_1_and_2_write_byte_identical_manifests(tmp_path):
+    """Episodes finish in any order on two workers; the manifest lists them in a fixed one."""
+    cfg = cli._profile("ci")
+    outs = {}
+    for workers in (2, 1):
+        outs[workers] = tmp_path / f"w{workers}"
+        collect_mod.collect(outs[workers], ["egg", "carton"], 2, 1, seed=0, workers=workers, cfg=cfg,
+                            command=["hapticwam", "collect"], progress=False)
+    assert (outs[1] / "manifest.json").read_bytes() == (outs[2] / "manifest.json").read_bytes()
+    names = [e["name"] for e in manifest(outs[1])["episodes"]]
+    assert names == ["carton_nominal_01000", "carton_nominal_01001", "carton_failure_05000",
+                     "egg_nominal_01000", "egg_nominal_01001", "egg_failure_05000"]
+    for name in names:
+        assert load_episode(outs[2] / "episodes" / f"{name}.npz").checksum() == checksums(outs[1])[name]
+
+
+def test_ctrl_c_with_workers_cancels_queued_episodes_and_registers_finished_ones(tmp_path, monkeypatch):
+    out = tmp_path / "interrupted"
+    real = collect_mod.as_completed
+
+    def interrupted_after_first(futs):
+        for f in real(futs):
+            yield f
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(collect_mod, "as_completed", interrupted_after_first)
+    with pytest.raises(KeyboardInterrupt):
+        collect_mod.collect(out, ["egg"], 8, 0, workers=2, cfg=cli._profile("ci"), progress=False)
+    files = sorted(p.name for p in (out / "episodes").iterdir())
+    registered = sorted(f"{e['name']}.npz" for e in manifest(out)["episodes"])
+    assert files == registered                                        # no stray or partial file
+    assert 1 <= len(files) < 8                                         # the queued episodes never ran
+    for e in manifest(out)["episodes"]:
+        assert load_episode(out / e["file"]).checksum() == e["checksum"]
