@@ -120,6 +120,14 @@ def entry_order(entry: dict) -> tuple:
             seed if isinstance(seed, int) else -1, str(entry.get("name")))
 
 
+def manifest_fingerprint(directory) -> str:
+    """sha256 of a dataset's episodes (name, content checksum, split) in :func:`entry_order`: what
+    a training run records of its data, so a resume can refuse a dataset that changed."""
+    entries = sorted(read_manifest(directory)["episodes"], key=entry_order)
+    doc = [[e.get("name"), e.get("checksum"), e.get("split")] for e in entries]
+    return hashlib.sha256(json.dumps(doc, separators=(",", ":")).encode()).hexdigest()
+
+
 def _val_rank(entry: dict) -> str:
     return hashlib.sha256(f"{entry['task']}:{entry['seed']}:{entry['name']}".encode()).hexdigest()
 
@@ -158,15 +166,20 @@ def assign_splits(entries: list[dict], val_fraction: float) -> dict[str, str]:
     return split
 
 
-def first_difference(stored, now, where: str = "config") -> str | None:
-    """The first key path at which two JSON documents differ, with both values; None if equal."""
+def first_difference(stored, now, where: str = "config", missing_ok: bool = False) -> str | None:
+    """The first key path at which two JSON documents differ, with both values; None if equal.
+
+    ``missing_ok``: a key that only one side has is no difference (a field added or removed by a
+    newer version of the code, not by the run)."""
     stored, now = json.loads(json.dumps(stored, sort_keys=True)), json.loads(json.dumps(now, sort_keys=True))
     if isinstance(stored, dict) and isinstance(now, dict):
         for k in sorted(set(stored) | set(now)):
             if k not in stored or k not in now:
+                if missing_ok:
+                    continue
                 side = "stored run lacks it" if k not in stored else "this run lacks it"
                 return f"{where}.{k} ({side})"
-            d = first_difference(stored[k], now[k], f"{where}.{k}")
+            d = first_difference(stored[k], now[k], f"{where}.{k}", missing_ok)
             if d is not None:
                 return d
         return None

@@ -11,7 +11,8 @@ A checkpoint is a directory::
 Every save is atomic: the new checkpoint is written into a temporary directory beside
 ``out_dir``, every file is fsynced, and the directory is swapped in by rename (an atomic
 ``renameat2(RENAME_EXCHANGE)`` on Linux, else two renames), so a reader or a crash never sees a
-half-written checkpoint.  Entries of an existing ``out_dir`` that the checkpoint does not own
+half-written checkpoint; the temporary directories a killed save leaves are removed by the next
+save.  Entries of an existing ``out_dir`` that the checkpoint does not own
 (``metrics.jsonl``, reports, ``state/`` when no new training state is given) are carried over by
 hard links.  :func:`load_checkpoint` fails with a :class:`CheckpointError` naming the path and
 what is wrong (missing file, unknown schema version, wrong kind).
@@ -172,6 +173,18 @@ def _swap_in(tmp: Path, out_dir: Path) -> None:
     fsync_path(out_dir.parent)
 
 
+def remove_stale_temporaries(out_dir) -> list[Path]:
+    """Remove the ``.<name>.tmp-*`` directories that a save killed half way left beside
+    ``out_dir`` (one process writes a checkpoint directory, so none of them is in use); returns
+    them.  A ``.<name>.old-*`` directory is left alone: it may hold the only copy of the previous
+    checkpoint."""
+    out_dir = Path(out_dir).absolute()
+    stale = sorted(p for p in out_dir.parent.glob(f".{out_dir.name}.tmp-*") if p.is_dir() and not p.is_symlink())
+    for p in stale:
+        shutil.rmtree(p, ignore_errors=True)
+    return stale
+
+
 # --- save -------------------------------------------------------------------------------------
 def cpu_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     """``model.state_dict()`` as contiguous CPU tensors that share no memory (what safetensors needs)."""
@@ -207,6 +220,7 @@ def save_checkpoint(out_dir, model: torch.nn.Module, kind: str, config: dict, no
     norms = to_jsonable(normalizers or {}, f"{out_dir / NORMALIZERS}: normalizers")
     tensors = cpu_state_dict(model)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out_dir)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     try:
         save_file(tensors, str(tmp / WEIGHTS),

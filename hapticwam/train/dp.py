@@ -36,7 +36,7 @@ import torch
 from hapticwam.configs import get_profile
 from hapticwam.data.episode import read_meta
 from hapticwam.data.events import tick_at
-from hapticwam.data.manifest import episode_paths
+from hapticwam.data.manifest import episode_paths, manifest_fingerprint
 from hapticwam.data.windows import WindowSampler, action_weight, collate
 from hapticwam.models.diffusion_policy import KIND, DiffusionPolicy, DPConfig, DPNormalizer, dp_config
 from hapticwam.train import ddp
@@ -220,7 +220,8 @@ def train_dp(data_dir, out_dir, profile: str = "quick", resume: bool = False, st
                          f"collect with val_fraction > 0")
     train_w = DPWindows(WindowSampler(train_paths, exp.window, seed=tc.seed), cfg)
     val_w = DPWindows(WindowSampler(val_paths, exp.window, seed=tc.seed + 1), cfg)
-    data_info = {"data_dir": str(data_dir), "train_episodes": len(train_paths), "val_episodes": len(val_paths),
+    data_info = {"data_dir": str(data_dir), "manifest": manifest_fingerprint(data_dir),
+                 "train_episodes": len(train_paths), "val_episodes": len(val_paths),
                  "train_windows": len(train_w), "val_windows": len(val_w), "kind": "nominal, successful"}
 
     resuming = resume and (out_dir / "config.json").is_file()

@@ -117,18 +117,20 @@ def window_samplers(exp, data_dir, rollouts=(), seed: int = 0):
     """Training windows over the train split of ``data_dir`` plus every episode of each rollout
     dataset, validation windows over its val split, and a description of both (teacher and HID)."""
     from hapticwam.data.episode import read_meta
-    from hapticwam.data.manifest import episode_paths
+    from hapticwam.data.manifest import DatasetError, episode_paths, manifest_fingerprint
     from hapticwam.data.windows import WindowSampler, action_weight
     train = list(episode_paths(data_dir, split="train"))
     for r in rollouts:
         train += episode_paths(r)
     val = episode_paths(data_dir, split="val")
     if not train:
-        raise ValueError(f"{data_dir}: no training episodes (split 'train')")
+        raise DatasetError(f"{data_dir}: no training episodes (split 'train')")
     if not val:
-        raise ValueError(f"{data_dir}: no validation episodes (split 'val'); collect with val_fraction > 0")
+        raise DatasetError(f"{data_dir}: no validation episodes (split 'val'); collect with val_fraction > 0")
     tr, va = WindowSampler(train, exp.window, seed=seed), WindowSampler(val, exp.window, seed=seed + 1)
-    info = {"data_dir": str(data_dir), "rollouts": [str(r) for r in rollouts], "train_episodes": len(train),
+    info = {"data_dir": str(data_dir), "rollouts": [str(r) for r in rollouts],
+            "manifests": [manifest_fingerprint(d) for d in (data_dir, *rollouts)],   # a resume checks them
+            "train_episodes": len(train),
             "train_episodes_zero_action_weight": sum(action_weight(read_meta(p)) == 0.0 for p in train),
             "val_episodes": len(val), "train_windows": len(tr), "val_windows": len(va)}
     return tr, va, info

@@ -41,7 +41,7 @@ from torch import nn
 
 from hapticwam.configs import ExperimentConfig, get_profile
 from hapticwam.data.clips import CLIP_FRAMES, CLIP_HZ, CLIP_SIZE, ClipSource, to_unit_range
-from hapticwam.data.manifest import episode_paths
+from hapticwam.data.manifest import episode_paths, manifest_fingerprint
 from hapticwam.models.dit import DiT, DiTConfig, dit_config, video_pretrain_loss
 from hapticwam.models.flow import RectifiedFlow
 from hapticwam.models.text import TextEncoder
@@ -198,7 +198,8 @@ def _stage_done(ckpt_dir: Path, kind: str) -> bool:
 
 
 def _common_config(cfg: ExperimentConfig, data_dir) -> dict:
-    return {"profile": cfg.name, "data_dir": str(data_dir), "pretrain": dataclasses.asdict(cfg.pretrain),
+    return {"profile": cfg.name, "data_dir": str(data_dir), "data_manifest": manifest_fingerprint(data_dir),
+            "pretrain": dataclasses.asdict(cfg.pretrain),
             "vae": dataclasses.asdict(vae_config(cfg)),
             "clip": {"n_frames": CLIP_FRAMES, "frame_hz": CLIP_HZ, "size": list(CLIP_SIZE)}}
 

@@ -24,8 +24,9 @@ training trajectory) and its results enter the same line with ``"eval/"`` prefix
 :func:`hapticwam.train.checkpoint.save_checkpoint` into ``out_dir`` together with the training
 state (raw weights, optimizer, scheduler, EMA, step, every rank's RNG states, log
 accumulators).  ``fit(resume=True)`` continues from that state, and ends with the same
-weights as an uninterrupted run.  A fresh ``fit`` removes a previous ``out_dir/state/`` so it
-can never be resumed by mistake.
+weights as an uninterrupted run; it refuses (:class:`CheckpointError`) a run whose stored config
+differs from this one (profile, data, settings), and drops a ``metrics.jsonl`` line torn by a
+kill.  A fresh ``fit`` removes a previous ``out_dir/state/`` so it can never be resumed by mistake.
 
 Mixed precision (``bf16``): ``True`` / ``"auto"`` autocasts to bfloat16 on CUDA devices that
 support it and stays in float32 on the CPU, where it measured slower for the DiT (2-core
@@ -56,7 +57,7 @@ from tqdm.auto import tqdm
 
 from hapticwam.train import ddp
 from hapticwam.train.checkpoint import (STATE_DIR, CheckpointError, cpu_state_dict, has_train_state, load_into,
-                                        load_train_state, save_checkpoint)
+                                        load_train_state, read_checkpoint_config, save_checkpoint, to_jsonable)
 from hapticwam.train.ema import EMA
 from hapticwam.train.schedule import make_scheduler
 from hapticwam.fileio import write_text
@@ -256,6 +257,7 @@ class Trainer:
         if st["world_size"] != self.dist.world_size:
             raise CheckpointError(f"{where}: saved with {st['world_size']} ranks, resumed with "
                                   f"{self.dist.world_size}; resume with the same number of ranks")
+        self._check_same_config(where)
         load_into(self.model, st["model"], f"{where} (training state)")
         self.optimizer.load_state_dict(st["optimizer"])
         self.scheduler.load_state_dict(st["scheduler"])
@@ -270,6 +272,17 @@ class Trainer:
         ddp.barrier()
         return self.step
 
+    def _check_same_config(self, where: Path) -> None:
+        """The run being resumed was started with this config: same profile, data (the dataset's
+        manifest fingerprint where the caller records it) and settings.  A key only one side
+        has (a field added by a newer version of the code) is not a difference."""
+        from hapticwam.data.manifest import first_difference
+        stored = read_checkpoint_config(where, self.kind)["config"]
+        diff = first_difference(stored, to_jsonable(self.config, "config"), missing_ok=True)
+        if diff is not None:
+            raise CheckpointError(f"{where}: resume refused: the saved run has another config ({diff}); resume "
+                                  f"with the same profile, data and settings, or train into a new directory")
+
     def _fresh(self) -> int:
         seed_everything(ddp.rank_seed(self.seed, self.dist.rank))
         if self.is_main:
@@ -282,10 +295,26 @@ class Trainer:
 
     # --- logging -------------------------------------------------------------------------
     def _truncate_metrics(self, step: int) -> None:
+        """Keep the log lines up to the resumed ``step``; a line torn by a kill (unparsable, or
+        without a step) is dropped with a warning."""
         path = self.out_dir / METRICS_FILE
         if not path.is_file():
             return
-        keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+        keep, torn = [], 0
+        for ln in path.read_text().splitlines():
+            if not ln.strip():
+                continue
+            try:
+                rec = json.loads(ln)
+                s = rec.get("step") if isinstance(rec, dict) else None
+            except json.JSONDecodeError:
+                s = None
+            if not isinstance(s, int):
+                torn += 1
+            elif s <= step:
+                keep.append(ln)
+        if torn:
+            warnings.warn(f"{path}: dropped {torn} torn line(s) (a run killed while writing)", stacklevel=3)
         write_text(path, "".join(ln + "\n" for ln in keep))
 
     def _write_record(self, record: dict) -> None:

@@ -187,3 +187,17 @@ def test_resume_refuses_another_profile_or_config_and_keeps_the_stored_one(tmp_p
         DatasetWriter(root, {**CONFIG, "sim": {}}, "collect", profile="ci")
     assert read_manifest(root)["config"] == CONFIG                    # never overwritten
     assert DatasetWriter(root, CONFIG, "collect", profile="ci").has("egg-n-0")
+
+
+def test_manifest_fingerprint_follows_content_not_order(tmp_path, make_dataset):
+    from hapticwam.data.manifest import manifest_fingerprint
+    root = tmp_path / "ds"
+    make_dataset(root, tasks=("egg",), nominal=2, failures=0)
+    fp = manifest_fingerprint(root)
+    man = json.loads((root / MANIFEST).read_text())
+    man["episodes"].reverse()
+    (root / MANIFEST).write_text(json.dumps(man))
+    assert manifest_fingerprint(root) == fp
+    man["episodes"][0]["checksum"] = "0" * 64
+    (root / MANIFEST).write_text(json.dumps(man))
+    assert manifest_fingerprint(root) != fp

@@ -129,3 +129,16 @@ def test_fallback_swap_without_renameat2(tmp_path, monkeypatch):
     save_checkpoint(d, nn.Linear(2, 2), "x", {"v": 2}, {})
     assert load_checkpoint(d)[1] == {"v": 2}
     assert sorted(os.listdir(tmp_path)) == ["c"]
+
+
+def test_the_next_save_removes_temporaries_a_killed_save_left(tmp_path):
+    d = tmp_path / "c"
+    save_checkpoint(d, nn.Linear(2, 2), "x", {"v": 1}, {})
+    for name in (".c.tmp-abc123", ".c.tmp-zz"):                       # SIGKILL during two saves
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "weights.safetensors").write_bytes(b"half")
+    (tmp_path / ".c.old-keep").mkdir()                               # may hold the previous checkpoint
+    (tmp_path / ".other.tmp-1").mkdir()                              # another checkpoint's: not ours
+    save_checkpoint(d, nn.Linear(2, 2), "x", {"v": 2}, {})
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".c.old-keep", ".other.tmp-1", "c"]
+    assert load_checkpoint(d)[1] == {"v": 2}

@@ -167,3 +167,50 @@ def test_bf16_policy():
     assert autocast_dtype(cpu, "always") in (torch.bfloat16, None)
     with pytest.raises(ValueError, match="bf16 must be one of"):
         autocast_dtype(cpu, "yes")
+
+
+def _interrupted_at(out, step, config):
+    """A run of 8 steps killed after checkpointing step ``step`` (ckpt_every=3 -> 3 or 6)."""
+    m = fresh_model()
+    t = Trainer(m, m.groups(), steps=8, warmup=2, ema_decay=0.9, out_dir=out, kind="toy", config=config,
+                normalizers={}, bf16=False, progress=False, log_every=1, ckpt_every=3)
+
+    def stop(s):
+        if s == step:
+            raise RuntimeError("killed")
+        return make_batch(s)
+    with pytest.raises(RuntimeError):
+        t.fit(stop)
+
+
+def test_resume_refuses_another_config_profile_or_data(tmp_path):
+    base = {"profile": "ci", "lr": 1e-3, "data": {"data_dir": "d", "manifests": ["aaa"]}}
+    _interrupted_at(tmp_path / "r", 7, base)
+    for changed, path in (({**base, "profile": "quick"}, "config.profile: stored \"ci\", now \"quick\""),
+                          ({**base, "lr": 2e-3}, "config.lr"),
+                          ({**base, "data": {**base["data"], "manifests": ["bbb"]}}, "config.data.manifests")):
+        m = fresh_model()
+        t = Trainer(m, m.groups(), steps=8, warmup=2, ema_decay=0.9, out_dir=tmp_path / "r", kind="toy",
+                    config=changed, normalizers={}, bf16=False, progress=False)
+        with pytest.raises(CheckpointError, match="resume refused: the saved run has another config") as e:
+            t.fit(make_batch, resume=True)
+        assert path in str(e.value), str(e.value)
+    # a key the stored run lacks (added by newer code) is no difference: the resume goes on
+    m = fresh_model()
+    t = Trainer(m, m.groups(), steps=8, warmup=2, ema_decay=0.9, out_dir=tmp_path / "r", kind="toy",
+                config={**base, "new_field": 1}, normalizers={}, bf16=False, progress=False)
+    assert t.fit(make_batch, resume=True)["step"] == 8
+
+
+def test_resume_drops_a_torn_metrics_line(tmp_path):
+    out = tmp_path / "r"
+    _interrupted_at(out, 7, {})
+    log = out / "metrics.jsonl"
+    whole = log.read_text()
+    log.write_text(whole + '{"step": 7, "lr": 0.00')                   # killed while writing step 7
+    m = fresh_model()
+    t = Trainer(m, m.groups(), steps=8, warmup=2, ema_decay=0.9, out_dir=out, kind="toy", config={},
+                normalizers={}, bf16=False, progress=False, log_every=1, ckpt_every=3)
+    with pytest.warns(UserWarning, match="dropped 1 torn line"):
+        t.fit(make_batch, resume=True)
+    assert [r["step"] for r in read_jsonl(log)] == [1, 2, 3, 4, 5, 6, 7, 8]
