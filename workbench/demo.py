@@ -5,9 +5,10 @@ box resting on it, two fingertip pads (boxes) on slide joints that squeeze an
 ellipsoid "egg", a capsule arm link, a cylinder, a sphere, an inline mesh with a
 material colour, and a tactile skin in hidden geom group 5.
 
-Run ``python -m workbench.demo`` to watch it in a browser: the pads close on the egg
-and the contact forces (``mj_contactForce``) are drawn as arrows, the pad CoP as
-markers and a synthetic pressure field on each pad.
+Run ``python -m workbench.demo [--port N] [--host H] [--seconds S]`` to watch it in a browser:
+the pads close on the egg and the contact forces (``mj_contactForce``) are drawn as arrows,
+the pad CoP as markers and a synthetic pressure field on each pad.  Like every Viser server
+of the workbench it listens on 127.0.0.1 only unless ``--host`` says otherwise.
 """
 from __future__ import annotations
 
@@ -105,20 +106,21 @@ def demo_field(grid_hw: tuple[int, int] = (36, 48), pressed: bool = True,
     return np.exp(-(pad_cell_centers(grid_hw) ** 2).sum(-1) / (2 * sigma ** 2))
 
 
-def main(port: int = 8080, seconds: float = 0.0) -> None:
-    """Serve the demo at ``http://localhost:<port>``: the pads close and open in a loop."""
+def main(port: int = 8080, seconds: float = 0.0, host: str | None = None) -> None:
+    """Serve the demo at ``http://<host>:<port>`` (default 127.0.0.1): the pads close and open in a
+    loop, for ``seconds`` (0: until Ctrl-C)."""
     import time
-
-    import viser
 
     from workbench.overlay_geometry import contact_forces
     from workbench.overlays import CopMarker, ForceArrows, PadHeatmap
+    from workbench.view import DEFAULT_HOST, server_url, start_server, stop_server
     from workbench.viser_scene import MujocoViserScene
 
     model = demo_model()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    server = viser.ViserServer(port=port)
+    server = start_server(port, host or DEFAULT_HOST)
+    print(f"workbench.demo: open {server_url(server)}", flush=True)
     server.initial_camera.position = (0.45, -0.55, 0.4)
     server.initial_camera.look_at = (0.0, 0.0, 0.05)
     scene = MujocoViserScene(server, model)
@@ -143,8 +145,18 @@ def main(port: int = 8080, seconds: float = 0.0) -> None:
                     cops[i].set_from_pad(pos, rot, (0.0, 0.0) if pressed else (np.nan, np.nan))
             time.sleep(1 / 30)
     finally:
-        server.stop()
+        stop_server(server)
+
+
+def _parse_args(argv=None):
+    import argparse
+    p = argparse.ArgumentParser(prog="python -m workbench.demo", description="the 3D view's stand-in scene")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--host", default=None, help="interface to listen on (default 127.0.0.1)")
+    p.add_argument("--seconds", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
+    return p.parse_args(argv)
 
 
 if __name__ == "__main__":
-    main()
+    _args = _parse_args()
+    main(_args.port, _args.seconds, _args.host)

@@ -1,6 +1,6 @@
 """A live trial in the Viser view: the rig stepped under a policy, with measured and predicted contact.
 
-    server = viser.ViserServer()
+    server = viser.ViserServer(host="127.0.0.1")     # or workbench.view.start_server(): this machine only
     session = LiveSession(server, "waffles", seed=101, policy="expert")   # or a HapticWAMPolicy, ...
     session.step()          # one 10 Hz action step (50 physics steps), then the view is redrawn
     session.run(40)         # 40 steps (stops early when the trial ends)

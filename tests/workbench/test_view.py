@@ -64,3 +64,42 @@ def test_stop_server_is_idempotent():
     view.stop_server(server)
     view.stop_server(server)          # what the atexit hook does after a clean exit
     assert refuses(port)
+
+
+@pytest.fixture
+def viser_hosts(monkeypatch):
+    """The host every ``viser.ViserServer`` is started with during the test."""
+    import viser
+    hosts = []
+    real = viser.ViserServer
+
+    class Recording(real):
+        def __init__(self, host="0.0.0.0", *args, **kwargs):     # viser's own default: every interface
+            hosts.append(host)
+            super().__init__(host, *args, **kwargs)
+    monkeypatch.setattr(viser, "ViserServer", Recording)
+    monkeypatch.setattr(view.viser, "ViserServer", Recording)
+    return hosts
+
+
+def test_every_viser_server_listens_on_localhost_unless_told(viser_hosts, capsys):
+    from workbench import demo
+    demo.main(port=0, seconds=0.2)
+    assert view.main(["--replay", str(EPISODE), "--seconds", "0.2", "--port", "0"]) == 0
+    assert viser_hosts == ["127.0.0.1", "127.0.0.1"]
+    assert view.main(["--replay", str(EPISODE), "--seconds", "0.2", "--port", "0", "--host", "0.0.0.0"]) == 0
+    assert viser_hosts[-1] == "0.0.0.0"
+    assert demo._parse_args(["--host", "0.0.0.0"]).host == "0.0.0.0" and demo._parse_args([]).host is None
+
+
+def test_no_source_starts_viser_on_its_default_host():
+    """viser.ViserServer() without host= listens on every interface: every call names one."""
+    import re
+    calls = []
+    for folder in ("workbench", "hapticwam"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for m in re.finditer(r"ViserServer\(([^)]*)\)", path.read_text()):
+                calls.append((path.name, m.group(1)))
+    assert calls, "no ViserServer call found"
+    bare = [c for c in calls if "host" not in c[1]]
+    assert bare == [], bare
