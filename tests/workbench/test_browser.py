@@ -20,8 +20,28 @@ SCREENSHOT_COPY = Path("/tmp/hapticwam_viser_browser.png")
 WINDOW = (1024, 768)
 MAGENTA = (255, 0, 255)
 
-pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM),
-                                reason=f"{CHROMIUM} not installed (CI installs it with .ci/install_chromium)")
+
+
+def in_ci(env=os.environ) -> bool:
+    """``CI=true`` (GitHub Actions, GitLab and most runners set it; ``.ci/test`` passes it on)."""
+    return env.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def require_chromium(path: str = CHROMIUM, env=os.environ) -> None:
+    """Skip without a browser on a workstation; in CI a missing browser fails the run, so the only
+    real-browser test can never pass by being skipped."""
+    if os.path.exists(path):
+        return
+    if in_ci(env):
+        pytest.fail(f"{path} is not installed and CI={env.get('CI')}: the browser test must run in CI "
+                    f"(.ci/install_chromium installs it)", pytrace=False)
+    pytest.skip(f"{path} not installed (CI installs it with .ci/install_chromium)")
+
+
+@pytest.fixture
+def chromium():
+    require_chromium()
+    return CHROMIUM
 
 
 def magenta_pixels(bgr: np.ndarray) -> int:
@@ -36,7 +56,20 @@ def blue_pixels(bgr: np.ndarray) -> int:
     return int(((b > 110) & (b > r + 60) & (b > g + 30)).sum())
 
 
-def test_browser_renders_scene_and_force_arrows(server, tmp_path):
+def test_a_missing_browser_skips_on_a_workstation_and_fails_in_ci(tmp_path):
+    missing = str(tmp_path / "no-chromium")
+    with pytest.raises(pytest.skip.Exception):
+        require_chromium(missing, env={})
+    with pytest.raises(pytest.skip.Exception):
+        require_chromium(missing, env={"CI": "false"})
+    for value in ("true", "1", "TRUE"):
+        with pytest.raises(pytest.fail.Exception, match="the browser test must run in CI"):
+            require_chromium(missing, env={"CI": value})
+    (tmp_path / "chromium").write_text("")
+    require_chromium(str(tmp_path / "chromium"), env={"CI": "true"})         # present: runs
+
+
+def test_browser_renders_scene_and_force_arrows(chromium, server, tmp_path):
     model = demo_model()
     data = mujoco.MjData(model)
     squeeze(model, data, closing=0.05, seconds=0.4)
