@@ -141,7 +141,14 @@ def cmd_pretrain(args) -> int:
 def cmd_train_teacher(args) -> int:
     from hapticwam.train.teacher import train_teacher
     report = train_teacher(args.data, args.backbone, args.out, profile=_profile(args.profile).name,
-                           resume=args.resume, finetune_from=args.finetune_from)
+                           resume=args.resume, finetune_from=args.finetune_from, locator_dir=args.locator)
+    print(json.dumps(report, indent=1, default=str))
+    return 0
+
+
+def cmd_train_locator(args) -> int:
+    from hapticwam.train.locator import locator_train_config, train_locator
+    report = train_locator(args.data, args.out, locator_train_config(_profile(args.profile).name))
     print(json.dumps(report, indent=1, default=str))
     return 0
 
@@ -231,7 +238,15 @@ def build_parser() -> argparse.ArgumentParser:
     tt.add_argument("--profile", default=None)
     tt.add_argument("--resume", action="store_true")
     tt.add_argument("--finetune-from", default=None, help="teacher checkpoint to fine-tune (sim/rollout stage)")
+    tt.add_argument("--locator", default=None,
+                    help="trained object locator (train-locator) for a profile whose model has object_locator")
     tt.set_defaults(fn=cmd_train_teacher)
+
+    lc = sub.add_parser("train-locator", help="train the object locator (scene image -> object position)")
+    lc.add_argument("--data", required=True)
+    lc.add_argument("--out", required=True)
+    lc.add_argument("--profile", default=None)
+    lc.set_defaults(fn=cmd_train_locator)
 
     ds = sub.add_parser("distill", help="Haptic-Imagination Distillation of a student from a teacher")
     ds.add_argument("--teacher", required=True)

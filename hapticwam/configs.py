@@ -107,6 +107,9 @@ class ModelConfig:
     # (chunk minus the last executed row: collapses to "repeat the last action"), "delta" or
     # "target" (pose targets relative to the commanded pose, as UMI; the paper predicts no residual)
     action_repr: str = "residual"
+    # a frozen, separately pretrained object locator (hapticwam.models.locator) whose estimate of
+    # the object's position from the scene image enters the proprio frame (beyond the paper)
+    object_locator: bool = False
 
     def __post_init__(self):
         _check(self.action_repr in ("residual", "delta", "target"),
@@ -234,14 +237,16 @@ def _quick() -> ExperimentConfig:
 # 2 CPU cores in under two hours.  More demonstrations (40 nominal per task, ~1 s each), anchors
 # that cover whole demonstrations (32 per episode, up to the end: release and retreat included),
 # action frames that carry pose targets relative to the commanded pose instead of residuals
-# against the last action, 5x the quick profile's teacher updates and 2x its HID updates.
+# against the last action, 5x the quick profile's teacher updates and 2x its HID updates; and an
+# object locator pretrained on the scene images (hapticwam.models.locator): without it the
+# teachers reached one mean grasp point whatever the object's position (session 5, closed loop).
 def _standard() -> ExperimentConfig:
     q = _quick()
     return ExperimentConfig(
         name="standard",
         collect=CollectConfig(nominal=40, failures=3, seed=0, workers=2),
         window=WindowConfig(windows_per_episode=32, anchor_tail_s=0.2),
-        model=dataclasses.replace(q.model, action_repr="target"),
+        model=dataclasses.replace(q.model, action_repr="target", object_locator=True),
         pretrain=q.pretrain,
         train=dataclasses.replace(q.train, steps=2000, warmup=100, eval_every=500, ckpt_every=250),
         distill=dataclasses.replace(q.distill, steps=400, warmup=40, eval_every=200, ckpt_every=100),

@@ -55,9 +55,18 @@ def _stage_pretrain(out: Path, cfg) -> dict:
     return pretrain(out / "dataset", out / "backbone", profile=cfg.name, resume=True)
 
 
+def _stage_locator(out: Path, cfg) -> dict:
+    """The object locator, for a profile whose model reads one (``ModelConfig.object_locator``)."""
+    if not cfg.model.object_locator:
+        return {"skipped": f"profile {cfg.name!r} has no object locator"}
+    from hapticwam.train.locator import locator_train_config, train_locator
+    return train_locator(out / "dataset", out / "locator", locator_train_config(cfg.name))
+
+
 def _stage_teacher(out: Path, cfg) -> dict:
     from hapticwam.train.teacher import train_teacher
-    return train_teacher(out / "dataset", out / "backbone", out / "teacher", profile=cfg.name, resume=True)
+    return train_teacher(out / "dataset", out / "backbone", out / "teacher", profile=cfg.name, resume=True,
+                         locator_dir=out / "locator" if cfg.model.object_locator else None)
 
 
 ROLLOUT_SEEDS = range(3001, 3003)     # teacher rollouts for DAgger-style aggregation (not eval starts)
@@ -97,12 +106,16 @@ def _stage_ladder_rungs(out: Path, cfg) -> dict:
     """The learning ladder's own rungs (replay, BC on state, BC on image), trained on the dataset."""
     from hapticwam.eval.ladder import prepare_rungs
     from hapticwam.train.bc import bc_train_config
-    return prepare_rungs(out / "dataset", out / "ladder", bc_train=bc_train_config(cfg.name), rungs=LADDER_RUNGS)
+    rungs = LADDER_RUNGS + (("bc_locator",) if cfg.model.object_locator else ())
+    return prepare_rungs(out / "dataset", out / "ladder", bc_train=bc_train_config(cfg.name), rungs=rungs,
+                         locator_dir=out / "locator" if cfg.model.object_locator else None)
 
 
 def _eval_models(out: Path) -> dict[str, str]:
     models = {"teacher": out / "teacher", "student": out / "student", "action_only": out / "action_only",
               "dp": out / "dp", **{r: out / "ladder" / r for r in LADDER_RUNGS}}
+    if (out / "ladder" / "bc_locator" / "config.json").is_file():
+        models["bc_locator"] = out / "ladder" / "bc_locator"
     return {k: str(v) for k, v in models.items()}
 
 
@@ -138,6 +151,7 @@ STAGES = [
     ("collect", _stage_collect),
     ("validate", _stage_validate),
     ("pretrain", _stage_pretrain),
+    ("locator", _stage_locator),
     ("teacher", _stage_teacher),
     ("rollouts", _stage_rollouts),
     ("student", _stage_student),

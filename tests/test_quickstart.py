@@ -52,3 +52,19 @@ def test_ladder_stages_train_profile_sized_rungs_and_evaluate_them_with_the_mode
     assert {"teacher", "student", "action_only", "dp", "replay", "bc_state", "bc_image"} == set(models)
     assert [n for n, _ in qs.STAGES].index("ladder_rungs") < [n for n, _ in qs.STAGES].index("evaluate") \
         < [n for n, _ in qs.STAGES].index("ladder")
+
+
+def test_locator_stage_runs_only_for_profiles_whose_model_reads_one(tmp_path, monkeypatch):
+    cfg = qs.get_profile("ci")
+    assert not cfg.model.object_locator
+    assert "skipped" in qs._stage_locator(tmp_path, cfg)
+    assert qs.get_profile("standard").model.object_locator
+    seen = {}
+    import hapticwam.train.locator as tl
+    monkeypatch.setattr(tl, "train_locator", lambda data, out, tcfg: seen.update(data=data, out=out, steps=tcfg.steps) or {})
+    std = qs.get_profile("standard")
+    qs._stage_locator(tmp_path, std)
+    assert seen == {"data": tmp_path / "dataset", "out": tmp_path / "locator",
+                    "steps": tl.locator_train_config("standard").steps}
+    names = [n for n, _ in qs.STAGES]
+    assert names.index("validate") < names.index("locator") < names.index("teacher")

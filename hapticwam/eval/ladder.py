@@ -13,13 +13,16 @@ rung   name         what it tells
                     tactile contact state, wrench): data, action representation, executor
                     are learnable at this size
 2      bc_image     the same head on the scene image and proprioception, no object pose:
-                    perception
+                    perception learned end to end from the demonstrations
+2      bc_locator   the same head on proprioception and the object locator's estimate from the
+                    scene image (:mod:`hapticwam.models.locator`, pretrained apart): perception
+                    as the standard profile's WAMs get it
 3      dp           Diffusion Policy (given checkpoint)
 4      teacher      the tactile HapticWAM teacher (given checkpoint)
 5      student      the tactile-free student (given checkpoint)
 =====  ===========  ============================================================================
 
-Rungs 1 and 2 are trained here (:mod:`hapticwam.train.bc`; reused when already trained with
+Rungs 1 and 2 (and the locator, unless one is given) are trained here (:mod:`hapticwam.train.bc`; reused when already trained with
 the same config and data).  Every rung runs through :func:`hapticwam.eval.protocol.evaluate`
 (``out_dir/eval``: trial files, diagnostics, resumable), then ``out_dir/report.md``,
 ``ladder.csv`` and ``ladder.png`` give per rung and task: placed / n with Wilson intervals, the
@@ -43,7 +46,8 @@ from hapticwam.eval.diagnostics import PHASES
 from hapticwam.fileio import write_json, write_text
 
 RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1, "BC on privileged state"),
-         ("bc_image", 2, "BC on image + proprioception"), ("dp", 3, "Diffusion Policy"),
+         ("bc_image", 2, "BC on image + proprioception"),
+         ("bc_locator", 2, "BC on proprioception + object locator (image)"), ("dp", 3, "Diffusion Policy"),
          ("teacher", 4, "HapticWAM teacher"), ("student", 5, "HapticWAM student"))
 RUNG_OF = {name: (i, desc) for name, i, desc in RUNGS}
 LADDER_SEEDS = tuple(range(101, 121))
@@ -51,9 +55,15 @@ COLUMNS = ("rung", "model", "task", "n", "placed", "success_rate", "ci_low", "ci
            *(f"reached_{p}" for p in PHASES[1:]), "expert_dist_mm", "input_flags", "flagged_trials")
 
 
+DEFAULT_RUNGS = ("replay", "bc_state", "bc_image", "bc_locator")
+
+
 def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
-                  rungs: Sequence[str] = ("replay", "bc_state", "bc_image")) -> dict[str, str]:
-    """Write / train the ladder's own rungs in ``out_dir``; ``{name: checkpoint dir}``."""
+                  rungs: Sequence[str] = DEFAULT_RUNGS, locator_dir=None, locator_train=None) -> dict[str, str]:
+    """Write / train the ladder's own rungs in ``out_dir``; ``{name: checkpoint dir}``.
+
+    ``bc_locator`` reads ``locator_dir`` (a trained object locator) or, without one, a locator
+    trained here in ``out_dir/locator`` (``locator_train``: its :class:`LocatorTrainConfig`)."""
     from hapticwam.models.bc import BCConfig
     from hapticwam.policy.replay import write_replay_checkpoint
     from hapticwam.train.bc import BCTrainConfig, train_bc
@@ -68,6 +78,14 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
         if name in rungs:
             train_bc(data_dir, out_dir / name, tcfg, mcfg, progress=progress)
             ckpts[name] = str(out_dir / name)
+    if "bc_locator" in rungs:
+        if locator_dir is None:
+            from hapticwam.train.locator import LocatorTrainConfig, train_locator
+            locator_dir = out_dir / "locator"
+            train_locator(data_dir, locator_dir, locator_train or LocatorTrainConfig(), progress=progress)
+        train_bc(data_dir, out_dir / "bc_locator", tcfg, BCConfig(privileged=False, locator=True),
+                 progress=progress, locator_dir=locator_dir)
+        ckpts["bc_locator"] = str(out_dir / "bc_locator")
     return ckpts
 
 
@@ -176,8 +194,8 @@ def _plot(table: list[dict], path: Path):
 def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks: Sequence[str] = schema.TASKS,
                seeds: Sequence[int] | Mapping[str, Sequence[int]] = LADDER_SEEDS, profile: str = "quick",
                episode_seconds: float | None = 14.0, bc_train=None,
-               rungs: Sequence[str] = ("replay", "bc_state", "bc_image"), progress: bool = True,
-               eval_dir=None) -> dict:
+               rungs: Sequence[str] = DEFAULT_RUNGS, progress: bool = True,
+               eval_dir=None, locator_dir=None, locator_train=None) -> dict:
     """Train the cheap rungs, evaluate every rung on the shared starts, write the table (module docstring).
 
     ``data_dir`` None: no rungs are trained here, only ``models`` are evaluated; ``seeds``: one
@@ -186,7 +204,8 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     """
     from hapticwam.eval.protocol import eval_config, evaluate
     out_dir = Path(out_dir)
-    ckpts = prepare_rungs(data_dir, out_dir, bc_train, progress, rungs) if data_dir is not None else {}
+    ckpts = (prepare_rungs(data_dir, out_dir, bc_train, progress, rungs, locator_dir, locator_train)
+             if data_dir is not None else {})
     ckpts.update(models or {})
     if not ckpts:
         raise ValueError("run_ladder: no rungs to evaluate")
@@ -224,6 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--profile", default="quick", help="rig / evaluation profile (default quick)")
     p.add_argument("--episode-seconds", type=float, default=14.0, help="episode cap (default 14 s)")
     p.add_argument("--bc-steps", type=int, default=None, help="updates per BC rung (default 4000)")
+    p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS), choices=list(DEFAULT_RUNGS),
+                   help="the ladder's own rungs to train and evaluate (default all)")
+    p.add_argument("--locator", default=None,
+                   help="trained object locator for bc_locator (default: train one in OUT/locator)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -235,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     from hapticwam.train.bc import BCTrainConfig
     bc = BCTrainConfig() if args.bc_steps is None else BCTrainConfig(steps=args.bc_steps)
     res = run_ladder(args.data, args.out, models, tasks, seeds, args.profile, args.episode_seconds, bc,
-                     progress=not args.quiet)
+                     rungs=args.rungs, progress=not args.quiet, locator_dir=args.locator)
     for r in res["table"]:
         if r["task"] == "pooled":
             print(f"rung {_fmt(r['rung']):>2} {r['model']:>10}: {r['placed']}/{r['n']} placed "

@@ -31,6 +31,8 @@ import torch
 import torch.nn as nn
 
 from hapticwam.data import schema
+from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
+from hapticwam.models.locator import ObjectLocator
 
 CHUNK = 16
 _CS = {k: i for i, k in enumerate(schema.CONTACT_STATE)}
@@ -44,6 +46,7 @@ PRIVILEGED_FEATURES = (("object_pos", 3, 1e-3), ("object_minus_tcp", 3, 1e-3), (
                        ("log_min_grip_crush_n", 2, 0.05))
 TARGET_FLOORS = (1e-3,) * 3 + (1e-2,) * 3 + (1e-3,)     # m, rad, m per action column
 APERTURE_CMD = 3 + 6 + 1 + 3                            # feature column of the commanded aperture
+TASK_COL = sum(w for name, w, _ in STATE_FEATURES if name != "task")   # first task one-hot column
 
 
 def feature_layout(privileged: bool) -> tuple[tuple[str, int, float], ...]:
@@ -128,6 +131,7 @@ class BCNorm:
 class BCConfig:
     privileged: bool = True         # rung 1: object pose in the features
     image: bool = False             # rung 2: a CNN over the scene image
+    locator: bool = False           # rung 2b: the pretrained object locator's estimate from the image
     hidden: int = 512
     layers: int = 3
     image_dim: int = 128
@@ -140,8 +144,8 @@ class BCConfig:
     aperture_deadband_m: float = 0.0
 
     def __post_init__(self):
-        if not (self.privileged or self.image):
-            raise ValueError("BCConfig: a rung needs the object pose (privileged) or the image")
+        if not (self.privileged or self.image or self.locator):
+            raise ValueError("BCConfig: a rung needs the object pose (privileged), the image or the locator")
         if self.hidden < 1 or self.layers < 1:
             raise ValueError(f"BCConfig.hidden and layers must be >= 1, got {self.hidden}, {self.layers}")
 
@@ -181,7 +185,9 @@ class BCNet(nn.Module):
         self.register_buffer("target_mean", torch.tensor(norm.target_mean, dtype=torch.float32))
         self.register_buffer("target_std", torch.tensor(norm.target_std, dtype=torch.float32))
         self.image = ImageEncoder(cfg.image_dim) if cfg.image else None
-        d = n_feat + (cfg.image_dim if cfg.image else 0)
+        # frozen, pretrained apart (hapticwam.train.locator); weights from set_locator or the checkpoint
+        self.locator = ObjectLocator().requires_grad_(False) if cfg.locator else None
+        d = n_feat + (cfg.image_dim if cfg.image else 0) + (LOCATOR_DIM if cfg.locator else 0)
         mods = []
         for _ in range(cfg.layers):
             mods += [nn.Linear(d, cfg.hidden), nn.LayerNorm(cfg.hidden), nn.GELU()]
@@ -192,6 +198,19 @@ class BCNet(nn.Module):
     def normalize_features(self, feats: torch.Tensor) -> torch.Tensor:
         return (feats - self.feat_mean) / self.feat_std
 
+    def set_locator(self, locator: ObjectLocator) -> None:
+        """Load a trained :class:`ObjectLocator`'s weights (frozen); the rung must read one."""
+        if self.locator is None:
+            raise ValueError("BCNet.set_locator: this rung has no object locator (BCConfig.locator)")
+        self.locator.load_state_dict(locator.state_dict(), strict=True)
+        self.locator.eval().requires_grad_(False)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.locator is not None:
+            self.locator.eval()
+        return self
+
     def forward(self, feats: torch.Tensor, rgb: torch.Tensor | None = None) -> torch.Tensor:
         """feats (B, F) raw; rgb (B, 3, H, W) float 0..255 or None -> (B, 16, 7) normalised targets."""
         x = self.normalize_features(feats).clamp(-10.0, 10.0)
@@ -199,6 +218,12 @@ class BCNet(nn.Module):
             if rgb is None:
                 raise ValueError("BCNet: this rung needs the scene image (rgb)")
             x = torch.cat([x, self.image(rgb)], 1)
+        if self.locator is not None:
+            if rgb is None:
+                raise ValueError("BCNet: this rung needs the scene image (rgb) for its locator")
+            task_id = feats[:, TASK_COL:TASK_COL + len(schema.TASKS)].argmax(1)
+            with torch.no_grad():
+                x = torch.cat([x, self.locator.features(rgb, task_id, feats[:, :3])], 1)
         return self.mlp(x).view(-1, CHUNK, schema.ACTION_DIM)
 
     def loss(self, feats, rgb, targets) -> torch.Tensor:

@@ -207,10 +207,13 @@ class WrenchEncoder(nn.Module):
 
 class ProprioEncoder(nn.Module):
     """Robot state ``(B, 16)``, wrench history ``(B, 32, 6)``, previous executed chunk ``(B, 16, 7)``
-    -> proprio frame ``(B, 16, 8, 8)`` and the pooled wrench vector ``(B, wrench_dim)``."""
+    -> proprio frame ``(B, 16, 8, 8)`` and the pooled wrench vector ``(B, wrench_dim)``.
+
+    ``extra_dim > 0`` adds one more standardised input vector ``(B, extra_dim)`` (the object
+    locator's features, :mod:`hapticwam.models.locator`) through its own MLP."""
 
     def __init__(self, norm: HHTNorm | None = None, hidden: int = 128, wrench_dim: int = 64,
-                 chunk_len: int = 16):
+                 chunk_len: int = 16, extra_dim: int = 0):
         super().__init__()
         norm = norm or HHTNorm()
         self.register_buffer("robot_offset", _buf(norm.robot_offset), persistent=False)
@@ -220,18 +223,26 @@ class ProprioEncoder(nn.Module):
         self.wrench = WrenchEncoder(norm, dim=wrench_dim)
         self.state_mlp = mlp(schema.ROBOT_STATE_DIM, hidden, hidden)
         self.chunk_mlp = mlp(chunk_len * schema.ACTION_DIM, hidden, hidden)
-        self.out = nn.Sequential(nn.GELU(), nn.Linear(2 * hidden + wrench_dim, FRAME_NUMEL))
+        self.extra_dim = int(extra_dim)
+        self.extra_mlp = mlp(self.extra_dim, hidden, hidden) if self.extra_dim else None
+        self.out = nn.Sequential(nn.GELU(), nn.Linear((3 if self.extra_dim else 2) * hidden + wrench_dim, FRAME_NUMEL))
 
     def normalize_chunk(self, chunk: torch.Tensor) -> torch.Tensor:
         """``(B, n, 7) -> (B, n * 7)`` normalised actions."""
         return ((chunk.float() - self.action_offset) / self.action_scale).flatten(1)
 
     def forward(self, robot_state: torch.Tensor, wrench_hist: torch.Tensor,
-                prev_chunk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                prev_chunk: torch.Tensor, extra: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         s = self.state_mlp((robot_state.float() - self.robot_offset) / self.robot_scale)  # (B, hidden)
         _, w = self.wrench(wrench_hist)                                        # (B, wrench_dim)
         a = self.chunk_mlp(self.normalize_chunk(prev_chunk))                   # (B, hidden)
-        frame = self.out(torch.cat([s, w, a], -1)).reshape(-1, LATENT_C, LATENT_H, LATENT_W)
+        parts = [s, w, a]
+        if self.extra_mlp is not None:
+            if extra is None or extra.shape[-1] != self.extra_dim:
+                raise ValueError(f"ProprioEncoder(extra_dim={self.extra_dim}) needs extra (B, {self.extra_dim}), "
+                                 f"got {None if extra is None else tuple(extra.shape)}")
+            parts.append(self.extra_mlp(extra.float()))                        # (B, hidden)
+        frame = self.out(torch.cat(parts, -1)).reshape(-1, LATENT_C, LATENT_H, LATENT_W)
         return frame, w                                                        # (B,16,8,8), (B,wd)
 
 
@@ -253,18 +264,19 @@ class HapticTokenizer(nn.Module):
     """All HHT encoders; ``tactile=False`` (student) has no gel or mechanics encoders."""
 
     def __init__(self, norm: HHTNorm | None = None, tactile: bool = True, hidden: int = 128,
-                 wrench_dim: int = 64, mech_width: int = 64):
+                 wrench_dim: int = 64, mech_width: int = 64, extra_dim: int = 0):
         super().__init__()
         self.norm = norm or HHTNorm()
         self.tactile = tactile
         self.gel = GelFusion() if tactile else None
         self.mech = MechanicsEncoder(self.norm, width=mech_width) if tactile else None
-        self.proprio = ProprioEncoder(self.norm, hidden=hidden, wrench_dim=wrench_dim)
+        self.proprio = ProprioEncoder(self.norm, hidden=hidden, wrench_dim=wrench_dim, extra_dim=extra_dim)
 
     def forward(self, rgb0_latent: torch.Tensor, robot_state: torch.Tensor, wrench_hist: torch.Tensor,
                 prev_chunk: torch.Tensor, gel_latents: torch.Tensor | None = None,
-                fields: torch.Tensor | None = None, contact_state: torch.Tensor | None = None) -> HHTOutput:
-        proprio, wvec = self.proprio(robot_state, wrench_hist, prev_chunk)
+                fields: torch.Tensor | None = None, contact_state: torch.Tensor | None = None,
+                extra: torch.Tensor | None = None) -> HHTOutput:
+        proprio, wvec = self.proprio(robot_state, wrench_hist, prev_chunk, extra)
         if not self.tactile:
             return HHTOutput(rgb0_latent, None, None, proprio, wvec)
         if gel_latents is None or fields is None or contact_state is None:

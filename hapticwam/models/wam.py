@@ -59,6 +59,8 @@ from hapticwam.models.flow import RectifiedFlow
 from hapticwam.models.heads import (ContactHeads, band_loss, event_loss, heteroscedastic_contact_loss,
                                     uncertainty_reg)
 from hapticwam.models.hht import HHTNorm, HapticTokenizer
+from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
+from hapticwam.models.locator import ObjectLocator
 from hapticwam.models.lora import apply_lora, lora_parameters
 from hapticwam.models.text import TextEncoder
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
@@ -230,8 +232,11 @@ class HapticWAM(nn.Module):
             raise ValueError(f"HapticWAM: text encoder dim {self.text.dim} != DiT text_dim {self.cfg.text_dim}")
         T, W = dit.tokens_per_frame, dit.width
         self.patch = int(round((L.LATENT_H * L.LATENT_W / T) ** 0.5))
+        # frozen object locator (pretrained apart; its weights come with set_locator or the checkpoint)
+        self.locator = ObjectLocator().requires_grad_(False) if cfg.object_locator else None
         self.hht = HapticTokenizer(self.hht_norm, tactile=not student, hidden=cfg.hht_width,
-                                   wrench_dim=cfg.hht_width, mech_width=cfg.hht_width)
+                                   wrench_dim=cfg.hht_width, mech_width=cfg.hht_width,
+                                   extra_dim=LOCATOR_DIM if cfg.object_locator else 0)
         self.acc = ACC(tokens_per_frame=T, depth=dit.depth, vis_dim=self.patch ** 2 * L.LATENT_C,
                        wrench_dim=cfg.hht_width, hidden=cfg.acc_hidden, tactile=not student,
                        norm=self.hht_norm)
@@ -244,6 +249,15 @@ class HapticWAM(nn.Module):
         self.sl_action = slice(L.N_VIDEO + L.N_CONTACT, N_GEN)
 
     # --- bookkeeping ----------------------------------------------------------------------
+    def set_locator(self, locator: ObjectLocator) -> None:
+        """Load a trained :class:`ObjectLocator`'s weights (frozen); the model must have one."""
+        if self.locator is None:
+            raise ValueError("HapticWAM.set_locator: this model has no object locator (ModelConfig.object_locator)")
+        if locator.cfg != self.locator.cfg:
+            raise ValueError(f"HapticWAM.set_locator: locator config {locator.cfg} != expected {self.locator.cfg}")
+        self.locator.load_state_dict(locator.state_dict(), strict=True)
+        self.locator.eval().requires_grad_(False)
+
     @property
     def device(self) -> torch.device:
         return self.attn_mask.device
@@ -306,8 +320,14 @@ class HapticWAM(nn.Module):
             state = batch["contact_state"].float()                             # (B, 2, 11)
             change = mean_abs_field_change(batch["fields"], batch["fields_prev"], self.mech_scale)
         prev_chunk = batch["prev_chunk"].float()
+        extra = None
+        if self.locator is not None:
+            rgb = batch["rgb"]
+            with torch.no_grad():
+                extra = self.locator.features(rgb[:, 0] if rgb.dim() == 5 else rgb, batch["task_id"],
+                                              batch["robot_state"][:, :3])             # (B, 6)
         hht = self.hht(rgb0, batch["robot_state"].float(), batch["wrench_hist"].float(), prev_chunk,
-                       gel_lat, fields, state)
+                       gel_lat, fields, state, extra)
         return ObsEncoding(hht.obs_frames(), hht.wrench_vec, change, prev_chunk,
                            self.text_embedding(batch["task_id"]).to(rgb0.device))
 

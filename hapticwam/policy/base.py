@@ -7,7 +7,7 @@
 
 The contract (LeRobot's, plus what evaluation records):
 
-* ``kind`` -- the checkpoint kind (``teacher``, ``student``, ``dp``, ``bc_state``, ``bc_image``,
+* ``kind`` -- the checkpoint kind (``teacher``, ``student``, ``dp``, ``bc_state``, ``bc_image``, ``bc_locator``,
   ``replay``); ``needs_privileged`` -- whether observations must carry the object pose (the
   evaluation harness then sets ``env.privileged_obs``);
 * ``reset(seed)`` -- forget the episode, reseed sampling noise;
@@ -106,7 +106,7 @@ def _load_replay(ckpt_dir, **kw):
 
 
 LOADERS: dict[str, Callable] = {"teacher": _load_wam, "student": _load_wam, "dp": _load_dp,
-                                "bc_state": _load_bc, "bc_image": _load_bc, "replay": _load_replay}
+                                "bc_state": _load_bc, "bc_image": _load_bc, "bc_locator": _load_bc, "replay": _load_replay}
 
 
 def policy_kind(ckpt_dir) -> str:

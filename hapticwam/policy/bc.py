@@ -21,7 +21,7 @@ from hapticwam.models.bc import BCConfig, BCNet, BCNorm, feature_layout, obs_fea
 from hapticwam.policy.base import PolicyBase
 from hapticwam.train.checkpoint import load_checkpoint, load_into
 
-KINDS = ("bc_state", "bc_image")
+KINDS = ("bc_state", "bc_image", "bc_locator")
 
 
 class BCPolicy(PolicyBase):
@@ -61,7 +61,7 @@ class BCPolicy(PolicyBase):
         if self.needs_privileged:
             for k in ("object_pos", "object_quat", "min_grip_n", "crush_n"):
                 b[k] = np.asarray(obs[k])[None]
-        rgb = np.asarray(obs["rgb"])[None] if self.net.cfg.image else None
+        rgb = np.asarray(obs["rgb"])[None] if (self.net.cfg.image or self.net.cfg.locator) else None
         feats = obs_features(b, self.net.cfg.privileged)
         z = (feats[0] - self.net.feat_mean.numpy()) / self.net.feat_std.numpy()
         self.monitor.check({name: z[s] for name, s in self._slices})
@@ -81,7 +81,7 @@ class BCPolicy(PolicyBase):
 
 
 def load_bc_policy(ckpt_dir, n_execute: int | None = None, **_) -> BCPolicy:
-    """A ``bc_state`` / ``bc_image`` checkpoint -> its policy (``n_execute``: default the config's)."""
+    """A ``bc_state`` / ``bc_image`` / ``bc_locator`` checkpoint -> its policy (``n_execute``: default the config's)."""
     state, config, norms, meta = load_checkpoint(ckpt_dir, KINDS)
     cfg = BCConfig(**config["model"])
     net = BCNet(cfg, BCNorm.from_dict(norms["bc"]))

@@ -6,7 +6,7 @@
 Samples: every action tick of every successful nominal training episode
 (:func:`hapticwam.data.ticks.tick_samples`), so a 12 s demonstration gives ~120 samples.
 Validation: the dataset's ``val`` episodes, L1 on standardised targets and the chunk's
-position error in mm.  The checkpoint (``kind`` ``bc_state`` or ``bc_image``) holds the
+position error in mm.  The checkpoint (``kind`` ``bc_state``, ``bc_image`` or ``bc_locator``) holds the
 weights, the floored normaliser (inside the weights as buffers and in ``normalizers.json``),
 the configs and a fingerprint of the data; a finished run with the same configs and data is
 reused, a different one in the same directory is refused.
@@ -32,11 +32,11 @@ from hapticwam.data.ticks import tick_samples
 from hapticwam.models.bc import BCConfig, BCNet, BCNorm, chunk_to_target, obs_features
 from hapticwam.train.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
 
-KINDS = ("bc_state", "bc_image")
+KINDS = ("bc_state", "bc_image", "bc_locator")
 
 
 def bc_kind(cfg: BCConfig) -> str:
-    return "bc_image" if cfg.image else "bc_state"
+    return "bc_locator" if cfg.locator else "bc_image" if cfg.image else "bc_state"
 
 
 @dataclass(frozen=True)
@@ -94,28 +94,36 @@ def data_fingerprint(data_dir) -> str:
 
 
 def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfig | None = None,
-             progress: bool = True) -> dict:
-    """Train one rung; returns its report (also ``out_dir/report.json``)."""
+             progress: bool = True, locator_dir=None) -> dict:
+    """Train one rung; returns its report (also ``out_dir/report.json``).  ``locator_dir``: the
+    trained object locator a ``BCConfig(locator=True)`` rung reads (``hapticwam train-locator``)."""
     tcfg, mcfg = tcfg or BCTrainConfig(), mcfg or BCConfig()
+    if mcfg.locator and locator_dir is None:
+        raise ValueError("train_bc: a BCConfig(locator=True) rung needs locator_dir (a trained object locator)")
     if tcfg.batch_size is None:
-        tcfg = dataclasses.replace(tcfg, batch_size=64 if mcfg.image else 256)
+        tcfg = dataclasses.replace(tcfg, batch_size=64 if (mcfg.image or mcfg.locator) else 256)
     kind = bc_kind(mcfg)
     out_dir = Path(out_dir)
     run = {"train": dataclasses.asdict(tcfg), "model": dataclasses.asdict(mcfg), "data": str(data_dir),
            "data_fingerprint": data_fingerprint(data_dir)}
+    if mcfg.locator:
+        read_checkpoint_config(locator_dir, "locator")                     # a locator, or a named error
+        weights = (Path(locator_dir) / "weights.safetensors").read_bytes()
+        run["locator"] = {"dir": str(locator_dir), "weights_sha256": hashlib.sha256(weights).hexdigest()[:16]}
     if (out_dir / "config.json").is_file():
         doc = read_checkpoint_config(out_dir, kind)
-        same = {k: doc["config"].get(k) for k in ("train", "model", "data_fingerprint")}
-        if same == {k: json.loads(json.dumps(run[k])) for k in same}:
+        same = {k: doc["config"].get(k) for k in ("train", "model", "data_fingerprint", "locator")}
+        if same == {k: json.loads(json.dumps(run.get(k))) for k in same}:
             return json.loads((out_dir / "report.json").read_text())
         raise CheckpointError(f"{out_dir}: holds a {kind} run with another config or dataset; "
                               f"use another --out or delete it")
     torch.manual_seed(tcfg.seed)
     rng = np.random.default_rng(tcfg.seed)
     t0 = time.perf_counter()
-    tr = load_samples(data_dir, "train", mcfg.image, tcfg.max_episodes)
+    with_rgb = mcfg.image or mcfg.locator
+    tr = load_samples(data_dir, "train", with_rgb, tcfg.max_episodes)
     try:
-        va = load_samples(data_dir, "val", mcfg.image, tcfg.max_episodes)
+        va = load_samples(data_dir, "val", with_rgb, tcfg.max_episodes)
     except ValueError:
         va = None
     f_tr = obs_features(tr, mcfg.privileged)
@@ -127,12 +135,16 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     y_tr = chunk_to_target(tr["actions"], ap_ref)
     norm = BCNorm.fit(f_tr, y_tr, mcfg.privileged)
     net = BCNet(mcfg, norm)
-    opt = torch.optim.AdamW(net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    if mcfg.locator:
+        from hapticwam.train.locator import load_locator
+        net.set_locator(load_locator(locator_dir))
+    params = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, tcfg.steps) / tcfg.steps)))
     F = torch.as_tensor(f_tr)
     Y = torch.as_tensor(y_tr)
-    img = torch.as_tensor(tr["rgb"]) if mcfg.image else None               # (N, H, W, 3) uint8
+    img = torch.as_tensor(tr["rgb"]) if with_rgb else None                # (N, H, W, 3) uint8
     fstd = net.feat_std
     losses = []
     bar = tqdm(range(tcfg.steps), desc=f"train {kind}", disable=not progress)
@@ -145,7 +157,7 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         loss = net.loss(f, im, Y[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         sched.step()
         losses.append(float(loss.detach()))
@@ -176,7 +188,7 @@ def _augment(im: torch.Tensor, crop: int, rng) -> torch.Tensor:
 @torch.no_grad()
 def validate_bc(net: BCNet, va: dict) -> dict:
     f = obs_features(va, net.cfg.privileged)
-    pred = net.predict(f, va.get("rgb") if net.cfg.image else None)
+    pred = net.predict(f, va.get("rgb") if (net.cfg.image or net.cfg.locator) else None)
     y = va["actions"]
     pos_err = np.linalg.norm(np.cumsum(pred[..., :3], 1) - np.cumsum(y[..., :3], 1), axis=-1)   # (N, 16)
     still = np.linalg.norm(np.cumsum(y[..., :3], 1), axis=-1)

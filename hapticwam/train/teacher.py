@@ -95,11 +95,13 @@ def _write_json(path: Path, obj) -> None:
 
 def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resume: bool = False,
                   finetune_from=None, rollouts=(), config: ExperimentConfig | None = None,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, locator_dir=None) -> dict:
     """Train (or fine-tune) the tactile teacher; returns the report written to ``out_dir/report.json``.
 
     ``config`` overrides the named ``profile``.  With ``finetune_from`` the backbone comes
-    from that teacher checkpoint and ``backbone_dir`` may be None.
+    from that teacher checkpoint and ``backbone_dir`` may be None.  ``locator_dir``: a trained
+    object locator (:mod:`hapticwam.train.locator`), needed when the profile's model has
+    ``object_locator`` (a resumed or fine-tuned run restores it from its checkpoint).
     """
     exp = config or get_profile(profile)
     tc = exp.train
@@ -118,6 +120,12 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
         codec, norm = _normalizers_from(out_dir) if resuming else fit_normalizers(train_s, action_repr=exp.model.action_repr)
         vae, dit, text = load_backbone(backbone_dir)
         model = HapticWAM(exp.model, student=False, codec_scales=codec, hht_norm=norm, vae=vae, dit=dit, text=text)
+        if exp.model.object_locator and not resuming:
+            if locator_dir is None:
+                raise ValueError(f"train_teacher: profile {exp.name!r} has ModelConfig.object_locator; "
+                                 f"give locator_dir (--locator DIR, from hapticwam train-locator)")
+            from hapticwam.train.locator import load_locator
+            model.set_locator(load_locator(locator_dir))
     if finetune:
         steps, ema = tc.finetune_steps, tc.finetune_ema_decay
         lr_cfg = dataclasses.replace(tc, lr_lora=tc.lr_lora * tc.finetune_lr_scale, lr_new=tc.lr_new * tc.finetune_lr_scale)
@@ -127,7 +135,8 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
     run_config = {**model.checkpoint_config(), "profile": exp.name, "experiment": exp.to_dict(),
                   "stage": "finetune" if finetune else "train", "data": data_info,
                   "backbone_dir": None if backbone_dir is None else str(backbone_dir),
-                  "finetune_from": None if finetune_from is None else str(finetune_from)}
+                  "finetune_from": None if finetune_from is None else str(finetune_from),
+                  "locator_dir": None if locator_dir is None else str(locator_dir)}
     trainer = Trainer(model, model.param_groups(lr_cfg), steps=steps, warmup=warmup, ema_decay=ema,
                       out_dir=out_dir, kind=KIND, config=run_config, normalizers=model.normalizers(),
                       grad_clip=tc.grad_clip, weight_decay=tc.weight_decay, bf16=tc.bf16,

@@ -7,23 +7,27 @@ import pytest
 
 from hapticwam.eval.ladder import COLUMNS, ladder_table, run_ladder
 from hapticwam.train.bc import BCTrainConfig
+from hapticwam.train.locator import LocatorTrainConfig
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "dataset"
+LOC = LocatorTrainConfig(steps=3, batch_size=4, max_episodes=1)
+RUNG_NAMES = {"replay", "bc_state", "bc_image", "bc_locator"}
 
 
 @pytest.fixture(scope="module")
 def ladder(tmp_path_factory):
     out = tmp_path_factory.mktemp("ladder")
     res = run_ladder(DATA, out, tasks=["carton"], seeds=[101], episode_seconds=14.0,
-                     bc_train=BCTrainConfig(steps=20), progress=False)
+                     bc_train=BCTrainConfig(steps=20), progress=False, locator_train=LOC)
     return out, res
 
 
 def test_every_rung_runs_and_the_replay_rung_places(ladder):
     out, res = ladder
     pooled = {r["model"]: r for r in res["table"] if r["task"] == "pooled"}
-    assert set(pooled) == {"replay", "bc_state", "bc_image"}
-    assert [pooled[m]["rung"] for m in ("replay", "bc_state", "bc_image")] == [0, 1, 2]
+    assert set(pooled) == RUNG_NAMES
+    assert [pooled[m]["rung"] for m in ("replay", "bc_state", "bc_image", "bc_locator")] == [0, 1, 2, 2]
+    assert (out / "locator" / "config.json").is_file()          # trained here when none is given
     # rung 0: the expert's rows replayed from its own start place what the expert placed
     assert pooled["replay"]["placed"] == pooled["replay"]["expert_placed"] == 1
     assert pooled["replay"]["reached_placed"] == 1.0 and pooled["replay"]["expert_dist_mm"] < 1.0
@@ -38,17 +42,18 @@ def test_report_csv_plot_and_resume(ladder):
     rows = list(csv.DictReader((out / "ladder.csv").open()))
     assert tuple(rows[0]) == COLUMNS and len(rows) == len(res["table"])
     assert (out / "ladder.png").stat().st_size > 1000
-    assert json.loads((out / "ladder.json").read_text())["rungs"].keys() == {"replay", "bc_state", "bc_image"}
+    assert json.loads((out / "ladder.json").read_text())["rungs"].keys() == RUNG_NAMES
     again = run_ladder(DATA, out, tasks=["carton"], seeds=[101], episode_seconds=14.0,
-                       bc_train=BCTrainConfig(steps=20), progress=False)
-    assert again["eval"]["ran"] == 0 and again["eval"]["skipped"] == 3
+                       bc_train=BCTrainConfig(steps=20), progress=False, locator_train=LOC)
+    assert again["eval"]["ran"] == 0 and again["eval"]["skipped"] == 4
 
 
 def test_bc_refuses_a_different_run_in_the_same_directory(ladder):
     from hapticwam.train.checkpoint import CheckpointError
     out, _ = ladder
     with pytest.raises(CheckpointError, match="another config or dataset"):
-        run_ladder(DATA, out, tasks=["carton"], seeds=[101], bc_train=BCTrainConfig(steps=21), progress=False)
+        run_ladder(DATA, out, tasks=["carton"], seeds=[101], bc_train=BCTrainConfig(steps=21), progress=False,
+                   locator_train=LOC)
 
 
 def test_table_counts_phases_cumulatively():

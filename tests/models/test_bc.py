@@ -85,3 +85,32 @@ def test_image_rung_needs_an_image():
         net.predict(f)
     with pytest.raises(ValueError, match="object pose"):
         BCConfig(privileged=False, image=False)
+
+
+def test_locator_rung_reads_the_frozen_locator_with_the_task_and_tcp():
+    from hapticwam.models.bc import TASK_COL
+    from hapticwam.models.locator import ObjectLocator
+    from hapticwam.data import schema
+    rng = np.random.default_rng(5)
+    b = _batch(6, rng)
+    f = obs_features(b, False)
+    # the task one-hot sits where the rung reads it
+    np.testing.assert_array_equal(f[:, TASK_COL:TASK_COL + 3].argmax(1), [schema.TASKS.index(t) for t in b["task"]])
+    torch.manual_seed(0)
+    net = BCNet(BCConfig(privileged=False, locator=True, hidden=32, layers=1), BCNorm.fit(f, np.zeros((6, 16, 7)), False))
+    assert not any(p.requires_grad for p in net.locator.parameters())
+    im = rng.integers(0, 255, (6, 64, 64, 3), dtype=np.uint8)
+    with pytest.raises(ValueError, match="scene image"):
+        net.predict(f)
+    before = net.predict(f, im)
+    loc = ObjectLocator()
+    with torch.no_grad():
+        for p in loc.parameters():
+            p.normal_(0, 0.3)
+    net.set_locator(loc)
+    after = net.predict(f, im)
+    assert after.shape == (6, 16, 7) and not np.allclose(before, after)   # the estimate reaches the head
+    net.train()
+    assert net.training and not net.locator.training                      # the locator stays in eval mode
+    with pytest.raises(ValueError, match="no object locator"):
+        BCNet(BCConfig(hidden=32, layers=1), BCNorm.fit(obs_features(b, True), np.zeros((6, 16, 7)), True)).set_locator(loc)

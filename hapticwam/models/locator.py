@@ -1,0 +1,102 @@
+"""Object locator: the scene image -> the object's position, a perception module pretrained apart.
+
+    loc = ObjectLocator(LocatorConfig())                  # weights from hapticwam.train.locator
+    pos = loc(rgb_uint8, task_id)                          # (B, H, W, 3), (B,) -> (B, 3) metres
+    feats = loc.features(rgb_uint8, task_id, tcp)          # (B, 6) standardised, for the policy
+
+Why it exists (beyond the paper).  The paper's teacher localises the object through a video
+foundation model pretrained on internet-scale video; this workbench's frozen backbone is a tiny
+DiT pretrained on a few hundred simulated episodes, and with it the teacher and student learned
+to reach the *mean* grasp point whatever the object's position (closed loop: grasp points within
+a few millimetres of one spot while the objects spread over 5 cm; the learning ladder's rung 2).
+The locator is a small CNN with spatial soft-argmax keypoints (robomimic's visual encoder) and a
+linear head, trained by regression on the simulator's object position (a training-time label only:
+at deployment it reads the 64 x 64 scene image and the task, nothing privileged).  Frozen inside a
+HapticWAM (``ModelConfig.object_locator``), its estimate enters the proprio frame as two 3-vectors:
+the estimated object position and its offset from the TCP, each standardised.
+
+The module stores its label statistics (``pos_mean``, ``pos_std``) as buffers, so a checkpoint
+carries everything inference needs.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from hapticwam.data import schema
+
+OFFSET_SCALE_M = 0.05              # standardisation of (estimate - TCP)
+FEATURE_DIM = 6                    # [standardised estimate (3), (estimate - TCP) / OFFSET_SCALE_M (3)]
+
+
+@dataclass(frozen=True)
+class LocatorConfig:
+    keypoints: int = 32            # soft-argmax maps
+    channels: int = 16             # conv width (32 x 32 maps: the cost of every replan and update)
+    hidden: int = 128              # head width
+
+    def __post_init__(self):
+        for name in ("keypoints", "channels", "hidden"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"LocatorConfig.{name} must be an integer >= 1, got {v!r}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _image_tensor(rgb: torch.Tensor) -> torch.Tensor:
+    """uint8 ``(B, H, W, 3)`` or float ``(B, 3, H, W)`` in [0, 255] -> float ``(B, 3, 64, 64)`` in [-1, 1]."""
+    if rgb.dim() != 4:
+        raise ValueError(f"ObjectLocator: rgb must be (B, H, W, 3) or (B, 3, H, W), got {tuple(rgb.shape)}")
+    x = rgb.permute(0, 3, 1, 2) if rgb.shape[-1] == 3 else rgb
+    x = x.float()
+    if x.shape[-2:] != (64, 64):
+        x = nn.functional.interpolate(x, size=(64, 64), mode="bilinear", align_corners=False)
+    return x / 127.5 - 1.0
+
+
+class ObjectLocator(nn.Module):
+    """(B, H, W, 3) uint8 scene image + task id -> (B, 3) estimated object position (m)."""
+
+    def __init__(self, cfg: LocatorConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or LocatorConfig()
+        c = cfg.channels
+        self.conv = nn.Sequential(                                   # 64 -> 32 x 32 keypoint maps
+            nn.Conv2d(3, c, 5, 2, 2), nn.GELU(), nn.Conv2d(c, c, 3, 1, 1), nn.GELU(),
+            nn.Conv2d(c, c, 3, 1, 1), nn.GELU(), nn.Conv2d(c, cfg.keypoints, 3, 1, 1))
+        n_tasks = len(schema.TASKS)
+        self.head = nn.Sequential(nn.Linear(3 * cfg.keypoints + n_tasks, cfg.hidden), nn.GELU(),
+                                  nn.Linear(cfg.hidden, 3))
+        self.register_buffer("pos_mean", torch.zeros(3))
+        self.register_buffer("pos_std", torch.ones(3))
+
+    def keypoints(self, rgb: torch.Tensor) -> torch.Tensor:
+        """``(B, 3K)``: soft-argmax x, y in [-1, 1] and the peak logit of each map."""
+        x = self.conv(_image_tensor(rgb))                                      # (B, K, 32, 32)
+        B, K, H, W = x.shape
+        p = torch.softmax(x.flatten(2), -1).view(B, K, H, W)
+        xs = torch.linspace(-1, 1, W, device=x.device)
+        ys = torch.linspace(-1, 1, H, device=x.device)
+        kx = (p.sum(2) * xs).sum(-1)                                           # (B, K)
+        ky = (p.sum(3) * ys).sum(-1)
+        return torch.cat([kx, ky, x.flatten(2).amax(-1)], 1)
+
+    def standardized(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
+        """``(B, 3)`` the estimate in units of the training labels' standard deviation."""
+        onehot = nn.functional.one_hot(task_id.long().reshape(-1), len(schema.TASKS)).float()
+        return self.head(torch.cat([self.keypoints(rgb), onehot.to(rgb.device)], 1))
+
+    def forward(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
+        return self.standardized(rgb, task_id) * self.pos_std + self.pos_mean   # (B, 3) m
+
+    def features(self, rgb: torch.Tensor, task_id: torch.Tensor, tcp: torch.Tensor) -> torch.Tensor:
+        """``(B, FEATURE_DIM)`` what a policy reads: the standardised estimate and
+        ``(estimate - tcp) / OFFSET_SCALE_M`` (``tcp (B, 3)`` m)."""
+        z = self.standardized(rgb, task_id)
+        pos = z * self.pos_std + self.pos_mean
+        return torch.cat([z, (pos - tcp.float()) / OFFSET_SCALE_M], 1)

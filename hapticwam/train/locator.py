@@ -1,0 +1,151 @@
+"""Train the object locator (:mod:`hapticwam.models.locator`) on a dataset's scene images.
+
+    report = train_locator("runs/dataset", "runs/locator", LocatorTrainConfig(steps=3000))
+    hapticwam train-locator --data runs/dataset --out runs/locator --profile standard
+
+Samples: the scene image (the latest frame strictly before each 10 Hz action tick, exactly what a
+policy reads) of every successful nominal episode, labelled with the simulator's object position
+at that tick (:func:`hapticwam.data.ticks.tick_samples`); labels are used in training only.
+Images are shifted by up to ``crop`` pixels (edge padding) as augmentation.  Validation: the
+dataset's ``val`` episodes, the position error in mm (mean, median, 90th percentile), over all
+ticks and over the ticks before the grasp (the object at rest).  The checkpoint (``kind``
+``locator``) holds the weights with the label statistics as buffers, the configs and the data
+fingerprint; a finished run with the same configs and data is reused, another one refused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from hapticwam.data import schema
+from hapticwam.fileio import write_json
+from hapticwam.models.locator import LocatorConfig, ObjectLocator
+from hapticwam.train.bc import _augment, data_fingerprint, load_samples
+from hapticwam.train.checkpoint import (CheckpointError, load_checkpoint, read_checkpoint_config,
+                                        save_checkpoint)
+
+KIND = "locator"
+LOCATOR_STEPS = {"ci": 30, "quick": 3000, "standard": 3000, "paper": 10000}
+
+
+@dataclass(frozen=True)
+class LocatorTrainConfig:
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    crop: int = 2                      # px of random shift
+    seed: int = 0
+    max_episodes: int | None = None    # per split (tests)
+
+    def __post_init__(self):
+        if not (isinstance(self.steps, int) and self.steps >= 1):
+            raise ValueError(f"LocatorTrainConfig.steps must be an integer >= 1, got {self.steps!r}")
+        if not (isinstance(self.batch_size, int) and self.batch_size >= 1):
+            raise ValueError(f"LocatorTrainConfig.batch_size must be an integer >= 1, got {self.batch_size!r}")
+
+
+def locator_train_config(profile: str) -> LocatorTrainConfig:
+    if profile not in LOCATOR_STEPS:
+        raise ValueError(f"unknown profile {profile!r}; expected one of {sorted(LOCATOR_STEPS)}")
+    return LocatorTrainConfig(steps=LOCATOR_STEPS[profile])
+
+
+def _task_ids(tasks) -> np.ndarray:
+    return np.asarray([schema.TASKS.index(str(t)) for t in tasks], np.int64)
+
+
+@torch.no_grad()
+def validate_locator(loc: ObjectLocator, va: dict, batch: int = 512) -> dict:
+    """Position errors (mm) of ``loc`` on samples ``va`` (keys rgb, task, object_pos, contact_state)."""
+    tid = torch.as_tensor(_task_ids(va["task"]))
+    img = torch.as_tensor(va["rgb"])
+    pred = np.concatenate([loc(img[i:i + batch], tid[i:i + batch]).numpy() for i in range(0, len(img), batch)])
+    err = 1e3 * np.linalg.norm(pred - va["object_pos"], axis=1)
+    # "before the grasp": no pad in contact yet (tactile normal force of both pads ~0)
+    fz = np.nan_to_num(np.asarray(va["contact_state"], np.float64))[:, :, schema.CONTACT_STATE.index("fz")]
+    at_rest = np.abs(fz).max(1) < 0.05
+    out = {"val_samples": int(len(err)), "val_err_mm_mean": float(err.mean()),
+           "val_err_mm_median": float(np.median(err)), "val_err_mm_p90": float(np.percentile(err, 90))}
+    if at_rest.any():
+        out.update({"val_err_mm_before_grasp_mean": float(err[at_rest].mean()),
+                    "val_err_mm_before_grasp_p90": float(np.percentile(err[at_rest], 90))})
+    spread = va["object_pos"] - va["object_pos"].mean(0)
+    out["val_label_spread_mm"] = float(1e3 * np.linalg.norm(spread, axis=1).mean())
+    return out
+
+
+def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcfg: LocatorConfig | None = None,
+                  progress: bool = True) -> dict:
+    """Train the locator; returns its report (also ``out_dir/report.json``)."""
+    tcfg, mcfg = tcfg or LocatorTrainConfig(), mcfg or LocatorConfig()
+    out_dir = Path(out_dir)
+    run = {"train": dataclasses.asdict(tcfg), "model": mcfg.to_dict(), "data": str(data_dir),
+           "data_fingerprint": data_fingerprint(data_dir)}
+    if (out_dir / "config.json").is_file():
+        doc = read_checkpoint_config(out_dir, KIND)
+        same = {k: doc["config"].get(k) for k in ("train", "model", "data_fingerprint")}
+        if same == {k: json.loads(json.dumps(run[k])) for k in same}:
+            return json.loads((out_dir / "report.json").read_text())
+        raise CheckpointError(f"{out_dir}: holds a locator run with another config or dataset; "
+                              f"use another --out or delete it")
+    torch.manual_seed(tcfg.seed)
+    rng = np.random.default_rng(tcfg.seed)
+    t0 = time.perf_counter()
+    tr = load_samples(data_dir, "train", True, tcfg.max_episodes)
+    try:
+        va = load_samples(data_dir, "val", True, tcfg.max_episodes)
+    except ValueError:
+        va = None
+    y = np.asarray(tr["object_pos"], np.float32)
+    if not np.isfinite(y).all():
+        raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack object poses")
+    loc = ObjectLocator(mcfg)
+    loc.pos_mean.copy_(torch.as_tensor(y.mean(0)))
+    loc.pos_std.copy_(torch.as_tensor(np.maximum(y.std(0), 1e-3)))
+    Y = (torch.as_tensor(y) - loc.pos_mean) / loc.pos_std
+    img = torch.as_tensor(tr["rgb"])                                           # (N, H, W, 3) uint8
+    tid = torch.as_tensor(_task_ids(tr["task"]))
+    opt = torch.optim.AdamW(loc.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, tcfg.steps) / tcfg.steps)))
+    losses = []
+    bar = tqdm(range(tcfg.steps), desc="train locator", disable=not progress)
+    loc.train()
+    for step in bar:
+        idx = torch.as_tensor(rng.integers(0, len(Y), tcfg.batch_size))
+        im = _augment(img[idx], tcfg.crop, rng)                                # (B, 3, H, W) float
+        loss = torch.nn.functional.smooth_l1_loss(loc.standardized(im, tid[idx]), Y[idx], beta=0.1)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(loc.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+    loc.eval()
+    report = {"kind": KIND, "steps": tcfg.steps, "train_samples": int(len(Y)),
+              "train_loss_first": float(np.mean(losses[:50])), "train_loss_last": float(np.mean(losses[-50:])),
+              "seconds": round(time.perf_counter() - t0, 1)}
+    if va is not None:
+        report.update(validate_locator(loc, va))
+    save_checkpoint(out_dir, loc, KIND, run, {}, extra={"report": report})
+    write_json(out_dir / "report.json", report, indent=1)
+    return report
+
+
+def load_locator(ckpt_dir) -> ObjectLocator:
+    """A ``locator`` checkpoint directory -> the frozen :class:`ObjectLocator` (eval mode)."""
+    state, config, _, _ = load_checkpoint(ckpt_dir, expected_kind=KIND)
+    loc = ObjectLocator(LocatorConfig(**config["model"]))
+    loc.load_state_dict(state, strict=True)
+    return loc.eval().requires_grad_(False)

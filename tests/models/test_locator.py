@@ -1,0 +1,109 @@
+"""The object locator: shapes, standardisation, what a policy reads, and that a WAM with one
+uses it (frozen, carried by the checkpoint, copied into the student)."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from hapticwam.models.locator import FEATURE_DIM, OFFSET_SCALE_M, LocatorConfig, ObjectLocator
+
+TINY = LocatorConfig(keypoints=4, channels=4, hidden=8)
+
+
+def _loc(seed=0):
+    torch.manual_seed(seed)
+    loc = ObjectLocator(TINY)
+    loc.pos_mean.copy_(torch.tensor([0.3, -0.14, 0.03]))
+    loc.pos_std.copy_(torch.tensor([0.02, 0.02, 0.015]))
+    return loc.eval()
+
+
+def _images(n, seed=0):
+    return torch.as_tensor(np.random.default_rng(seed).integers(0, 255, (n, 64, 64, 3), dtype=np.uint8))
+
+
+def test_shapes_and_label_units():
+    loc = _loc()
+    im, tid = _images(3), torch.tensor([0, 1, 2])
+    z = loc.standardized(im, tid)
+    pos = loc(im, tid)
+    assert z.shape == pos.shape == (3, 3)
+    torch.testing.assert_close(pos, z * loc.pos_std + loc.pos_mean)
+    # channel-first float input gives the same estimate as channel-last uint8
+    torch.testing.assert_close(loc(im.permute(0, 3, 1, 2).float(), tid), pos)
+    # the task enters the head: another task, another estimate from the same image
+    assert not torch.allclose(loc(im, torch.tensor([1, 1, 1])), loc(im, torch.tensor([0, 0, 0])))
+
+
+def test_features_are_standardised_estimate_and_offset_from_tcp():
+    loc = _loc()
+    im, tid = _images(2), torch.tensor([0, 2])
+    tcp = torch.tensor([[0.3, 0.0, 0.2], [0.25, -0.1, 0.1]])
+    f = loc.features(im, tid, tcp)
+    assert f.shape == (2, FEATURE_DIM)
+    torch.testing.assert_close(f[:, :3], loc.standardized(im, tid))
+    torch.testing.assert_close(f[:, 3:], (loc(im, tid) - tcp) / OFFSET_SCALE_M)
+
+
+def test_bad_input_and_config_are_named():
+    with pytest.raises(ValueError, match="rgb must be"):
+        _loc()(torch.zeros(64, 64, 3), torch.tensor([0]))
+    with pytest.raises(ValueError, match="LocatorConfig.keypoints"):
+        LocatorConfig(keypoints=0)
+
+
+def test_wam_with_locator_reads_it_and_checkpoints_it(tmp_path):
+    from hapticwam.models.wam import HapticWAM, load_wam, obs_to_batch, student_from_teacher
+    from hapticwam.train.checkpoint import save_checkpoint
+    from tests.models.test_wam import CFG, tiny_backbone
+    vae, dit = tiny_backbone()
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(CFG, object_locator=True)
+    model = HapticWAM(cfg, student=True, vae=vae, dit=dit)
+    assert model.locator is not None and not any(p.requires_grad for p in model.locator.parameters())
+    trained = {id(p) for g in model.param_groups(type("T", (), {"lr_lora": 1.0, "lr_new": 1.0})) for p in g["params"]}
+    assert not any(id(p) in trained for p in model.locator.parameters())
+    loc = ObjectLocator()
+    with torch.no_grad():
+        for p in loc.parameters():
+            p.normal_(0, 0.2)
+    loc.pos_mean.fill_(0.1)
+    model.set_locator(loc)
+    torch.testing.assert_close(model.locator.head[0].weight, loc.head[0].weight)
+    with pytest.raises(ValueError, match="locator config"):
+        model.set_locator(ObjectLocator(TINY))
+    rng = np.random.default_rng(0)
+    obs = [{"rgb": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), "robot_state": rng.normal(size=16).astype(np.float32),
+            "wrench_hist": np.zeros((32, 6), np.float32), "prev_chunk": np.zeros((16, 7), np.float32), "task": "egg"}]
+    b = obs_to_batch(obs)
+    g = lambda: torch.Generator().manual_seed(1)   # noqa: E731
+    out = model.sample(b, n_candidates=2, n_steps=2, generator=g())
+    # the locator's estimate reaches the proprio frame: another locator, another chunk
+    with torch.no_grad():
+        other = ObjectLocator()
+        other.pos_mean.fill_(-0.5)
+        model2 = HapticWAM(cfg, student=True, vae=vae, dit=dit)
+        model2.load_state_dict(model.state_dict())
+        for p in model2.hht.proprio.extra_mlp.parameters():
+            p.data.normal_(0, 0.5)
+        model.hht.proprio.extra_mlp.load_state_dict(model2.hht.proprio.extra_mlp.state_dict())
+        out = model.sample(b, n_candidates=2, n_steps=2, generator=g())
+        model2.set_locator(other)
+        assert not torch.allclose(model2.sample(b, n_candidates=2, n_steps=2, generator=g()).actions, out.actions)
+    save_checkpoint(tmp_path / "s", model, "student", model.checkpoint_config(), model.normalizers())
+    back = load_wam(tmp_path / "s")
+    assert back.cfg.object_locator
+    torch.testing.assert_close(back.locator.pos_mean, model.locator.pos_mean)
+    assert torch.equal(back.sample(b, n_candidates=2, n_steps=2, generator=g()).actions, out.actions)
+
+
+def test_student_from_teacher_copies_the_locator():
+    from hapticwam.models.wam import HapticWAM, student_from_teacher
+    from tests.models.test_wam import CFG, tiny_backbone
+    vae, dit = tiny_backbone()
+    t = HapticWAM(dataclasses.replace(CFG, object_locator=True), student=False, vae=vae, dit=dit)
+    t.locator.pos_mean.fill_(0.25)
+    s = student_from_teacher(t)
+    torch.testing.assert_close(s.locator.pos_mean, t.locator.pos_mean)
+    torch.testing.assert_close(s.locator.conv[0].weight, t.locator.conv[0].weight)

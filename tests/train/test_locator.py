@@ -1,0 +1,51 @@
+"""Locator training on the shipped sample dataset (tiny sizes): a report with validation errors
+in mm, a loadable frozen checkpoint, reuse of a finished run and refusal of another one."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hapticwam.models.locator import LocatorConfig
+from hapticwam.train.checkpoint import CheckpointError
+from hapticwam.train.locator import (LocatorTrainConfig, load_locator, locator_train_config, train_locator,
+                                     validate_locator)
+
+DATA = Path(__file__).resolve().parents[2] / "data_samples" / "dataset"
+TINY = LocatorConfig(keypoints=4, channels=4, hidden=8)
+
+
+def test_train_reuse_refuse_and_load(tmp_path):
+    tcfg = LocatorTrainConfig(steps=3, batch_size=4, max_episodes=1)
+    rep = train_locator(DATA, tmp_path / "loc", tcfg, TINY, progress=False)
+    assert rep["kind"] == "locator" and rep["steps"] == 3 and rep["train_samples"] > 0
+    for k in ("val_err_mm_mean", "val_err_mm_median", "val_err_mm_p90", "val_label_spread_mm"):
+        assert np.isfinite(rep[k]) and rep[k] >= 0.0
+    loc = load_locator(tmp_path / "loc")
+    assert loc.cfg == TINY and not any(p.requires_grad for p in loc.parameters())
+    assert torch.all(loc.pos_std > 0)
+    # the same run again: reused, not retrained
+    assert train_locator(DATA, tmp_path / "loc", tcfg, TINY, progress=False) == rep
+    with pytest.raises(CheckpointError, match="another config"):
+        train_locator(DATA, tmp_path / "loc", LocatorTrainConfig(steps=4, batch_size=4, max_episodes=1), TINY,
+                      progress=False)
+
+
+def test_validation_error_is_measured_in_mm():
+    class Fixed(torch.nn.Module):                  # predicts the labels + 1 cm in x
+        def __call__(self, rgb, tid):
+            return torch.as_tensor(lab[: len(rgb)]) + torch.tensor([0.01, 0.0, 0.0])
+    lab = np.random.default_rng(0).normal(size=(10, 3)).astype(np.float32)
+    va = {"rgb": np.zeros((10, 64, 64, 3), np.uint8), "task": ["egg"] * 10, "object_pos": lab,
+          "contact_state": np.zeros((10, 2, 11), np.float32)}
+    out = validate_locator(Fixed(), va, batch=10)
+    assert out["val_err_mm_mean"] == pytest.approx(10.0, abs=1e-3)
+    assert out["val_err_mm_before_grasp_mean"] == pytest.approx(10.0, abs=1e-3)
+
+
+def test_profiles():
+    assert locator_train_config("ci").steps < locator_train_config("standard").steps
+    with pytest.raises(ValueError, match="unknown profile"):
+        locator_train_config("nope")
+    with pytest.raises(ValueError, match="steps"):
+        LocatorTrainConfig(steps=0)
