@@ -44,7 +44,7 @@ import numpy as np
 import viser
 
 from hapticwam.configs import get_profile
-from hapticwam.data.schema import EVENTS, N_EVENTS
+from hapticwam.data.schema import COP_COLUMNS, EVENTS, N_EVENTS
 from hapticwam.sim.env import HapticEnv, make_env
 from hapticwam.sim.expert import ScriptedExpert
 from workbench.overlay_geometry import frame_points, pad_point_to_world, sphere_mesh, to_uint8_colors
@@ -312,6 +312,16 @@ def resolve_policy(policy: Any) -> Any:
                      f"select_action(obs) or a callable, got {policy!r}")
 
 
+def measured_contact_state(obs: dict) -> np.ndarray:
+    """``obs["contact_state"]`` (2, 11) with NaN back in the CoP columns where ``cop_defined`` says
+    there is none (the env writes 0 there so its observations stay inside their space)."""
+    state = np.array(obs["contact_state"], np.float64)
+    if "cop_defined" in obs:
+        undefined = np.asarray(obs["cop_defined"]) == 0                  # (2,)
+        state[np.ix_(undefined, list(COP_COLUMNS))] = np.nan
+    return state
+
+
 class LiveSession:
     """One live trial of ``task`` / ``seed`` under ``policy`` drawn on ``server`` (module docstring).
 
@@ -465,7 +475,7 @@ class LiveSession:
         rec = self.last_record
         with self.server.atomic():
             self.scene.update(env.data)
-            self.measured.set(poses, obs["contact_state"], fields, vmax=vmax)
+            self.measured.set(poses, measured_contact_state(obs), fields, vmax=vmax)
             self.wrench.set(tcp, np.asarray(obs["wrench_hist"])[-1])
             if rec is not None and getattr(rec, "package", None):
                 self.predicted.set(rec.package, poses)

@@ -10,20 +10,29 @@ Observations (dict):
 
 * student keys: ``rgb`` uint8 (H, W, 3), ``robot_state`` float32 (16,), ``wrench_hist``
   float32 (k, 6), ``prev_action`` float32 (7,), ``ee_target`` float32 (3,) (the commanded TCP
-  position the next action's delta is added to), ``t`` float, ``task`` str
+  position the next action's delta is added to), ``t`` float64 () (seconds; a ``float``),
+  ``task`` str
 * teacher extras: ``gel`` uint8 (2, Hg, Wg, 3), ``fields`` float32 (2, 8, Hg, Wg),
-  ``fields_prev`` (the previous tactile tick), ``contact_state`` float32 (2, 11)
+  ``fields_prev`` (the previous tactile tick), ``contact_state`` float32 (2, 11) whose centre of
+  pressure (``schema.COP_COLUMNS``) is 0 where it is undefined (no contact), and ``cop_defined``
+  int8 (2,): 1 where it is defined (the recorded ``tactile/state`` keeps NaN there instead)
 * privileged extras (only with ``env.privileged_obs = True``: the ladder's state-based rung):
   ``object_pos`` float32 (3,), ``object_quat`` float32 (4,), the hidden physics' ``min_grip_n`` and
   ``crush_n`` (N)
 
 With ``record=True`` every stream is kept and :meth:`HapticEnv.episode_arrays` returns
 them in the dataset format of :mod:`hapticwam.data.schema`.
+
+``HapticEnv`` is a ``gymnasium.Env`` whose ``observation_space`` describes every key above; the
+tasks are registered as ``HapticWAM/Waffles-v0``, ``HapticWAM/Carton-v0`` and ``HapticWAM/Egg-v0``
+(``gymnasium.make("HapticWAM/Egg-v0")`` once :mod:`hapticwam.sim` is imported, or
+``gymnasium.make("hapticwam.sim:HapticWAM/Egg-v0")``).
 """
 from __future__ import annotations
 
 from collections import deque
 
+import gymnasium
 import mujoco
 import numpy as np
 
@@ -75,12 +84,13 @@ class _Streams:
         return out
 
 
-class HapticEnv:
+class HapticEnv(gymnasium.Env):
     """The simulated UR3 tactile rig for one task."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": schema.RATES["rgb"]}
 
-    def __init__(self, task: str, cfg: SimConfig | None = None, record: bool = False):
+    def __init__(self, task: str, cfg: SimConfig | None = None, record: bool = False,
+                 render_mode: str | None = None):
         if task not in schema.TASKS:
             raise ValueError(f"make_env: unknown task {task!r}; expected one of {schema.TASKS}")
         self.task, self.cfg, self.record = task, cfg or SimConfig(), record
@@ -97,12 +107,27 @@ class HapticEnv:
             h, w = self.cfg.rgb_size
             self.renderer = mujoco.Renderer(self.model, h, w)
         self._spec = schema.stream_spec(tuple(self.cfg.tactile_grid), tuple(self.cfg.rgb_size))
+        if render_mode not in (None, "rgb_array") or (render_mode and not self.cfg.render):
+            raise ValueError(f"HapticEnv: render_mode {render_mode!r}: expected None or 'rgb_array' "
+                             f"(which needs SimConfig.render)")
+        self.render_mode = render_mode
         self.seed = None
         self.privileged_obs = False    # True: observations also carry object_pos / object_quat (ladder rung 1)
-        self.action_space, self.observation_space = _spaces(self.cfg)
+        self.action_space, _ = _spaces(self.cfg)
+
+    @property
+    def privileged_obs(self) -> bool:
+        return self._privileged
+
+    @privileged_obs.setter
+    def privileged_obs(self, value: bool) -> None:
+        """True: observations also carry the privileged keys, and the space describes them."""
+        self._privileged = bool(value)
+        self.observation_space = _spaces(self.cfg, privileged=self._privileged)[1]
 
     # --- gym API --------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
         seed = 0 if seed is None else int(seed)
         self.seed = seed
         self.hidden, self.start = tasks_mod.sample_task(self.task, seed)
@@ -244,18 +269,23 @@ class HapticEnv:
         h, w = self.cfg.rgb_size
         rgb = self.rgb_last if self.rgb_last is not None else np.zeros((h, w, 3), np.uint8)
         r, rp = self.tactile_last, self.tactile_prev
+        state = r.state.astype(np.float32)                                  # (2, 11), NaN CoP without contact
+        cop = list(schema.COP_COLUMNS)
+        defined = np.isfinite(state[:, cop]).all(-1)                        # (2,)
+        state[:, cop] = np.where(defined[:, None], state[:, cop], 0.0)
         return {
             "rgb": rgb,
             "robot_state": self.robot_state(),
             "wrench_hist": np.stack(self.wrench_hist).astype(np.float32),
             "prev_action": self.prev_action.copy(),
             "ee_target": self.executor.target_pos.astype(np.float32),
-            "t": self.time,
+            "t": np.float64(self.time),
             "task": self.task,
             "gel": r.gel if r.gel is not None else np.zeros(self._spec["tactile/gel"][0], np.uint8),
             "fields": r.fields.astype(np.float32),
             "fields_prev": rp.fields.astype(np.float32),
-            "contact_state": r.state.astype(np.float32),
+            "contact_state": state,
+            "cop_defined": defined.astype(np.int8),
             **(self._privileged_obs() if self.privileged_obs else {}),
         }
 
@@ -293,8 +323,8 @@ class HapticEnv:
         return self.rgb_last
 
 
-def _spaces(cfg: SimConfig):
-    """Gymnasium spaces of the action row and the observation dict."""
+def _spaces(cfg: SimConfig, privileged: bool = False):
+    """Gymnasium spaces of the action row and the observation dict (every key ``_obs`` returns)."""
     from gymnasium import spaces
     inf = np.inf
     gw, gh = cfg.tactile_grid
@@ -311,6 +341,13 @@ def _spaces(cfg: SimConfig):
         "fields": spaces.Box(-inf, inf, (2, schema.N_MECH, gh, gw), np.float32),
         "fields_prev": spaces.Box(-inf, inf, (2, schema.N_MECH, gh, gw), np.float32),
         "contact_state": spaces.Box(-inf, inf, (2, schema.N_CONTACT_STATE), np.float32),
+        "cop_defined": spaces.MultiBinary(2),
+        "t": spaces.Box(0.0, inf, (), np.float64),
+        "task": spaces.Text(max_length=max(map(len, schema.TASKS)), min_length=1),
+        **({"object_pos": spaces.Box(-inf, inf, (3,), np.float32),
+            "object_quat": spaces.Box(-1.0, 1.0, (4,), np.float32),
+            "min_grip_n": spaces.Box(0.0, inf, (), np.float32),
+            "crush_n": spaces.Box(0.0, inf, (), np.float32)} if privileged else {}),
     })
     return act, obs
 
@@ -324,5 +361,6 @@ def _accepts_seed(fn) -> bool:
 
 
 def make_env(task: str, cfg: SimConfig | None = None, record: bool = False) -> HapticEnv:
-    """The rig for ``task`` ("waffles", "carton" or "egg") with Gymnasium-style reset/step."""
+    """The rig for ``task`` ("waffles", "carton" or "egg"), a ``gymnasium.Env``."""
     return HapticEnv(task, cfg, record=record)
+

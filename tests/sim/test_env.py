@@ -11,7 +11,7 @@ from hapticwam.sim.collect import record_episode
 from hapticwam.sim.env import HOME_APERTURE, HOME_TCP, STEPS_PER_ACTION, make_env, tool_down_rotation
 
 STUDENT_KEYS = {"rgb", "robot_state", "wrench_hist", "prev_action", "ee_target"}
-TEACHER_KEYS = {"gel", "fields", "fields_prev", "contact_state"}
+TEACHER_KEYS = {"gel", "fields", "fields_prev", "contact_state", "cop_defined"}
 WRENCH_K = 32
 HOLD = np.array([0, 0, 0, 0, 0, 0, HOME_APERTURE], np.float32)
 
@@ -28,6 +28,7 @@ def expected_shapes(grid=(48, 36), rgb=(64, 64)) -> dict:
         "fields": ((schema.N_FINGERS, schema.N_MECH, gh, gw), np.float32),
         "fields_prev": ((schema.N_FINGERS, schema.N_MECH, gh, gw), np.float32),
         "contact_state": ((schema.N_FINGERS, schema.N_CONTACT_STATE), np.float32),
+        "cop_defined": ((schema.N_FINGERS,), np.int8),
     }
 
 
@@ -43,7 +44,7 @@ def check_obs(obs: dict, shapes: dict) -> None:
     assert set(obs) == STUDENT_KEYS | TEACHER_KEYS | {"t", "task"}
     for k, (shape, dtype) in shapes.items():
         assert obs[k].shape == shape and obs[k].dtype == dtype, (k, obs[k].shape, obs[k].dtype)
-        assert np.all(np.isfinite(obs[k])) or k == "contact_state", k
+        assert np.all(np.isfinite(obs[k])), k                       # NaN CoP is 0 + cop_defined
 
 
 def test_reset_returns_obs_and_info_with_the_documented_keys(env):
@@ -53,7 +54,7 @@ def test_reset_returns_obs_and_info_with_the_documented_keys(env):
     assert info["seed"] == 101 and info["guard_tripped"] is False and info["t"] == 0.0
     assert obs["rgb"].std() > 5                        # a rendered scene, not a blank frame
     assert np.array_equal(obs["fields_prev"], obs["fields"])    # first tick: no earlier reading
-    assert np.all(np.isnan(obs["contact_state"][:, 7:9]))          # CoP undefined: no contact
+    assert np.all(obs["contact_state"][:, 7:9] == 0) and np.all(obs["cop_defined"] == 0)   # no contact: no CoP
     assert np.array_equal(obs["prev_action"], HOLD)
     # robot state: TCP at the home pose, tool pointing down, gripper at the home aperture
     rs = obs["robot_state"]
@@ -150,3 +151,44 @@ def test_recorded_streams_follow_the_data_contract(env):
     assert len(arrays["action/t"]) == 15 and len(arrays["rgb/t"]) == int(np.ceil(1.5 * 15))
     assert meta["streams_present"] == sorted(schema.RATES)
     rec.close()
+
+
+# --- a real Gymnasium env ---------------------------------------------------------------------
+
+def test_haptic_env_is_a_gymnasium_env_that_passes_check_env():
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+    env = make_env("egg", SimConfig(render=False, episode_seconds=2.0))
+    assert isinstance(env, gymnasium.Env)
+    check_env(env, skip_render_check=True)
+    env.privileged_obs = True                                    # the ladder's state rung: its keys too
+    obs, _ = env.reset(seed=3)
+    assert {"object_pos", "object_quat", "min_grip_n", "crush_n"} <= set(obs) and obs in env.observation_space
+    env.close()
+
+
+def test_every_observation_of_a_grasp_lies_in_the_space_even_with_contact():
+    from hapticwam.sim.expert import ScriptedExpert
+    env = make_env("egg", SimConfig(render=False))
+    obs, _ = env.reset(seed=1000)
+    expert = ScriptedExpert(env, seed=1000)
+    touched = False
+    while env.time < 6.0 and not expert.done:
+        obs, _, term, trunc, _ = env.step(expert.act())
+        assert obs in env.observation_space, {k: v for k, v in obs.items() if k not in env.observation_space}
+        touched |= bool(obs["cop_defined"].any())
+        if term or trunc:
+            break
+    assert touched                                               # a contact was seen and described
+    env.close()
+
+
+@pytest.mark.parametrize("task", schema.TASKS)
+def test_every_task_is_registered_with_gymnasium(task):
+    import gymnasium
+    import hapticwam.sim  # noqa: F401  (registers)
+    env = gymnasium.make(f"HapticWAM/{task.capitalize()}-v0", cfg=SimConfig(render=False))
+    assert env.unwrapped.task == task
+    obs, _ = env.reset(seed=5)
+    assert obs["task"] == task and obs in env.observation_space
+    env.close()
