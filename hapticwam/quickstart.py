@@ -16,13 +16,23 @@ from hapticwam.configs import get_profile
 from hapticwam.fileio import write_json
 
 
-def _done(out: Path, stage: str) -> dict | None:
+def _done(out: Path, stage: str, profile: str | None = None) -> dict | None:
+    """The stage's summary if it finished; with ``profile``, a stage finished on another profile
+    (or by a version that did not record one) is refused with a one-line error."""
     p = out / "stages" / f"{stage}.json"
-    return json.loads(p.read_text()) if p.exists() else None
+    if not p.exists():
+        return None
+    prev = json.loads(p.read_text())
+    if profile is not None and prev.get("profile") != profile:
+        from hapticwam.errors import WorkbenchError
+        raise WorkbenchError(f"{p}: stage {stage} ran with profile {prev.get('profile')!r}, this run uses "
+                             f"{profile!r}; use another --out or delete {out / 'stages'}")
+    return prev
 
 
-def _mark(out: Path, stage: str, summary: dict) -> None:
-    write_json(out / "stages" / f"{stage}.json", summary, indent=1, default=str)
+def _mark(out: Path, stage: str, summary: dict, profile: str | None = None) -> None:
+    write_json(out / "stages" / f"{stage}.json", {**summary, **({"profile": profile} if profile else {})},
+               indent=1, default=str)
 
 
 def _stage_tour(out: Path, cfg) -> dict:
@@ -195,7 +205,7 @@ def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[s
     for name, fn in STAGES:
         if stages is not None and name not in stages:
             continue
-        prev = _done(out, name)
+        prev = _done(out, name, cfg.name)
         if prev is not None:
             print(f"[quickstart] {name}: done earlier (delete {out / 'stages' / (name + '.json')} to redo)")
             continue
@@ -209,7 +219,7 @@ def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[s
             torch.set_num_threads(default_threads)
         summary = {"seconds": time.time() - t0, "torch_threads": threads[name], **(summary or {})}
         timings[name] = summary["seconds"]
-        _mark(out, name, summary)
+        _mark(out, name, summary, cfg.name)
         print(f"[quickstart] {name}: {summary['seconds']:.0f} s", flush=True)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     peak_children_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024

@@ -68,3 +68,19 @@ def test_locator_stage_runs_only_for_profiles_whose_model_reads_one(tmp_path, mo
                     "steps": tl.locator_train_config("standard").steps}
     names = [n for n, _ in qs.STAGES]
     assert names.index("validate") < names.index("locator") < names.index("teacher")
+
+
+def test_stage_marks_record_the_profile_and_another_profile_is_refused(tmp_path, monkeypatch):
+    import pytest
+    from hapticwam.errors import WorkbenchError
+    seen = []
+    monkeypatch.setattr(qs, "STAGES", _fake_stages(seen))
+    assert qs.quickstart(tmp_path, "ci", stages=["collect"]) == 0
+    assert json.loads((tmp_path / "stages" / "collect.json").read_text())["profile"] == "ci"
+    with pytest.raises(WorkbenchError, match="stage collect ran with profile 'ci', this run uses 'quick'"):
+        qs.quickstart(tmp_path, "quick")
+    assert seen == [("collect", 1)]                                  # nothing ran on the wrong profile
+    # a mark from before profiles were recorded is refused too (its profile is unknown)
+    (tmp_path / "stages" / "collect.json").write_text(json.dumps({"seconds": 1.0}))
+    with pytest.raises(WorkbenchError, match="profile None"):
+        qs.quickstart(tmp_path, "ci")
