@@ -266,5 +266,6 @@ PROFILES = {"ci": _ci, "quick": _quick, "standard": _standard, "paper": _paper}
 
 def get_profile(name: str) -> ExperimentConfig:
     if name not in PROFILES:
-        raise ValueError(f"unknown profile {name!r}; expected one of {sorted(PROFILES)}")
+        from hapticwam.errors import UsageError
+        raise UsageError(f"unknown profile {name!r}; expected one of {sorted(PROFILES)}")
     return PROFILES[name]()

@@ -96,3 +96,23 @@ def test_seed_ranges():
     for bad in ("120-101", "", "1-", "a"):
         with pytest.raises(cli.UsageError, match="--seeds"):
             cli._seed_range(bad)
+
+
+def test_library_errors_for_profiles_and_unevaluable_kinds_are_workbench_errors(tmp_path):
+    import pytest
+    from hapticwam.configs import get_profile
+    from hapticwam.errors import WorkbenchError
+    from hapticwam.eval.protocol import eval_config, load_eval_policies
+    from hapticwam.train.checkpoint import CheckpointError
+    with pytest.raises(WorkbenchError, match="unknown profile 'nope'"):
+        get_profile("nope")
+    with pytest.raises(CheckpointError, match="cannot be evaluated"):
+        load_eval_policies("b", CKPTS / "backbone", ["intact"], eval_config("ci"))
+
+
+def test_train_locator_bad_arguments(tmp_path, capsys):
+    from hapticwam.cli import main
+    assert main(["train-locator", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "l")]) == 2
+    assert "no manifest" in capsys.readouterr().err
+    assert main(["train-locator", "--data", str(DATA), "--out", str(tmp_path / "l"), "--profile", "nope"]) == 2
+    assert "unknown profile" in capsys.readouterr().err

@@ -231,8 +231,9 @@ def load_eval_policies(name: str, ckpt_dir, conditions: Sequence[str], cfg: Eval
     if kind not in HAPTICWAM_KINDS:
         from hapticwam.policy.base import LOADERS, load_any_policy
         if kind not in LOADERS:
-            raise ValueError(f"{ckpt_dir}: a {kind!r} checkpoint cannot be evaluated; expected one of "
-                             f"{tuple(LOADERS)}")
+            from hapticwam.train.checkpoint import CheckpointError
+            raise CheckpointError(f"{ckpt_dir}: a {kind!r} checkpoint cannot be evaluated; expected one of "
+                                  f"{tuple(LOADERS)}")
         if "intact" not in conditions:
             return {}
         pol = load_any_policy(ckpt_dir)
