@@ -13,7 +13,15 @@ Seeds: nominal demonstration ``i`` of a run with base seed ``S`` uses start seed
 ``1000 + S + i``, deliberate failure ``j`` uses ``5000 + S + j`` (alternating over- and
 under-grasp), so demonstrations never share starts with the evaluation seeds 101-120.
 A start whose simulation diverges (MuJoCo's bad-acceleration warning; rare contact
-blow-ups) is replaced by ``seed + 20000 k``; the episode's meta records ``replaces_seed``.
+blow-ups), or where the executor's protective stop fired, is replaced by ``seed + 20000 k``; the
+episode's meta records ``replaces_seed``.
+
+Named outcomes of :func:`record_episode`'s meta (the same for expert, rollout and evaluation
+episodes): ``sim_unstable`` (always there; when true, ``sim_unstable_time`` says when the physics
+diverged: the env stopped the episode there, at the last finite state), and, only when the
+protective stop fired, ``outcome["protective_stop"] = True`` with ``outcome["stop_time"]`` (s) and
+``outcome["stop_reason"]`` (e.g. ``"force 212.3 N > 150 N"``).  An episode where neither happened
+carries none of the optional keys, so its meta is what it was before the stop existed.
 """
 from __future__ import annotations
 
@@ -95,13 +103,14 @@ def record_episode(env, seed: int, kind: str = "nominal", failure_mode: str | No
         "tactile_grid": [int(x) for x in env.cfg.tactile_grid],
         "rgb_size": [int(x) for x in env.cfg.rgb_size],
         "duration": float(env.time),
-        "outcome": {k: (bool(v) if isinstance(v, (bool, np.bool_)) else v)
-                    for k, v in outcome.to_dict().items()},
+        "outcome": {**{k: (bool(v) if isinstance(v, (bool, np.bool_)) else v)
+                       for k, v in outcome.to_dict().items()}, **env.safety_outcome()},
         "hidden": env.hidden.to_dict(),
         "streams_present": sorted({k.split("/")[0] for k in arrays}),
         "source": source,
         "tracking_error_mm": {"mean": float(te.mean() * 1000), "max": float(te.max() * 1000)},
         "sim_unstable": bool(env.unstable),
+        **({"sim_unstable_time": float(env.unstable_time)} if env.unstable_time is not None else {}),
         **extra,
     }
     return arrays, meta
@@ -116,14 +125,16 @@ def _run_job(args) -> dict:
     env = _ENVS.get(job.task)
     if env is None:
         env = _ENVS[job.task] = make_env(job.task, SimConfig(**sim_cfg), record=True)
-    # a start whose simulation diverges (rare: contact blow-ups) is replaced, deterministically
+    # a start whose simulation diverges (rare: contact blow-ups) or where the protective stop fired
+    # is no demonstration: it is replaced, deterministically
     for k in range(MAX_REPLACEMENTS + 1):
         seed = job.seed + k * REPLACE_SEED_STEP
         arrays, meta = record_episode(env, seed, job.kind, job.failure_mode)
-        if not meta["sim_unstable"]:
+        if not (meta["sim_unstable"] or meta["outcome"].get("protective_stop")):
             break
     else:
-        raise RuntimeError(f"collect: episode {job.name}: the simulation diverged on {MAX_REPLACEMENTS + 1} starts")
+        raise RuntimeError(f"collect: episode {job.name}: the simulation diverged or the protective stop fired "
+                           f"on {MAX_REPLACEMENTS + 1} starts")
     if k:
         meta["replaces_seed"] = job.seed
     return write_episode(out_dir, job.name, arrays, meta)

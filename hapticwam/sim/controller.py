@@ -13,6 +13,10 @@ one executor, so safety guards and timing are identical across models.
 * The gripper aperture command is rate limited (Robotiq-like closing speed).
 * Tactile safety guard: when the measured pinch force exceeds ``guard_force_n`` the
   guard trips and either opens the gripper or halts the arm (``guard_action``).
+* Protective stop (:class:`ProtectiveStop`, like a UR controller's): when the arm-side wrench
+  estimate at the TCP exceeds a force or torque limit the arm stops where it is (the joint
+  servos hold the measured joint angles of that tick), every later action's pose delta and
+  aperture are ignored and the gripper command holds; it stays stopped until the next reset.
 """
 from __future__ import annotations
 
@@ -109,6 +113,61 @@ class IK:
         return q, float(np.linalg.norm(pos - p))
 
 
+@dataclass(frozen=True)
+class ProtectiveStop:
+    """Limits of the protective stop on the arm-side wrench estimate at the TCP
+    (:class:`hapticwam.sim.wrench.ArmWrenchEstimator`: world frame, filtered, saturating).
+
+    The stop fires when the force norm ``|(fx, fy, fz)|`` exceeds ``force_n`` (N), or the torque
+    norm ``|(tx, ty, tz)|`` exceeds ``torque_nm`` (N m), on every controller tick for ``persist_s``
+    (a non-finite estimate stops at once); ``enabled=False`` turns it off.
+
+    Measured (seeds 1000-1004 nominal and 5000-5001 failures of every task, the ``ci`` / ``quick``
+    rig, which share ``SimConfig()``; 14 s cap; 20 stable episodes): the scripted expert's estimate
+    peaked at 34.1 N (waffles 1004) and 7.0 N m.  The estimate also reads inertia in free space
+    (its joint acceleration is a filtered finite difference): 122 N / 26 N m under bang-bang
+    translation at the executor's maximum step, 206 N / 49 N m under bang-bang rotation, but above
+    200 N / 50 N m for at most 5 ticks in a row unless a random policy flails at a singular
+    configuration.  Pushing the fingertips into the table reads 500-950 N for as long as it pushes.
+    Hence 200 N (about 6x the expert's peak) and 50 N m (7x) held for 0.1 s.
+    """
+    force_n: float = 200.0
+    torque_nm: float = 50.0
+    persist_s: float = 0.1
+    enabled: bool = True
+
+    def __post_init__(self):
+        if not (self.force_n > 0 and self.torque_nm > 0 and self.persist_s >= 0):
+            raise ValueError(f"ProtectiveStop: force_n and torque_nm must be > 0 and persist_s >= 0, got "
+                             f"{self.force_n} N, {self.torque_nm} N m, {self.persist_s} s")
+
+    def over(self, wrench: np.ndarray) -> str | None:
+        """Which limit ``wrench`` (6,) exceeds (``"force 212.3 N > 200 N"``), or None."""
+        if not self.enabled:
+            return None
+        w = np.asarray(wrench, dtype=float)
+        f = float(np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
+        tq = float(np.sqrt(w[3] * w[3] + w[4] * w[4] + w[5] * w[5]))
+        if not np.isfinite(f) or f > self.force_n:
+            return f"force {f:.1f} N > {self.force_n:g} N"
+        if not np.isfinite(tq) or tq > self.torque_nm:
+            return f"torque {tq:.2f} N m > {self.torque_nm:g} N m"
+        return None
+
+
+@dataclass
+class StopState:
+    fired: bool = False
+    time: float = float("nan")
+    reason: str = ""
+
+    def outcome(self) -> dict:
+        """The trial outcome's keys for the stop: empty unless it fired."""
+        if not self.fired:
+            return {}
+        return {"protective_stop": True, "stop_time": float(self.time), "stop_reason": self.reason}
+
+
 @dataclass
 class GuardState:
     tripped: bool = False
@@ -119,8 +178,9 @@ class GuardState:
 class Executor:
     """Holds the pose/aperture targets and turns them into actuator commands."""
 
-    def __init__(self, scene: Scene, cfg: SimConfig):
+    def __init__(self, scene: Scene, cfg: SimConfig, protective_stop: ProtectiveStop | None = None):
         self.scene, self.cfg = scene, cfg
+        self.protective_stop = protective_stop or ProtectiveStop()
         self.ik = IK(scene)
         self.reset(np.zeros(6), schema.GRIPPER_MAX)
 
@@ -136,6 +196,8 @@ class Executor:
         self.aperture_target = float(aperture)
         self.aperture_cmd = float(aperture)
         self.guard = GuardState()
+        self.stop = StopState()
+        self._over_since = None       # time the wrench estimate went over a stop limit
         self.ik_residual = 0.0
 
     @property
@@ -161,6 +223,8 @@ class Executor:
         if n > MAX_STEP_ROT:
             drot = drot * (MAX_STEP_ROT / n)
         # start the new segment from where the interpolation is now
+        if self.stop.fired:                     # protective stop: hold, ignore every later action
+            return
         self.pos_from, self.R_from = self._interp(t)
         self.t_from = t
         if self.guard.tripped and self.cfg.guard_action == "halt":
@@ -175,12 +239,28 @@ class Executor:
         return self.pos_from + s * (self.pos_to - self.pos_from), slerp_mat(self.R_from, self.R_to, s)
 
     # --- 125 Hz tick ----------------------------------------------------------------
-    def control_tick(self, data: mujoco.MjData, t: float, pinch_force: float) -> None:
-        """Write actuator commands for time ``t`` given the latest measured pinch force (N)."""
+    def control_tick(self, data: mujoco.MjData, t: float, pinch_force: float,
+                     wrench: np.ndarray | None = None) -> None:
+        """Write actuator commands for time ``t`` given the latest measured pinch force (N) and
+        the wrench estimate at the TCP (6,; None: no protective stop check this tick)."""
         s = self.scene
         self.guard.peak_force = max(self.guard.peak_force, pinch_force)
         if not self.guard.tripped and pinch_force > self.cfg.guard_force_n:
             self.guard.tripped, self.guard.trip_time = True, t
+        if not self.stop.fired and wrench is not None:
+            why = self.protective_stop.over(wrench)
+            if why is None:
+                self._over_since = None
+            else:
+                if self._over_since is None:
+                    self._over_since = t
+                held = t - self._over_since
+                if held >= self.protective_stop.persist_s - 1e-9 or not np.all(np.isfinite(wrench)):
+                    self._protective_stop(data, t, f"{why} for {held:.3f} s")
+        if self.stop.fired:
+            data.ctrl[s.arm_actuators] = self.q_des
+            data.ctrl[s.gripper_actuator] = self.aperture_cmd
+            return
         pos, R = self._interp(t)
         q_new, self.ik_residual = self.ik.solve(pos, R, self.q_des)
         # joint speed limit: an IK jump (e.g. a policy commanding a pose near a singularity)
@@ -195,6 +275,17 @@ class Executor:
         step = GRIPPER_SPEED * CONTROL_DT
         self.aperture_cmd += float(np.clip(target - self.aperture_cmd, -step, step))
         data.ctrl[s.gripper_actuator] = self.aperture_cmd
+
+    def _protective_stop(self, data: mujoco.MjData, t: float, why: str) -> None:
+        """Stop where the arm is: servo targets = the measured joint angles, the pose target = their
+        forward kinematics (what ``ee_target`` reports from now on), the gripper command frozen."""
+        self.stop = StopState(True, float(t), why)
+        self.q_des = data.qpos[self.scene.arm_qpos].copy()
+        pos, R = self.ik.fk(self.q_des)
+        self.pos_from, self.pos_to, self.R_from, self.R_to = pos, pos.copy(), R, R.copy()
+        self.t_from = t
+        self.aperture_target = self.aperture_cmd
+        self.ik_residual = 0.0
 
     def tracking_error(self, data: mujoco.MjData, t: float) -> float:
         """Distance (m) between the interpolated TCP target and the actual TCP."""

@@ -20,6 +20,15 @@ Observations (dict):
   ``object_pos`` float32 (3,), ``object_quat`` float32 (4,), the hidden physics' ``min_grip_n`` and
   ``crush_n`` (N)
 
+Safety (the same for every policy): the executor's tactile pinch guard, and its protective stop
+(:class:`hapticwam.sim.controller.ProtectiveStop`, passed as ``protective_stop``): when the wrench
+estimate at the TCP exceeds its limits the arm holds where it is, later actions are ignored, and
+``step`` returns ``terminated=True`` (``info["protective_stop"]``; the outcome's keys in
+:meth:`HapticEnv.safety_outcome`).  A simulation instability (MuJoCo's "Nan, Inf or huge value"
+warnings, or a non-finite ``qpos`` / ``qvel``) stops the physics clock at once: the rig is put back
+to the state of the last controller tick (never the reset state MuJoCo jumps to, never a NaN),
+``step`` returns ``terminated=True`` with ``info["sim_unstable"]`` and every later ``step`` is a no-op.
+
 With ``record=True`` every stream is kept and :meth:`HapticEnv.episode_arrays` returns
 them in the dataset format of :mod:`hapticwam.data.schema`.
 
@@ -41,7 +50,7 @@ from hapticwam.data import schema
 from hapticwam.sim import tactile as tactile_mod
 from hapticwam.sim import tasks as tasks_mod
 from hapticwam.sim import ur3
-from hapticwam.sim.controller import Executor, mat_to_quat
+from hapticwam.sim.controller import Executor, ProtectiveStop, mat_to_quat
 from hapticwam.sim.scene import CAMERA_NAME, build_scene
 from hapticwam.sim.wrench import ArmWrenchEstimator
 
@@ -90,14 +99,14 @@ class HapticEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": schema.RATES["rgb"]}
 
     def __init__(self, task: str, cfg: SimConfig | None = None, record: bool = False,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, protective_stop: ProtectiveStop | None = None):
         if task not in schema.TASKS:
             raise ValueError(f"make_env: unknown task {task!r}; expected one of {schema.TASKS}")
         self.task, self.cfg, self.record = task, cfg or SimConfig(), record
         self.scene = build_scene(task, self.cfg)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
-        self.executor = Executor(self.scene, self.cfg)
+        self.executor = Executor(self.scene, self.cfg, protective_stop)
         self.wrench = ArmWrenchEstimator(self.scene, self.cfg.wrench_noise_std, self.cfg.wrench_filter_hz)
         self.tactile = tactile_mod.TactileSensor(self.model, ("left", "right"), tuple(self.cfg.tactile_grid),
                                                  noise_std=self.cfg.tactile_noise_std, bias=self.cfg.tactile_bias)
@@ -165,19 +174,24 @@ class HapticEnv(gymnasium.Env):
         self.pinch_measured = 0.0
         self.streams = _Streams() if self.record else None
         self.tracking_errors = []
+        self.unstable_time = None      # physics time (s) of a detected instability
+        self._good = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.ctrl.copy(), d.time)
         self._advance(0)   # log t = 0 samples (controller tick, tactile, rgb)
         return self._obs(), self._info()
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         t = self.time
+        if self.unstable_time is not None:       # the physics clock stopped at the instability
+            return self._obs(), 0.0, True, False, self._info()
         self.executor.set_action(a, t)
         self.prev_action = a.astype(np.float32)
         if self.streams is not None:
             self.streams.add("action", t, value=a.astype(np.float32))
         self._advance(STEPS_PER_ACTION)
-        truncated = self.time >= self.cfg.episode_seconds - 1e-9
-        return self._obs(), 0.0, False, truncated, self._info()
+        terminated = self.unstable_time is not None or self.executor.stop.fired
+        truncated = not terminated and self.time >= self.cfg.episode_seconds - 1e-9
+        return self._obs(), 0.0, terminated, truncated, self._info()
 
     def close(self):
         if self.renderer is not None:
@@ -191,13 +205,15 @@ class HapticEnv(gymnasium.Env):
     def outcome(self) -> tasks_mod.Outcome:
         return self.monitor.finish(self.data)
 
+    def safety_outcome(self) -> dict:
+        """The outcome keys of the executor's protective stop (``protective_stop``, ``stop_time``,
+        ``stop_reason``), only when it fired this episode: ``{}`` otherwise."""
+        return self.executor.stop.outcome()
+
     @property
     def unstable(self) -> bool:
-        """Whether MuJoCo flagged a diverged state in this episode (it then resets the data)."""
-        w = self.data.warning
-        return any(w[int(k)].number > 0 for k in (mujoco.mjtWarning.mjWARN_BADQACC,
-                                                   mujoco.mjtWarning.mjWARN_BADQVEL,
-                                                   mujoco.mjtWarning.mjWARN_BADQPOS))
+        """Whether the simulation diverged in this episode (MuJoCo's warning, or a non-finite state)."""
+        return self.unstable_time is not None or _mujoco_unstable(self.data)
 
     # --- the physics clock -------------------------------------------------------------
     def _advance(self, n_steps: int) -> None:
@@ -211,24 +227,45 @@ class HapticEnv(gymnasium.Env):
                 t = self.step_count * dt
                 if self.step_count % STEPS_PER_TICK == 0:
                     self._control_tick(t)
+                    if self.unstable_time is not None:
+                        return
                 if t >= self.next_tactile - 1e-9:
                     self._tactile_tick(t)
                     self.next_tactile += 1.0 / schema.RATES["tactile"]
                 if self.renderer is not None and t >= self.next_rgb - 1e-9:
                     self._rgb_tick(t)
                     self.next_rgb += 1.0 / schema.RATES["rgb"]
-            if n_steps == 0:
+            if n_steps == 0 or self.unstable_time is not None:
                 return
             mujoco.mj_step(m, d)
+            if _mujoco_unstable(d):
+                self._diverged((self.step_count + 1) * dt)
+                return
             self.step_count += 1
+
+    def _diverged(self, t: float) -> None:
+        """The physics diverged at time ``t``: MuJoCo has reset the data (or left NaN); put the rig
+        back to the last controller tick's state and stop the clock there."""
+        m, d = self.model, self.data
+        self.unstable_time = float(t)
+        qpos, qvel, act, ctrl, t_good = self._good
+        d.qpos[:], d.qvel[:], d.act[:], d.ctrl[:] = qpos, qvel, act, ctrl
+        d.time = t_good
+        d.qacc_warmstart[:] = 0.0
+        mujoco.mj_forward(m, d)
+        self.step_count = int(round(t_good / schema.PHYSICS_DT))
 
     def _control_tick(self, t: float) -> None:
         d, s = self.data, self.scene
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+            self._diverged(t)
+            return
         ctrl_dt = STEPS_PER_TICK * schema.PHYSICS_DT
         self.monitor.tick(d, t, ctrl_dt)
         w = self.wrench.update(d, ctrl_dt).astype(np.float32)
         self.wrench_hist.append(w)
-        self.executor.control_tick(d, t, self.pinch_measured)
+        self.executor.control_tick(d, t, self.pinch_measured, w)
+        self._good = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.ctrl.copy(), d.time)
         self.tracking_errors.append(self.executor.tracking_error(d, t))
         if self.streams is not None:
             ee_pos = d.site_xpos[s.tcp_site].copy()
@@ -297,7 +334,8 @@ class HapticEnv(gymnasium.Env):
 
     def _info(self) -> dict:
         return {"t": self.time, "guard_tripped": self.executor.guard.tripped, "seed": self.seed,
-                "ik_residual": self.executor.ik_residual}
+                "ik_residual": self.executor.ik_residual, "protective_stop": self.executor.stop.fired,
+                "sim_unstable": self.unstable_time is not None}
 
     def privileged(self) -> dict:
         """State the scripted expert may use (never given to a learned policy)."""
@@ -352,6 +390,17 @@ def _spaces(cfg: SimConfig, privileged: bool = False):
     return act, obs
 
 
+_BAD_STATE_WARNINGS = tuple(int(k) for k in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                              mujoco.mjtWarning.mjWARN_BADQPOS))
+
+
+def _mujoco_unstable(d: mujoco.MjData) -> bool:
+    """MuJoCo flagged a diverged state ("Nan, Inf or huge value in QACC/QVEL/QPOS")."""
+    w = d.warning
+    return w[_BAD_STATE_WARNINGS[0]].number > 0 or w[_BAD_STATE_WARNINGS[1]].number > 0 \
+        or w[_BAD_STATE_WARNINGS[2]].number > 0
+
+
 def _accepts_seed(fn) -> bool:
     import inspect
     try:
@@ -360,7 +409,9 @@ def _accepts_seed(fn) -> bool:
         return False
 
 
-def make_env(task: str, cfg: SimConfig | None = None, record: bool = False) -> HapticEnv:
-    """The rig for ``task`` ("waffles", "carton" or "egg"), a ``gymnasium.Env``."""
-    return HapticEnv(task, cfg, record=record)
+def make_env(task: str, cfg: SimConfig | None = None, record: bool = False,
+             protective_stop: ProtectiveStop | None = None) -> HapticEnv:
+    """The rig for ``task`` ("waffles", "carton" or "egg"), a ``gymnasium.Env``; ``protective_stop``:
+    the executor's wrist-wrench limits (default :class:`ProtectiveStop`'s)."""
+    return HapticEnv(task, cfg, record=record, protective_stop=protective_stop)
 
