@@ -110,11 +110,17 @@ class ModelConfig:
     # a frozen, separately pretrained object locator (hapticwam.models.locator) whose estimate of
     # the object's position from the scene image enters the proprio frame (beyond the paper)
     object_locator: bool = False
+    # robot state, previous chunk (and the locator's estimate) as this many extra cross-attention
+    # context tokens beside the task text: a global path to every token of every block (beyond the
+    # paper, which reads them only through the HHT proprio frame); 0: off
+    state_tokens: int = 0
 
     def __post_init__(self):
         _check(self.action_repr in ("residual", "delta", "target"),
                f"ModelConfig.action_repr must be 'residual', 'delta' or 'target', got {self.action_repr!r}")
         _check(self.lora_rank >= 1, f"ModelConfig.lora_rank must be >= 1, got {self.lora_rank}")
+        _check(isinstance(self.state_tokens, int) and self.state_tokens >= 0,
+               f"ModelConfig.state_tokens must be an integer >= 0, got {self.state_tokens!r}")
         _check(0.0 <= self.nu <= 1.0, f"ModelConfig.nu must be in [0, 1], got {self.nu}")
         _check(self.n_candidates >= 1 and self.flow_steps >= 1, "ModelConfig.n_candidates and flow_steps must be >= 1")
 

@@ -69,6 +69,7 @@ MECH_GRID = (36, 48)              # (H, W) the mechanics encoder E_X expects
 GEL_SIZE = L.RGB_SIZE             # gel images are resized to the VAE's 64 x 64 input
 N_GEN = L.N_VIDEO + L.N_CONTACT + L.N_ACTION   # generated frames (10)
 TACTILE_KEYS = ("gel", "fields", "fields_prev", "contact_state")
+PREV_ROWS = 16                    # rows of the previous executed chunk in every observation
 LOSS_TERMS = ("l_act", "l_vid", "l_con", "l_w", "l_evt", "l_band", "l_acc", "l_sigma")
 
 
@@ -237,6 +238,12 @@ class HapticWAM(nn.Module):
         self.hht = HapticTokenizer(self.hht_norm, tactile=not student, hidden=cfg.hht_width,
                                    wrench_dim=cfg.hht_width, mech_width=cfg.hht_width,
                                    extra_dim=LOCATOR_DIM if cfg.object_locator else 0)
+        # state context tokens (ModelConfig.state_tokens): [robot state, previous chunk, locator] -> n tokens
+        n_ctx_in = schema.ROBOT_STATE_DIM + PREV_ROWS * schema.ACTION_DIM + (LOCATOR_DIM if cfg.object_locator else 0)
+        self.state_ctx = (nn.Sequential(nn.Linear(n_ctx_in, 2 * cfg.hht_width), nn.GELU(),
+                                        nn.Linear(2 * cfg.hht_width, cfg.state_tokens * self.cfg.text_dim))
+                          if cfg.state_tokens else None)
+        self.state_ctx_norm = nn.LayerNorm(self.cfg.text_dim) if cfg.state_tokens else None
         self.acc = ACC(tokens_per_frame=T, depth=dit.depth, vis_dim=self.patch ** 2 * L.LATENT_C,
                        wrench_dim=cfg.hht_width, hidden=cfg.acc_hidden, tactile=not student,
                        norm=self.hht_norm)
@@ -328,8 +335,16 @@ class HapticWAM(nn.Module):
                                               batch["robot_state"][:, :3])             # (B, 6)
         hht = self.hht(rgb0, batch["robot_state"].float(), batch["wrench_hist"].float(), prev_chunk,
                        gel_lat, fields, state, extra)
-        return ObsEncoding(hht.obs_frames(), hht.wrench_vec, change, prev_chunk,
-                           self.text_embedding(batch["task_id"]).to(rgb0.device))
+        text = self.text_embedding(batch["task_id"]).to(rgb0.device)                     # (B, L, text_dim)
+        if self.state_ctx is not None:
+            pr = self.hht.proprio
+            parts = [(batch["robot_state"].float() - pr.robot_offset) / pr.robot_scale, pr.normalize_chunk(prev_chunk)]
+            if extra is not None:
+                parts.append(extra.float())
+            ctx = self.state_ctx(torch.cat(parts, 1).clamp(-10.0, 10.0))
+            ctx = self.state_ctx_norm(ctx.view(ctx.shape[0], self.cfg.state_tokens, -1))  # (B, n, text_dim)
+            text = torch.cat([text, ctx.to(text.dtype)], 1)
+        return ObsEncoding(hht.obs_frames(), hht.wrench_vec, change, prev_chunk, text)
 
     def patch_tokens(self, obs_frames: torch.Tensor) -> torch.Tensor:
         """ACC's conditioning tokens: observation latents cut into the backbone's patches,

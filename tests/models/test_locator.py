@@ -107,3 +107,31 @@ def test_student_from_teacher_copies_the_locator():
     s = student_from_teacher(t)
     torch.testing.assert_close(s.locator.pos_mean, t.locator.pos_mean)
     torch.testing.assert_close(s.locator.conv[0].weight, t.locator.conv[0].weight)
+
+
+def test_state_tokens_extend_the_text_context_and_reach_the_actions():
+    from hapticwam.models.wam import HapticWAM, obs_to_batch, student_from_teacher
+    from tests.models.test_wam import CFG, tiny_backbone
+    vae, dit = tiny_backbone()
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(CFG, object_locator=True, state_tokens=2)
+    t = HapticWAM(cfg, student=False, vae=vae, dit=dit)
+    s = student_from_teacher(t)
+    assert s.state_ctx is not None and all(p.requires_grad for p in s.state_ctx.parameters())
+    rng = np.random.default_rng(0)
+    obs = {"rgb": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), "robot_state": rng.normal(size=16).astype(np.float32),
+           "wrench_hist": np.zeros((32, 6), np.float32), "prev_chunk": np.zeros((16, 7), np.float32), "task": "egg"}
+    b = obs_to_batch([obs])
+    enc = s.encode_observation({k: torch.as_tensor(v) if isinstance(v, np.ndarray) else v for k, v in b.items()})
+    assert enc.text.shape[1] == s.text_embedding(torch.tensor([2])).shape[1] + 2
+    g = lambda: torch.Generator().manual_seed(1)   # noqa: E731
+    a = s.sample(b, n_candidates=2, n_steps=2, generator=g()).actions
+    b2 = obs_to_batch([{**obs, "robot_state": obs["robot_state"] + 1.0}])
+    with torch.no_grad():
+        s.hht.proprio.state_mlp[0].weight.zero_()          # the proprio frame no longer sees the state:
+        s.hht.proprio.state_mlp[0].bias.zero_()
+        a0 = s.sample(b, n_candidates=2, n_steps=2, generator=g()).actions
+        a1 = s.sample(b2, n_candidates=2, n_steps=2, generator=g()).actions
+    assert not torch.allclose(a0, a1)                      # the context tokens still carry it
+    with pytest.raises(ValueError, match="state_tokens"):
+        dataclasses.replace(CFG, state_tokens=-1)
