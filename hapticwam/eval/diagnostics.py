@@ -6,6 +6,10 @@
 * :func:`expert_path_distance` -- the TCP's distance from the scripted expert's TCP path from the
   same start, at every action tick (time-aligned), with its mean over the episode and the time
   at which it first exceeds 5 cm;
+* :func:`grasp_attempt` -- where the policy tried to grasp: the TCP when the gripper first closes
+  by more than 1 cm from its widest opening so far, against the object's start position (a
+  policy that ignores the object closes at one spot whatever the start: the ladder's
+  *tracking* slope of grasp points on object positions is then ~0; the expert's is ~1);
 * :class:`ExpertReferences` -- the expert's trace per (task, seed), computed once on a private,
   non-rendering rig and cached as ``<dir>/<task>__<seed>__<cap>s.npz``.
 """
@@ -51,6 +55,37 @@ def expert_path_distance(arrays: dict, trace: dict) -> dict:
     return {"t": t_e.round(3).tolist(), "dist_mm": (1e3 * d).round(2).tolist(),
             "mean_mm": float(1e3 * d.mean()), "max_mm": float(1e3 * d.max()),
             "diverge_t": float(t_e[over[0]]) if over.size else None}
+
+
+CLOSE_START_M = 0.01
+
+
+def grasp_attempt(arrays: dict) -> dict | None:
+    """``{"t", "tcp", "object", "err_mm", "err_xy_mm"}`` at the first closing of the gripper (the
+    measured aperture 1 cm below its running maximum), or None if it never closes."""
+    ap = np.asarray(arrays["robot/gripper"], np.float64).reshape(-1)
+    if ap.size == 0:
+        return None
+    closing = np.flatnonzero(ap < np.maximum.accumulate(ap) - CLOSE_START_M)
+    if not closing.size:
+        return None
+    i = int(closing[0])
+    tcp = np.asarray(arrays["robot/ee_pos"][i], np.float64)
+    obj = np.asarray(arrays["object/pos"][0], np.float64)
+    return {"t": float(arrays["robot/t"][i]), "tcp": tcp.round(5).tolist(), "object": obj.round(5).tolist(),
+            "err_mm": float(1e3 * np.linalg.norm(tcp - obj)), "err_xy_mm": float(1e3 * np.linalg.norm(tcp[:2] - obj[:2]))}
+
+
+def tracking_slope(grasp_xy: np.ndarray, object_xy: np.ndarray) -> float | None:
+    """Least-squares slope of grasp points on object start positions (both ``(N, 2)``, pooled over
+    x and y after removing each axis' mean): ~1 when a policy follows the object, ~0 when it
+    closes at one spot whatever the start; None with fewer than 3 attempts."""
+    g, o = np.asarray(grasp_xy, np.float64), np.asarray(object_xy, np.float64)
+    if len(g) < 3:
+        return None
+    g, o = g - g.mean(0), o - o.mean(0)
+    den = float((o * o).sum())
+    return float((g * o).sum() / den) if den > 0 else None
 
 
 class ExpertReferences(ExpertTraces):

@@ -42,7 +42,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from hapticwam.data import schema
-from hapticwam.eval.diagnostics import PHASES
+from hapticwam.eval.diagnostics import PHASES, tracking_slope
 from hapticwam.fileio import write_json, write_text
 
 RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1, "BC on privileged state"),
@@ -52,7 +52,8 @@ RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1,
 RUNG_OF = {name: (i, desc) for name, i, desc in RUNGS}
 LADDER_SEEDS = tuple(range(101, 121))
 COLUMNS = ("rung", "model", "task", "n", "placed", "success_rate", "ci_low", "ci_high", "expert_placed",
-           *(f"reached_{p}" for p in PHASES[1:]), "expert_dist_mm", "input_flags", "flagged_trials")
+           *(f"reached_{p}" for p in PHASES[1:]), "expert_dist_mm", "grasp_err_mm", "tracking",
+           "input_flags", "flagged_trials")
 
 
 DEFAULT_RUNGS = ("replay", "bc_state", "bc_image", "bc_locator")
@@ -108,6 +109,9 @@ def ladder_table(rows: list[dict], experts: Mapping | None = None) -> list[dict]
                 for p in PHASES[1:PHASES.index(ph) + 1] if ph in PHASES else ():
                     reach[p] += 1
             d = [r["expert_dist_mm"] for r in sel if r.get("expert_dist_mm") is not None]
+            ga = [r["grasp"] for r in sel if isinstance(r.get("grasp"), dict)]
+            slope = tracking_slope(np.array([g["tcp"][:2] for g in ga]).reshape(-1, 2),
+                                   np.array([g["object"][:2] for g in ga]).reshape(-1, 2))
             ex = None
             if experts is not None:
                 ex = sum(bool(experts.get((r["task"], int(r["seed"])), False)) for r in sel)
@@ -115,9 +119,15 @@ def ladder_table(rows: list[dict], experts: Mapping | None = None) -> list[dict]
                         "success_rate": k / n, "ci_low": lo, "ci_high": hi, "expert_placed": ex,
                         **{f"reached_{p}": reach[p] / n for p in reach},
                         "expert_dist_mm": float(np.mean(d)) if d else None,
+                        "grasp_err_mm": float(np.mean([g["err_xy_mm"] for g in ga])) if ga else None,
+                        "tracking": slope,
                         "input_flags": int(sum(int(r.get("input_flags") or 0) for r in sel)),
                         "flagged_trials": int(sum(int(r.get("input_flags") or 0) > 0 for r in sel))})
     return out
+
+
+def _num(v, spec: str) -> str:
+    return "" if v is None else format(v, spec)
 
 
 def _fmt(v) -> str:
@@ -141,17 +151,21 @@ def write_ladder_report(table: list[dict], out_dir, eval_dir) -> dict:
              "Every rung on the same closed-loop protocol and shared starts (placement success, 95 % Wilson "
              "interval). *Reached* columns: share of trials that got at least that far. *Expert dist*: mean "
              "distance (mm) of the TCP from the scripted expert's path from the same start. *Input flags*: "
-             "replans at which some model input lay beyond 5 sigma of its training scale.", "",
+             "replans at which some model input lay beyond 5 sigma of its training scale. *Grasp err*: mean "
+             "distance (mm, in the plane) of the TCP from the object's start when the gripper first closes; "
+             "*tracking*: slope of those grasp points on the objects' start positions (1: the policy follows "
+             "the object; 0: it closes at one spot whatever the start).", "",
              "| rung | model | task | placed | 95 % CI | expert placed | approached | touched | grasped | lifted | "
-             "expert dist (mm) | input flags (trials) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "expert dist (mm) | grasp err (mm) | tracking | input flags (trials) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         ex = "" if r["expert_placed"] is None else f"{r['expert_placed']}/{r['n']}"
         dist = "" if r["expert_dist_mm"] is None else f"{r['expert_dist_mm']:.0f}"
         lines.append(f"| {_fmt(r['rung'])} | {r['model']} | {r['task']} | {r['placed']}/{r['n']} "
                      f"({100 * r['success_rate']:.0f} %) | {100 * r['ci_low']:.0f}–{100 * r['ci_high']:.0f} % | {ex} | "
                      + " | ".join(f"{100 * r[f'reached_{p}']:.0f} %" for p in ("approached", "touched", "grasped", "lifted"))
-                     + f" | {dist} | {r['input_flags']} ({r['flagged_trials']}) |")
+                     + f" | {dist} | {_num(r.get('grasp_err_mm'), '.0f')} | {_num(r.get('tracking'), '.2f')}"
+                     + f" | {r['input_flags']} ({r['flagged_trials']}) |")
     lines += ["", f"![ladder](ladder.png)", "", f"Trials, records and diagnostics: `{eval_dir}`; table: `ladder.csv`.", ""]
     md = write_text(out_dir / "report.md", "\n".join(lines))
     return {"report": str(md), "csv": str(csv_path), "plot": str(png) if png else None}

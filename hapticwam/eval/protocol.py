@@ -75,7 +75,7 @@ PLAN_JSON = "evaluation.json"
 EXPERT_DIR = "expert"          # the scripted expert's trace per start (diagnostics: distance from its path)
 TRIAL_COLUMNS = ("model", "condition", "task", "seed", "order", "outcome_level", "success", "pinch_peak_n",
                  "grasp_label", "cracked", "touched", "replan_ms_median", "replans", "duration", "kind", "wall_s",
-                 "sim_unstable", "phase", "input_flags", "expert_dist_mm", "protective_stop")
+                 "sim_unstable", "phase", "input_flags", "expert_dist_mm", "grasp_err_mm", "protective_stop")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 PAPER_SEEDS = {"waffles": tuple(range(101, 121)), "carton": tuple(range(101, 121)), "egg": tuple(range(101, 111))}
@@ -316,8 +316,9 @@ def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir, e
     finally:
         env.privileged_obs = False
     wall = time.perf_counter() - t0
-    from hapticwam.eval.diagnostics import expert_path_distance, phase_reached
-    diag = {"phase": phase_reached(arrays, meta["outcome"]), "inputs": arm.monitor_summary()}
+    from hapticwam.eval.diagnostics import expert_path_distance, grasp_attempt, phase_reached
+    diag = {"phase": phase_reached(arrays, meta["outcome"]), "inputs": arm.monitor_summary(),
+            "grasp": grasp_attempt(arrays)}
     if experts is not None:
         diag["expert_path"] = expert_path_distance(arrays, experts.get(task, seed))
     meta["policy"] = arm.describe
@@ -345,6 +346,7 @@ def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir, e
                "kind": arm.kind, "wall_s": round(wall, 3), "sim_unstable": bool(meta.get("sim_unstable", False)),
                "phase": diag["phase"]["phase"], "input_flags": diag["inputs"]["n_flags"],
                "expert_dist_mm": diag.get("expert_path", {}).get("mean_mm"),
+               "grasp_err_mm": (diag["grasp"] or {}).get("err_xy_mm"), "grasp": diag["grasp"],
                "protective_stop": bool(o.get("protective_stop", False)),
                "episode_error": episode_error, "ckpt": arm.ckpt,
                "episode_seconds": float(env.cfg.episode_seconds), "outcome": o, "policy": arm.describe}

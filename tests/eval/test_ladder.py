@@ -3,6 +3,7 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hapticwam.eval.ladder import COLUMNS, ladder_table, run_ladder
@@ -31,6 +32,7 @@ def test_every_rung_runs_and_the_replay_rung_places(ladder):
     # rung 0: the expert's rows replayed from its own start place what the expert placed
     assert pooled["replay"]["placed"] == pooled["replay"]["expert_placed"] == 1
     assert pooled["replay"]["reached_placed"] == 1.0 and pooled["replay"]["expert_dist_mm"] < 1.0
+    assert pooled["replay"]["grasp_err_mm"] < 10.0          # the expert closes over the object
     for r in res["table"]:
         assert 0.0 <= r["ci_low"] <= r["success_rate"] <= r["ci_high"] <= 1.0
 
@@ -65,3 +67,17 @@ def test_table_counts_phases_cumulatively():
     assert t["egg"]["reached_approached"] == 1.0 and t["egg"]["reached_touched"] == 1.0
     assert t["egg"]["reached_grasped"] == 0.5 and t["egg"]["expert_dist_mm"] == 20.0
     assert t["egg"]["input_flags"] == 2 and t["egg"]["flagged_trials"] == 1 and t["egg"]["expert_placed"] == 2
+
+
+def test_table_reports_grasp_error_and_tracking():
+    rng = np.random.default_rng(1)
+    rows = []
+    for i in range(6):
+        obj = [0.3 + 0.01 * i, -0.14 - 0.005 * i, 0.02]
+        rows.append({"model": "follows", "task": "egg", "seed": i, "success": True, "phase": "placed",
+                     "grasp": {"tcp": [obj[0] + 0.002, obj[1], 0.03], "object": obj, "err_xy_mm": 2.0}})
+        rows.append({"model": "ignores", "task": "egg", "seed": i, "success": False, "phase": "touched",
+                     "grasp": {"tcp": [0.3, -0.12 + 0.001 * rng.normal(), 0.03], "object": obj, "err_xy_mm": 30.0}})
+    t = {r["model"]: r for r in ladder_table(rows) if r["task"] == "pooled"}
+    assert t["follows"]["tracking"] == pytest.approx(1.0, abs=1e-6) and t["follows"]["grasp_err_mm"] == 2.0
+    assert abs(t["ignores"]["tracking"]) < 0.2 and t["ignores"]["grasp_err_mm"] == 30.0

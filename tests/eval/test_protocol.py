@@ -76,7 +76,10 @@ def test_trials_csv_rows_columns_and_alternated_order(first):
     plan = json.loads((out / "evaluation.json").read_text())
     assert plan["orders"][TASK]["102"] == ["dp/intact", "student/intact"] and plan["kinds"]["dp"] == "dp"
     for r in rows:
-        assert 0 <= int(r["outcome_level"]) <= 3 and float(r["duration"]) == pytest.approx(3.0)
+        assert 0 <= int(r["outcome_level"]) <= 3
+        # an episode runs to its cap unless the protective stop or a simulation instability ends it
+        ended_early = r["protective_stop"] == "True" or r["sim_unstable"] == "True"
+        assert float(r["duration"]) <= 3.0 + 1e-6 and (ended_early or float(r["duration"]) == pytest.approx(3.0))
         assert int(r["replans"]) >= 1 and float(r["replan_ms_median"]) > 0
         assert r["success"] in ("True", "False") and r["kind"] == r["model"]
 
@@ -88,14 +91,15 @@ def test_trial_files_hold_the_episode_and_replan_records(first, ckpts):
         ep = load_episode(out / "trials" / f"{stem}.npz", validate=s["episode_error"] is None)
         assert ep.meta["source"] == "eval" and ep.meta["seed"] == s["seed"] and ep.meta["task"] == TASK
         assert ep.meta["eval"] == {"model": s["model"], "condition": "intact", "order": s["order"], "trial": stem}
-        assert ep.meta["outcome"]["level"] == s["outcome_level"] and len(ep.arrays["action/value"]) == 30
+        n_rows = 30 if not (s["protective_stop"] or s["sim_unstable"]) else len(ep.arrays["action/value"])
+        assert ep.meta["outcome"]["level"] == s["outcome_level"] and len(ep.arrays["action/value"]) == n_rows <= 30
         doc = json.loads((out / "trials" / f"{stem}.records.json").read_text())
         assert doc["trial"] == stem and doc["n_replans"] == s["replans"] and len(doc["replan_ms"]) == s["replans"]
         if s["model"] == "student":
             recs = doc["records"]
             assert len(recs) == s["replans"] and recs[0]["first"]
             played = np.concatenate([np.asarray(r["chunk"], np.float32)[:r["playback"]] for r in recs])
-            np.testing.assert_array_equal(ep.arrays["action/value"], played[:30])
+            np.testing.assert_array_equal(ep.arrays["action/value"], played[:n_rows])
             assert doc["policy"]["config"]["flow_steps"] == 2          # the ci profile's override
         else:
             assert doc["policy"]["kind"] == "dp" and len(doc["records"]) == s["replans"]
