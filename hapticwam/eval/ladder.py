@@ -84,7 +84,9 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
             from hapticwam.train.locator import LocatorTrainConfig, train_locator
             locator_dir = out_dir / "locator"
             train_locator(data_dir, locator_dir, locator_train or LocatorTrainConfig(), progress=progress)
-        train_bc(data_dir, out_dir / "bc_locator", tcfg, BCConfig(privileged=False, locator=True),
+        # no image shift: a shifted image moves the locator's estimate by centimetres while the
+        # demonstrated action stays, which teaches the head to ignore the estimate
+        train_bc(data_dir, out_dir / "bc_locator", tcfg, BCConfig(privileged=False, locator=True, crop=0),
                  progress=progress, locator_dir=locator_dir)
         ckpts["bc_locator"] = str(out_dir / "bc_locator")
     return ckpts

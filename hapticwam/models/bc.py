@@ -144,6 +144,9 @@ class BCConfig:
     aperture_deadband_m: float = 0.0
 
     def __post_init__(self):
+        if self.locator and self.crop:
+            raise ValueError(f"BCConfig.crop must be 0 with the locator (a shifted image moves its estimate "
+                             f"while the demonstrated action stays), got {self.crop}")
         if not (self.privileged or self.image or self.locator):
             raise ValueError("BCConfig: a rung needs the object pose (privileged), the image or the locator")
         if self.hidden < 1 or self.layers < 1:

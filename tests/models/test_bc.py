@@ -97,7 +97,9 @@ def test_locator_rung_reads_the_frozen_locator_with_the_task_and_tcp():
     # the task one-hot sits where the rung reads it
     np.testing.assert_array_equal(f[:, TASK_COL:TASK_COL + 3].argmax(1), [schema.TASKS.index(t) for t in b["task"]])
     torch.manual_seed(0)
-    net = BCNet(BCConfig(privileged=False, locator=True, hidden=32, layers=1), BCNorm.fit(f, np.zeros((6, 16, 7)), False))
+    with pytest.raises(ValueError, match="crop must be 0"):
+        BCConfig(privileged=False, locator=True)
+    net = BCNet(BCConfig(privileged=False, locator=True, crop=0, hidden=32, layers=1), BCNorm.fit(f, np.zeros((6, 16, 7)), False))
     assert not any(p.requires_grad for p in net.locator.parameters())
     im = rng.integers(0, 255, (6, 64, 64, 3), dtype=np.uint8)
     with pytest.raises(ValueError, match="scene image"):
