@@ -243,16 +243,17 @@ def _quick() -> ExperimentConfig:
 # 2 CPU cores in under two hours.  More demonstrations (40 nominal per task, ~1 s each), anchors
 # that cover whole demonstrations (32 per episode, up to the end: release and retreat included),
 # action frames that carry pose targets relative to the commanded pose instead of residuals
-# against the last action, 5x the quick profile's teacher updates and 2x its HID updates; and an
-# object locator pretrained on the scene images (hapticwam.models.locator): without it the
-# teachers reached one mean grasp point whatever the object's position (session 5, closed loop).
+# against the last action, 5x the quick profile's teacher updates and 2x its HID updates.
+# ModelConfig.object_locator (a pretrained object locator's estimate in the proprio frame) stays
+# off: in session 5 a standard teacher with it placed 1/60 (the shipped one without it 0/60) and
+# its grasp points still did not follow the object (tracking slope -0.02; the learning ladder).
 def _standard() -> ExperimentConfig:
     q = _quick()
     return ExperimentConfig(
         name="standard",
         collect=CollectConfig(nominal=40, failures=3, seed=0, workers=2),
         window=WindowConfig(windows_per_episode=32, anchor_tail_s=0.2),
-        model=dataclasses.replace(q.model, action_repr="target", object_locator=True),
+        model=dataclasses.replace(q.model, action_repr="target"),
         pretrain=q.pretrain,
         train=dataclasses.replace(q.train, steps=2000, warmup=100, eval_every=500, ckpt_every=250),
         distill=dataclasses.replace(q.distill, steps=400, warmup=40, eval_every=200, ckpt_every=100),

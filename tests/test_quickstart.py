@@ -58,11 +58,12 @@ def test_locator_stage_runs_only_for_profiles_whose_model_reads_one(tmp_path, mo
     cfg = qs.get_profile("ci")
     assert not cfg.model.object_locator
     assert "skipped" in qs._stage_locator(tmp_path, cfg)
-    assert qs.get_profile("standard").model.object_locator
     seen = {}
+    import dataclasses
     import hapticwam.train.locator as tl
     monkeypatch.setattr(tl, "train_locator", lambda data, out, tcfg: seen.update(data=data, out=out, steps=tcfg.steps) or {})
     std = qs.get_profile("standard")
+    std = dataclasses.replace(std, model=dataclasses.replace(std.model, object_locator=True))
     qs._stage_locator(tmp_path, std)
     assert seen == {"data": tmp_path / "dataset", "out": tmp_path / "locator",
                     "steps": tl.locator_train_config("standard").steps}

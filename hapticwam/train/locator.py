@@ -33,7 +33,7 @@ from hapticwam.train.checkpoint import (CheckpointError, load_checkpoint, read_c
                                         save_checkpoint)
 
 KIND = "locator"
-LOCATOR_STEPS = {"ci": 30, "quick": 3000, "standard": 3000, "paper": 10000}
+LOCATOR_STEPS = {"ci": 30, "quick": 4000, "standard": 4000, "paper": 10000}
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,11 @@ class LocatorTrainConfig:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     crop: int = 2                      # px of random shift
+    # train only on frames with the object at rest where it started, before any pad touches it:
+    # on every frame the gripper's own position predicts the object's once it holds it or hovers
+    # at it, and a locator trained on all frames learned that shortcut (estimates from afar no
+    # better than the mean start position)
+    at_rest_only: bool = True
     seed: int = 0
     max_episodes: int | None = None    # per split (tests)
 
@@ -63,6 +68,20 @@ def _task_ids(tasks) -> np.ndarray:
     return np.asarray([schema.TASKS.index(str(t)) for t in tasks], np.int64)
 
 
+def at_rest(samples: dict, tol_m: float = 0.005) -> np.ndarray:
+    """``(N,)`` bool: no pad in contact yet and the object within ``tol_m`` of its position at the
+    episode's first tick (episodes are told apart by ``t`` restarting)."""
+    t = np.asarray(samples["t"], np.float64)
+    first = np.flatnonzero(np.r_[True, np.diff(t) < 0])
+    idx = np.repeat(first, np.diff(np.r_[first, len(t)]))
+    pos = np.asarray(samples["object_pos"], np.float64)
+    fz = np.nan_to_num(np.asarray(samples["contact_state"], np.float64))[:, :, schema.CONTACT_STATE.index("fz")]
+    touched = np.zeros(len(t), bool)                 # per episode: once touched, no longer at rest
+    for a, b in zip(first, np.r_[first[1:], len(t)]):
+        touched[a:b] = np.maximum.accumulate(np.abs(fz[a:b]).max(1) > 0.05)
+    return (~touched) & (np.linalg.norm(pos - pos[idx], axis=1) < tol_m)
+
+
 @torch.no_grad()
 def validate_locator(loc: ObjectLocator, va: dict, batch: int = 512) -> dict:
     """Position errors (mm) of ``loc`` on samples ``va`` (keys rgb, task, object_pos, contact_state)."""
@@ -72,14 +91,23 @@ def validate_locator(loc: ObjectLocator, va: dict, batch: int = 512) -> dict:
     err = 1e3 * np.linalg.norm(pred - va["object_pos"], axis=1)
     # "before the grasp": no pad in contact yet (tactile normal force of both pads ~0)
     fz = np.nan_to_num(np.asarray(va["contact_state"], np.float64))[:, :, schema.CONTACT_STATE.index("fz")]
-    at_rest = np.abs(fz).max(1) < 0.05
+    no_contact = np.abs(fz).max(1) < 0.05
     out = {"val_samples": int(len(err)), "val_err_mm_mean": float(err.mean()),
            "val_err_mm_median": float(np.median(err)), "val_err_mm_p90": float(np.percentile(err, 90))}
-    if at_rest.any():
-        out.update({"val_err_mm_before_grasp_mean": float(err[at_rest].mean()),
-                    "val_err_mm_before_grasp_p90": float(np.percentile(err[at_rest], 90))})
+    if no_contact.any():
+        out.update({"val_err_mm_before_grasp_mean": float(err[no_contact].mean()),
+                    "val_err_mm_before_grasp_p90": float(np.percentile(err[no_contact], 90))})
     spread = va["object_pos"] - va["object_pos"].mean(0)
     out["val_label_spread_mm"] = float(1e3 * np.linalg.norm(spread, axis=1).mean())
+    # from afar (TCP > 10 cm from the object, object at rest): against the mean start position,
+    # which a locator that only follows the gripper cannot beat
+    if "robot_state" in va and "t" in va:
+        rest = at_rest(va)
+        far = rest & (np.linalg.norm(np.asarray(va["robot_state"])[:, :3] - va["object_pos"], axis=1) > 0.10)
+        if far.any():
+            base = 1e3 * np.linalg.norm(va["object_pos"][far] - va["object_pos"][rest].mean(0), axis=1)
+            out.update({"val_err_mm_far": float(err[far].mean()), "val_err_mm_far_mean_position": float(base.mean()),
+                        "val_far_samples": int(far.sum())})
     return out
 
 
@@ -105,7 +133,12 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
         va = load_samples(data_dir, "val", True, tcfg.max_episodes)
     except ValueError:
         va = None
+    if tcfg.at_rest_only:
+        keep = at_rest(tr)
+        tr = {k: v[keep] for k, v in tr.items()}
     y = np.asarray(tr["object_pos"], np.float32)
+    if not len(y):
+        raise ValueError(f"{Path(data_dir) / 'manifest.json'}: no training frames with the object at rest")
     if not np.isfinite(y).all():
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack object poses")
     loc = ObjectLocator(mcfg)

@@ -49,3 +49,16 @@ def test_profiles():
         locator_train_config("nope")
     with pytest.raises(ValueError, match="steps"):
         LocatorTrainConfig(steps=0)
+
+
+def test_at_rest_frames_stop_at_the_first_touch_or_motion_per_episode():
+    from hapticwam.train.locator import at_rest
+    n = 6
+    t = np.r_[np.arange(n) * 0.1, np.arange(n) * 0.1]                 # two episodes
+    pos = np.zeros((2 * n, 3))
+    pos[4:6, 0] = 0.02                                                 # episode 1: carried from tick 4
+    cs = np.zeros((2 * n, 2, 11))
+    cs[n + 2, 0, 2] = 1.0                                              # episode 2: a pad touches at tick 2
+    cs[:, 0, 7] = np.nan                                               # CoP NaN is harmless
+    rest = at_rest({"t": t, "object_pos": pos, "contact_state": cs})
+    assert rest.tolist() == [True] * 4 + [False] * 2 + [True, True] + [False] * 4
