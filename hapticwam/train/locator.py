@@ -33,7 +33,7 @@ from hapticwam.train.checkpoint import (CheckpointError, load_checkpoint, read_c
                                         save_checkpoint)
 
 KIND = "locator"
-LOCATOR_STEPS = {"ci": 30, "quick": 4000, "standard": 4000, "paper": 10000}
+LOCATOR_STEPS = {"ci": 30, "quick": 3000, "standard": 3000, "paper": 10000}
 
 
 @dataclass(frozen=True)
@@ -43,11 +43,12 @@ class LocatorTrainConfig:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     crop: int = 2                      # px of random shift
-    # train only on frames with the object at rest where it started, before any pad touches it:
-    # on every frame the gripper's own position predicts the object's once it holds it or hovers
-    # at it, and a locator trained on all frames learned that shortcut (estimates from afar no
-    # better than the mean start position)
-    at_rest_only: bool = True
+    # train only on frames with the object at rest where it started, before any pad touches it
+    # (the gripper's own position predicts the object's once it hovers at or holds it).  Measured
+    # (session 5, 40 demonstrations per task): from afar (TCP > 10 cm away) 13.6 mm against 14.5 mm
+    # for all frames and 25.4 mm for the mean start position, but useless near and in the grasp
+    # (80 mm before-grasp mean), so off by default
+    at_rest_only: bool = False
     seed: int = 0
     max_episodes: int | None = None    # per split (tests)
 
