@@ -114,11 +114,16 @@ class ModelConfig:
     # context tokens beside the task text: a global path to every token of every block (beyond the
     # paper, which reads them only through the HHT proprio frame); 0: off
     state_tokens: int = 0
+    # the learning ladder's WAM-on-state variant: the simulator's object position (privileged, as
+    # the BC rung 1) enters where the locator's estimate would; tells perception from learning
+    privileged_object: bool = False
 
     def __post_init__(self):
         _check(self.action_repr in ("residual", "delta", "target"),
                f"ModelConfig.action_repr must be 'residual', 'delta' or 'target', got {self.action_repr!r}")
         _check(self.lora_rank >= 1, f"ModelConfig.lora_rank must be >= 1, got {self.lora_rank}")
+        _check(not (self.object_locator and self.privileged_object),
+               "ModelConfig: object_locator and privileged_object are alternatives, not both")
         _check(isinstance(self.state_tokens, int) and self.state_tokens >= 0,
                f"ModelConfig.state_tokens must be an integer >= 0, got {self.state_tokens!r}")
         _check(0.0 <= self.nu <= 1.0, f"ModelConfig.nu must be in [0, 1], got {self.nu}")

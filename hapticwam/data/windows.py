@@ -28,6 +28,8 @@ c_slip             (C, 2) float32              slip score at a + o_j
 c_wrench           (C, 2, 6) float32           fingertip wrench (contact-state cols 0..5)
 c_arm_wrench       (C, 6) float32              wrench/est at a + o_j
 c_contact          () float32                  1 if in contact on any tactile tick in (a, a + o_1]
+object_pos         (3,) float32                object position at a (privileged: only the ladder's
+                                               WAM-on-state variant reads it; zeros without the stream)
 action_weight      () float32                  0 for failures and failed rollouts, else 1
 has_tactile        () float32                  1 if the episode recorded tactile (else the
 has_rgb            () float32                  tactile / rgb keys are zeros of the right shape)
@@ -164,6 +166,10 @@ def make_window(ep: Episode, anchor: float, cfg: WindowConfig) -> dict:
     iwj = np.maximum(tick_at(a["wrench/t"], anchor + offs), 0)
     w["c_arm_wrench"] = a["wrench/est"][iwj].astype(np.float32)
 
+    if ep.has("object"):                              # privileged: the ladder's WAM-on-state rung only
+        w["object_pos"] = a["object/pos"][max(int(tick_at(a["object/t"], anchor)), 0)].astype(np.float32)
+    else:
+        w["object_pos"] = np.zeros(3, np.float32)
     w["action_weight"] = np.float32(action_weight(m))
     w["has_tactile"] = np.float32(ep.has("tactile"))
     w["has_rgb"] = np.float32(ep.has("rgb"))

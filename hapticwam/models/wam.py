@@ -60,6 +60,7 @@ from hapticwam.models.heads import (ContactHeads, band_loss, event_loss, heteros
                                     uncertainty_reg)
 from hapticwam.models.hht import HHTNorm, HapticTokenizer
 from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
+from hapticwam.models.locator import OFFSET_SCALE_M as LOCATOR_OFFSET_M
 from hapticwam.models.locator import ObjectLocator
 from hapticwam.models.lora import apply_lora, lora_parameters
 from hapticwam.models.text import TextEncoder
@@ -70,6 +71,10 @@ GEL_SIZE = L.RGB_SIZE             # gel images are resized to the VAE's 64 x 64 
 N_GEN = L.N_VIDEO + L.N_CONTACT + L.N_ACTION   # generated frames (10)
 TACTILE_KEYS = ("gel", "fields", "fields_prev", "contact_state")
 PREV_ROWS = 16                    # rows of the previous executed chunk in every observation
+# standardisation of the privileged object position (ModelConfig.privileged_object): the start
+# region's centre and about its spread (sim.scene.START_CENTER, sim.tasks.START_JITTER)
+PRIV_OBJ_MEAN = torch.tensor([0.30, -0.14, 0.03])
+PRIV_OBJ_STD = torch.tensor([0.03, 0.03, 0.02])
 LOSS_TERMS = ("l_act", "l_vid", "l_con", "l_w", "l_evt", "l_band", "l_acc", "l_sigma")
 
 
@@ -130,7 +135,7 @@ def obs_to_batch(observations: list[dict]) -> dict:
            for k in ("rgb", "robot_state", "wrench_hist", "prev_chunk")}
     out["task_id"] = np.asarray([o["task_id"] if "task_id" in o else schema.TASKS.index(o["task"])
                                  for o in observations], np.int64)
-    for k in TACTILE_KEYS:
+    for k in TACTILE_KEYS + ("object_pos",):
         if all(k in o for o in observations):
             out[k] = np.stack([np.asarray(o[k]) for o in observations])
     return out
@@ -237,9 +242,10 @@ class HapticWAM(nn.Module):
         self.locator = ObjectLocator().requires_grad_(False) if cfg.object_locator else None
         self.hht = HapticTokenizer(self.hht_norm, tactile=not student, hidden=cfg.hht_width,
                                    wrench_dim=cfg.hht_width, mech_width=cfg.hht_width,
-                                   extra_dim=LOCATOR_DIM if cfg.object_locator else 0)
+                                   extra_dim=LOCATOR_DIM if (cfg.object_locator or cfg.privileged_object) else 0)
         # state context tokens (ModelConfig.state_tokens): [robot state, previous chunk, locator] -> n tokens
-        n_ctx_in = schema.ROBOT_STATE_DIM + PREV_ROWS * schema.ACTION_DIM + (LOCATOR_DIM if cfg.object_locator else 0)
+        n_ctx_in = (schema.ROBOT_STATE_DIM + PREV_ROWS * schema.ACTION_DIM
+                    + (LOCATOR_DIM if (cfg.object_locator or cfg.privileged_object) else 0))
         self.state_ctx = (nn.Sequential(nn.Linear(n_ctx_in, 2 * cfg.hht_width), nn.GELU(),
                                         nn.Linear(2 * cfg.hht_width, cfg.state_tokens * self.cfg.text_dim))
                           if cfg.state_tokens else None)
@@ -333,6 +339,12 @@ class HapticWAM(nn.Module):
             with torch.no_grad():
                 extra = self.locator.features(rgb[:, 0] if rgb.dim() == 5 else rgb, batch["task_id"],
                                               batch["robot_state"][:, :3])             # (B, 6)
+        elif self.cfg.privileged_object:
+            if "object_pos" not in batch:
+                raise ValueError("this HapticWAM reads the privileged object position; batch lacks object_pos")
+            pos = batch["object_pos"].float()                                        # (B, 3) m
+            extra = torch.cat([(pos - PRIV_OBJ_MEAN.to(pos)) / PRIV_OBJ_STD.to(pos),
+                               (pos - batch["robot_state"][:, :3].float()) / LOCATOR_OFFSET_M], 1)  # (B, 6)
         hht = self.hht(rgb0, batch["robot_state"].float(), batch["wrench_hist"].float(), prev_chunk,
                        gel_lat, fields, state, extra)
         text = self.text_embedding(batch["task_id"]).to(rgb0.device)                     # (B, L, text_dim)

@@ -139,6 +139,8 @@ class HapticWAMPolicy(PolicyBase):
         self.model = model.eval()
         self.cfg = cfg or PolicyConfig(n_candidates=model.cfg.n_candidates, flow_steps=model.cfg.flow_steps)
         self.kind = "student" if model.student else "teacher"
+        # the ladder's WAM-on-state variant reads the simulator's object position (env.privileged_obs)
+        self.needs_privileged = bool(getattr(model.cfg, "privileged_object", False))
         self.ckpt = ckpt
         self.compiled = None                          # CompiledBackbone when cfg.compile
         if self.cfg.compile:

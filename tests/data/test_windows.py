@@ -26,6 +26,7 @@ def expected_shapes(cfg=CFG):
         "c_wrench": ((c, 2, 6), np.float32), "c_arm_wrench": ((c, 6), np.float32),
         "c_contact": ((), np.float32), "action_weight": ((), np.float32),
         "has_tactile": ((), np.float32), "has_rgb": ((), np.float32), "task_id": ((), np.int64),
+        "object_pos": ((3,), np.float32),
     }
 
 
@@ -48,6 +49,8 @@ def test_keys_shapes_dtypes(tagged):
     for k, (shape, dtype) in shapes.items():
         assert np.shape(w[k]) == shape and np.asarray(w[k]).dtype == dtype, k
     assert w["episode"] == "egg-nominal-004" and w["anchor_t"] == 2.3
+    i = max(int(np.searchsorted(tagged.arrays["object/t"], 2.3, side="right")) - 1, 0)
+    np.testing.assert_array_equal(w["object_pos"], tagged.arrays["object/pos"][i])
     assert w["task_id"] == schema.TASKS.index("egg") and w["action_weight"] == 1.0
     assert w["has_tactile"] == 1.0 and w["has_rgb"] == 1.0
 

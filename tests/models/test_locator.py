@@ -135,3 +135,29 @@ def test_state_tokens_extend_the_text_context_and_reach_the_actions():
     assert not torch.allclose(a0, a1)                      # the context tokens still carry it
     with pytest.raises(ValueError, match="state_tokens"):
         dataclasses.replace(CFG, state_tokens=-1)
+
+
+def test_privileged_object_variant_reads_the_object_position():
+    from hapticwam.models.wam import HapticWAM, obs_to_batch
+    from hapticwam.policy.replan import HapticWAMPolicy
+    from tests.models.test_wam import CFG, tiny_backbone
+    vae, dit = tiny_backbone()
+    torch.manual_seed(0)
+    m = HapticWAM(dataclasses.replace(CFG, privileged_object=True), student=True, vae=vae, dit=dit)
+    assert m.locator is None and HapticWAMPolicy(m).needs_privileged
+    with torch.no_grad():
+        for p in m.hht.proprio.extra_mlp.parameters():
+            p.normal_(0, 0.5)
+    rng = np.random.default_rng(0)
+    obs = {"rgb": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), "robot_state": rng.normal(size=16).astype(np.float32),
+           "wrench_hist": np.zeros((32, 6), np.float32), "prev_chunk": np.zeros((16, 7), np.float32), "task": "egg"}
+    with pytest.raises(ValueError, match="object_pos"):
+        m.sample(obs_to_batch([obs]), n_candidates=1, n_steps=1)
+    g = lambda: torch.Generator().manual_seed(1)   # noqa: E731
+    a = m.sample(obs_to_batch([{**obs, "object_pos": np.array([0.3, -0.14, 0.02], np.float32)}]), n_candidates=1,
+                 n_steps=2, generator=g()).actions
+    b = m.sample(obs_to_batch([{**obs, "object_pos": np.array([0.33, -0.11, 0.02], np.float32)}]), n_candidates=1,
+                 n_steps=2, generator=g()).actions
+    assert not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="alternatives"):
+        dataclasses.replace(CFG, privileged_object=True, object_locator=True)
