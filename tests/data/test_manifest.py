@@ -201,3 +201,11 @@ def test_manifest_fingerprint_follows_content_not_order(tmp_path, make_dataset):
     man["episodes"][0]["checksum"] = "0" * 64
     (root / MANIFEST).write_text(json.dumps(man))
     assert manifest_fingerprint(root) != fp
+
+
+def test_the_shipped_sample_manifest_is_in_the_fixed_order():
+    import json
+    from pathlib import Path
+    from hapticwam.data.manifest import entry_order
+    m = json.loads((Path(__file__).resolve().parents[2] / "data_samples" / "dataset" / "manifest.json").read_text())
+    assert m["episodes"] == sorted(m["episodes"], key=entry_order)
