@@ -352,6 +352,22 @@ class HapticEnv(gymnasium.Env):
             "target_floor_z": float(s.target["floor_z"]),
         }
 
+    def shift_object(self, dx: float, dy: float) -> dict:
+        """Move the object's start by ``(dx, dy)`` m right after :meth:`reset` (before any step) and
+        return the observation with the scene image re-rendered: the start-sensitivity probe of
+        :mod:`hapticwam.eval.sensitivity` (does a policy's first chunk follow the object?)."""
+        if self.step_count != 0:
+            raise RuntimeError("HapticEnv.shift_object: only right after reset(), before any step")
+        if self.streams is not None:
+            raise RuntimeError("HapticEnv.shift_object: not on a recording rig (make_env(record=False))")
+        import dataclasses
+        self.start = dataclasses.replace(self.start, x=self.start.x + float(dx), y=self.start.y + float(dy))
+        tasks_mod.place_object(self.scene, self.data, self.start)
+        mujoco.mj_forward(self.model, self.data)
+        self.monitor.reset(self.data)
+        self._rgb_tick(0.0)
+        return self._obs()
+
     def episode_arrays(self) -> dict[str, np.ndarray]:
         if self.streams is None:
             raise RuntimeError("episode_arrays() needs make_env(..., record=True)")
