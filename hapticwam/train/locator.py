@@ -33,6 +33,7 @@ from hapticwam.train.checkpoint import (CheckpointError, load_checkpoint, read_c
                                         save_checkpoint)
 
 KIND = "locator"
+START_SEED_BASE = 300_000               # start frames' seeds: never a demonstration's or evaluation's
 LOCATOR_STEPS = {"ci": 30, "quick": 3000, "standard": 3000, "paper": 10000}
 
 
@@ -49,6 +50,12 @@ class LocatorTrainConfig:
     # for all frames and 25.4 mm for the mean start position, but useless near and in the grasp
     # (80 mm before-grasp mean), so off by default
     at_rest_only: bool = False
+    # rendered start frames per task (the arm at home, the object where a fresh start puts it,
+    # seeds from START_SEED_BASE on): the only frames where the arm's pose says nothing about the
+    # object.  Session 5: a locator trained on the demonstrations' frames answered the mean start
+    # position whatever the object's (its error came from reading where the arm was heading)
+    start_frames: int = 0
+    dataset_frames: bool = True        # train on the dataset's frames too
     seed: int = 0
     max_episodes: int | None = None    # per split (tests)
 
@@ -67,6 +74,27 @@ def locator_train_config(profile: str) -> LocatorTrainConfig:
 
 def _task_ids(tasks) -> np.ndarray:
     return np.asarray([schema.TASKS.index(str(t)) for t in tasks], np.int64)
+
+
+def start_frames(n_per_task: int, sim=None, progress: bool = False) -> dict[str, np.ndarray]:
+    """Rendered first frames of ``n_per_task`` fresh starts per task: ``{"rgb", "task", "object_pos",
+    "robot_state", "contact_state", "t"}`` like :func:`hapticwam.train.bc.load_samples`."""
+    from hapticwam.configs import get_profile
+    from hapticwam.sim.env import make_env
+    parts = {k: [] for k in ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")}
+    for ti, task in enumerate(schema.TASKS):
+        env = make_env(task, sim or get_profile("quick").sim)
+        env.privileged_obs = True
+        try:
+            for i in tqdm(range(n_per_task), desc=f"start frames {task}", disable=not progress):
+                obs, _ = env.reset(seed=START_SEED_BASE + 10_000 * ti + i)
+                for k in ("rgb", "task", "object_pos", "robot_state", "contact_state", "t"):
+                    parts[k].append(np.asarray(obs[k]))
+        finally:
+            env.close()
+    out = {k: np.stack(v) for k, v in parts.items()}
+    out["t"] = np.zeros(len(out["t"]))            # each frame its own episode start
+    return out
 
 
 def at_rest(samples: dict, tol_m: float = 0.005) -> np.ndarray:
@@ -130,6 +158,12 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
     rng = np.random.default_rng(tcfg.seed)
     t0 = time.perf_counter()
     tr = load_samples(data_dir, "train", True, tcfg.max_episodes)
+    if tcfg.start_frames:
+        sf = start_frames(tcfg.start_frames, progress=progress)
+        keys = ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")
+        tr = ({k: np.concatenate([tr[k], sf[k]]) for k in keys} if tcfg.dataset_frames else sf)
+    elif not tcfg.dataset_frames:
+        raise ValueError("LocatorTrainConfig: dataset_frames=False needs start_frames > 0")
     try:
         va = load_samples(data_dir, "val", True, tcfg.max_episodes)
     except ValueError:

@@ -62,3 +62,19 @@ def test_at_rest_frames_stop_at_the_first_touch_or_motion_per_episode():
     cs[:, 0, 7] = np.nan                                               # CoP NaN is harmless
     rest = at_rest({"t": t, "object_pos": pos, "contact_state": cs})
     assert rest.tolist() == [True] * 4 + [False] * 2 + [True, True] + [False] * 4
+
+
+def test_start_frames_are_fresh_starts_labelled_with_the_object_position(tmp_path):
+    from hapticwam.configs import get_profile
+    from hapticwam.train.locator import start_frames
+    sf = start_frames(2, sim=get_profile("ci").sim)
+    assert sf["rgb"].shape == (6, 64, 64, 3) and sf["rgb"].dtype == np.uint8
+    assert list(sf["task"]) == ["waffles", "waffles", "carton", "carton", "egg", "egg"]
+    assert not np.allclose(sf["object_pos"][0], sf["object_pos"][1])          # two different starts
+    np.testing.assert_allclose(sf["robot_state"][0, :3], sf["robot_state"][2, :3], atol=1e-4)   # arm at home
+    rep = train_locator(DATA, tmp_path / "loc", LocatorTrainConfig(steps=2, batch_size=4, max_episodes=1,
+                                                                    start_frames=2, dataset_frames=False),
+                        TINY, progress=False)
+    assert rep["train_samples"] == 6
+    with pytest.raises(ValueError, match="start_frames"):
+        train_locator(DATA, tmp_path / "loc2", LocatorTrainConfig(steps=2, dataset_frames=False), TINY, progress=False)
