@@ -53,9 +53,10 @@ class LocatorTrainConfig:
     # rendered start frames per task (the arm at home, the object where a fresh start puts it,
     # seeds from START_SEED_BASE on): the only frames where the arm's pose says nothing about the
     # object.  Session 5: a locator trained on the demonstrations' frames answered the mean start
-    # position whatever the object's (its error came from reading where the arm was heading)
-    start_frames: int = 0
-    dataset_frames: bool = True        # train on the dataset's frames too
+    # position whatever the object's (its error came from reading where the arm was heading);
+    # trained on 1,500 start frames per task it follows a 3 cm shift within a few millimetres
+    start_frames: int = 1500
+    dataset_frames: bool = False       # train on the dataset's frames too (they teach the shortcut)
     seed: int = 0
     max_episodes: int | None = None    # per split (tests)
 

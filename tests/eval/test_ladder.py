@@ -11,7 +11,7 @@ from hapticwam.train.bc import BCTrainConfig
 from hapticwam.train.locator import LocatorTrainConfig
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "dataset"
-LOC = LocatorTrainConfig(steps=3, batch_size=4, max_episodes=1)
+LOC = LocatorTrainConfig(steps=3, batch_size=4, max_episodes=1, start_frames=2)
 RUNG_NAMES = {"replay", "bc_state", "bc_image", "bc_locator"}
 
 

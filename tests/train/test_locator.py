@@ -16,7 +16,7 @@ TINY = LocatorConfig(keypoints=4, channels=4, hidden=8)
 
 
 def test_train_reuse_refuse_and_load(tmp_path):
-    tcfg = LocatorTrainConfig(steps=3, batch_size=4, max_episodes=1)
+    tcfg = LocatorTrainConfig(steps=3, batch_size=4, max_episodes=1, start_frames=0, dataset_frames=True)
     rep = train_locator(DATA, tmp_path / "loc", tcfg, TINY, progress=False)
     assert rep["kind"] == "locator" and rep["steps"] == 3 and rep["train_samples"] > 0
     for k in ("val_err_mm_mean", "val_err_mm_median", "val_err_mm_p90", "val_label_spread_mm"):
@@ -27,7 +27,8 @@ def test_train_reuse_refuse_and_load(tmp_path):
     # the same run again: reused, not retrained
     assert train_locator(DATA, tmp_path / "loc", tcfg, TINY, progress=False) == rep
     with pytest.raises(CheckpointError, match="another config"):
-        train_locator(DATA, tmp_path / "loc", LocatorTrainConfig(steps=4, batch_size=4, max_episodes=1), TINY,
+        train_locator(DATA, tmp_path / "loc", LocatorTrainConfig(steps=4, batch_size=4, max_episodes=1,
+                                                                 start_frames=0, dataset_frames=True), TINY,
                       progress=False)
 
 
@@ -77,4 +78,5 @@ def test_start_frames_are_fresh_starts_labelled_with_the_object_position(tmp_pat
                         TINY, progress=False)
     assert rep["train_samples"] == 6
     with pytest.raises(ValueError, match="start_frames"):
-        train_locator(DATA, tmp_path / "loc2", LocatorTrainConfig(steps=2, dataset_frames=False), TINY, progress=False)
+        train_locator(DATA, tmp_path / "loc2", LocatorTrainConfig(steps=2, start_frames=0, dataset_frames=False), TINY,
+                      progress=False)

@@ -30,19 +30,31 @@ def test_shipped_checkpoint_loads_and_beats_both_baselines(kind):
     assert (trainable, total) == (report["params"]["trainable"], report["params"]["total"])
 
 
-def test_shipped_locator_finds_the_object_on_the_sample_dataset():
-    """The shipped object locator (the one inside the shipped standard-profile WAMs' weights) puts
-    its estimate within a few centimetres of the object on the sample dataset's episodes, far
-    closer than the spread of the object positions it was never shown."""
+def test_shipped_locator_follows_the_object():
+    """The shipped object locator (trained on rendered start frames) beats the mean start position
+    from afar on its validation episodes, and its estimate moves with the object when only the
+    object moves (the shortcut it must not take: reading where the arm heads)."""
     import numpy as np
+    import torch
+    from hapticwam.configs import get_profile
+    from hapticwam.data import schema
     from hapticwam.models.locator import LocatorConfig
-    from hapticwam.train.locator import load_locator, validate_locator
-    from hapticwam.train.bc import load_samples
+    from hapticwam.sim.env import make_env
+    from hapticwam.train.locator import LocatorTrainConfig, load_locator
     loc = load_locator(CKPTS / "locator")
     assert loc.cfg == LocatorConfig()
+    doc = json.loads((CKPTS / "locator" / "config.json").read_text())
+    assert doc["config"]["train"]["start_frames"] == LocatorTrainConfig().start_frames
     report = json.loads((CKPTS / "locator" / "report.json").read_text())
-    assert report["val_err_mm_mean"] < 0.2 * report["val_label_spread_mm"]
-    va = load_samples(CKPTS.parent / "dataset", "val", True)
-    out = validate_locator(loc, va)
-    assert out["val_err_mm_median"] < 0.3 * out["val_label_spread_mm"]
-    assert np.isfinite(out["val_err_mm_before_grasp_mean"])
+    assert report["val_err_mm_far"] < 0.5 * report["val_err_mm_far_mean_position"]
+    env = make_env("waffles", get_profile("ci").sim)
+    try:
+        est = []
+        for dx in (-0.03, 0.03):
+            env.reset(seed=101)
+            obs = env.shift_object(dx, 0.0)
+            est.append(loc(torch.as_tensor(obs["rgb"][None]), torch.tensor([schema.TASKS.index("waffles")]))[0].numpy())
+    finally:
+        env.close()
+    assert 0.045 < est[1][0] - est[0][0] < 0.075                    # a 6 cm move, seen as 4.5-7.5 cm
+    assert abs(est[1][1] - est[0][1]) < 0.01
