@@ -32,7 +32,7 @@ import torch.nn as nn
 
 from hapticwam.data import schema
 from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
-from hapticwam.models.locator import ObjectLocator
+from hapticwam.models.locator import ObjectLocator, soft_argmax_keypoints
 
 CHUNK = 16
 _CS = {k: i for i, k in enumerate(schema.CONTACT_STATE)}
@@ -165,15 +165,7 @@ class ImageEncoder(nn.Module):
         self.proj = nn.Sequential(nn.Linear(2 * keypoints + keypoints, out_dim), nn.GELU())
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        x = self.conv(rgb / 127.5 - 1.0)                                # (B, K, 16, 16)
-        B, K, H, W = x.shape
-        p = torch.softmax(x.flatten(2), -1).view(B, K, H, W)
-        ys = torch.linspace(-1, 1, H, device=x.device)
-        xs = torch.linspace(-1, 1, W, device=x.device)
-        kx = (p.sum(2) * xs).sum(-1)                                    # (B, K)
-        ky = (p.sum(3) * ys).sum(-1)
-        peak = x.flatten(2).amax(-1)                                    # (B, K) keypoint presence
-        return self.proj(torch.cat([kx, ky, peak], 1))
+        return self.proj(soft_argmax_keypoints(self.conv(rgb / 127.5 - 1.0)))   # maps (B, K, 16, 16)
 
 
 class BCNet(nn.Module):

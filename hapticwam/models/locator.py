@@ -59,6 +59,18 @@ def _image_tensor(rgb: torch.Tensor) -> torch.Tensor:
     return x / 127.5 - 1.0
 
 
+def soft_argmax_keypoints(x: torch.Tensor) -> torch.Tensor:
+    """Keypoint maps ``(B, K, H, W)`` -> ``(B, 3K)``: the soft-argmax x and y of each map in
+    [-1, 1], then each map's peak logit (robomimic's spatial soft-argmax)."""
+    B, K, H, W = x.shape
+    p = torch.softmax(x.flatten(2), -1).view(B, K, H, W)
+    xs = torch.linspace(-1, 1, W, device=x.device)
+    ys = torch.linspace(-1, 1, H, device=x.device)
+    kx = (p.sum(2) * xs).sum(-1)                                               # (B, K)
+    ky = (p.sum(3) * ys).sum(-1)
+    return torch.cat([kx, ky, x.flatten(2).amax(-1)], 1)
+
+
 class ObjectLocator(nn.Module):
     """(B, H, W, 3) uint8 scene image + task id -> (B, 3) estimated object position (m)."""
 
@@ -77,14 +89,7 @@ class ObjectLocator(nn.Module):
 
     def keypoints(self, rgb: torch.Tensor) -> torch.Tensor:
         """``(B, 3K)``: soft-argmax x, y in [-1, 1] and the peak logit of each map."""
-        x = self.conv(_image_tensor(rgb))                                      # (B, K, 32, 32)
-        B, K, H, W = x.shape
-        p = torch.softmax(x.flatten(2), -1).view(B, K, H, W)
-        xs = torch.linspace(-1, 1, W, device=x.device)
-        ys = torch.linspace(-1, 1, H, device=x.device)
-        kx = (p.sum(2) * xs).sum(-1)                                           # (B, K)
-        ky = (p.sum(3) * ys).sum(-1)
-        return torch.cat([kx, ky, x.flatten(2).amax(-1)], 1)
+        return soft_argmax_keypoints(self.conv(_image_tensor(rgb)))             # (B, 3K)
 
     def standardized(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
         """``(B, 3)`` the estimate in units of the training labels' standard deviation."""
