@@ -117,6 +117,11 @@ class ModelConfig:
     # the learning ladder's WAM-on-state variant: the simulator's object position (privileged, as
     # the BC rung 1) enters where the locator's estimate would; tells perception from learning
     privileged_object: bool = False
+    # the same state vector as state_tokens (robot state, previous chunk, locator / privileged
+    # object) as a FiLM offset of the generated frames' adaLN conditioning in every DiT block, the
+    # way a class-conditional DiT takes its label and Diffusion Policy's U-Net its observation
+    # (beyond the paper, which reads the state only through the HHT proprio frame); False: off
+    state_film: bool = False
 
     def __post_init__(self):
         _check(self.action_repr in ("residual", "delta", "target"),

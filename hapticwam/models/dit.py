@@ -105,7 +105,7 @@ class VideoBackbone(Protocol):
     def forward(self, frames: torch.Tensor, tau: torch.Tensor, frame_types: torch.Tensor,
                 text: torch.Tensor, attn_mask: torch.Tensor | None = None,
                 key_bias: torch.Tensor | None = None, key_bias_scale: torch.Tensor | None = None,
-                return_attn: bool = False): ...
+                return_attn: bool = False, cond: torch.Tensor | None = None): ...
 
 
 # --- embeddings -------------------------------------------------------------------------
@@ -410,8 +410,10 @@ class DiT(nn.Module):
 
     # --- forward ---------------------------------------------------------------------
     def forward(self, frames, tau, frame_types, text, attn_mask=None, key_bias=None,
-                key_bias_scale=None, return_attn=False):
-        # frames (B, F, C, h, w); tau (B, F); frame_types (F,) long; text (B, L, text_dim)
+                key_bias_scale=None, return_attn=False, cond=None):
+        # frames (B, F, C, h, w); tau (B, F); frame_types (F,) long; text (B, L, text_dim);
+        # cond (B, F, W) | None: added to each frame's noise-level embedding before every block's
+        # adaLN (a class-conditional DiT's label path; used by ModelConfig.state_film)
         B, F, C, h, w = frames.shape
         if (C, h, w) != (self.latent_channels, *self.latent_hw):
             raise ValueError(f"frames must be (B, F, {self.latent_channels}, {self.latent_hw[0]}, "
@@ -424,6 +426,10 @@ class DiT(nn.Module):
         T, N = self.tokens_per_frame, F * self.tokens_per_frame
         x = self.patchify(frames) + self.embed_positions(frame_types)[None]       # (B, F, T, W)
         c = self.t_embedder(tau.reshape(-1)).view(B, F, self.width)               # (B, F, W)
+        if cond is not None:
+            if tuple(cond.shape) != (B, F, self.width):
+                raise ValueError(f"cond must be ({B}, {F}, {self.width}), got {tuple(cond.shape)}")
+            c = c + cond.to(c.dtype)
         biases = self._cached_attn_biases(B, N, attn_mask, key_bias, key_bias_scale, x.dtype, x.device)
         attns = []
         for block, bias in zip(self.blocks, biases):

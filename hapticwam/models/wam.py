@@ -172,6 +172,7 @@ class ObsEncoding(NamedTuple):
     tactile_change: torch.Tensor | None  # (B, 16) teacher only
     prev_chunk: torch.Tensor             # (B, 16, 7)
     text: torch.Tensor                   # (B, L, text_dim)
+    film: torch.Tensor | None = None     # (B, width) state FiLM of the generated frames (state_film)
 
     def repeat(self, k: int) -> "ObsEncoding":
         """Each sample repeated ``k`` times (candidate-major within a sample): B -> B k."""
@@ -250,6 +251,14 @@ class HapticWAM(nn.Module):
                                         nn.Linear(2 * cfg.hht_width, cfg.state_tokens * self.cfg.text_dim))
                           if cfg.state_tokens else None)
         self.state_ctx_norm = nn.LayerNorm(self.cfg.text_dim) if cfg.state_tokens else None
+        # state FiLM (ModelConfig.state_film): the same state vector -> an offset of the generated
+        # frames' adaLN conditioning in every block; zero-initialised, so training starts from the
+        # model without it
+        self.state_film = (nn.Sequential(nn.Linear(n_ctx_in, 2 * cfg.hht_width), nn.GELU(),
+                                         nn.Linear(2 * cfg.hht_width, W)) if cfg.state_film else None)
+        if self.state_film is not None:
+            nn.init.zeros_(self.state_film[-1].weight)
+            nn.init.zeros_(self.state_film[-1].bias)
         self.acc = ACC(tokens_per_frame=T, depth=dit.depth, vis_dim=self.patch ** 2 * L.LATENT_C,
                        wrench_dim=cfg.hht_width, hidden=cfg.acc_hidden, tactile=not student,
                        norm=self.hht_norm)
@@ -348,15 +357,20 @@ class HapticWAM(nn.Module):
         hht = self.hht(rgb0, batch["robot_state"].float(), batch["wrench_hist"].float(), prev_chunk,
                        gel_lat, fields, state, extra)
         text = self.text_embedding(batch["task_id"]).to(rgb0.device)                     # (B, L, text_dim)
-        if self.state_ctx is not None:
+        film = None
+        if self.state_ctx is not None or self.state_film is not None:
             pr = self.hht.proprio
             parts = [(batch["robot_state"].float() - pr.robot_offset) / pr.robot_scale, pr.normalize_chunk(prev_chunk)]
             if extra is not None:
                 parts.append(extra.float())
-            ctx = self.state_ctx(torch.cat(parts, 1).clamp(-10.0, 10.0))
-            ctx = self.state_ctx_norm(ctx.view(ctx.shape[0], self.cfg.state_tokens, -1))  # (B, n, text_dim)
-            text = torch.cat([text, ctx.to(text.dtype)], 1)
-        return ObsEncoding(hht.obs_frames(), hht.wrench_vec, change, prev_chunk, text)
+            state_vec = torch.cat(parts, 1).clamp(-10.0, 10.0)
+            if self.state_ctx is not None:
+                ctx = self.state_ctx(state_vec)
+                ctx = self.state_ctx_norm(ctx.view(ctx.shape[0], self.cfg.state_tokens, -1))  # (B, n, text_dim)
+                text = torch.cat([text, ctx.to(text.dtype)], 1)
+            if self.state_film is not None:
+                film = self.state_film(state_vec)                                        # (B, width)
+        return ObsEncoding(hht.obs_frames(), hht.wrench_vec, change, prev_chunk, text, film)
 
     def patch_tokens(self, obs_frames: torch.Tensor) -> torch.Tensor:
         """ACC's conditioning tokens: observation latents cut into the backbone's patches,
@@ -393,8 +407,12 @@ class HapticWAM(nn.Module):
         if acc_out is not None:
             kb, ks = acc_out.key_bias, acc_out.key_bias_scale
         net = self.backbone if backbone is None else backbone
+        cond = None
+        if obs.film is not None:                     # state FiLM on the generated frames only
+            cond = torch.cat([obs.film.new_zeros(B, self.n_obs, obs.film.shape[1]),
+                              obs.film[:, None].expand(B, N_GEN, obs.film.shape[1])], 1)   # (B, F, W)
         v, hidden = net(frames, tau_f.to(frames.dtype), self.frame_types, obs.text,
-                        attn_mask=self.attn_mask, key_bias=kb, key_bias_scale=ks)
+                        attn_mask=self.attn_mask, key_bias=kb, key_bias_scale=ks, cond=cond)
         c = self.n_obs + L.N_VIDEO
         return v[:, self.n_obs:], hidden[:, c:c + L.N_CONTACT]
 
