@@ -207,9 +207,10 @@ def endpoint_probe(student, data_dir, profile: str = "quick", conditions: Sequen
 
 def ablate(student_dir, out_dir, data_dir=None, profile: str = "quick", tasks: Sequence[str] = schema.TASKS,
            starts: int | None = None, closed_loop: bool = True, progress: bool = True,
-           cfg: EvalConfig | None = None) -> dict:
+           cfg: EvalConfig | None = None, workers: int = 1) -> dict:
     """Closed-loop intact / zero-contact / zero-ACC trials and the endpoint probe of one student.
 
+    ``workers``: evaluation processes for the closed-loop trials (the trials do not depend on it).
     ``starts``: starts per task (default ``EvalConfig.ablation_starts``: the first ten of the
     protocol's seeds on the paper profile); ``data_dir``: the probe's dataset (default
     :func:`default_data_dir`).  Writes ``out_dir/trials.csv``, ``out_dir/trials/``,
@@ -228,7 +229,7 @@ def ablate(student_dir, out_dir, data_dir=None, profile: str = "quick", tasks: S
     if closed_loop:
         seeds = {t: list(cfg.seeds.get(t, PAPER_SEEDS[t]))[:n] for t in tasks}
         evaluation = evaluate({"student": student_dir}, out_dir, tasks=tasks, seeds=seeds, profile=profile,
-                              conditions=CONDITIONS, progress=progress, cfg=cfg)
+                              conditions=CONDITIONS, progress=progress, cfg=cfg, workers=workers)
     probe = endpoint_probe(student_dir, data_dir, profile=profile, cfg=cfg, progress=progress)
     write_json_atomic(out_dir / PROBE_JSON, probe["means"])
     write_json_atomic(out_dir / PROBE_DETAILS_JSON, {**probe, "student": str(student_dir), "profile": profile,
@@ -249,6 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default all: {' '.join(schema.TASKS)})")
     p.add_argument("--starts", type=int, default=None, help="starts per task (default: the profile's; paper 10)")
     p.add_argument("--probe-only", action="store_true", help="only the offline probe, no closed-loop trials")
+    p.add_argument("--workers", type=int, default=1, help="closed-loop trial processes (default 1; same trials)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
@@ -262,10 +264,13 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"hapticwam ablate: {e}")
     if args.starts is not None and args.starts < 1:
         raise SystemExit(f"hapticwam ablate: --starts {args.starts}: expected an integer >= 1")
+    if args.workers < 1:
+        raise SystemExit(f"hapticwam ablate: --workers {args.workers}: expected an integer >= 1")
     # a bad checkpoint or dataset raises a WorkbenchError (one line from the hapticwam command);
     # anything else is a bug and keeps its traceback
     res = ablate(args.student, args.out, data_dir=args.data, profile=args.profile, tasks=tasks,
-                 starts=args.starts, closed_loop=not args.probe_only, progress=not args.quiet)
+                 starts=args.starts, closed_loop=not args.probe_only, progress=not args.quiet,
+                 workers=args.workers)
     ev = res["evaluation"]
     if ev is not None:
         for c in CONDITIONS:

@@ -211,12 +211,13 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
                seeds: Sequence[int] | Mapping[str, Sequence[int]] = LADDER_SEEDS, profile: str = "quick",
                episode_seconds: float | None = 14.0, bc_train=None,
                rungs: Sequence[str] = DEFAULT_RUNGS, progress: bool = True,
-               eval_dir=None, locator_dir=None, locator_train=None) -> dict:
+               eval_dir=None, locator_dir=None, locator_train=None, workers: int = 1) -> dict:
     """Train the cheap rungs, evaluate every rung on the shared starts, write the table (module docstring).
 
     ``data_dir`` None: no rungs are trained here, only ``models`` are evaluated; ``seeds``: one
     list for every task or ``{task: seeds}``; ``eval_dir`` (default ``out_dir/eval``): where the
-    trials go -- the main job passes its evaluation directory, so rungs 3-5 are not run twice.
+    trials go -- the main job passes its evaluation directory, so rungs 3-5 are not run twice;
+    ``workers``: evaluation processes (:func:`hapticwam.eval.protocol.evaluate`).
     """
     from hapticwam.eval.protocol import eval_config, evaluate
     out_dir = Path(out_dir)
@@ -229,7 +230,7 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     eval_dir = out_dir / "eval" if eval_dir is None else Path(eval_dir)
     per_task = {t: list(seeds[t]) for t in tasks} if isinstance(seeds, Mapping) else {t: list(seeds) for t in tasks}
     res = evaluate(ckpts, eval_dir, tasks=list(tasks), seeds=per_task, profile=profile,
-                   progress=progress, cfg=cfg)
+                   progress=progress, cfg=cfg, workers=workers)
     from hapticwam.configs import get_profile
     from hapticwam.eval.diagnostics import ExpertReferences
     from hapticwam.eval.protocol import EXPERT_DIR
@@ -263,9 +264,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="the ladder's own rungs to train and evaluate (default all)")
     p.add_argument("--locator", default=None,
                    help="trained object locator for bc_locator (default: train one in OUT/locator)")
+    p.add_argument("--workers", type=int, default=1, help="evaluation processes (default 1; same trials)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     try:
+        if args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
         models = _parse_models(args.model)
         tasks = _parse_tasks(args.tasks)
         seeds = parse_seeds(args.seeds)
@@ -274,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     from hapticwam.train.bc import BCTrainConfig
     bc = BCTrainConfig() if args.bc_steps is None else BCTrainConfig(steps=args.bc_steps)
     res = run_ladder(args.data, args.out, models, tasks, seeds, args.profile, args.episode_seconds, bc,
-                     rungs=args.rungs, progress=not args.quiet, locator_dir=args.locator)
+                     rungs=args.rungs, progress=not args.quiet, locator_dir=args.locator, workers=args.workers)
     for r in res["table"]:
         if r["task"] == "pooled":
             print(f"rung {_fmt(r['rung']):>2} {r['model']:>10}: {r['placed']}/{r['n']} placed "

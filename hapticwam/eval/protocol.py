@@ -31,6 +31,12 @@ recording breaks, if any; the file is kept so it can still be inspected).
 Sampling noise is seeded per start (``policy.reset(seed)`` with the start seed), so the arms of
 one start share their noise draws where their samplers agree in shape.
 
+Parallel (``workers=N``, ``--workers N``): the starts are shared out over N spawned processes,
+each start's arms run in their launch order on one of them (its rig, policies and expert cache
+kept per process; ``cpu_count // N`` torch threads each).  A trial depends only on its start:
+every file but the wall times (``wall_s``, replan milliseconds) is identical whatever N is
+(tested; the WAM's chunks are bit-identical at 1 and 2 torch threads on this CPU).
+
 Per trial, in ``out_dir/trials/`` (``<stem> = <model>__<condition>__<task>__<seed>``):
 
     <stem>.npz            the recorded episode (hapticwam.data.episode.save_episode; the viewer
@@ -372,20 +378,26 @@ def _resolve_seeds(tasks, seeds, cfg: EvalConfig) -> dict[str, list[int]]:
 def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[str] = ("waffles", "carton", "egg"),
              seeds: Mapping[str, Sequence[int]] | None = None, profile: str = "quick",
              conditions: Sequence[str] = ("intact",), progress: bool = True,
-             cfg: EvalConfig | None = None, device: str = "cpu", diagnostics: bool = True) -> dict:
+             cfg: EvalConfig | None = None, device: str = "cpu", diagnostics: bool = True,
+             workers: int = 1) -> dict:
     """Evaluate ``models`` (``{name: checkpoint dir}``) closed-loop on shared starts (module docstring).
 
     ``seeds``: ``{task: [seed, ...]}`` overriding the profile's starts per task; ``profile``: the
     experiment profile of the rig and the :class:`EvalConfig` (``cfg`` overrides the latter);
-    ``conditions``: ablation conditions of :data:`CONDITIONS` applied to every HapticWAM model.
-    Returns ``{"out_dir", "trials_csv", "rows", "ran", "skipped", "orders", "seconds_per_trial"}``
-    (``orders[task][seed]`` the launch order, as ``"model/condition"`` strings).
+    ``conditions``: ablation conditions of :data:`CONDITIONS` applied to every HapticWAM model;
+    ``workers``: processes running starts side by side (each start's arms, in their launch order,
+    on one worker; the trial files do not depend on it: every trial resets its rig and its policy
+    from the start's seed).
+    Returns ``{"out_dir", "trials_csv", "rows", "ran", "skipped", "orders", "seconds_per_trial",
+    "workers", "wall_s"}`` (``orders[task][seed]`` the launch order, as ``"model/condition"`` strings).
     """
     from tqdm.auto import tqdm
 
     from hapticwam.configs import get_profile
     if not models:
         raise ValueError("evaluate: no models given")
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ValueError(f"evaluate: workers must be an integer >= 1, got {workers!r}")
     for name in models:
         _check_model_name(name)
     tasks = list(tasks)
@@ -413,48 +425,125 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
         "episode_seconds": sim.episode_seconds, "orders": orders,
         "order_rule": "arms (model, condition) in the given order on even start indices, reversed on odd ones"})
 
-    from hapticwam.eval.diagnostics import ExpertReferences
-    experts = ExpertReferences(out_dir / EXPERT_DIR, sim) if diagnostics else None
-    policies: dict[str, dict[str, EvalPolicy]] = {}
-    rows, ran, skipped, wall = [], 0, 0, []
-    total = sum(len(seeds_by_task[t]) for t in tasks) * len(arms)
-    bar = tqdm(total=total, desc=f"evaluate -> {out_dir.name}", unit="trial", disable=not progress)
+    # one unit per start: the arms still to run there, in their launch order
+    rows, skipped, units = [], 0, []
+    for task in tasks:
+        for i, seed in enumerate(seeds_by_task[task]):
+            todo = []
+            for pos, (m, c) in enumerate(launch_order(arms, i)):
+                stem = trial_stem(m, c, task, seed)
+                if trial_finished(out_dir, stem):
+                    s = json.loads((out_dir / TRIALS_DIR / f"{stem}.json").read_text())
+                    _check_same_trial(s, stem, models[m], sim.episode_seconds)
+                    rows.append(s)
+                    skipped += 1
+                else:
+                    todo.append((m, c, pos))
+            if todo:
+                units.append((task, int(seed), todo))
+    job = _EvalJob({m: str(p) for m, p in models.items()}, tuple(conditions), cfg, sim, str(out_dir),
+                   diagnostics, device)
+    total = skipped + sum(len(u[2]) for u in units)
+    bar = tqdm(total=total, initial=skipped, desc=f"evaluate -> {out_dir.name}", unit="trial",
+               disable=not progress)
+    wall, t0 = [], time.perf_counter()
+
+    def _done(summaries: list[dict]) -> None:
+        write_trials_csv(out_dir)
+        rows.extend(summaries)
+        wall.extend(s["wall_s"] for s in summaries)
+        bar.update(len(summaries))
+        bar.set_postfix(placed=sum(r["success"] for r in rows), of=len(rows))
+
+    n_workers = min(workers, len(units)) or 1
     try:
-        for task in tasks:
-            env = None
+        if n_workers == 1:
             try:
-                for i, seed in enumerate(seeds_by_task[task]):
-                    for pos, (m, c) in enumerate(launch_order(arms, i)):
-                        stem = trial_stem(m, c, task, seed)
-                        if trial_finished(out_dir, stem):
-                            s = json.loads((out_dir / TRIALS_DIR / f"{stem}.json").read_text())
-                            _check_same_trial(s, stem, models[m], sim.episode_seconds)
-                            rows.append(s)
-                            skipped += 1
-                            bar.update(1)
-                            continue
-                        if m not in policies:
-                            policies[m] = load_eval_policies(m, models[m], conditions, cfg, device)
-                        if env is None:
-                            from hapticwam.sim.env import make_env
-                            env = make_env(task, sim, record=True)
-                        s = run_trial(env, policies[m][c], task, seed, pos, out_dir, experts)
-                        write_trials_csv(out_dir)
-                        rows.append(s)
-                        ran += 1
-                        wall.append(s["wall_s"])
-                        bar.update(1)
-                        bar.set_postfix(placed=sum(r["success"] for r in rows), of=len(rows))
+                for unit in units:
+                    _done(_run_unit(job, unit))
             finally:
-                if env is not None:
-                    env.close()
+                _close_worker_state()
+        else:
+            from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+            from multiprocessing import get_context
+            threads = max(1, (os.cpu_count() or 1) // n_workers)
+            with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn"), initializer=_init_worker,
+                                     initargs=(threads,)) as pool:
+                futs = {pool.submit(_run_unit, job, unit) for unit in units}
+                try:
+                    while futs:
+                        finished, futs = wait(futs, return_when=FIRST_EXCEPTION)
+                        for f in finished:
+                            _done(f.result())
+                except BaseException:
+                    for f in futs:
+                        f.cancel()
+                    raise
     finally:
         bar.close()
-        if experts is not None:
-            experts.close()
     csv_path = write_trials_csv(out_dir)
-    return {"out_dir": str(out_dir), "trials_csv": str(csv_path), "rows": rows, "ran": ran, "skipped": skipped,
-            "orders": orders, "seconds_per_trial": float(np.mean(wall)) if wall else float("nan")}
+    rows = read_summaries(out_dir)      # every trial of this evaluation, in read_summaries' order
+    rows = [r for r in rows if r["model"] in models and r["task"] in tasks and r["condition"] in conditions
+            and int(r["seed"]) in seeds_by_task[r["task"]]]
+    return {"out_dir": str(out_dir), "trials_csv": str(csv_path), "rows": rows, "ran": len(wall), "skipped": skipped,
+            "orders": orders, "seconds_per_trial": float(np.mean(wall)) if wall else float("nan"),
+            "workers": n_workers, "wall_s": round(time.perf_counter() - t0, 3)}
+
+
+@dataclass(frozen=True)
+class _EvalJob:
+    """What a worker needs to run any start of one evaluation (picklable)."""
+    models: Mapping[str, str]
+    conditions: tuple
+    cfg: EvalConfig
+    sim: object
+    out_dir: str
+    diagnostics: bool
+    device: str
+
+
+_WORKER: dict = {}     # per process: {"policies": {(out_dir, name): arms}, "envs": {task: env}, "experts": ...}
+
+
+def _init_worker(threads: int) -> None:
+    import torch
+    torch.set_num_threads(int(threads))
+
+
+def _close_worker_state() -> None:
+    for env in _WORKER.pop("envs", {}).values():
+        env.close()
+    experts = _WORKER.pop("experts", None)
+    if experts is not None:
+        experts[1].close()
+    _WORKER.pop("policies", None)
+
+
+def _run_unit(job: _EvalJob, unit) -> list[dict]:
+    """Run one start's pending arms (``unit = (task, seed, [(model, condition, launch position)])``)."""
+    task, seed, todo = unit
+    policies = _WORKER.setdefault("policies", {})
+    envs = _WORKER.setdefault("envs", {})
+    experts = None
+    if job.diagnostics:
+        from hapticwam.eval.diagnostics import ExpertReferences
+        key = (job.out_dir, job.sim)
+        if _WORKER.get("experts", (None,))[0] != key:
+            if "experts" in _WORKER:
+                _WORKER["experts"][1].close()
+            _WORKER["experts"] = (key, ExpertReferences(Path(job.out_dir) / EXPERT_DIR, job.sim))
+        experts = _WORKER["experts"][1]
+    out = []
+    for m, c, pos in todo:
+        pkey = (job.out_dir, m, job.models[m], job.conditions, repr(job.cfg), job.device)
+        if pkey not in policies:
+            policies[pkey] = load_eval_policies(m, job.models[m], job.conditions, job.cfg, job.device)
+        ekey = (task, job.sim)
+        if ekey not in envs:
+            from hapticwam.sim.env import make_env
+            envs[ekey] = make_env(task, job.sim, record=True)
+        out.append(run_trial(envs[ekey], policies[pkey][c], task, seed, pos, job.out_dir, experts))
+    return out
 
 
 def _check_same_trial(summary: dict, stem: str, ckpt, episode_seconds: float) -> None:
@@ -508,6 +597,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="evaluation directory (resumed when it exists)")
     p.add_argument("--no-report", action="store_true", help="do not render the report afterwards")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes running starts side by side (default 1; the trial files do not depend on it)")
     return p
 
 
@@ -519,11 +610,13 @@ def main(argv: list[str] | None = None) -> int:
         tasks = _parse_tasks(args.tasks)
         seeds = None if args.seeds is None else {t: parse_seeds(args.seeds) for t in tasks}
         overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
+        if args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
         cfg = eval_config(args.profile, **overrides)
     except ValueError as e:
         raise SystemExit(f"hapticwam evaluate: {e}")
     res = evaluate(models, args.out, tasks=tasks, seeds=seeds, profile=args.profile, conditions=args.conditions,
-                   progress=not args.quiet, cfg=cfg)
+                   progress=not args.quiet, cfg=cfg, workers=args.workers)
     rows = res["rows"]
     for m in models:
         for c in args.conditions:

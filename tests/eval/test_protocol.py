@@ -153,3 +153,31 @@ def test_render_report_and_cli_on_the_output(first, ckpts, capsys):
         main(["--model", f"s={ckpts['student']}", "--tasks", "towel", "--out", str(out)])
     with pytest.raises(ValueError, match="model name"):
         evaluate({"a__b": ckpts["student"]}, out, tasks=(TASK,), profile="ci", progress=False)
+
+
+def test_workers_give_the_same_trial_files(first, ckpts, tmp_path):
+    """Two worker processes run the starts side by side: every trial's summary (less its wall time),
+    replan chunks and episode arrays equal the one-process run's; trials.csv the same but wall_s."""
+    out, _ = first
+    par = tmp_path / "par"
+    res = evaluate(ckpts, par, tasks=(TASK,), seeds={TASK: SEEDS}, profile="ci", progress=False, workers=2)
+    assert res["workers"] == 2 and res["ran"] == 4
+    timing = {"wall_s", "replan_ms_median", "policy"}
+    for p in sorted((out / "trials").glob("*.records.json")):
+        stem = p.name[:-len(".records.json")]
+        a, b = json.loads(p.read_text()), json.loads((par / "trials" / p.name).read_text())
+        untimed = lambda recs: [{k: v for k, v in r.items() if "ms" not in k} for r in recs]   # noqa: E731
+        assert a["records"] and untimed(a["records"]) == untimed(b["records"]), stem
+        assert a["outcome"] == b["outcome"] and a["diagnostics"] == b["diagnostics"], stem
+        sa, sb = (json.loads((d / "trials" / f"{stem}.json").read_text()) for d in (out, par))
+        assert {k: v for k, v in sa.items() if k not in timing | {"ckpt"}} == \
+            {k: v for k, v in sb.items() if k not in timing | {"ckpt"}}, stem
+        ea = load_episode(out / "trials" / f"{stem}.npz").arrays
+        eb = load_episode(par / "trials" / f"{stem}.npz").arrays
+        assert sorted(ea) == sorted(eb), stem
+        assert all(np.array_equal(ea[k], eb[k], equal_nan=ea[k].dtype.kind == "f") for k in ea), stem
+    ca, cb = _csv(out / "trials.csv"), _csv(par / "trials.csv")
+    assert [{k: v for k, v in r.items() if k not in timing} for r in ca] == \
+        [{k: v for k, v in r.items() if k not in timing} for r in cb]
+    with pytest.raises(ValueError, match="workers"):
+        evaluate(ckpts, par, tasks=(TASK,), seeds={TASK: SEEDS}, profile="ci", progress=False, workers=0)
