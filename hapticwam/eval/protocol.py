@@ -37,6 +37,12 @@ kept per process; ``cpu_count // N`` torch threads each).  A trial depends only 
 every file but the wall times (``wall_s``, replan milliseconds) is identical whatever N is
 (tested; the WAM's chunks are bit-identical at 1 and 2 torch threads on this CPU).
 
+Images: the scene camera and the gel images are drawn only for the observations a policy reads
+them from (its ``image_keys``: a replan), not at the dataset's 15 Hz / 8 Hz, so a trial costs
+the physics and the controller plus one render per replan; what the policy reads is exactly the
+full-rate image of that instant (tested).  The trial files then have no scene video and blank gel
+images; ``video=True`` (``--video``) records both at their full rates.
+
 Per trial, in ``out_dir/trials/`` (``<stem> = <model>__<condition>__<task>__<seed>``):
 
     <stem>.npz            the recorded episode (hapticwam.data.episode.save_episode; the viewer
@@ -210,6 +216,10 @@ class EvalPolicy:
     def act(self, obs) -> np.ndarray:
         return np.asarray(self.policy.select_action(obs), np.float32)
 
+    def image_keys(self) -> tuple[str, ...]:
+        fn = getattr(self.policy, "image_keys", None)      # a policy without it reads both, always
+        return ("rgb", "gel") if fn is None else tuple(fn())
+
     def records(self) -> list[dict]:
         return self.policy.record_dicts()
 
@@ -308,8 +318,13 @@ def trial_finished(out_dir, stem: str) -> bool:
     return all((d / f"{stem}{ext}").is_file() for ext in (".npz", ".records.json", ".json"))
 
 
-def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir, experts=None) -> dict:
-    """Run one start with one arm on ``env`` (a ``record=True`` rig of ``task``); write its files."""
+def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir, experts=None,
+              video: bool = False) -> dict:
+    """Run one start with one arm on ``env`` (a ``record=True`` rig of ``task``); write its files.
+
+    ``video``: record the scene camera at 15 Hz and the gel images at 8 Hz; without it images are
+    drawn only for the observations the policy reads them from (the same images) and the
+    episode file has no scene video."""
     from hapticwam.data.episode import EpisodeError, save_episode, validate_episode
     from hapticwam.sim.collect import record_episode
     stem = trial_stem(arm.name, arm.condition, task, seed)
@@ -318,7 +333,8 @@ def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir, e
     arm.reset(seed)
     env.privileged_obs = arm.needs_privileged
     try:
-        arrays, meta = record_episode(env, seed, kind="nominal", source="eval", policy_fn=arm.act)
+        arrays, meta = record_episode(env, seed, kind="nominal", source="eval", policy_fn=arm.act,
+                                      image_fn=None if video else arm.image_keys)
     finally:
         env.privileged_obs = False
     wall = time.perf_counter() - t0
@@ -379,7 +395,7 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
              seeds: Mapping[str, Sequence[int]] | None = None, profile: str = "quick",
              conditions: Sequence[str] = ("intact",), progress: bool = True,
              cfg: EvalConfig | None = None, device: str = "cpu", diagnostics: bool = True,
-             workers: int = 1) -> dict:
+             workers: int = 1, video: bool = False) -> dict:
     """Evaluate ``models`` (``{name: checkpoint dir}``) closed-loop on shared starts (module docstring).
 
     ``seeds``: ``{task: [seed, ...]}`` overriding the profile's starts per task; ``profile``: the
@@ -387,7 +403,9 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
     ``conditions``: ablation conditions of :data:`CONDITIONS` applied to every HapticWAM model;
     ``workers``: processes running starts side by side (each start's arms, in their launch order,
     on one worker; the trial files do not depend on it: every trial resets its rig and its policy
-    from the start's seed).
+    from the start's seed); ``video``: record the scene camera and gel images at their full rates
+    in every trial file (default: images drawn only for the observations a policy reads, the same
+    images, and no scene video in the trial files).
     Returns ``{"out_dir", "trials_csv", "rows", "ran", "skipped", "orders", "seconds_per_trial",
     "workers", "wall_s"}`` (``orders[task][seed]`` the launch order, as ``"model/condition"`` strings).
     """
@@ -442,7 +460,7 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
             if todo:
                 units.append((task, int(seed), todo))
     job = _EvalJob({m: str(p) for m, p in models.items()}, tuple(conditions), cfg, sim, str(out_dir),
-                   diagnostics, device)
+                   diagnostics, device, bool(video))
     total = skipped + sum(len(u[2]) for u in units)
     bar = tqdm(total=total, initial=skipped, desc=f"evaluate -> {out_dir.name}", unit="trial",
                disable=not progress)
@@ -500,6 +518,7 @@ class _EvalJob:
     out_dir: str
     diagnostics: bool
     device: str
+    video: bool = False
 
 
 _WORKER: dict = {}     # per process: {"policies": {(out_dir, name): arms}, "envs": {task: env}, "experts": ...}
@@ -542,7 +561,7 @@ def _run_unit(job: _EvalJob, unit) -> list[dict]:
         if ekey not in envs:
             from hapticwam.sim.env import make_env
             envs[ekey] = make_env(task, job.sim, record=True)
-        out.append(run_trial(envs[ekey], policies[pkey][c], task, seed, pos, job.out_dir, experts))
+        out.append(run_trial(envs[ekey], policies[pkey][c], task, seed, pos, job.out_dir, experts, job.video))
     return out
 
 
@@ -599,6 +618,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--workers", type=int, default=1,
                    help="processes running starts side by side (default 1; the trial files do not depend on it)")
+    p.add_argument("--video", action="store_true",
+                   help="record the scene camera (15 Hz) and gel images (8 Hz) in every trial file")
     return p
 
 
@@ -616,7 +637,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         raise SystemExit(f"hapticwam evaluate: {e}")
     res = evaluate(models, args.out, tasks=tasks, seeds=seeds, profile=args.profile, conditions=args.conditions,
-                   progress=not args.quiet, cfg=cfg, workers=args.workers)
+                   progress=not args.quiet, cfg=cfg, workers=args.workers, video=args.video)
     rows = res["rows"]
     for m in models:
         for c in args.conditions:

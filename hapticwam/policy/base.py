@@ -16,7 +16,10 @@ The contract (LeRobot's, plus what evaluation records):
   ``replan_ms`` -- wall-clock milliseconds per replan;
 * ``describe() -> {"kind", "ckpt", "config"}``;
 * ``monitor`` -- an :class:`InputMonitor` counting model inputs beyond a few standard deviations
-  of the training data (the policy feeds it at each replan).
+  of the training data (the policy feeds it at each replan);
+* ``image_keys() -> tuple`` -- which images (``"rgb"``, ``"gel"``) the *next* ``select_action``
+  call reads from its observation: the rig draws only those (``HapticEnv.image_demand``);
+  the default, both on every step, is always right.
 
 Every implementation lives in its own module; :func:`load_any_policy` dispatches on the kind
 found in the checkpoint's ``config.json``.
@@ -80,6 +83,10 @@ class PolicyBase:
 
     def describe(self) -> dict:
         return {"kind": self.kind, "ckpt": self.ckpt, "config": {}}
+
+    def image_keys(self) -> tuple[str, ...]:
+        """The images the next :meth:`select_action` reads (default: both, every step)."""
+        return ("rgb", "gel")
 
     def record_dicts(self) -> list[dict]:
         return [r.to_dict() if hasattr(r, "to_dict") else dict(r) for r in self.records]

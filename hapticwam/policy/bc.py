@@ -46,6 +46,10 @@ class BCPolicy(PolicyBase):
         super().reset(seed)
         self._plan, self._i = None, 0
 
+    def image_keys(self) -> tuple[str, ...]:
+        replans = self._plan is None or self._i >= self.n_execute
+        return ("rgb",) if replans and (self.net.cfg.image or self.net.cfg.locator) else ()
+
     def select_action(self, obs: Mapping) -> np.ndarray:
         if self._plan is None or self._i >= self.n_execute:
             self.predict_action_chunk(obs)

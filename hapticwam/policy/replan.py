@@ -165,6 +165,12 @@ class HapticWAMPolicy(PolicyBase):
         self._generator = torch.Generator().manual_seed(int(self.cfg.seed if seed is None else seed))
 
     # --- LeRobot contract ------------------------------------------------------------------
+    def image_keys(self) -> tuple[str, ...]:
+        """Images the next call reads: the scene image (and the teacher's gel images) at a replan."""
+        if self._plan is None or self._executed >= self._playback:
+            return ("rgb",) if self.model.student else ("rgb", "gel")
+        return ()
+
     def select_action(self, obs: Mapping) -> np.ndarray:
         """The next action row ``(7,)`` float32; replans when the playback length is used up."""
         if self._plan is None or self._executed >= self._playback:

@@ -40,6 +40,9 @@ class ReplayPolicy(PolicyBase):
         super().reset(seed)
         self.seed, self._rows, self._i = seed, None, 0
 
+    def image_keys(self) -> tuple[str, ...]:
+        return ()                                      # open-loop: reads no image
+
     def trace(self, task: str, seed: int) -> dict:
         """The expert's trace from (task, seed), computed once."""
         return self._traces.get(task, seed)

@@ -69,11 +69,13 @@ def plan_episodes(tasks, nominal: int, failures: int, seed: int = 0) -> list[Epi
 
 
 def record_episode(env, seed: int, kind: str = "nominal", failure_mode: str | None = None,
-                   source: str = "expert", policy_fn=None) -> tuple[dict, dict]:
+                   source: str = "expert", policy_fn=None, image_fn=None) -> tuple[dict, dict]:
     """Run one episode on a ``record=True`` env; returns (arrays, meta) in the dataset format.
 
     With ``policy_fn`` (obs -> action row or None to stop) a learned policy drives the rig
-    instead of the scripted expert (rollouts, DAgger-style aggregation).
+    instead of the scripted expert (rollouts, DAgger-style aggregation).  ``image_fn`` (the
+    policy's ``image_keys``): images are drawn only for the observations it asks them for
+    (:attr:`HapticEnv.image_demand`); the recording then has no scene video and blank gel images.
     """
     from hapticwam.sim.expert import run_expert_episode
     extra = {}
@@ -81,14 +83,18 @@ def record_episode(env, seed: int, kind: str = "nominal", failure_mode: str | No
         outcome, _, expert = run_expert_episode(env, seed, kind, failure_mode)
         extra["expert"] = {"force_target_n": float(expert.f_target), "open_aperture_m": expert.open_aperture}
     else:
-        obs, _ = env.reset(seed=seed)
-        while env.time < env.cfg.episode_seconds - 1e-9:
-            a = policy_fn(obs)
-            if a is None:
-                break
-            obs, _, term, trunc, _ = env.step(a)
-            if term or trunc:
-                break
+        env.image_demand = image_fn
+        try:
+            obs, _ = env.reset(seed=seed)
+            while env.time < env.cfg.episode_seconds - 1e-9:
+                a = policy_fn(obs)
+                if a is None:
+                    break
+                obs, _, term, trunc, _ = env.step(a)
+                if term or trunc:
+                    break
+        finally:
+            env.image_demand = None
         outcome = env.outcome()
     arrays = env.episode_arrays()
     te = np.asarray(env.tracking_errors)

@@ -122,6 +122,12 @@ class HapticEnv(gymnasium.Env):
         self.render_mode = render_mode
         self.seed = None
         self.privileged_obs = False    # True: observations also carry object_pos / object_quat (ladder rung 1)
+        # None: render the scene camera at 15 Hz and the gel images at 8 Hz (recordings, the expert).
+        # A callable () -> the image keys ("rgb", "gel") the *next* observation will be read for
+        # (a policy's image_keys): the scene is still captured at every 15 Hz tick (6 us) but drawn
+        # only for an observation that needs it, gel images likewise, so what a policy reads is
+        # exactly the full-rate image; images not asked for are blank, and not recorded.
+        self.image_demand = None
         self.action_space, _ = _spaces(self.cfg)
 
     @property
@@ -171,6 +177,8 @@ class HapticEnv(gymnasium.Env):
         self.tactile_last = None
         self.tactile_prev = None
         self.rgb_last = None
+        self._rgb_stale = False         # lazy images: a captured scene not drawn yet
+        self._gel_cache = None          # lazy images: (reading, gel images)
         self.pinch_measured = 0.0
         self.streams = _Streams() if self.record else None
         self.tracking_errors = []
@@ -280,7 +288,7 @@ class HapticEnv(gymnasium.Env):
 
     def _tactile_tick(self, t: float) -> None:
         tactile_mod.evaluate_sensors(self.model, self.data)
-        r = self.tactile.read(self.model, self.data, render_gel=self.cfg.render)
+        r = self.tactile.read(self.model, self.data, render_gel=self.cfg.render and self.image_demand is None)
         self.tactile_prev = self.tactile_last if self.tactile_last is not None else r
         self.tactile_last = r
         st = r.state
@@ -292,9 +300,36 @@ class HapticEnv(gymnasium.Env):
 
     def _rgb_tick(self, t: float) -> None:
         self.renderer.update_scene(self.data, camera=CAMERA_NAME)
+        if self.image_demand is not None:          # drawn when an observation needs it (_obs)
+            self._rgb_stale = True
+            return
         self.rgb_last = self.renderer.render().copy()
         if self.streams is not None:
             self.streams.add("rgb", t, frames=self.rgb_last)
+
+    def _images(self) -> tuple[np.ndarray, np.ndarray]:
+        """The observation's scene image and gel images (full rate, or drawn on demand)."""
+        h, w = self.cfg.rgb_size
+        r = self.tactile_last
+        blank_gel = np.zeros(self._spec["tactile/gel"][0], np.uint8)
+        if self.image_demand is None:
+            rgb = self.rgb_last if self.rgb_last is not None else np.zeros((h, w, 3), np.uint8)
+            return rgb, (r.gel if r.gel is not None else blank_gel)
+        need = set(self.image_demand())
+        bad = need - {"rgb", "gel"}
+        if bad:
+            raise ValueError(f"HapticEnv.image_demand: unknown image keys {sorted(bad)}; expected 'rgb' / 'gel'")
+        rgb, gel = np.zeros((h, w, 3), np.uint8), blank_gel
+        if "rgb" in need and self.renderer is not None:
+            if self._rgb_stale or self.rgb_last is None:
+                self.rgb_last = self.renderer.render().copy()
+                self._rgb_stale = False
+            rgb = self.rgb_last
+        if "gel" in need and self.cfg.render:
+            if self._gel_cache is None or self._gel_cache[0] is not r:
+                self._gel_cache = (r, r.gel if r.gel is not None else self.tactile.render_gel(r.fields))
+            gel = self._gel_cache[1]
+        return rgb, gel
 
     # --- observations -------------------------------------------------------------------
     def robot_state(self) -> np.ndarray:
@@ -303,8 +338,7 @@ class HapticEnv(gymnasium.Env):
                                   float(d.qpos[s.finger_qpos].sum()), d.qpos[s.arm_qpos].copy())
 
     def _obs(self) -> dict:
-        h, w = self.cfg.rgb_size
-        rgb = self.rgb_last if self.rgb_last is not None else np.zeros((h, w, 3), np.uint8)
+        rgb, gel = self._images()
         r, rp = self.tactile_last, self.tactile_prev
         state = r.state.astype(np.float32)                                  # (2, 11), NaN CoP without contact
         cop = list(schema.COP_COLUMNS)
@@ -318,7 +352,7 @@ class HapticEnv(gymnasium.Env):
             "ee_target": self.executor.target_pos.astype(np.float32),
             "t": np.float64(self.time),
             "task": self.task,
-            "gel": r.gel if r.gel is not None else np.zeros(self._spec["tactile/gel"][0], np.uint8),
+            "gel": gel,
             "fields": r.fields.astype(np.float32),
             "fields_prev": rp.fields.astype(np.float32),
             "contact_state": state,
@@ -374,6 +408,9 @@ class HapticEnv(gymnasium.Env):
         return self.streams.arrays(self._spec)
 
     def render(self):
+        if self._rgb_stale and self.renderer is not None:      # lazy images: draw the last capture
+            self.rgb_last = self.renderer.render().copy()
+            self._rgb_stale = False
         return self.rgb_last
 
 

@@ -549,7 +549,10 @@ class TactileSensor:
         for f in range(nf):
             state[f] = self._read_pad(model, data, f, dt, fields[f])
         self._prev = (now, data.xpos.copy(), data.xmat.copy())
-        gel = None
-        if render_gel:
-            gel = np.stack([self._gel.render(fields[f, 2], fields[f, 0:2]) for f in range(nf)])
+        gel = self.render_gel(fields) if render_gel else None
         return TactileReading(fields, state, gel, now)
+
+    def render_gel(self, fields: np.ndarray) -> np.ndarray:
+        """Gel images ``[2, H, W, 3]`` uint8 of a reading's ``fields`` (what ``read(render_gel=True)``
+        gives; the env calls it later, only when an observation needs the images)."""
+        return np.stack([self._gel.render(fields[f, 2], fields[f, 0:2]) for f in range(fields.shape[0])])

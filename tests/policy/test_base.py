@@ -83,3 +83,30 @@ def test_replay_reproduces_the_expert(tmp_path):
     tr = pol.trace("carton", 102)
     assert bool(tr["success"]) and tr["actions"].shape[1] == 7
     env.close()
+
+
+def _assert_images_asked_exactly_at_replans(pol, obs_fn, steps, want):
+    """``image_keys()`` before each call names ``want`` exactly when that call replans."""
+    pol.reset(seed=1)
+    asked = []
+    for _ in range(steps):
+        keys, n0 = pol.image_keys(), len(pol.records)
+        pol.select_action(obs_fn())
+        asked.append((tuple(keys), len(pol.records) > n0))
+    assert all((k == want) == replanned and (k == ()) != replanned for k, replanned in asked), asked
+    assert sum(r for _, r in asked) >= 2
+
+
+def test_image_keys_name_the_images_of_the_next_call(tmp_path, teacher, student, env_obs):
+    from hapticwam.policy.config import PolicyConfig
+    from hapticwam.policy.replan import HapticWAMPolicy
+    rng = np.random.default_rng(0)
+    img = load_any_policy(_bc_dir(tmp_path, privileged=False))
+    _assert_images_asked_exactly_at_replans(img, lambda: _obs(rng, privileged=False), 9, ("rgb",))
+    state = load_any_policy(_bc_dir(tmp_path))
+    state.reset(seed=1)
+    assert all(state.image_keys() == () and state.select_action(_obs(rng)) is not None for _ in range(5))
+    cfg = PolicyConfig(n_candidates=2, flow_steps=1)
+    _assert_images_asked_exactly_at_replans(HapticWAMPolicy(student, cfg), lambda: dict(env_obs), 12, ("rgb",))
+    _assert_images_asked_exactly_at_replans(HapticWAMPolicy(teacher, cfg), lambda: dict(env_obs), 12, ("rgb", "gel"))
+    assert ReplayPolicy().image_keys() == ()
