@@ -73,8 +73,17 @@ class WindowConfig:
     # the last 3 s of every demonstration (lowering, release, retreat) without a single anchor.
     # Targets past the end are padded (last frame / tactile tick, zero deltas, last aperture).
     anchor_tail_s: float | None = None
+    # of the windows_per_episode anchors, this many lie in the first start_span_s seconds (the
+    # rest over the whole span as before): the first chunks, the only windows where the arm's
+    # pose and previous chunk do not already tell where the object is (beyond the paper; 0: off)
+    start_windows: int = 0
+    start_span_s: float = 1.5
 
     def __post_init__(self):
+        _check(0 <= self.start_windows <= self.windows_per_episode,
+               f"WindowConfig.start_windows must be in 0..windows_per_episode ({self.windows_per_episode}), "
+               f"got {self.start_windows}")
+        _check(self.start_span_s > 0, f"WindowConfig.start_span_s must be > 0, got {self.start_span_s}")
         _check(self.n_future_frames % 4 == 0, "WindowConfig.n_future_frames must be a multiple of 4 (VAE temporal groups)")
         _check(len(self.contact_offsets) >= 1, "WindowConfig.contact_offsets must not be empty")
         _check(self.wrench_history >= 1, "WindowConfig.wrench_history must be >= 1")

@@ -40,7 +40,8 @@ anchor_t           float                       a (s)
 
 Anchors: ``cfg.windows_per_episode`` per episode, stratified uniform over
 ``[0, duration - horizon]`` (horizon = the longest of the video, contact and action spans,
-3 s by default; ``cfg.anchor_tail_s`` replaces the horizon there, so anchors reach the end), deterministic per ``(seed, episode name)``.
+3 s by default; ``cfg.anchor_tail_s`` replaces the horizon there, so anchors reach the end), deterministic per ``(seed, episode name)``;
+``cfg.start_windows`` of them stratified over the first ``cfg.start_span_s`` instead.
 """
 from __future__ import annotations
 
@@ -245,7 +246,11 @@ class WindowSampler:
         rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
         tail = horizon(self.cfg) if self.cfg.anchor_tail_s is None else float(self.cfg.anchor_tail_s)
         span = duration - tail
-        a = (np.arange(n) + rng.random(n)) / n * span              # stratified, sorted
+        k = min(int(self.cfg.start_windows), n)
+        a = (np.arange(n - k) + rng.random(n - k)) / max(n - k, 1) * span   # stratified, sorted
+        if k:                                                     # WindowConfig.start_windows
+            s0 = min(float(self.cfg.start_span_s), max(span, 0.0))
+            a = np.sort(np.concatenate([(np.arange(k) + rng.random(k)) / k * s0, a]))
         # snap to the action clock: a replan happens on an action tick
         return np.clip(np.round(a * self.cfg.action_hz) / self.cfg.action_hz, 0.0, max(span, 0.0))
 

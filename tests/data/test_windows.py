@@ -162,6 +162,19 @@ def test_sampler_anchors_and_access(dataset_dir):
     assert sorted(order.tolist()) == list(range(len(s))) and not np.array_equal(order, s.epoch_order(2))
 
 
+def test_start_windows_put_that_many_anchors_in_the_first_seconds(dataset_dir):
+    import dataclasses
+    paths = episode_paths(dataset_dir, split="train")
+    name = WindowSampler(paths, CFG, seed=3).episode_names[0]
+    cfg = dataclasses.replace(CFG, start_windows=3, start_span_s=1.0)
+    an = WindowSampler(paths, cfg, seed=3).anchors(name)
+    base = WindowSampler(paths, CFG, seed=3).anchors(name)
+    assert len(an) == 8 and np.all(np.diff(an) >= 0)
+    assert (an <= 1.0 + 0.05).sum() >= 3 > (base <= 1.0 + 0.05).sum()
+    with pytest.raises(ValueError, match="start_windows"):
+        WindowConfig(start_windows=9)
+
+
 def test_collate_and_batches(dataset_dir):
     s = WindowSampler(episode_paths(dataset_dir), CFG, seed=0)
     batch = collate([s[i] for i in (0, 9, 17)])
