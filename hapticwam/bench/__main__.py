@@ -14,7 +14,7 @@ import sys
 
 from hapticwam import fileio
 
-SUBCOMMANDS = ("train", "sim", "dp", "replan")
+SUBCOMMANDS = ("train", "sim", "dp", "replan", "eval")
 
 
 def build_parser() -> argparse.ArgumentParser:
