@@ -131,7 +131,8 @@ def _eval_models(out: Path) -> dict[str, str]:
 
 def _stage_evaluate(out: Path, cfg) -> dict:
     from hapticwam.eval.protocol import evaluate
-    return evaluate(_eval_models(out), out / "eval", profile=cfg.name)
+    # the profile's worker count (quick: 2): starts side by side, the same trial files as one process
+    return evaluate(_eval_models(out), out / "eval", profile=cfg.name, workers=cfg.collect.workers)
 
 
 def _stage_ladder(out: Path, cfg) -> dict:
@@ -147,7 +148,8 @@ def _stage_ladder(out: Path, cfg) -> dict:
 
 def _stage_ablate(out: Path, cfg) -> dict:
     from hapticwam.eval.ablate import ablate
-    return ablate(out / "student", out / "ablation", data_dir=out / "dataset", profile=cfg.name)
+    return ablate(out / "student", out / "ablation", data_dir=out / "dataset", profile=cfg.name,
+                  workers=cfg.collect.workers)
 
 
 def _stage_report(out: Path, cfg) -> dict:
