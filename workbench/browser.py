@@ -25,12 +25,13 @@ class HeadlessChromium:
     scene has arrived over Viser's websocket instead of guessing a fixed delay.
     """
 
-    def __init__(self, profile: Path):
+    def __init__(self, profile: Path, window: tuple[int, int] = WINDOW):
+        self.window = tuple(window)
         self.proc = subprocess.Popen(
             [CHROMIUM, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
              "--enable-unsafe-swiftshader", "--disable-gpu-sandbox", "--no-first-run",
              "--disable-background-networking", "--disable-component-update", "--disable-sync",
-             f"--user-data-dir={profile}", f"--window-size={WINDOW[0]},{WINDOW[1]}",
+             f"--user-data-dir={profile}", f"--window-size={window[0]},{window[1]}",
              "--remote-debugging-port=0", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self.ws, self._id, self.events = None, 0, []
@@ -49,7 +50,7 @@ class HeadlessChromium:
             time.sleep(0.1)
         self.ws = connect(pages[0]["webSocketDebuggerUrl"], max_size=None, open_timeout=10)
         self.call("Emulation.setDeviceMetricsOverride",
-                  width=WINDOW[0], height=WINDOW[1], deviceScaleFactor=1, mobile=False)
+                  width=window[0], height=window[1], deviceScaleFactor=1, mobile=False)
 
     def call(self, method: str, **params) -> dict:
         self._id += 1

@@ -1,4 +1,4 @@
-"""Notebook output for the Viser view: the live link plus a static snapshot of the scene.
+"""Notebook output for the Viser view: the live link plus a static PNG snapshot of the scene.
 
     show_viewer(panel.session)     # or a ReplaySession, a WorkbenchPanel or a ViserServer
 
@@ -7,27 +7,39 @@
     v                              # the cell's value: the live link and the snapshot
     v.shutdown()                   # (last cell) remove the session, stop the server
 
-The live view only exists while the kernel runs its server; the snapshot (Viser's standalone HTML
-of the current scene, ``server.scene.as_html()``, in an ``<iframe srcdoc>``) stays visible in an
-executed notebook.  :func:`live_viewer` and :func:`replay_viewer` start their own server
+As a cell's value a viewer writes two outputs: an HTML line with the caption and the live link
+(the live view only exists while the kernel runs its server), and a PNG of the current scene, which
+stays visible wherever the executed notebook is read (a code host strips ``<iframe>`` and scripts,
+never images).  The PNG is rendered by headless Chromium (``.ci/install_chromium``; SwiftShader
+WebGL) from Viser's standalone HTML of the scene (``server.scene.as_html()``), so it is the same
+picture the live view shows, without its control panel.  Without Chromium, or with
+``HAPTICWAM_SNAPSHOTS=0``, or when rendering fails, the PNG is replaced by a one-line note.
+
+:func:`live_viewer` and :func:`replay_viewer` start their own server
 (:func:`workbench.view.start_server`: port 8080, else the next free one; stopped at interpreter
-exit at the latest) and frame the initial camera on the overlays around the gripper
-(:func:`workbench.live.frame_overlays`; ``frame=False``: the workspace view).
+exit at the latest; Viser's banner is not printed) and frame the initial camera on the overlays
+around the gripper (:func:`workbench.live.frame_overlays`; ``frame=False``: the workspace view).
 """
 from __future__ import annotations
 
+import base64
 import contextlib
-
 import html
+import os
+import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from IPython.display import HTML
 
 from hapticwam.data.schema import CONTACT_STATE
 
-SNAPSHOT_WINDOW = (960, 420)      # px: the snapshot iframe as a notebook shows it (width 100 %, height)
+SNAPSHOT_WINDOW = (960, 420)      # px: the snapshot's size (the initial camera is framed for it)
+SNAPSHOT_TIMEOUT_S = 60.0         # the longest a snapshot waits for the browser to draw the scene
+SNAPSHOTS_ENV = "HAPTICWAM_SNAPSHOTS"   # "0": no browser is started, the note is written instead
+# Viser's "software WebGL rendering" notification would cover the top left of every snapshot
+_HIDE_NOTIFICATIONS = "<style>[class*=Notification],[class*=notification]{display:none!important}</style>"
 _FZ = CONTACT_STATE.index("fz")
 
 
@@ -38,49 +50,150 @@ def _server(obj: Any):
     return server
 
 
-def viewer_html(obj: Any, height: int = 420, snapshot: bool = True) -> str:
-    """HTML with the live URL and (``snapshot``) the current scene embedded as a standalone viewer."""
+# --- the PNG snapshot -----------------------------------------------------------------------------
+
+class SnapshotUnavailable(RuntimeError):
+    """No PNG snapshot could be made; the message says why (it becomes the note in the output)."""
+
+
+def snapshot_document(server) -> str:
+    """Viser's standalone HTML of ``server``'s scene as the snapshot renders it.
+
+    As in :mod:`workbench.screenshot`, the environment map is left out (SwiftShader's image-based
+    lighting prefilter takes ~15 s) and a hemisphere light fills in; both are restored on the live
+    server right after the document is taken.  Viser's notifications are hidden."""
+    scene = server.scene
+    scene.configure_environment_map(None)
+    fill = scene.add_light_hemisphere("/snapshot_fill", sky_color=(255, 255, 255), ground_color=(90, 90, 90))
+    try:
+        doc = scene.as_html()
+    finally:
+        fill.remove()
+        scene.configure_environment_map()                # Viser's default, which every session uses
+    head = doc.index("</head>")
+    return doc[:head] + _HIDE_NOTIFICATIONS + doc[head:]
+
+
+def _drawn(browser, timeout_s: float) -> np.ndarray:
+    """The first screenshot with content that two following ones (0.5 s apart) repeat exactly."""
+    deadline, prev, same = time.monotonic() + timeout_s, None, 0
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        image = browser.screenshot()
+        same = same + 1 if prev is not None and np.array_equal(image, prev) else 0
+        if image.std() > 10 and same >= 2:
+            return image
+        prev = image
+    raise SnapshotUnavailable(f"the browser did not finish drawing the scene in {timeout_s:.0f} s")
+
+
+def snapshot_png(obj: Any, window: tuple[int, int] = SNAPSHOT_WINDOW,
+                 timeout_s: float = SNAPSHOT_TIMEOUT_S) -> bytes:
+    """PNG bytes of the scene of ``obj`` (a session, panel or ViserServer) as headless Chromium
+    draws it at ``window`` px; raises :class:`SnapshotUnavailable` saying why when it cannot."""
+    import cv2
+    from workbench import browser as chromium
+    if os.environ.get(SNAPSHOTS_ENV, "1").strip() == "0":
+        raise SnapshotUnavailable(f"{SNAPSHOTS_ENV}=0")
+    if not os.path.exists(chromium.CHROMIUM):
+        raise SnapshotUnavailable(f"no Chromium at {chromium.CHROMIUM} (.ci/install_chromium installs it)")
+    doc = snapshot_document(_server(obj))
+    with tempfile.TemporaryDirectory(prefix="hapticwam-snapshot-") as tmp:
+        page = Path(tmp) / "scene.html"
+        page.write_text(doc)
+        try:
+            b = chromium.HeadlessChromium(Path(tmp) / "profile", window)
+        except Exception as e:                               # a browser that does not start
+            raise SnapshotUnavailable(f"Chromium did not start ({e})") from e
+        try:
+            b.open(page.as_uri())
+            image = _drawn(b, timeout_s)
+        except SnapshotUnavailable:
+            raise
+        except Exception as e:
+            raise SnapshotUnavailable(f"rendering failed ({type(e).__name__}: {e})") from e
+        finally:
+            b.close()
+    ok, png = cv2.imencode(".png", image)
+    if not ok:
+        raise SnapshotUnavailable("the screenshot could not be encoded as PNG")
+    return png.tobytes()
+
+
+# --- what a cell shows --------------------------------------------------------------------------
+
+def viewer_html(obj: Any, caption: str = "") -> str:
+    """HTML: the caption (bold) and the live URL of ``obj``'s Viser server."""
     from workbench.view import server_url
-    server = _server(obj)
-    url = server_url(server)
-    out = [f'<p>Live Viser view (while this kernel runs): <a href="{url}" target="_blank">{url}</a></p>']
-    if snapshot:
-        doc = server.scene.as_html()
-        out.append(f'<iframe srcdoc="{html.escape(doc, quote=True)}" width="100%" height="{int(height)}" '
-                   'style="border:1px solid #ddd"></iframe>')
+    url = server_url(_server(obj))
+    out = [f"<p><b>{html.escape(caption)}</b></p>"] if caption else []
+    out.append(f'<p>Live Viser view (while this kernel runs): <a href="{url}" target="_blank">{url}</a></p>')
     return "\n".join(out)
 
 
-def show_viewer(obj: Any, height: int = 420, snapshot: bool = True) -> HTML:
-    """``IPython.display.HTML``: the live link and a static snapshot (the value of a notebook cell)."""
-    return HTML(viewer_html(obj, height, snapshot))
+class ViewerOutput:
+    """The Viser view of ``server`` as a cell's value: the caption and the live link (HTML, with
+    a plain-text copy), then the PNG snapshot or a one-line note saying why there is none."""
 
-
-class NotebookViewer:
-    """A Viser server showing one :class:`~workbench.live.LiveSession` or
-    :class:`~workbench.replay.ReplaySession`; as a cell's value it renders :func:`viewer_html`."""
-
-    def __init__(self, server, session, caption: str = "", height: int = 420, owns_server: bool = True):
-        self.server, self.session, self.caption, self.height = server, session, caption, height
-        self.owns_server = owns_server
-        self.closed = False
+    def __init__(self, server, caption: str = "", window: tuple[int, int] = SNAPSHOT_WINDOW):
+        self.server, self.caption, self.window = _server(server), caption, tuple(window)
 
     @property
     def url(self) -> str:
         from workbench.view import server_url
         return server_url(self.server)
 
-    def html(self, snapshot: bool = True) -> str:
-        text = viewer_html(self.server, self.height, snapshot)
-        return (f"<p><b>{html.escape(self.caption)}</b></p>\n" + text) if self.caption else text
+    def html(self) -> str:
+        return viewer_html(self.server, self.caption)
 
-    def show(self, snapshot: bool = True) -> HTML:
-        return HTML(self.html(snapshot))
+    def text(self) -> str:
+        head = f"{self.caption}\n" if self.caption else ""
+        return f"{head}Live Viser view (while this kernel runs): {self.url}"
 
-    def _repr_html_(self) -> str:
-        if self.closed:
-            return "<p>(viewer shut down)</p>"
-        return self.html()
+    def snapshot(self) -> tuple[bytes | None, str]:
+        """``(png, "")``, or ``(None, note)`` when no snapshot can be made."""
+        try:
+            return snapshot_png(self.server, self.window), ""
+        except SnapshotUnavailable as e:
+            return None, f"(no static snapshot of the 3D view: {e})"
+
+    def outputs(self) -> list[tuple[dict, dict]]:
+        """``[(mime bundle, metadata), ...]``: what the cell displays (the link, then the PNG or the note)."""
+        out = [({"text/html": self.html(), "text/plain": self.text()}, {})]
+        png, note = self.snapshot()
+        if png is None:
+            out.append(({"text/plain": note}, {}))
+        else:
+            w, h = self.window
+            out.append(({"image/png": base64.b64encode(png).decode("ascii"),
+                         "text/plain": f"<snapshot of the 3D view, {w} x {h} px>"},
+                        {"image/png": {"width": w, "height": h}}))
+        return out
+
+    def _ipython_display_(self) -> None:
+        from IPython.display import display
+        for bundle, metadata in self.outputs():
+            display(bundle, metadata=metadata, raw=True)
+
+
+def show_viewer(obj: Any, caption: str = "", window: tuple[int, int] = SNAPSHOT_WINDOW) -> ViewerOutput:
+    """The live link and a PNG snapshot of ``obj``'s scene (a session, panel or ViserServer), as
+    the value of a notebook cell."""
+    return ViewerOutput(obj, caption, window)
+
+
+class NotebookViewer(ViewerOutput):
+    """A Viser server showing one :class:`~workbench.live.LiveSession` or
+    :class:`~workbench.replay.ReplaySession`; as a cell's value, a :class:`ViewerOutput`."""
+
+    def __init__(self, server, session, caption: str = "", window: tuple[int, int] = SNAPSHOT_WINDOW,
+                 owns_server: bool = True):
+        super().__init__(server, caption, window)
+        self.session, self.owns_server = session, owns_server
+        self.closed = False
+
+    def outputs(self) -> list[tuple[dict, dict]]:
+        return [({"text/plain": "(viewer shut down)"}, {})] if self.closed else super().outputs()
 
     def shutdown(self) -> None:
         """Remove the session from the view and stop the server if the viewer started it (idempotent)."""
@@ -112,7 +225,7 @@ def _owned_server(server):
 
 def live_viewer(task: str = "waffles", seed: int = 101, policy: Any = "expert", profile: str = "ci",
                 until_pinch: float | None = 3.0, max_steps: int = 90, frame: bool = True,
-                server=None, height: int = 420) -> NotebookViewer:
+                server=None) -> NotebookViewer:
     """A live trial (:class:`~workbench.live.LiveSession`) stepped until both fingers press with
     more than ``until_pinch`` N (None: straight to ``max_steps``) or ``max_steps`` 10 Hz steps,
     with the measured (and, for a replanning policy, predicted) overlays drawn."""
@@ -127,7 +240,7 @@ def live_viewer(task: str = "waffles", seed: int = 101, policy: Any = "expert", 
     pinch = session.obs["contact_state"][:, _FZ]
     caption = (f"{task} seed {seed} · {session.policy_name} · live, t = {session.time:.1f} s "
                f"(step {session.n_steps}), pinch {pinch[0]:.1f} / {pinch[1]:.1f} N")
-    return NotebookViewer(server, session, caption, height, owns_server=own)
+    return NotebookViewer(server, session, caption, owns_server=own)
 
 
 def replay_time(session, t: float | str | None = None) -> float:
@@ -153,7 +266,7 @@ def replay_time(session, t: float | str | None = None) -> float:
 
 
 def replay_viewer(episode: Any, t: float | str | None = None, records: Any = None, frame: bool = True,
-                  server=None, caption: str | None = None, height: int = 420) -> NotebookViewer:
+                  server=None, caption: str | None = None) -> NotebookViewer:
     """A recorded episode or evaluation trial (:class:`~workbench.replay.ReplaySession`, with the
     trial's replan records when ``<stem>.records.json`` lies beside it) shown at :func:`replay_time`."""
     from workbench.live import frame_overlays
@@ -169,4 +282,4 @@ def replay_viewer(episode: Any, t: float | str | None = None, records: Any = Non
                  if rec is not None else "")
         name = Path(str(session.episode.path)).name if session.episode.path else session.episode.name
         caption = f"{name} · replay at t = {session.time:.2f} s of {session.duration:.1f} s{drawn}"
-    return NotebookViewer(server, session, caption, height, owns_server=own)
+    return NotebookViewer(server, session, caption, owns_server=own)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import os
 import socket
 import sys
@@ -46,20 +47,42 @@ def port_is_free(port: int, host: str = "127.0.0.1") -> bool:
     return True
 
 
+@contextlib.contextmanager
+def quiet_viser():
+    """Silence Viser's own messages while the block runs.
+
+    A server started with ``verbose=False`` still prints its URL table when it starts and "(viser) Server
+    stopped" when its thread ends (viser 1.1: ``rich.print`` to rich's global console, which in a
+    Jupyter kernel becomes an output of the running cell).  Both go through that console, so it is
+    made quiet for the block; ``stop()`` joins the server thread, so its message falls inside."""
+    import rich
+    console = rich.get_console()
+    was = console.quiet
+    console.quiet = True
+    try:
+        yield
+    finally:
+        console.quiet = was
+
+
 def stop_server(server: viser.ViserServer) -> None:
-    """``server.stop()`` once (later calls, e.g. the atexit hook after a clean exit, do nothing)."""
+    """``server.stop()`` once (later calls, e.g. the atexit hook after a clean exit, do nothing),
+    without Viser's "Server stopped" message."""
     with _stop_lock:
         if id(server) in _stopped:
             return
         _stopped.add(id(server))
-    server.stop()
+    with quiet_viser():
+        server.stop()
 
 
 def start_server(port: int = DEFAULT_PORT, host: str = DEFAULT_HOST, log=print) -> viser.ViserServer:
     """A Viser server on ``host``; a busy ``port`` falls back to the next free one (port 0: any
-    free port).  Stopped at interpreter exit unless stopped before (:func:`stop_server`)."""
+    free port).  Stopped at interpreter exit unless stopped before (:func:`stop_server`).  Viser's
+    banner is not printed (:func:`quiet_viser`): callers print :func:`server_url` where they want it."""
     busy = port != 0 and not port_is_free(port, host)
-    server = viser.ViserServer(host=host, port=port, verbose=False)
+    with quiet_viser():
+        server = viser.ViserServer(host=host, port=port, verbose=False)
     atexit.register(stop_server, server)
     if busy and log is not None:
         log(f"hapticwam view: port {port} is busy; using port {server.get_port()}")

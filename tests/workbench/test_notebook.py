@@ -1,14 +1,21 @@
 """Notebook viewers (workbench.notebook): a live trial and recorded replays, each on its own server,
-shown as the live link plus a standalone snapshot framed on the overlays, and shut down cleanly."""
+shown as the live link plus a PNG snapshot framed on the overlays (or a one-line note without a
+browser), and shut down cleanly; Viser's banner stays out of the output."""
+import base64
+import os
 import socket
 from pathlib import Path
+
+import cv2
 
 import numpy as np
 import pytest
 
 from hapticwam.data.schema import CONTACT_STATE
 from workbench.live import FRAME_FOV, overlay_points
-from workbench.notebook import SNAPSHOT_WINDOW, live_viewer, replay_time, replay_viewer
+from workbench import browser, view
+from workbench.notebook import (SNAPSHOT_WINDOW, SNAPSHOTS_ENV, NotebookViewer, live_viewer, replay_time,
+                                replay_viewer, show_viewer, snapshot_document)
 from workbench.overlay_geometry import project
 
 DATASET_EPISODE = Path(__file__).resolve().parents[2] / "data_samples/dataset/episodes/waffles_nominal_01000.npz"
@@ -38,15 +45,15 @@ def test_live_viewer_shows_the_pressing_expert_and_shuts_down():
         assert (s.obs["contact_state"][:, FZ] > 3.0).all() and 0 < s.n_steps < 90
         assert s.measured.forces.count == 2                    # both measured arrows are drawn
         assert_framed(v)
-        html = v._repr_html_()
-        assert v.url in html and "<iframe srcdoc=" in html and "__VISER_EMBED_DATA__" in html
-        assert "scripted expert" in v.caption and f"step {s.n_steps}" in v.caption
+        html = v.html()
+        assert v.url in html and v.url in v.text() and "<iframe" not in html
+        assert "scripted expert" in v.caption and f"step {s.n_steps}" in v.caption and "scripted expert" in html
         assert not refuses(port)
     finally:
         v.shutdown()
     assert refuses(port) and v.closed
     v.shutdown()                                                # idempotent
-    assert "shut down" in v._repr_html_()
+    assert v.outputs() == [({"text/plain": "(viewer shut down)"}, {})]
 
 
 def test_replay_viewer_opens_a_dataset_episode_at_the_firmest_grip(server):
@@ -86,3 +93,46 @@ def test_replay_time_without_records(server):
             replay_time(v.session, "last_replan")
     finally:
         v.shutdown()
+
+
+def test_without_a_browser_the_snapshot_is_a_one_line_note(server, monkeypatch, tmp_path):
+    monkeypatch.setattr(browser, "CHROMIUM", str(tmp_path / "no-chromium"))
+    (link, _), (note, meta) = show_viewer(server, caption="a caption").outputs()
+    assert server.get_port() and f":{server.get_port()}" in link["text/html"] and "a caption" in link["text/html"]
+    assert set(note) == {"text/plain"} and meta == {} and "\n" not in note["text/plain"]
+    assert "no Chromium at" in note["text/plain"] and ".ci/install_chromium" in note["text/plain"]
+    monkeypatch.setenv(SNAPSHOTS_ENV, "0")
+    assert f"{SNAPSHOTS_ENV}=0" in show_viewer(server).outputs()[1][0]["text/plain"]
+
+
+def test_the_snapshot_document_leaves_the_live_scene_as_it_was(server):
+    server.scene.configure_environment_map()                       # Viser's default, stated (as restored)
+    before = server.scene.as_html()
+    doc = snapshot_document(server)
+    assert "__VISER_EMBED_DATA__" in doc and "display:none" in doc
+    after = server.scene.as_html()
+    assert len(doc) < len(before) - 10_000                         # no environment map (its HDRI) in the snapshot
+    assert 0 <= len(after) - len(before) < 200                     # the fill light is gone again (a removal)
+
+
+def test_start_and_stop_print_no_viser_banner(capsys):
+    s = view.start_server(port=0)
+    view.stop_server(s)
+    out = capsys.readouterr()
+    assert "viser" not in out.out + out.err and "Websocket" not in out.out + out.err
+
+
+@pytest.mark.skipif(not os.path.exists(browser.CHROMIUM), reason="needs Chromium (.ci/install_chromium)")
+def test_the_snapshot_is_a_png_of_the_pressing_fingers(monkeypatch):
+    monkeypatch.delenv(SNAPSHOTS_ENV, raising=False)
+    v = live_viewer("waffles", 101, "expert", profile="ci")
+    try:
+        (_, _), (png, meta) = v.outputs()
+    finally:
+        v.shutdown()
+    image = cv2.imdecode(np.frombuffer(base64.b64decode(png["image/png"]), np.uint8), cv2.IMREAD_COLOR)
+    assert image.shape == (SNAPSHOT_WINDOW[1], SNAPSHOT_WINDOW[0], 3) and image.std() > 10
+    assert meta == {"image/png": {"width": SNAPSHOT_WINDOW[0], "height": SNAPSHOT_WINDOW[1]}}
+    b, g, r = (image[..., i].astype(int) for i in range(3))
+    assert ((r > g + 60) & (b > g + 30)).sum() > 30                # the magenta measured force arrows
+    assert isinstance(v, NotebookViewer)

@@ -65,8 +65,7 @@ def test_callbacks_advance_the_trial_and_the_plot(expert_panel):
     p._on_step(None)
     p.task.value = "egg"
     assert s.task == "egg" and s.env.task == "egg" and s.time == 0.0 and s.seed == 103
-    html = show_viewer(p).data
-    assert p.url in html and "<iframe srcdoc=" in html and len(html) > 100_000
+    assert p.url in show_viewer(p).html()
 
 
 def test_ablation_toggles_and_sliders_reach_the_policy_config(server, tmp_path):
