@@ -127,9 +127,10 @@ class ModelConfig:
     # the BC rung 1) enters where the locator's estimate would; tells perception from learning
     privileged_object: bool = False
     # the same state vector as state_tokens (robot state, previous chunk, locator / privileged
-    # object) as a FiLM offset of the generated frames' adaLN conditioning in every DiT block, the
-    # way a class-conditional DiT takes its label and Diffusion Policy's U-Net its observation
-    # (beyond the paper, which reads the state only through the HHT proprio frame); False: off
+    # object) as a trainable FiLM offset of the generated frames' adaLN modulation in every DiT
+    # block and the final layer, as Diffusion Policy's U-Net takes its observation (the frozen
+    # adaLN of a briefly pretrained backbone barely responds to its input: weights ~4e-3 RMS);
+    # beyond the paper, which reads the state only through the HHT proprio frame; False: off
     state_film: bool = False
 
     def __post_init__(self):

@@ -114,17 +114,17 @@ class CompiledBackbone:
             return self._fn(frames, tau, text, key_bias, key_bias_scale)
 
     def __call__(self, frames, tau, frame_types, text, attn_mask=None, key_bias=None, key_bias_scale=None,
-                 return_attn=False, cond=None):
+                 return_attn=False, mod_offsets=None):
         if _fingerprint(self.eager) != self._fingerprint:
             raise RuntimeError("CompiledBackbone: the model's backbone parameters changed after compiling; "
                                "build a new CompiledBackbone (or a new policy) for the new weights")
         usable = (not torch.is_grad_enabled() and not return_attn and frames.shape[0] == self.batch
                   and key_bias is not None and key_bias_scale is not None
                   and frame_types is self.frame_types and attn_mask is self.attn_mask
-                  and text.shape[0] == self.batch and cond is None)     # state FiLM: eager
+                  and text.shape[0] == self.batch and mod_offsets is None)     # state FiLM: eager
         if not usable:
             self.calls["eager"] += 1
             return self.eager(frames, tau, frame_types, text, attn_mask=attn_mask, key_bias=key_bias,
-                              key_bias_scale=key_bias_scale, return_attn=return_attn, cond=cond)
+                              key_bias_scale=key_bias_scale, return_attn=return_attn, mod_offsets=mod_offsets)
         self.calls["compiled"] += 1
         return self._call(frames, tau, text, key_bias, key_bias_scale)

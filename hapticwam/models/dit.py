@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 import torch
@@ -105,7 +105,7 @@ class VideoBackbone(Protocol):
     def forward(self, frames: torch.Tensor, tau: torch.Tensor, frame_types: torch.Tensor,
                 text: torch.Tensor, attn_mask: torch.Tensor | None = None,
                 key_bias: torch.Tensor | None = None, key_bias_scale: torch.Tensor | None = None,
-                return_attn: bool = False, cond: torch.Tensor | None = None): ...
+                return_attn: bool = False, mod_offsets: Sequence[torch.Tensor] | None = None): ...
 
 
 # --- embeddings -------------------------------------------------------------------------
@@ -251,15 +251,19 @@ class DiTBlock(nn.Module):
         self.mlp = Mlp(W, int(W * cfg.mlp_ratio))
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(W, 9 * W))
 
-    def forward(self, x, c, text, bias=None, return_attn=False):
-        # x (B, F, T, W) tokens; c (B, F, W) per-frame conditioning; text (B, L, text_dim)
-        mod = self.modulation(c)
+    def forward(self, x, c, text, bias=None, return_attn=False, mod_offset=None):
+        # x (B, F, T, W) tokens; c (B, F, W) per-frame conditioning; text (B, L, text_dim);
+        # mod_offset (B, F, 9 W) | None: added to this block's adaLN output (DiT.forward)
+        mod = self.modulation(c, mod_offset)
         if FAST_INFERENCE and not (torch.is_grad_enabled() or return_attn):
             return self._forward_inference(x, mod, text, bias), None
         return self.forward_reference(x, mod, text, bias, return_attn)
 
-    def modulation(self, c):  # (B, F, W) -> 9 x (B, F, 1, W): shift, scale, gate of SA, CA, MLP
-        return self.adaLN_modulation(c)[:, :, None].chunk(9, dim=-1)
+    def modulation(self, c, offset=None):  # (B, F, W) -> 9 x (B, F, 1, W): shift, scale, gate of SA, CA, MLP
+        m = self.adaLN_modulation(c)
+        if offset is not None:
+            m = m + offset.to(m.dtype)
+        return m[:, :, None].chunk(9, dim=-1)
 
     def forward_reference(self, x, mod, text, bias=None, return_attn=False):
         """The block as written (training path; what :mod:`hapticwam.models.compiled` traces);
@@ -299,8 +303,11 @@ class FinalLayer(nn.Module):
         self.linear = nn.Linear(W, cfg.patch * cfg.patch * cfg.latent_channels)
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(W, 2 * W))
 
-    def forward(self, x, c):  # x (B, F, T, W), c (B, F, W) -> (B, F, T, p*p*C)
-        shift, scale = self.adaLN_modulation(c)[:, :, None].chunk(2, dim=-1)
+    def forward(self, x, c, offset=None):  # x (B, F, T, W), c (B, F, W) -> (B, F, T, p*p*C)
+        m = self.adaLN_modulation(c)
+        if offset is not None:                  # (B, F, 2 W), DiT.forward's mod_offsets[-1]
+            m = m + offset.to(m.dtype)
+        shift, scale = m[:, :, None].chunk(2, dim=-1)
         return self.linear(modulate(self.norm_final(x), shift, scale))
 
 
@@ -410,10 +417,11 @@ class DiT(nn.Module):
 
     # --- forward ---------------------------------------------------------------------
     def forward(self, frames, tau, frame_types, text, attn_mask=None, key_bias=None,
-                key_bias_scale=None, return_attn=False, cond=None):
+                key_bias_scale=None, return_attn=False, mod_offsets=None):
         # frames (B, F, C, h, w); tau (B, F); frame_types (F,) long; text (B, L, text_dim);
-        # cond (B, F, W) | None: added to each frame's noise-level embedding before every block's
-        # adaLN (a class-conditional DiT's label path; used by ModelConfig.state_film)
+        # mod_offsets: depth tensors (B, F, 9 W) and one (B, F, 2 W), added to each block's and the
+        # final layer's adaLN output -- a trainable conditioning path beside the frozen adaLN
+        # (ModelConfig.state_film); None: off
         B, F, C, h, w = frames.shape
         if (C, h, w) != (self.latent_channels, *self.latent_hw):
             raise ValueError(f"frames must be (B, F, {self.latent_channels}, {self.latent_hw[0]}, "
@@ -426,17 +434,19 @@ class DiT(nn.Module):
         T, N = self.tokens_per_frame, F * self.tokens_per_frame
         x = self.patchify(frames) + self.embed_positions(frame_types)[None]       # (B, F, T, W)
         c = self.t_embedder(tau.reshape(-1)).view(B, F, self.width)               # (B, F, W)
-        if cond is not None:
-            if tuple(cond.shape) != (B, F, self.width):
-                raise ValueError(f"cond must be ({B}, {F}, {self.width}), got {tuple(cond.shape)}")
-            c = c + cond.to(c.dtype)
+        if mod_offsets is not None:
+            want = [(B, F, 9 * self.width)] * self.depth + [(B, F, 2 * self.width)]
+            got = [tuple(o.shape) for o in mod_offsets]
+            if got != want:
+                raise ValueError(f"mod_offsets must be {self.depth} x (B, F, 9 W) and one (B, F, 2 W) = {want}, got {got}")
+        offs = list(mod_offsets) if mod_offsets is not None else [None] * (self.depth + 1)
         biases = self._cached_attn_biases(B, N, attn_mask, key_bias, key_bias_scale, x.dtype, x.device)
         attns = []
-        for block, bias in zip(self.blocks, biases):
-            x, attn = block(x, c, text, bias, return_attn)                        # (B, F, T, W)
+        for block, bias, off in zip(self.blocks, biases, offs):
+            x, attn = block(x, c, text, bias, return_attn, off)                   # (B, F, T, W)
             attns.append(attn)
         hidden = x                                                                # (B, F, T, W)
-        velocity = self.unpatchify(self.final_layer(hidden, c))                   # (B, F, C, h, w)
+        velocity = self.unpatchify(self.final_layer(hidden, c, offs[-1]))         # (B, F, C, h, w)
         if return_attn:
             return velocity, hidden, attns                                        # [(B, H, N, N)] * depth
         return velocity, hidden

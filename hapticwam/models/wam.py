@@ -172,7 +172,7 @@ class ObsEncoding(NamedTuple):
     tactile_change: torch.Tensor | None  # (B, 16) teacher only
     prev_chunk: torch.Tensor             # (B, 16, 7)
     text: torch.Tensor                   # (B, L, text_dim)
-    film: torch.Tensor | None = None     # (B, width) state FiLM of the generated frames (state_film)
+    film: torch.Tensor | None = None     # (B, 2 hht_width) state FiLM embedding (state_film)
 
     def repeat(self, k: int) -> "ObsEncoding":
         """Each sample repeated ``k`` times (candidate-major within a sample): B -> B k."""
@@ -251,14 +251,17 @@ class HapticWAM(nn.Module):
                                         nn.Linear(2 * cfg.hht_width, cfg.state_tokens * self.cfg.text_dim))
                           if cfg.state_tokens else None)
         self.state_ctx_norm = nn.LayerNorm(self.cfg.text_dim) if cfg.state_tokens else None
-        # state FiLM (ModelConfig.state_film): the same state vector -> an offset of the generated
-        # frames' adaLN conditioning in every block; zero-initialised, so training starts from the
-        # model without it
-        self.state_film = (nn.Sequential(nn.Linear(n_ctx_in, 2 * cfg.hht_width), nn.GELU(),
-                                         nn.Linear(2 * cfg.hht_width, W)) if cfg.state_film else None)
-        if self.state_film is not None:
-            nn.init.zeros_(self.state_film[-1].weight)
-            nn.init.zeros_(self.state_film[-1].bias)
+        # state FiLM (ModelConfig.state_film): the same state vector -> an embedding -> per block a
+        # zero-initialised map to an offset of the generated frames' adaLN modulation (shift, scale,
+        # gate) beside the frozen one, so training starts from the model without it
+        self.state_film = self.film_maps = None
+        if cfg.state_film:
+            E = 2 * cfg.hht_width
+            self.state_film = nn.Sequential(nn.Linear(n_ctx_in, E), nn.GELU(), nn.Linear(E, E), nn.GELU())
+            self.film_maps = nn.ModuleList([nn.Linear(E, 9 * W) for _ in range(dit.depth)] + [nn.Linear(E, 2 * W)])
+            for lin in self.film_maps:
+                nn.init.zeros_(lin.weight)
+                nn.init.zeros_(lin.bias)
         self.acc = ACC(tokens_per_frame=T, depth=dit.depth, vis_dim=self.patch ** 2 * L.LATENT_C,
                        wrench_dim=cfg.hht_width, hidden=cfg.acc_hidden, tactile=not student,
                        norm=self.hht_norm)
@@ -369,7 +372,7 @@ class HapticWAM(nn.Module):
                 ctx = self.state_ctx_norm(ctx.view(ctx.shape[0], self.cfg.state_tokens, -1))  # (B, n, text_dim)
                 text = torch.cat([text, ctx.to(text.dtype)], 1)
             if self.state_film is not None:
-                film = self.state_film(state_vec)                                        # (B, width)
+                film = self.state_film(state_vec)                                        # (B, E)
         return ObsEncoding(hht.obs_frames(), hht.wrench_vec, change, prev_chunk, text, film)
 
     def patch_tokens(self, obs_frames: torch.Tensor) -> torch.Tensor:
@@ -407,12 +410,15 @@ class HapticWAM(nn.Module):
         if acc_out is not None:
             kb, ks = acc_out.key_bias, acc_out.key_bias_scale
         net = self.backbone if backbone is None else backbone
-        cond = None
+        offsets = None
         if obs.film is not None:                     # state FiLM on the generated frames only
-            cond = torch.cat([obs.film.new_zeros(B, self.n_obs, obs.film.shape[1]),
-                              obs.film[:, None].expand(B, N_GEN, obs.film.shape[1])], 1)   # (B, F, W)
+            offsets = []
+            for lin in self.film_maps:
+                o = lin(obs.film)                                                  # (B, 9W | 2W)
+                offsets.append(torch.cat([o.new_zeros(B, self.n_obs, o.shape[1]),
+                                          o[:, None].expand(B, N_GEN, o.shape[1])], 1))   # (B, F, .)
         v, hidden = net(frames, tau_f.to(frames.dtype), self.frame_types, obs.text,
-                        attn_mask=self.attn_mask, key_bias=kb, key_bias_scale=ks, cond=cond)
+                        attn_mask=self.attn_mask, key_bias=kb, key_bias_scale=ks, mod_offsets=offsets)
         c = self.n_obs + L.N_VIDEO
         return v[:, self.n_obs:], hidden[:, c:c + L.N_CONTACT]
 

@@ -146,9 +146,10 @@ def test_state_film_starts_as_the_plain_model_and_then_carries_the_state():
     torch.manual_seed(0)
     t = HapticWAM(dataclasses.replace(CFG, object_locator=True, state_film=True), student=False, vae=vae, dit=dit)
     s = student_from_teacher(t)
-    assert s.state_film is not None and all(p.requires_grad for p in s.state_film.parameters())
+    assert s.state_film is not None and all(p.requires_grad for p in s.film_maps.parameters())
     missing = s.load_state_dict(plain.state_dict(), strict=False).missing_keys
-    assert sorted(missing) == [f"state_film.{i}.{w}" for i in (0, 2) for w in ("bias", "weight")]
+    assert sorted(missing) == sorted([f"state_film.{i}.{w}" for i in (0, 2) for w in ("bias", "weight")]
+                                     + [f"film_maps.{i}.{w}" for i in range(3) for w in ("bias", "weight")])
     rng = np.random.default_rng(0)
     obs = {"rgb": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), "robot_state": rng.normal(size=16).astype(np.float32),
            "wrench_hist": np.zeros((32, 6), np.float32), "prev_chunk": np.zeros((16, 7), np.float32), "task": "egg"}
@@ -158,15 +159,16 @@ def test_state_film_starts_as_the_plain_model_and_then_carries_the_state():
     torch.testing.assert_close(s.sample(b, n_candidates=2, n_steps=2, generator=g()).actions,
                                plain.sample(b, n_candidates=2, n_steps=2, generator=g()).actions)
     with torch.no_grad():
-        torch.nn.init.normal_(s.state_film[-1].weight, std=0.5)
+        for lin in s.film_maps:
+            torch.nn.init.normal_(lin.weight, std=0.5)
         s.hht.proprio.state_mlp[0].weight.zero_()          # the proprio frame no longer sees the state:
         s.hht.proprio.state_mlp[0].bias.zero_()
         a0 = s.sample(b, n_candidates=2, n_steps=2, generator=g()).actions
         a1 = s.sample(b2, n_candidates=2, n_steps=2, generator=g()).actions
     assert not torch.allclose(a0, a1)                      # the FiLM path still carries it
-    with pytest.raises(ValueError, match="cond must be"):
+    with pytest.raises(ValueError, match="mod_offsets must be"):
         dit(torch.zeros(1, 2, 16, 8, 8), torch.zeros(1, 2), torch.zeros(2, dtype=torch.long),
-            torch.zeros(1, 3, dit.cfg.text_dim), cond=torch.zeros(1, 3, dit.width))
+            torch.zeros(1, 3, dit.cfg.text_dim), mod_offsets=[torch.zeros(1, 2, 9 * dit.width)])
 
 
 def test_privileged_object_variant_reads_the_object_position():
