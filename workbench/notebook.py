@@ -37,6 +37,7 @@ from hapticwam.data.schema import CONTACT_STATE
 
 SNAPSHOT_WINDOW = (960, 420)      # px: the snapshot's size (the initial camera is framed for it)
 SNAPSHOT_TIMEOUT_S = 60.0         # the longest a snapshot waits for the browser to draw the scene
+SNAPSHOT_COLORS = 256            # palette PNG (encode_png): ~50 kB per snapshot in a committed notebook
 SNAPSHOTS_ENV = "HAPTICWAM_SNAPSHOTS"   # "0": no browser is started, the note is written instead
 # Viser's "software WebGL rendering" notification would cover the top left of every snapshot
 _HIDE_NOTIFICATIONS = "<style>[class*=Notification],[class*=notification]{display:none!important}</style>"
@@ -91,7 +92,6 @@ def snapshot_png(obj: Any, window: tuple[int, int] = SNAPSHOT_WINDOW,
                  timeout_s: float = SNAPSHOT_TIMEOUT_S) -> bytes:
     """PNG bytes of the scene of ``obj`` (a session, panel or ViserServer) as headless Chromium
     draws it at ``window`` px; raises :class:`SnapshotUnavailable` saying why when it cannot."""
-    import cv2
     from workbench import browser as chromium
     if os.environ.get(SNAPSHOTS_ENV, "1").strip() == "0":
         raise SnapshotUnavailable(f"{SNAPSHOTS_ENV}=0")
@@ -114,7 +114,22 @@ def snapshot_png(obj: Any, window: tuple[int, int] = SNAPSHOT_WINDOW,
             raise SnapshotUnavailable(f"rendering failed ({type(e).__name__}: {e})") from e
         finally:
             b.close()
-    ok, png = cv2.imencode(".png", image)
+    return encode_png(image)
+
+
+def encode_png(bgr: np.ndarray, colors: int = SNAPSHOT_COLORS) -> bytes:
+    """A compact PNG of a ``(H, W, 3)`` BGR picture: a palette of ``colors`` colours chosen by
+    Pillow's octree quantiser (it keeps small saturated regions such as the magenta force arrows;
+    a median cut turns them grey), about 10x smaller than the full-colour PNG; 0: full colour."""
+    import io
+    import cv2
+    if colors:
+        from PIL import Image                      # Pillow: a dependency of matplotlib
+        pal = Image.fromarray(np.ascontiguousarray(bgr[..., ::-1])).quantize(colors, method=Image.Quantize.FASTOCTREE)
+        buf = io.BytesIO()
+        pal.save(buf, format="PNG", optimize=True)
+        return buf.getvalue()
+    ok, png = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     if not ok:
         raise SnapshotUnavailable("the screenshot could not be encoded as PNG")
     return png.tobytes()

@@ -1,7 +1,8 @@
 """A notebook control panel for live trials: ipywidgets around a :class:`~workbench.live.LiveSession`.
 
     p = panel(task="waffles", seed=101, model="expert")     # an ipywidgets.VBox; display(p)
-    p._on_step(None)                                       # what the "step" button does
+    p.step_button.click()                                  # presses "step" (ipywidgets' public API)
+    p.zero_contact.value = True                            # the "zero contact package" toggle
     p.session.series.arrays()                              # the plotted data
 
 Rows: task / seed / model dropdowns (models: "expert" plus "teacher", "student" and "dp" when
@@ -14,8 +15,11 @@ event probabilities of the last replan (+1 s, chosen candidate) and the measured
 each finger over time, re-rendered in place (an ``ipywidgets.Image`` holding the figure's PNG)
 as the trial runs.  The panel drives the Viser view on ``server`` (one is started when None).
 
-Every callback is a plain method (``_on_step``, ``_on_run``, ``_on_reset``, ``_on_task``,
-``_on_seed``, ``_on_model``, ``_on_config``) so tests and notebooks can trigger them directly.
+Code presses the widgets as a user does, through ipywidgets' public API: ``button.click()`` runs a
+button's click handlers (``run_button``, ``step_button``, ``reset_button``) and assigning ``.value``
+fires a widget's observers (``task``, ``seed``, ``model``, ``zero_contact``, ``zero_acc``,
+``candidates``, ``flow_steps``; ``run_steps`` is read when run is pressed).  The callbacks behind
+them are the ``_on_*`` methods.
 """
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ from hapticwam.data.schema import CONTACT_STATE
 from workbench.live import FRAME_FOV, overlay_points
 from workbench import browser, view
 from workbench.notebook import (SNAPSHOT_WINDOW, SNAPSHOTS_ENV, NotebookViewer, live_viewer, replay_time,
-                                replay_viewer, show_viewer, snapshot_document)
+                                replay_viewer, show_viewer, snapshot_document, encode_png)
 from workbench.overlay_geometry import project
 
 DATASET_EPISODE = Path(__file__).resolve().parents[2] / "data_samples/dataset/episodes/waffles_nominal_01000.npz"
@@ -113,6 +113,18 @@ def test_the_snapshot_document_leaves_the_live_scene_as_it_was(server):
     after = server.scene.as_html()
     assert len(doc) < len(before) - 10_000                         # no environment map (its HDRI) in the snapshot
     assert 0 <= len(after) - len(before) < 200                     # the fill light is gone again (a removal)
+
+
+def test_the_palette_png_keeps_a_small_magenta_arrow():
+    y, x = np.mgrid[0:420, 0:960]
+    noise = np.random.default_rng(0).integers(0, 12, (420, 960, 3))             # as SwiftShader's shading
+    bgr = (np.stack([x / 960 * 200, y / 420 * 200, 100 + 0 * x], -1) + noise).astype(np.uint8)
+    bgr[200:210, 500:530] = (255, 0, 255)                                        # 300 px of arrow magenta
+    png = encode_png(bgr)
+    back = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    b, g, r = (back[..., i].astype(int) for i in range(3))
+    assert back.shape == bgr.shape and ((r > g + 60) & (b > g + 30))[200:210, 500:530].all()
+    assert np.abs(back.astype(int) - bgr).mean() < 10 and len(png) < len(encode_png(bgr, colors=0)) / 2
 
 
 def test_start_and_stop_print_no_viser_banner(capsys):

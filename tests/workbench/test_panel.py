@@ -41,28 +41,28 @@ def test_available_models_lists_present_checkpoints(tmp_path):
         panel(model="teacher", checkpoints=tmp_path / "none")
 
 
-def test_callbacks_advance_the_trial_and_the_plot(expert_panel):
+def test_the_buttons_advance_the_trial_and_the_plot(expert_panel):
     p = expert_panel
     s = p.session
     png0 = p.plot.value
     for _ in range(3):
-        p._on_step(None)
+        p.step_button.click()
     assert s.time == pytest.approx(0.3) and p.progress.value == 3 and p.progress.description == "t = 0.3 s"
     series = s.series.arrays()
     np.testing.assert_allclose(p.pinch_lines[0].get_xdata(), series["t"])
     np.testing.assert_allclose(p.pinch_lines[1].get_ydata(), series["pinch"][:, 1])
     assert p.plot.value[:8] == b"\x89PNG\r\n\x1a\n" and p.plot.value != png0
-    p._on_run(None)                                        # "run": steps/run = 4
+    p.run_button.click()                                        # "run": steps/run = 4
     assert s.n_steps == 7 and len(s.series) == 8 and p.progress.value == 7
     assert p.progress.max == 140                           # 14 s at 10 Hz
     assert "step 7" in p.info.value and p.url in p.info.value
     # the expert has no sampler: its config widgets are disabled and reach nothing
     assert p.zero_contact.disabled and p.candidates.disabled and p.policy_config() == {}
-    p._on_reset(None)
+    p.reset_button.click()
     assert s.time == 0.0 and len(s.series) == 1 and p.progress.value == 0
     p.seed.value = 103                                     # dropdown observers fire on assignment
     assert s.seed == 103 and s.time == 0.0
-    p._on_step(None)
+    p.step_button.click()
     p.task.value = "egg"
     assert s.task == "egg" and s.env.task == "egg" and s.time == 0.0 and s.seed == 103
     assert p.url in show_viewer(p).html()
@@ -76,7 +76,7 @@ def test_ablation_toggles_and_sliders_reach_the_policy_config(server, tmp_path):
         p.candidates.value, p.flow_steps.value = 3, 2
         assert policy.cfg.n_candidates == 3 and policy.cfg.flow_steps == 2
         assert not policy.cfg.zero_contact and not policy.cfg.zero_acc
-        p._on_step(None)
+        p.step_button.click()
         rec = p.session.last_record
         assert rec.actions.shape == (3, 16, 7) and p.session.predicted.arrows[0].shaft.visible
         probs = p.session.series.arrays()["event_probs"][-1]
@@ -88,7 +88,7 @@ def test_ablation_toggles_and_sliders_reach_the_policy_config(server, tmp_path):
         assert p.policy_config()["zero_contact"] is True
         n = len(policy.records)
         while len(policy.records) == n:                     # until the next replan
-            p._on_step(None)
+            p.step_button.click()
         pk = policy.records[-1].package                     # sampled with the package zeroed
         np.testing.assert_array_equal(pk["c_wrench"], 0.0)
         p.model.value = "expert"
