@@ -456,9 +456,9 @@ def _markdown(rows, succ, force, grasp, signs, abl, probe, f_ref, n_ref, eval_di
     S = {(r["model"], r["task"]): r for r in succ}
     intact = [r for r in rows if r["condition"] == INTACT]
     md = [f"# HapticWAM evaluation report", "",
-          f"Trials: `{Path(eval_dir) / 'trials.csv'}` — {len(intact)} intact trials, "
+          f"Trials: `trials.csv` (beside this report) — {len(intact)} intact trials, "
           f"{len(rows) - len(intact)} ablation trials, models {', '.join(_name(m) for m in models)}.", "",
-          "## Placement success (Table rigpairs)", "",
+          "## Placement success (the paper's pick-and-place success table)", "",
           "Success = final verdict *placed* (outcome level 3); the rate is not redefined by a force threshold.", "",
           _md_table(["Model"] + [t.capitalize() for t in tasks] + ["Pooled", "Per-task mean"],
                     [[_name(m)] + [S[(m, t)]["cell"] if (m, t) in S else "---" for t in tasks]
@@ -483,7 +483,7 @@ def _markdown(rows, succ, force, grasp, signs, abl, probe, f_ref, n_ref, eval_di
 
     F = {(r["model"], r["task"]): r for r in force}
     has_sensor = any("sensor_placed" in r for r in intact)
-    md += ["## Pinch force (Table force)", "",
+    md += ["## Pinch force (the paper's force-analysis table)", "",
            "Pinch peak (N) at sensor-defined placements, mean ± sample sd (mean only for one or two samples).", "",
            _md_table(["Model"] + [f"{t.capitalize()} {h}" for t in tasks for h in ("force (N)", "samples")],
                      [[_name(m)] + [x for t in tasks for x in (F[(m, t)]["cell"], F[(m, t)]["samples"])]
@@ -509,7 +509,7 @@ def _markdown(rows, succ, force, grasp, signs, abl, probe, f_ref, n_ref, eval_di
                          sum(G[(m, t)]["exceedances"] for t in tasks if (m, t) in G and t not in FORCE_REFERENCE_TASKS),
                          sum(G[(m, t)]["cracked"] for t in tasks if (m, t) in G)] for m in models]), ""]
 
-    md += ["## Contact-imagination ablation (Table imagination)", ""]
+    md += ["## Contact-imagination ablation (the paper's contact-imagination table)", ""]
     if abl:
         conds = list(dict.fromkeys(r["condition"] for r in abl))
         A = {(r["model"], r["task"], r["condition"]): r for r in abl}
