@@ -109,6 +109,17 @@ def test_student_from_teacher_copies_the_locator():
     torch.testing.assert_close(s.locator.conv[0].weight, t.locator.conv[0].weight)
 
 
+def _state_changes_the_chunk_without_the_proprio_frame(s, b, b2) -> bool:
+    """Blind the HHT proprio frame to the robot state; do two states still give two chunks?"""
+    g = lambda: torch.Generator().manual_seed(1)   # noqa: E731
+    with torch.no_grad():
+        s.hht.proprio.state_mlp[0].weight.zero_()
+        s.hht.proprio.state_mlp[0].bias.zero_()
+        a0 = s.sample(b, n_candidates=2, n_steps=2, generator=g()).actions
+        a1 = s.sample(b2, n_candidates=2, n_steps=2, generator=g()).actions
+    return not torch.allclose(a0, a1)
+
+
 def test_state_tokens_extend_the_text_context_and_reach_the_actions():
     from hapticwam.models.wam import HapticWAM, obs_to_batch, student_from_teacher
     from tests.models.test_wam import CFG, tiny_backbone
@@ -127,12 +138,7 @@ def test_state_tokens_extend_the_text_context_and_reach_the_actions():
     g = lambda: torch.Generator().manual_seed(1)   # noqa: E731
     a = s.sample(b, n_candidates=2, n_steps=2, generator=g()).actions
     b2 = obs_to_batch([{**obs, "robot_state": obs["robot_state"] + 1.0}])
-    with torch.no_grad():
-        s.hht.proprio.state_mlp[0].weight.zero_()          # the proprio frame no longer sees the state:
-        s.hht.proprio.state_mlp[0].bias.zero_()
-        a0 = s.sample(b, n_candidates=2, n_steps=2, generator=g()).actions
-        a1 = s.sample(b2, n_candidates=2, n_steps=2, generator=g()).actions
-    assert not torch.allclose(a0, a1)                      # the context tokens still carry it
+    assert _state_changes_the_chunk_without_the_proprio_frame(s, b, b2)   # the context tokens carry it
     with pytest.raises(ValueError, match="state_tokens"):
         dataclasses.replace(CFG, state_tokens=-1)
 
@@ -161,11 +167,7 @@ def test_state_film_starts_as_the_plain_model_and_then_carries_the_state():
     with torch.no_grad():
         for lin in s.film_maps:
             torch.nn.init.normal_(lin.weight, std=0.5)
-        s.hht.proprio.state_mlp[0].weight.zero_()          # the proprio frame no longer sees the state:
-        s.hht.proprio.state_mlp[0].bias.zero_()
-        a0 = s.sample(b, n_candidates=2, n_steps=2, generator=g()).actions
-        a1 = s.sample(b2, n_candidates=2, n_steps=2, generator=g()).actions
-    assert not torch.allclose(a0, a1)                      # the FiLM path still carries it
+    assert _state_changes_the_chunk_without_the_proprio_frame(s, b, b2)   # the FiLM path carries it
     with pytest.raises(ValueError, match="mod_offsets must be"):
         dit(torch.zeros(1, 2, 16, 8, 8), torch.zeros(1, 2), torch.zeros(2, dtype=torch.long),
             torch.zeros(1, 3, dit.cfg.text_dim), mod_offsets=[torch.zeros(1, 2, 9 * dit.width)])
