@@ -33,9 +33,10 @@ one start share their noise draws where their samplers agree in shape.
 
 Parallel (``workers=N``, ``--workers N``): the starts are shared out over N spawned processes,
 each start's arms run in their launch order on one of them (its rig, policies and expert cache
-kept per process; ``cpu_count // N`` torch threads each).  A trial depends only on its start:
-every file but the wall times (``wall_s``, replan milliseconds) is identical whatever N is
-(tested; the WAM's chunks are bit-identical at 1 and 2 torch threads on this CPU).
+kept per process).  Every trial runs its model on one torch thread (:data:`TRIAL_THREADS`), in
+process or not: torch's CPU kernels may round differently at another thread count (Diffusion
+Policy's do).  A trial then depends only on its start: every file but the wall times
+(``wall_s``, replan milliseconds) is identical whatever N is (tested); for speed, use N = cores.
 
 Images: the scene camera and the gel images are drawn only for the observations a policy reads
 them from (its ``image_keys``: a replan), not at the dataset's 15 Hz / 8 Hz, so a trial costs
@@ -476,17 +477,20 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
     n_workers = min(workers, len(units)) or 1
     try:
         if n_workers == 1:
+            import torch
+            threads = torch.get_num_threads()
+            torch.set_num_threads(TRIAL_THREADS)
             try:
                 for unit in units:
                     _done(_run_unit(job, unit))
             finally:
+                torch.set_num_threads(threads)
                 _close_worker_state()
         else:
             from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
             from multiprocessing import get_context
-            threads = max(1, (os.cpu_count() or 1) // n_workers)
             with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn"), initializer=_init_worker,
-                                     initargs=(threads,)) as pool:
+                                     initargs=(TRIAL_THREADS,)) as pool:
                 futs = {pool.submit(_run_unit, job, unit) for unit in units}
                 try:
                     while futs:
@@ -521,6 +525,9 @@ class _EvalJob:
     video: bool = False
 
 
+# torch threads of every trial, whatever the worker count: torch's CPU kernels may round
+# differently at another thread count (Diffusion Policy's convolutions do, by ~1e-7 m in the TCP path)
+TRIAL_THREADS = 1
 _WORKER: dict = {}     # per process: {"policies": {(out_dir, name): arms}, "envs": {task: env}, "experts": ...}
 
 
