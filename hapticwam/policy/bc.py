@@ -46,12 +46,14 @@ class BCPolicy(PolicyBase):
         super().reset(seed)
         self._plan, self._i = None, 0
 
+    def _replans_next(self) -> bool:
+        return self._plan is None or self._i >= self.n_execute
+
     def image_keys(self) -> tuple[str, ...]:
-        replans = self._plan is None or self._i >= self.n_execute
-        return ("rgb",) if replans and (self.net.cfg.image or self.net.cfg.locator) else ()
+        return ("rgb",) if self._replans_next() and (self.net.cfg.image or self.net.cfg.locator) else ()
 
     def select_action(self, obs: Mapping) -> np.ndarray:
-        if self._plan is None or self._i >= self.n_execute:
+        if self._replans_next():
             self.predict_action_chunk(obs)
         row = self._plan[self._i].copy()
         self._i += 1

@@ -167,13 +167,16 @@ class HapticWAMPolicy(PolicyBase):
     # --- LeRobot contract ------------------------------------------------------------------
     def image_keys(self) -> tuple[str, ...]:
         """Images the next call reads: the scene image (and the teacher's gel images) at a replan."""
-        if self._plan is None or self._executed >= self._playback:
+        if self._replans_next():
             return ("rgb",) if self.model.student else ("rgb", "gel")
         return ()
 
+    def _replans_next(self) -> bool:
+        return self._plan is None or self._executed >= self._playback
+
     def select_action(self, obs: Mapping) -> np.ndarray:
         """The next action row ``(7,)`` float32; replans when the playback length is used up."""
-        if self._plan is None or self._executed >= self._playback:
+        if self._replans_next():
             self.predict_action_chunk(obs)
         row = self._plan[self._executed].copy()
         self._executed += 1
