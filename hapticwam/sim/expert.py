@@ -13,6 +13,7 @@ the hidden physics, as an operator watching force feedback would.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -178,9 +179,14 @@ class ScriptedExpert:
 
 def run_expert_episode(env: HapticEnv, seed: int, kind: str = "nominal", failure_mode: str | None = None,
                        max_steps: int | None = None, fixed_squeeze: float | None = None,
-                       reset_options: dict | None = None):
-    """Reset ``env`` to ``seed`` and let the expert finish the task; returns (outcome, n_steps, expert)."""
+                       reset_options: dict | None = None, on_step: Callable[[HapticEnv], None] | None = None):
+    """Reset ``env`` to ``seed`` and let the expert finish the task; returns (outcome, n_steps, expert).
+
+    ``on_step(env)``, when given, is called once after the reset and after every 10 Hz step
+    (:func:`hapticwam.sim.video.episode_gif` renders its frames there)."""
     env.reset(seed=seed, options=reset_options)
+    if on_step is not None:
+        on_step(env)
     expert = ScriptedExpert(env, kind, failure_mode, seed=seed, fixed_squeeze=fixed_squeeze)
     limit = max_steps or int(env.cfg.episode_seconds * schema.RATES["action"])
     n = 0
@@ -191,7 +197,10 @@ def run_expert_episode(env: HapticEnv, seed: int, kind: str = "nominal", failure
         tr["t"].append(env.time)
         tr["action"].append(np.asarray(a, np.float32))
         tr["tcp"].append(env.data.site_xpos[env.scene.tcp_site].astype(np.float32))
-        return env.step(a)
+        out = env.step(a)
+        if on_step is not None:
+            on_step(env)
+        return out
 
     while not expert.done and n < limit:
         _, _, term, trunc, _ = step(expert.act())
