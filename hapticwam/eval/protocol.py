@@ -109,6 +109,7 @@ class EvalConfig:
     probe_window_s: float = 1.5            # probe: anchors in the last 1.5 s before the first close
     probe_spacing_s: float = 0.1           # probe: one anchor every 0.1 s
     close_step_mm: float = 3.0             # probe: a close is an aperture command step down > 3 mm
+    policy: Mapping[str, object] = field(default_factory=dict)   # PolicyConfig overrides for HapticWAM models
 
     def __post_init__(self):
         for task, seeds in self.seeds.items():
@@ -122,10 +123,22 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.ablation_starts must be >= 1, got {self.ablation_starts}")
         if not (self.probe_window_s > 0 and self.probe_spacing_s > 0 and self.close_step_mm > 0):
             raise ValueError("EvalConfig.probe_window_s, probe_spacing_s and close_step_mm must be > 0")
+        if self.policy:
+            from hapticwam.policy.config import PolicyConfig
+            owned = {"n_candidates", "flow_steps", "zero_contact", "zero_acc"}
+            bad = sorted(set(self.policy) & owned)
+            if bad:
+                raise ValueError(f"EvalConfig.policy: {bad} are set by EvalConfig / the conditions, not here")
+            known = {f.name for f in dataclasses.fields(PolicyConfig)}
+            unknown = sorted(set(self.policy) - known)
+            if unknown:
+                raise ValueError(f"EvalConfig.policy: unknown PolicyConfig field(s) {unknown}")
+            PolicyConfig().replace(**self.policy)        # bad values fail here, by name
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["seeds"] = {k: list(v) for k, v in self.seeds.items()}
+        d["policy"] = dict(self.policy)
         return d
 
 
@@ -260,7 +273,7 @@ def load_eval_policies(name: str, ckpt_dir, conditions: Sequence[str], cfg: Eval
     from hapticwam.policy.replan import HapticWAMPolicy
     model = load_wam(ckpt_dir, expected_kind=kind).to(device)
     base = PolicyConfig(n_candidates=cfg.n_candidates or model.cfg.n_candidates,
-                        flow_steps=cfg.flow_steps or model.cfg.flow_steps)
+                        flow_steps=cfg.flow_steps or model.cfg.flow_steps).replace(**cfg.policy)
     out = {}
     for c in conditions:
         pcfg = base.replace(zero_contact=c == "zero_contact", zero_acc=c == "zero_acc")
@@ -453,7 +466,7 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
                 stem = trial_stem(m, c, task, seed)
                 if trial_finished(out_dir, stem):
                     s = json.loads((out_dir / TRIALS_DIR / f"{stem}.json").read_text())
-                    _check_same_trial(s, stem, models[m], sim.episode_seconds)
+                    _check_same_trial(s, stem, models[m], sim.episode_seconds, cfg.policy)
                     rows.append(s)
                     skipped += 1
                 else:
@@ -572,13 +585,26 @@ def _run_unit(job: _EvalJob, unit) -> list[dict]:
     return out
 
 
-def _check_same_trial(summary: dict, stem: str, ckpt, episode_seconds: float) -> None:
+def _check_same_trial(summary: dict, stem: str, ckpt, episode_seconds: float,
+                      policy: Mapping[str, object] | None = None) -> None:
+    """A finished trial is reused only if it ran the same checkpoint, cap and (for a HapticWAM
+    model) the same replanning settings that ``EvalConfig.policy`` asks for."""
     same_ckpt = Path(summary.get("ckpt", "")).resolve() == Path(ckpt).resolve()
     same_cap = abs(float(summary.get("episode_seconds", episode_seconds)) - float(episode_seconds)) < 1e-9
     if not (same_ckpt and same_cap):
         raise ValueError(f"trial {stem!r} in this output directory was recorded with checkpoint "
                          f"{summary.get('ckpt')!r} and a {summary.get('episode_seconds')} s cap, not {str(ckpt)!r} "
                          f"and {episode_seconds} s; use another --out or another model name")
+    recorded = (summary.get("policy") or {}).get("config") or {}
+    if summary.get("kind") in HAPTICWAM_KINDS and recorded:
+        from hapticwam.policy.config import PolicyConfig
+        want = PolicyConfig().replace(**dict(policy or {})).to_dict()
+        owned = ("n_candidates", "flow_steps", "zero_contact", "zero_acc", "seed", "compile")
+        diff = sorted(k for k in recorded if k in want and k not in owned and recorded[k] != want[k])
+        if diff:
+            raise ValueError(f"trial {stem!r} in this output directory ran with policy settings "
+                             f"{ {k: recorded[k] for k in diff} }, this evaluation asks for "
+                             f"{ {k: want[k] for k in diff} }; use another --out or another model name")
 
 
 # --- command line -----------------------------------------------------------------------------
@@ -627,7 +653,41 @@ def build_parser() -> argparse.ArgumentParser:
                    help="processes running starts side by side (default 1; the trial files do not depend on it)")
     p.add_argument("--video", action="store_true",
                    help="record the scene camera (15 Hz) and gel images (8 Hz) in every trial file")
+    p.add_argument("--policy", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a replanning setting (PolicyConfig field) for the HapticWAM models, e.g. n_execute=4 (repeat)")
     return p
+
+
+def parse_policy_overrides(values: Sequence[str]) -> dict[str, object]:
+    """``["n_execute=4", "veto=false"]`` -> ``{"n_execute": 4, "veto": False}``, typed by
+    :class:`PolicyConfig`'s defaults; a bad item is a one-line error naming it."""
+    import dataclasses as dc
+    from hapticwam.policy.config import PolicyConfig
+    fields = {f.name: f for f in dc.fields(PolicyConfig)}
+    default = PolicyConfig()
+    out: dict[str, object] = {}
+    for v in values:
+        if "=" not in v:
+            raise ValueError(f"--policy {v!r}: expected FIELD=VALUE")
+        k, raw = (x.strip() for x in v.split("=", 1))
+        if k not in fields:
+            raise ValueError(f"--policy {v!r}: PolicyConfig has no field {k!r}; expected one of {sorted(fields)}")
+        ref = getattr(default, k)
+        try:
+            if isinstance(ref, bool):
+                if raw.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                val = raw.lower() in ("true", "1")
+            elif isinstance(ref, int):
+                val = int(raw)
+            elif isinstance(ref, float):
+                val = float(raw)
+            else:
+                val = raw
+        except ValueError:
+            raise ValueError(f"--policy {v!r}: {k} expects a {type(ref).__name__}, got {raw!r}") from None
+        out[k] = val
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -638,6 +698,8 @@ def main(argv: list[str] | None = None) -> int:
         tasks = _parse_tasks(args.tasks)
         seeds = None if args.seeds is None else {t: parse_seeds(args.seeds) for t in tasks}
         overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
+        if args.policy:
+            overrides["policy"] = parse_policy_overrides(args.policy)
         if args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
         cfg = eval_config(args.profile, **overrides)

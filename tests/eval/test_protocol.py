@@ -181,3 +181,32 @@ def test_workers_give_the_same_trial_files(first, ckpts, tmp_path):
         [{k: v for k, v in r.items() if k not in timing} for r in cb]
     with pytest.raises(ValueError, match="workers"):
         evaluate(ckpts, par, tasks=(TASK,), seeds={TASK: SEEDS}, profile="ci", progress=False, workers=0)
+
+
+def test_policy_overrides_reach_the_trial_and_guard_resume(first, ckpts, tmp_path):
+    """EvalConfig.policy (``--policy FIELD=VALUE``) sets the HapticWAM models' replanning settings; a
+    directory recorded with other settings is refused on resume, and bad items fail by name."""
+    out, _ = first
+    cfg = eval_config("ci", policy={"n_execute": 4, "min_execute": 2})
+    d = tmp_path / "n4"
+    res = evaluate({"student": ckpts["student"]}, d, tasks=(TASK,), seeds={TASK: SEEDS[:1]}, profile="ci",
+                   progress=False, cfg=cfg)
+    summary = res["rows"][0]
+    assert summary["policy"]["config"]["n_execute"] == 4 and summary["policy"]["config"]["min_execute"] == 2
+    base = json.loads((out / "trials" / f"{trial_stem('student', 'intact', TASK, SEEDS[0])}.json").read_text())
+    assert base["policy"]["config"]["n_execute"] == 8 and summary["replans"] > base["replans"]
+    with pytest.raises(ValueError, match="policy settings"):
+        evaluate({"student": ckpts["student"]}, d, tasks=(TASK,), seeds={TASK: SEEDS[:1]}, profile="ci",
+                 progress=False)
+    assert protocol.parse_policy_overrides(["n_execute=4", "veto=false", "sigma_high=1"]) == \
+        {"n_execute": 4, "veto": False, "sigma_high": 1.0}
+    for bad, msg in ((["n_exec=4"], "no field 'n_exec'"), (["n_execute=four"], "expects a int"),
+                     (["n_execute"], "FIELD=VALUE"), (["veto=maybe"], "expects a bool")):
+        with pytest.raises(ValueError, match=msg):
+            protocol.parse_policy_overrides(bad)
+    with pytest.raises(ValueError, match="n_execute"):
+        eval_config("ci", policy={"n_execute": 99})
+    with pytest.raises(ValueError, match="set by EvalConfig"):
+        eval_config("ci", policy={"flow_steps": 2})
+    with pytest.raises(SystemExit, match="no field"):
+        main(["--model", f"student={ckpts['student']}", "--policy", "bogus=1", "--out", str(d)])
