@@ -1,6 +1,6 @@
 """Screenshot of the Viser view during a live trial with overlays (headless Chromium over DevTools).
 
-    MUJOCO_GL=egl .venv/bin/python -m workbench.screenshot OUT.png [POLICY [MAX_STEPS [wide]]]
+    MUJOCO_GL=egl .venv/bin/python -m workbench.screenshot OUT.png [POLICY [MAX_STEPS [close]]]
 
 The pictures in docs/ (from the repository root; Chromium from ``.ci/install_chromium``)::
 
@@ -14,14 +14,16 @@ three more.  MAX_STEPS defaults to 140 for the expert (it presses at ~5 s) and t
 gripper low over the object); ``docs/viewer_student.png`` passes 60, where the shipped standard-profile
 student has reached the waffles.
 
-Camera: the expert is shot close up on the fingers (``wide``: the workspace around them); a
-policy with replan records is framed on what its overlays draw -- the TCP, the pads, the
-predicted force arrows of its last replan and the candidate end-effector paths --
-left of Viser's control panel.
+Camera: the picture is framed as the live view (``hapticwam view``, :data:`workbench.live.CAMERA` at
+Viser's default field of view): the UR3, the object and the bin, with a close-up inset of the pads in
+its lower left corner (:func:`with_inset`, outlined), where the overlays are drawn large enough to read.
+The close-up is the expert's fingers, or, for a policy with replan records, what its overlays draw --
+the TCP, the pads, the predicted force arrows of its last replan and the candidate end-effector paths --
+left of Viser's control panel (:func:`workbench.live.frame_overlays`).  ``close``: the close-up alone.
 
 Checks (the script exits 1 when one fails, after writing the picture): the session drew the
 policy's last replan record (predicted arrows and chunks set on the server), and the overlays are
-visible in the picture: each overlay group is hidden in turn and the pixels that change counted
+visible in the close-up: each overlay group is hidden in turn and the pixels that change counted
 (measured force arrows when the fingers press; predicted package and candidate chunks for a
 replanning policy), together with pixels of the overlays' own colours (magenta measured arrows,
 green chosen chunk, the predicted event colours).
@@ -41,7 +43,11 @@ import numpy as np
 
 TASK, SEED, PROFILE = "waffles", 101, "ci"
 EXPERT_MAX_STEPS, REPLAN_MAX_STEPS = 140, 30
-WIDE_OFFSET = np.array([0.30, -0.26, 0.14])        # camera - look_at of the wide view (m) (live.FRAME_DIRECTION)
+WIDE_OFFSET = np.array([0.30, -0.26, 0.14])        # camera - look_at of a framed close-up (m) (live.FRAME_DIRECTION)
+CLOSE_OFFSET = np.array([0.15, -0.10, 0.09])       # camera - TCP of the expert's close-up on the fingers (m)
+VIEWER_FOV = 75.0 * np.pi / 180.0                  # rad, Viser's default vertical field of view (the live view's)
+INSET_SCALE = 0.4                                  # the close-up inset's size, a share of the picture's
+INSET_MARGIN = 12                                  # px from the picture's left and bottom edges
 PANEL_PX = 340                                     # width of Viser's control panel on the right (px)
 MIN_PIXELS = 30                                    # an overlay group counts as visible from this many pixels
 CHANGED = 30                                       # a pixel changed when a channel moves by more than this
@@ -71,6 +77,37 @@ def color_pixels(bgr: np.ndarray, rgb: Sequence[int], tol: int = 40) -> int:
 def changed_mask(a: np.ndarray, b: np.ndarray, threshold: int = CHANGED) -> np.ndarray:
     """``(H, W)`` bool: where two screenshots differ by more than ``threshold`` in some channel."""
     return np.abs(a.astype(int) - b.astype(int)).max(-1) > threshold
+
+
+def with_inset(image: np.ndarray, close: np.ndarray, scale: float = INSET_SCALE, panel_px: int = PANEL_PX,
+               margin: int = INSET_MARGIN) -> np.ndarray:
+    """``image`` with the close-up ``close`` pasted into its lower left corner, ``margin`` px from the
+    edges and outlined in dark grey (2 px): of ``close``, the part left of Viser's ``panel_px`` wide
+    control panel, cut to the picture's aspect ratio (centred vertically) and shrunk to ``scale`` of the
+    picture's width.  Both ``(H, W, 3)`` uint8, the same shape."""
+    if image.shape != close.shape or image.ndim != 3:
+        raise ValueError(f"with_inset: image {image.shape} and close-up {close.shape} must be the same (H, W, 3)")
+    h, w = image.shape[:2]
+    cw = w - int(panel_px)
+    ch = min(h, int(round(cw * h / w)))
+    top = (h - ch) // 2
+    iw = int(round(w * scale))
+    ih = int(round(iw * ch / cw))
+    small = cv2.resize(close[top:top + ch, :cw], (iw, ih), interpolation=cv2.INTER_AREA)
+    out = image.copy()
+    y0, x0 = h - margin - ih, margin
+    out[y0 - 2:y0 + ih + 2, x0 - 2:x0 + iw + 2] = 60
+    out[y0:y0 + ih, x0:x0 + iw] = small
+    return out
+
+
+def set_view(server, position, look_at, fov: float) -> None:
+    """Move every connected browser's camera (the initial camera only reaches new clients)."""
+    for client in server.get_clients().values():
+        with client.atomic():
+            client.camera.fov = float(fov)
+            client.camera.position = tuple(position)
+            client.camera.look_at = tuple(look_at)          # after the position: keeps looking at it
 
 
 # --- the trial ----------------------------------------------------------------------------------
@@ -135,7 +172,7 @@ def hidden_mask(server, browser, handles: Iterable, image: np.ndarray) -> np.nda
 def main(argv: list[str]) -> int:
     from hapticwam.data.schema import EVENTS
     from workbench.browser import WINDOW, HeadlessChromium
-    from workbench.live import faded_color, frame_overlays
+    from workbench.live import CAMERA, faded_color, frame_overlays
     from workbench.view import CHECKPOINTS, default_policy, start_server, stop_server
 
     out = Path(argv[0] if argv else "docs/viewer_student.png")
@@ -146,7 +183,7 @@ def main(argv: list[str]) -> int:
         import torch
         torch.set_num_threads(1)
     max_steps = int(argv[2]) if len(argv) > 2 else (REPLAN_MAX_STEPS if replans else EXPERT_MAX_STEPS)
-    wide = len(argv) > 3 and argv[3] == "wide"
+    close_only = len(argv) > 3 and argv[3] == "close"
     print("policy:", label)
     server = start_server(port=0)
     server.scene.configure_environment_map(None)  # SwiftShader: skip the slow IBL prefilter (as test_browser)
@@ -158,11 +195,10 @@ def main(argv: list[str]) -> int:
           f"replans = {len(getattr(session.policy, 'records', []))}")
     failures = drawn_record_checks(session)
     tcp = session.env.data.site_xpos[session.env.scene.tcp_site]
-    if rec is not None:                              # frame the predicted package and the chunks
+    if rec is not None:                              # the close-up: the predicted package and the chunks
         frame_overlays(session, WINDOW, panel_px=PANEL_PX, direction=WIDE_OFFSET)
-    else:                                            # close-up on the fingers, or the workspace
-        look = tcp + np.array([0.0, 0.02, -0.06] if wide else [0.0, 0.0, -0.025])
-        pos = tcp + (WIDE_OFFSET if wide else np.array([0.15, -0.10, 0.09]))
+    else:                                            # the close-up on the fingers
+        look, pos = tcp + np.array([0.0, 0.0, -0.025]), tcp + CLOSE_OFFSET
         server.initial_camera.look_at, server.initial_camera.position = tuple(look), tuple(pos)
     masks = {}
     profile = Path(tempfile.mkdtemp(prefix="hapticwam-chromium-"))
@@ -181,6 +217,10 @@ def main(argv: list[str]) -> int:
             masks["predicted"] = hidden_mask(server, browser, pred, image)
             c = session.chunks
             masks["chunks"] = hidden_mask(server, browser, (c.candidates, c.chosen, c.vetoed), image)
+        close = image
+        if not close_only:                           # the live view's framing, the close-up inset
+            set_view(server, CAMERA["position"], CAMERA["look_at"], VIEWER_FOV)
+            image = with_inset(settle(browser, 30.0), close)
     finally:
         browser.close()
         shutil.rmtree(profile, ignore_errors=True)
@@ -190,15 +230,15 @@ def main(argv: list[str]) -> int:
     cv2.imwrite(str(out), image)
     print(f"{out}: {image.shape[1]}x{image.shape[0]}, std {image.std():.1f}")
     counts = {"measured force arrows: px that change when hidden": int(masks["measured"].sum()),
-              "  of them magenta": magenta_pixels(image * masks["measured"][..., None])}
+              "  of them magenta": magenta_pixels(close * masks["measured"][..., None])}
     if rec is not None:
         g = session.predicted.geometry
         counts["predicted package (arrows + CoPs): px that change when hidden"] = int(masks["predicted"].sum())
         for j, e in enumerate(g.events):
             counts[f"  of them near the +{j + 1} s colour ({EVENTS[e]}, faded)"] = color_pixels(
-                image * masks["predicted"][..., None], faded_color(e, j), tol=60)
+                close * masks["predicted"][..., None], faded_color(e, j), tol=60)
         counts["candidate chunks: px that change when hidden"] = int(masks["chunks"].sum())
-        counts["  of them green (the chosen chunk)"] = green_pixels(image * masks["chunks"][..., None])
+        counts["  of them green (the chosen chunk)"] = green_pixels(close * masks["chunks"][..., None])
     for k, v in counts.items():
         print(f"  {k}: {v}")
     if (pinch > 3.0).all() and masks["measured"].sum() < MIN_PIXELS:

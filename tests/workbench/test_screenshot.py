@@ -3,6 +3,7 @@
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from workbench.screenshot import changed_mask, color_pixels, drawn_record_checks, green_pixels, magenta_pixels
 
@@ -45,3 +46,19 @@ def test_drawn_record_checks():
                           predicted=SimpleNamespace(arrows=[SimpleNamespace(count=0)]))
     assert len(drawn_record_checks(bad)) == 3
     assert drawn_record_checks(SimpleNamespace(last_record=None)) == []
+
+
+def test_the_close_up_inset_sits_in_the_lower_left_corner_without_the_panel():
+    from workbench.screenshot import with_inset
+    wide = bgr((255, 255, 255), shape=(768, 1024))
+    close = bgr((0, 0, 200), shape=(768, 1024))
+    close[:, 684:] = (255, 0, 255)[::-1]                      # Viser's panel: cut off
+    out = with_inset(wide, close, scale=0.4, panel_px=340, margin=12)
+    assert out.shape == wide.shape and (wide == 255).all()    # the wide picture itself is left alone
+    blue = color_pixels(out, (0, 0, 200), tol=0)
+    assert blue == 410 * 308                                  # 0.4 of the width, the picture's aspect ratio
+    assert color_pixels(out, (255, 0, 255), tol=0) == 0
+    assert (out[768 - 12 - 308:768 - 12, 12:12 + 410] == close[0, 0]).all()
+    assert (out[:768 - 12 - 308 - 2] == 255).all() and (out[:, 12 + 410 + 2:] == 255).all()
+    with pytest.raises(ValueError, match="with_inset"):
+        with_inset(wide, close[:10])
