@@ -34,8 +34,13 @@ ACTION_DT = 1.0 / schema.RATES["action"]      # 100 ms
 GRIPPER_SPEED = 0.06                           # m/s of aperture change
 MAX_STEP_POS = 0.05                            # m per action, larger deltas are clipped
 MAX_STEP_ROT = 0.5                             # rad per action
-# shared safety limits of the executor (every policy): TCP workspace box (m) and joint speed
-WORKSPACE_LO = np.array([0.05, -0.35, 0.0])
+# shared safety limits of the executor (every policy): TCP workspace box (m) and joint speed.
+# The TCP sits at the pads' centre, PAD_HALF_LEN above their tips, so its floor is a safety plane
+# 1 mm above the table top (z = 0): a target below it would press the pads into the table (up to
+# the 200 N protective stop) -- the scripted expert never goes below PAD_HALF_LEN + 4 mm.
+PAD_HALF_LEN = 0.018
+TCP_FLOOR_Z = PAD_HALF_LEN + 0.001
+WORKSPACE_LO = np.array([0.05, -0.35, TCP_FLOOR_Z])
 WORKSPACE_HI = np.array([0.55, 0.35, 0.45])
 MAX_JOINT_SPEED = np.array([3.14, 3.14, 3.14, 6.28, 6.28, 6.28])   # rad/s, UR3 ratings
 

@@ -18,11 +18,10 @@ from typing import Callable
 import numpy as np
 
 from hapticwam.data import schema
-from hapticwam.sim.controller import MAX_STEP_POS, mat_to_rotvec
+from hapticwam.sim.controller import MAX_STEP_POS, PAD_HALF_LEN, mat_to_rotvec
 from hapticwam.sim.env import HapticEnv, tool_down_rotation
 from hapticwam.sim.scene import GRIPPER_KP, OBJECTS
 
-PAD_HALF_LEN = 0.018
 
 
 def min_jerk(s: float) -> float:

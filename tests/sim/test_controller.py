@@ -88,6 +88,21 @@ def test_large_deltas_are_clipped_and_aperture_is_clamped(env):
     assert ex.aperture_target == 0.0
 
 
+def test_the_tcp_target_never_goes_below_the_safety_plane_over_the_table(env):
+    """Descending actions stop at TCP_FLOOR_Z (pad tips 1 mm above the table): the arm does not
+    press the pads into the table, and the scripted expert's lowest grasp lies above the plane."""
+    env.reset(seed=101)
+    ex = env.executor
+    assert ctl.TCP_FLOOR_Z == pytest.approx(ctl.PAD_HALF_LEN + 0.001)
+    for i in range(12):                                     # 12 x 5 cm down from ~0.22 m
+        ex.set_action(np.array([0, 0, -0.05, 0, 0, 0, HOME_APERTURE]), t=0.1 * i)
+    assert ex.pos_to[2] == pytest.approx(ctl.TCP_FLOOR_Z)
+    for _ in range(25):                                     # 2.5 s: the arm settles on the plane
+        env.step(HOLD)
+    tcp_z = float(env.data.site_xpos[env.scene.tcp_site][2])
+    assert tcp_z >= ctl.PAD_HALF_LEN and not env.safety_outcome().get("protective_stop", False)
+
+
 @pytest.mark.parametrize("bad", [np.zeros(6), np.zeros(8), np.zeros((16, 7)),
                                  np.array([0, 0, np.nan, 0, 0, 0, 0.05]),
                                  np.array([0, 0, 0, np.inf, 0, 0, 0.05])])
