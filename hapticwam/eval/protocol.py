@@ -501,6 +501,7 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
                 _close_worker_state()
         else:
             from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+            from concurrent.futures.process import BrokenProcessPool
             from multiprocessing import get_context
             with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn"), initializer=_init_worker,
                                      initargs=(TRIAL_THREADS,)) as pool:
@@ -510,6 +511,13 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
                         finished, futs = wait(futs, return_when=FIRST_EXCEPTION)
                         for f in finished:
                             _done(f.result())
+                except BrokenProcessPool as e:
+                    for f in futs:
+                        f.cancel()
+                    raise RuntimeError(
+                        f"evaluate: a worker process died ({e}); workers are spawned, so a script that calls "
+                        f"evaluate / run_ladder / ablate with workers > 1 must do so under "
+                        f"`if __name__ == '__main__':` (finished trials are kept: rerun to resume)") from e
                 except BaseException:
                     for f in futs:
                         f.cancel()

@@ -210,3 +210,18 @@ def test_policy_overrides_reach_the_trial_and_guard_resume(first, ckpts, tmp_pat
         eval_config("ci", policy={"flow_steps": 2})
     with pytest.raises(SystemExit, match="no field"):
         main(["--model", f"student={ckpts['student']}", "--policy", "bogus=1", "--out", str(d)])
+
+
+def test_workers_from_a_script_without_the_main_guard_fail_with_the_fix_named(ckpts, tmp_path):
+    """Workers are spawned: a script calling evaluate(workers=2) at module level breaks its pool; the
+    error says what to do instead of multiprocessing's BrokenProcessPool."""
+    import subprocess
+    import sys
+    script = tmp_path / "no_guard.py"
+    script.write_text(
+        "from hapticwam.eval.protocol import evaluate\n"
+        f"evaluate({{'student': {str(ckpts['student'])!r}}}, {str(tmp_path / 'out')!r}, tasks=({TASK!r},),\n"
+        f"         seeds={{{TASK!r}: {SEEDS!r}}}, profile='ci', progress=False, workers=2)\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600)
+    assert r.returncode != 0
+    assert "if __name__ == '__main__':" in r.stderr.splitlines()[-1], r.stderr[-2000:]
