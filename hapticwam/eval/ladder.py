@@ -174,14 +174,17 @@ def write_ladder_report(table: list[dict], out_dir, eval_dir) -> dict:
 
 
 def _plot(table: list[dict], path: Path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a Figure of its own on the Agg canvas: no pyplot state, and the caller's backend (a notebook's inline
+    # backend) is left alone
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     models = list(dict.fromkeys(r["model"] for r in table))
     tasks = list(dict.fromkeys(r["task"] for r in table))
     if not models:
         return None
-    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(models), 3.4))
+    fig = Figure(figsize=(1.6 + 1.3 * len(models), 3.4))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     wdt = 0.8 / len(tasks)
     for j, t in enumerate(tasks):
         ys, lo, hi = [], [], []
@@ -203,7 +206,6 @@ def _plot(table: list[dict], path: Path):
     fig.tight_layout()
     from hapticwam.fileio import atomic_write
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
     return path
 
 

@@ -81,3 +81,17 @@ def test_table_reports_grasp_error_and_tracking():
     t = {r["model"]: r for r in ladder_table(rows) if r["task"] == "pooled"}
     assert t["follows"]["tracking"] == pytest.approx(1.0, abs=1e-6) and t["follows"]["grasp_err_mm"] == 2.0
     assert abs(t["ignores"]["tracking"]) < 0.2 and t["ignores"]["grasp_err_mm"] == 30.0
+
+
+def test_the_ladder_plot_leaves_the_matplotlib_backend_alone(tmp_path):
+    """Writing ladder.png must not switch the caller's backend (a notebook's inline backend)."""
+    import matplotlib
+    from hapticwam.eval.ladder import _plot
+    before = matplotlib.get_backend()
+    matplotlib.use("svg")                       # a backend other than the Agg the plot draws on
+    try:
+        row = {"model": "replay", "task": "pooled", "success_rate": 1.0, "ci_low": 0.9, "ci_high": 1.0}
+        assert _plot([row], tmp_path / "l.png") == tmp_path / "l.png" and (tmp_path / "l.png").stat().st_size > 1000
+        assert matplotlib.get_backend() == "svg"
+    finally:
+        matplotlib.use(before)
