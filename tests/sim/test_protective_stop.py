@@ -1,6 +1,10 @@
 """The executor's protective stop (wrist-wrench limits, like a UR controller's) and the named
 outcome of a simulation instability: pushing into the table stops and holds the arm, the scripted
-expert never trips it, and a diverged simulation ends the episode at its last finite state."""
+expert never trips it, and a diverged simulation ends the episode at its last finite state.
+
+The executor's safety plane (``controller.TCP_FLOOR_Z``, pad tips 1 mm above the table) keeps any
+policy from pushing into the table, so the tests that push lower the plane to the table top for
+the TCP (the workspace floor before session 7) -- and one shows the same push stopped by the plane."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,11 +13,20 @@ import pytest
 from hapticwam.configs import SimConfig
 from hapticwam.data.episode import validate_episode
 from hapticwam.sim.collect import record_episode
+from hapticwam.sim import controller as ctl
 from hapticwam.sim.controller import ProtectiveStop
 from hapticwam.sim.env import HOME_APERTURE, make_env
 
 SIM = SimConfig(render=False)
 DOWN = np.array([0, 0, -0.05, 0, 0, 0, HOME_APERTURE], np.float32)     # the executor's largest step, down
+
+
+@pytest.fixture(autouse=True)
+def table_top_floor(request, monkeypatch):
+    """The workspace floor at the table top for the TCP (pads 18 mm into the table), except in the
+    test that shows the safety plane at work."""
+    if "safety_plane" not in request.node.name:
+        monkeypatch.setattr(ctl, "WORKSPACE_LO", np.array([*ctl.WORKSPACE_LO[:2], 0.0]))
 
 
 def force_norm(wrench: np.ndarray) -> np.ndarray:
@@ -83,6 +96,19 @@ def test_without_the_stop_the_same_push_reads_hundreds_of_newtons(carton):
         assert max(peaks) > 2 * ProtectiveStop().force_n and env.safety_outcome() == {}
     finally:
         env.close()
+
+
+def test_the_safety_plane_keeps_the_same_push_off_the_table(carton):
+    """With the executor's real floor the push that trips the stop above ends with the pad tips
+    just above the table: no stop, the wrist reads far below the limit."""
+    env = carton
+    assert push_until_stop(env) is None and env.safety_outcome() == {}
+    assert env.data.site_xpos[env.scene.tcp_site][2] >= ctl.PAD_HALF_LEN
+    assert env.executor.target_pos[2] == pytest.approx(ctl.TCP_FLOOR_Z)
+    w = force_norm(np.asarray(env.streams.v["wrench/est"]))
+    # the top-speed descent's inertial transient stays well under the limit, and at rest on the plane
+    # the wrist carries no load (pushing into the table read hundreds of newtons)
+    assert w.max() < ProtectiveStop().force_n / 2 and w[-20:].max() < 5.0
 
 
 def test_a_trial_records_the_stop_as_its_own_outcome(carton):
