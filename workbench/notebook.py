@@ -12,7 +12,9 @@ As a cell's value a viewer writes two outputs: an HTML line with the caption and
 stays visible wherever the executed notebook is read (a code host strips ``<iframe>`` and scripts,
 never images).  The PNG is rendered by headless Chromium (``.ci/install_chromium``; SwiftShader
 WebGL) from Viser's standalone HTML of the scene (``server.scene.as_html()``), so it is the same
-picture the live view shows, without its control panel.  Without Chromium, or with
+picture the live view shows, without its control panel; a viewer framed on the overlays is drawn twice,
+from the live view's camera (arm, object and bin) with its close-up on the pads as an inset in the lower
+left corner (:func:`snapshot_documents`, as the README's screenshots).  Without Chromium, or with
 ``HAPTICWAM_SNAPSHOTS=0``, or when rendering fails, the PNG is replaced by a one-line note.
 
 :func:`live_viewer` and :func:`replay_viewer` start their own server
@@ -97,24 +99,54 @@ def snapshot_png(obj: Any, window: tuple[int, int] = SNAPSHOT_WINDOW,
         raise SnapshotUnavailable(f"{SNAPSHOTS_ENV}=0")
     if not os.path.exists(chromium.CHROMIUM):
         raise SnapshotUnavailable(f"no Chromium at {chromium.CHROMIUM} (.ci/install_chromium installs it)")
-    doc = snapshot_document(_server(obj))
+    docs = snapshot_documents(_server(obj))
+    images = []
     with tempfile.TemporaryDirectory(prefix="hapticwam-snapshot-") as tmp:
-        page = Path(tmp) / "scene.html"
-        page.write_text(doc)
         try:
             b = chromium.HeadlessChromium(Path(tmp) / "profile", window)
         except Exception as e:                               # a browser that does not start
             raise SnapshotUnavailable(f"Chromium did not start ({e})") from e
         try:
-            b.open(page.as_uri())
-            image = _drawn(b, timeout_s)
+            for i, doc in enumerate(docs):
+                page = Path(tmp) / f"scene{i}.html"
+                page.write_text(doc)
+                b.open(page.as_uri())
+                images.append(_drawn(b, timeout_s))
         except SnapshotUnavailable:
             raise
         except Exception as e:
             raise SnapshotUnavailable(f"rendering failed ({type(e).__name__}: {e})") from e
         finally:
             b.close()
-    return encode_png(image)
+    if len(images) == 1:
+        return encode_png(images[0])
+    from workbench.screenshot import with_inset
+    close, wide = images
+    return encode_png(with_inset(wide, close, panel_px=0))
+
+
+def snapshot_documents(server) -> list[str]:
+    """The documents a snapshot draws: the scene from the server's initial camera and, when that camera
+    is a close-up (:func:`workbench.live.frame_overlays`), from the live view's camera as well -- the
+    snapshot is then the live view's picture (arm, object and bin) with the close-up as an inset in its
+    lower left corner, as the README's screenshots.  The initial camera is restored."""
+    from workbench.live import CAMERA
+    from workbench.screenshot import VIEWER_FOV
+    close = snapshot_document(server)
+    cam = server.initial_camera
+    saved = (tuple(cam.position), tuple(cam.look_at), float(cam.fov))
+    if np.allclose(saved[0], CAMERA["position"]) and np.allclose(saved[1], CAMERA["look_at"]):
+        return [close]
+    try:
+        cam.fov = VIEWER_FOV
+        cam.position = CAMERA["position"]
+        cam.look_at = CAMERA["look_at"]                 # after the position: keeps looking at it
+        wide = snapshot_document(server)
+    finally:
+        cam.fov = saved[2]
+        cam.position = saved[0]
+        cam.look_at = saved[1]
+    return [close, wide]
 
 
 def encode_png(bgr: np.ndarray, colors: int = SNAPSHOT_COLORS) -> bytes:

@@ -1,5 +1,5 @@
 """Notebook viewers (workbench.notebook): a live trial and recorded replays, each on its own server,
-shown as the live link plus a PNG snapshot framed on the overlays (or a one-line note without a
+shown as the live link plus a PNG snapshot framed like the live view with a close-up inset on the overlays (or a one-line note without a
 browser), and shut down cleanly; Viser's banner stays out of the output."""
 import base64
 import os
@@ -15,7 +15,7 @@ from hapticwam.data.schema import CONTACT_STATE
 from workbench.live import FRAME_FOV, overlay_points
 from workbench import browser, view
 from workbench.notebook import (SNAPSHOT_WINDOW, SNAPSHOTS_ENV, NotebookViewer, live_viewer, replay_time,
-                                replay_viewer, show_viewer, snapshot_document, encode_png)
+                                replay_viewer, show_viewer, snapshot_document, snapshot_documents, encode_png)
 from workbench.overlay_geometry import project
 
 DATASET_EPISODE = Path(__file__).resolve().parents[2] / "data_samples/dataset/episodes/waffles_nominal_01000.npz"
@@ -113,6 +113,23 @@ def test_the_snapshot_document_leaves_the_live_scene_as_it_was(server):
     after = server.scene.as_html()
     assert len(doc) < len(before) - 10_000                         # no environment map (its HDRI) in the snapshot
     assert 0 <= len(after) - len(before) < 200                     # the fill light is gone again (a removal)
+
+
+def test_a_framed_viewer_is_snapshot_from_the_live_view_with_the_close_up_inset():
+    """A viewer framed on the overlays draws two documents (its close-up, then the live view's camera,
+    composed as the README's screenshots); the initial camera is restored; an unframed one draws one."""
+    from workbench.live import CAMERA
+    v = live_viewer("waffles", 101, "expert", profile="ci")
+    try:
+        cam = v.server.initial_camera
+        before = (tuple(cam.position), tuple(cam.look_at), cam.fov)
+        docs = snapshot_documents(v.server)
+        assert len(docs) == 2 and docs[0] != docs[1]
+        assert (tuple(cam.position), tuple(cam.look_at), cam.fov) == before
+        cam.position, cam.look_at = CAMERA["position"], CAMERA["look_at"]
+        assert len(snapshot_documents(v.server)) == 1
+    finally:
+        v.shutdown()
 
 
 def test_the_palette_png_keeps_a_small_magenta_arrow():
