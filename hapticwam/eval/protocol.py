@@ -96,6 +96,10 @@ PAPER_SEEDS = {"waffles": tuple(range(101, 121)), "carton": tuple(range(101, 121
 
 # --- configuration ----------------------------------------------------------------------------
 
+# PolicyConfig fields an evaluation sets itself (EvalConfig's n_candidates / flow_steps, the conditions)
+EVAL_SET_POLICY_FIELDS = ("n_candidates", "flow_steps", "zero_contact", "zero_acc")
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """What a profile changes in the evaluation: counts and sizes only (one code path)."""
@@ -125,8 +129,7 @@ class EvalConfig:
             raise ValueError("EvalConfig.probe_window_s, probe_spacing_s and close_step_mm must be > 0")
         if self.policy:
             from hapticwam.policy.config import PolicyConfig
-            owned = {"n_candidates", "flow_steps", "zero_contact", "zero_acc"}
-            bad = sorted(set(self.policy) & owned)
+            bad = sorted(set(self.policy) & set(EVAL_SET_POLICY_FIELDS))
             if bad:
                 raise ValueError(f"EvalConfig.policy: {bad} are set by EvalConfig / the conditions, not here")
             known = {f.name for f in dataclasses.fields(PolicyConfig)}
@@ -607,8 +610,8 @@ def _check_same_trial(summary: dict, stem: str, ckpt, episode_seconds: float,
     if summary.get("kind") in HAPTICWAM_KINDS and recorded:
         from hapticwam.policy.config import PolicyConfig
         want = PolicyConfig().replace(**dict(policy or {})).to_dict()
-        owned = ("n_candidates", "flow_steps", "zero_contact", "zero_acc", "seed", "compile")
-        diff = sorted(k for k in recorded if k in want and k not in owned and recorded[k] != want[k])
+        skip = (*EVAL_SET_POLICY_FIELDS, "seed", "compile")      # set per model / condition, or not in the outcome
+        diff = sorted(k for k in recorded if k in want and k not in skip and recorded[k] != want[k])
         if diff:
             raise ValueError(f"trial {stem!r} in this output directory ran with policy settings "
                              f"{ {k: recorded[k] for k in diff} }, this evaluation asks for "
