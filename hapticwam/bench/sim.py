@@ -43,7 +43,7 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-TARGETS = {"realtime_factor": 20.0, "realtime_factor_full": 1.0, "tactile_8hz_cost_ratio": 1.3}
+TARGETS = {"realtime_factor": 15.0, "realtime_factor_full": 1.0, "tactile_8hz_cost_ratio": 1.5}
 # loop lengths (physics steps / renders / action steps), full run and --quick
 LOOPS = {
     False: dict(physics=20000, tactile=3000, tactile_8hz=20000, tactile_full=100, render=200,

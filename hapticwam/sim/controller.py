@@ -20,6 +20,7 @@ one executor, so safety guards and timing are identical across models.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -28,6 +29,12 @@ import numpy as np
 from hapticwam.configs import SimConfig
 from hapticwam.data import schema
 from hapticwam.sim.scene import Scene
+
+try:                                      # the LAPACK gufunc behind np.linalg.solve
+    from numpy.linalg._umath_linalg import solve1 as _solve1
+except ImportError:                       # pragma: no cover - another numpy layout
+    def _solve1(a, b, signature=None):
+        return np.linalg.solve(a, b)
 
 CONTROL_DT = 1.0 / schema.RATES["robot"]      # 8 ms
 ACTION_DT = 1.0 / schema.RATES["action"]      # 100 ms
@@ -43,16 +50,29 @@ TCP_FLOOR_Z = PAD_HALF_LEN + 0.001
 WORKSPACE_LO = np.array([0.05, -0.35, TCP_FLOOR_Z])
 WORKSPACE_HI = np.array([0.55, 0.35, 0.45])
 MAX_JOINT_SPEED = np.array([3.14, 3.14, 3.14, 6.28, 6.28, 6.28])   # rad/s, UR3 ratings
+_JOINT_STEP = MAX_JOINT_SPEED * CONTROL_DT                         # rad per controller tick
 
 
 _EYE3 = np.eye(3)
 
 
+def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.linalg.solve(a, b)`` for one float64 system, bit for bit, without its per-call checks
+    (the 125 Hz controller solves up to four 6 x 6 systems a tick: about 9 us each through the
+    wrapper, 4 us through the LAPACK gufunc it calls).  A singular or non-finite system goes to the wrapper, so it
+    raises ``np.linalg.LinAlgError`` exactly as before."""
+    with np.errstate(invalid="ignore"):                # a singular system: NaN here, raised below
+        x = _solve1(a, b, signature="dd->d")
+    if not math.isfinite(x.sum()):
+        return np.linalg.solve(a, b)
+    return x
+
+
 def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
-    q = np.empty(4)
     th = float(np.sqrt(rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2]))
     if th < 1e-12:
         return _EYE3.copy()
+    q = np.empty(4)
     mujoco.mju_axisAngle2Quat(q, np.asarray(rv, dtype=float) / th, th)
     R = np.empty(9)
     mujoco.mju_quat2Mat(R, q)
@@ -80,6 +100,11 @@ def slerp_mat(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
     return rotvec_to_mat(s * mat_to_rotvec(R1 @ R0.T)) @ R0
 
 
+def _clip_scalar(x: float, lo: float, hi: float) -> float:
+    """``float(np.clip(x, lo, hi))`` for a finite scalar (NaN stays NaN)."""
+    return lo if x < lo else hi if x > hi else x
+
+
 class IK:
     """Damped least-squares IK on the TCP site, on a private MjData."""
 
@@ -89,33 +114,51 @@ class IK:
         self._jp = np.zeros((3, scene.model.nv))
         self._jr = np.zeros((3, scene.model.nv))
         self._damp_eye = damping * np.eye(6)
+        # views of the private data's TCP pose (updated in place by mj_kinematics)
+        self._site_pos = self.data.site_xpos[scene.tcp_site]
+        self._site_mat = self.data.site_xmat[scene.tcp_site].reshape(3, 3)
+        self._qpos = as_index(scene.arm_qpos)
+        self._dof = as_index(scene.arm_dof)
+        self._J = np.empty((6, len(scene.arm_dof)), order="F")
 
     def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        m, d, s = self.scene.model, self.data, self.scene
-        d.qpos[s.arm_qpos] = q
-        mujoco.mj_kinematics(m, d)
-        return d.site_xpos[s.tcp_site].copy(), d.site_xmat[s.tcp_site].reshape(3, 3).copy()
+        self.data.qpos[self._qpos] = q
+        mujoco.mj_kinematics(self.scene.model, self.data)
+        return self._site_pos.copy(), self._site_mat.copy()
 
     def solve(self, pos: np.ndarray, R: np.ndarray, q_init: np.ndarray) -> tuple[np.ndarray, float]:
         """Joint angles reaching (pos, R) starting from ``q_init``; returns (q, position residual m)."""
         m, d, s = self.scene.model, self.data, self.scene
+        qpos, dof = self._qpos, self._dof
         q = q_init.copy()
-        err_p = np.inf
         for _ in range(self.iters):
-            p, Rc = self.fk(q)
-            err_p_vec = pos - p
-            err_r = mat_to_rotvec(R @ Rc.T)
+            d.qpos[qpos] = q
+            mujoco.mj_kinematics(m, d)
+            err_p_vec = pos - self._site_pos
+            err_r = mat_to_rotvec(R @ self._site_mat.T)
             err_p = float(np.sqrt(err_p_vec @ err_p_vec))
             if err_p < 1e-5 and float(err_r @ err_r) < 1e-8:
                 break
             mujoco.mj_comPos(m, d)
             mujoco.mj_jacSite(m, d, self._jp, self._jr, s.tcp_site)
-            J = np.vstack([self._jp[:, s.arm_dof], self._jr[:, s.arm_dof]])     # (6, 6)
+            J = self._J                  # Fortran order, as np.vstack of the fancy-indexed rows was:
+            J[:3] = self._jp[:, dof]      # the layout picks the matmul kernel, so it is part of the
+            J[3:] = self._jr[:, dof]      # bit-exact result
             e = np.concatenate([err_p_vec, err_r])
-            dq = J.T @ np.linalg.solve(J @ J.T + self._damp_eye, e)
+            dq = J.T @ solve(J @ J.T + self._damp_eye, e)
             q = q + dq
-        p, _ = self.fk(q)
-        return q, float(np.linalg.norm(pos - p))
+        d.qpos[qpos] = q
+        mujoco.mj_kinematics(m, d)
+        r = pos - self._site_pos
+        return q, float(np.sqrt(r @ r))
+
+
+def as_index(idx) -> slice | np.ndarray:
+    """A contiguous ascending index array as a slice (the same elements, cheaper to index with)."""
+    a = np.asarray(idx).reshape(-1)
+    if a.size and (np.diff(a) == 1).all():
+        return slice(int(a[0]), int(a[-1]) + 1)
+    return a
 
 
 @dataclass(frozen=True)
@@ -204,6 +247,12 @@ class Executor:
         self.stop = StopState()
         self._over_since = None       # time the wrench estimate went over a stop limit
         self.ik_residual = 0.0
+        self._new_segment()
+
+    def _new_segment(self) -> None:
+        """The segment's rotation as a rotation vector (slerp's constant part), and no cached pose."""
+        self._seg_rv = mat_to_rotvec(self.R_to @ self.R_from.T)
+        self._interp_at = None
 
     @property
     def target_pos(self) -> np.ndarray:
@@ -238,10 +287,18 @@ class Executor:
             self.pos_to = np.clip(self.pos_to + dpos, WORKSPACE_LO, WORKSPACE_HI)
             self.R_to = rotvec_to_mat(drot) @ self.R_to
         self.aperture_target = float(np.clip(a[6], 0.0, schema.GRIPPER_MAX))
+        self._new_segment()
 
     def _interp(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        s = float(np.clip((t - self.t_from) / ACTION_DT, 0.0, 1.0))
-        return self.pos_from + s * (self.pos_to - self.pos_from), slerp_mat(self.R_from, self.R_to, s)
+        """The pose target at time ``t``: linear in position, slerp in rotation (``slerp_mat``, with
+        the segment's rotation vector computed once per segment); the last call's answer is kept,
+        since the tick and its tracking error ask for the same instant."""
+        if self._interp_at is not None and self._interp_at[0] == t:
+            return self._interp_at[1]
+        s = _clip_scalar((t - self.t_from) / ACTION_DT, 0.0, 1.0)
+        pose = (self.pos_from + s * (self.pos_to - self.pos_from), rotvec_to_mat(s * self._seg_rv) @ self.R_from)
+        self._interp_at = (t, pose)
+        return pose
 
     # --- 125 Hz tick ----------------------------------------------------------------
     def control_tick(self, data: mujoco.MjData, t: float, pinch_force: float,
@@ -270,15 +327,15 @@ class Executor:
         q_new, self.ik_residual = self.ik.solve(pos, R, self.q_des)
         # joint speed limit: an IK jump (e.g. a policy commanding a pose near a singularity)
         # is spread over several ticks instead of slamming the servos
-        lim = MAX_JOINT_SPEED * CONTROL_DT
+        lim = _JOINT_STEP
         dq = q_new - self.q_des
-        self.q_des = np.where(np.abs(dq) <= lim, q_new, self.q_des + np.clip(dq, -lim, lim))
+        self.q_des = np.where(np.abs(dq) <= lim, q_new, self.q_des + np.minimum(np.maximum(dq, -lim), lim))
         data.ctrl[s.arm_actuators] = self.q_des
         target = self.aperture_target
         if self.guard.tripped and self.cfg.guard_action == "open":
             target = schema.GRIPPER_MAX
         step = GRIPPER_SPEED * CONTROL_DT
-        self.aperture_cmd += float(np.clip(target - self.aperture_cmd, -step, step))
+        self.aperture_cmd += _clip_scalar(float(target - self.aperture_cmd), -step, step)
         data.ctrl[s.gripper_actuator] = self.aperture_cmd
 
     def _protective_stop(self, data: mujoco.MjData, t: float, why: str) -> None:
@@ -291,8 +348,10 @@ class Executor:
         self.t_from = t
         self.aperture_target = self.aperture_cmd
         self.ik_residual = 0.0
+        self._new_segment()
 
     def tracking_error(self, data: mujoco.MjData, t: float) -> float:
         """Distance (m) between the interpolated TCP target and the actual TCP."""
         pos, _ = self._interp(t)
-        return float(np.linalg.norm(pos - data.site_xpos[self.scene.tcp_site]))
+        r = pos - data.site_xpos[self.scene.tcp_site]
+        return float(np.sqrt(r @ r))

@@ -2,7 +2,7 @@
 
 ``reset(seed=...)`` draws the seed's hidden physics and start pose; ``step(action)``
 applies one 10 Hz action row ``[dpos(3), drotvec(3), aperture]`` through the shared
-executor and advances 50 physics steps (0.1 s).  Inside a step the streams run at their
+executor and advances 100 physics steps of 1 ms (0.1 s).  Inside a step the streams run at their
 native rates on the physics clock: controller/wrench/object at 125 Hz, tactile at 8 Hz,
 scene RGB at 15 Hz.
 
@@ -54,8 +54,8 @@ from hapticwam.sim.controller import Executor, ProtectiveStop, mat_to_quat
 from hapticwam.sim.scene import CAMERA_NAME, build_scene
 from hapticwam.sim.wrench import ArmWrenchEstimator
 
-STEPS_PER_TICK = int(round(1.0 / schema.RATES["robot"] / schema.PHYSICS_DT))       # 4
-STEPS_PER_ACTION = int(round(1.0 / schema.RATES["action"] / schema.PHYSICS_DT))    # 50
+STEPS_PER_TICK = int(round(1.0 / schema.RATES["robot"] / schema.PHYSICS_DT))       # 8
+STEPS_PER_ACTION = int(round(1.0 / schema.RATES["action"] / schema.PHYSICS_DT))    # 100
 HOME_TCP = np.array([0.30, -0.02, 0.22])     # start pose of the TCP (m), tool pointing down
 HOME_APERTURE = 0.080
 
@@ -106,6 +106,9 @@ class HapticEnv(gymnasium.Env):
         self.scene = build_scene(task, self.cfg)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
+        # live views of MuJoCo's "Nan, Inf or huge value" warning counters (checked every step)
+        counts = self.data.warning.number
+        self._bad_state_counts = tuple(counts[i:i + 1] for i in _BAD_STATE_WARNINGS)
         self.executor = Executor(self.scene, self.cfg, protective_stop)
         self.wrench = ArmWrenchEstimator(self.scene, self.cfg.wrench_noise_std, self.cfg.wrench_filter_hz)
         self.tactile = tactile_mod.TactileSensor(self.model, ("left", "right"), tuple(self.cfg.tactile_grid),
@@ -229,6 +232,8 @@ class HapticEnv(gymnasium.Env):
         its next sample time falls (the t = 0 samples are taken by ``_advance(0)`` in reset)."""
         m, d = self.model, self.data
         dt = schema.PHYSICS_DT
+        bad = self._bad_state_counts
+        step = mujoco.mj_step
         for _ in range(max(n_steps, 1)):
             if self._sampled_step != self.step_count:
                 self._sampled_step = self.step_count
@@ -245,8 +250,8 @@ class HapticEnv(gymnasium.Env):
                     self.next_rgb += 1.0 / schema.RATES["rgb"]
             if n_steps == 0 or self.unstable_time is not None:
                 return
-            mujoco.mj_step(m, d)
-            if _mujoco_unstable(d):
+            step(m, d)
+            if bad[0] or bad[1] or bad[2]:          # _mujoco_unstable(d), on a live view of the counters
                 self._diverged((self.step_count + 1) * dt)
                 return
             self.step_count += 1

@@ -21,6 +21,7 @@ import numpy as np
 
 from hapticwam.data import schema
 from hapticwam.sim.scene import OBJECTS, START_CENTER, Scene
+from hapticwam.sim.tactile import FACE_COS
 
 # hidden physics ranges per task: uniform in [lo, hi]
 HIDDEN_RANGES = {
@@ -111,24 +112,45 @@ def pad_object_forces(scene: Scene, data: mujoco.MjData, face_only: bool = True)
 
 def pad_object_contact_forces(scene: Scene, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
     """``(face, every)``: :func:`pad_object_forces` with and without ``face_only``, in one pass."""
-    from hapticwam.sim.tactile import on_sensing_face
-    face, every = np.zeros(2), np.zeros(2)
-    if data.ncon == 0:
-        return face, every
-    g = data.contact.geom                                                    # (n, 2)
+    f0, f1, e0, e1 = _pad_object_forces(scene, data)
+    return np.array([f0, f1]), np.array([e0, e1])
+
+
+def _pad_object_forces(scene: Scene, data: mujoco.MjData) -> tuple[float, float, float, float]:
+    """:func:`pad_object_contact_forces` as four floats (face left, face right, every left, every
+    right), on plain Python numbers: the task monitor calls it on every 125 Hz tick, for a handful of
+    contacts, where each NumPy call costs more than the arithmetic.  The sensing-face rule is
+    :func:`hapticwam.sim.tactile.on_sensing_face`'s: the contact normal, oriented out of the pad,
+    within ``FACE_CONE_DEG`` of the pad's face normal."""
+    n = data.ncon
+    if n == 0:
+        return 0.0, 0.0, 0.0, 0.0
+    con = data.contact
     og = scene.object_geom
+    geoms = con.geom.tolist()
+    hits = [i for i, (g1, g2) in enumerate(geoms) if g1 == og or g2 == og]
+    if not hits:
+        return 0.0, 0.0, 0.0, 0.0
+    normals = con.frame[hits, :3].tolist()
+    out = [0.0, 0.0, 0.0, 0.0]
     f6 = np.zeros(6)
     for k in range(2):
-        pad = scene.pad_geoms[k]
-        hit = np.flatnonzero(((g[:, 0] == og) & (g[:, 1] == pad)) | ((g[:, 1] == og) & (g[:, 0] == pad)))
-        if hit.size == 0:
-            continue
-        for i, sensed in zip(hit, on_sensing_face(data, hit, pad, scene.pad_sites[k])):
-            mujoco.mj_contactForce(scene.model, data, int(i), f6)
-            every[k] += f6[0]
-            if sensed:
-                face[k] += f6[0]
-    return face, every
+        pad = int(scene.pad_geoms[k])
+        xmat = data.site_xmat[scene.pad_sites[k]]
+        zx, zy, zz = float(xmat[2]), float(xmat[5]), float(xmat[8])          # face normal: pad +z
+        for i, (nx, ny, nz) in zip(hits, normals):
+            g1, g2 = geoms[i]
+            if g1 != pad and g2 != pad:
+                continue
+            # the contact normal points from geom1 to geom2: out of the pad when the pad is geom1
+            c = nx * zx + ny * zy + nz * zz
+            on_face = (c if g1 == pad else -c) >= FACE_COS
+            mujoco.mj_contactForce(scene.model, data, i, f6)
+            fn = float(f6[0])
+            out[2 + k] += fn
+            if on_face:
+                out[k] += fn
+    return out[0], out[1], out[2], out[3]
 
 
 @dataclass
@@ -166,15 +188,15 @@ class TaskMonitor:
 
     def tick(self, data: mujoco.MjData, t: float, dt: float) -> np.ndarray:
         """Controller-rate update; returns the privileged per-pad normal forces (2,)."""
-        f, every = pad_object_contact_forces(self.scene, data)
+        f0, f1, e0, e1 = _pad_object_forces(self.scene, data)
         o = self.out
-        if every.max() > CONTACT_N:
+        if max(e0, e1) > CONTACT_N:
             o.touched = True
-        both = bool(f.min() > CONTACT_N)
+        both = min(f0, f1) > CONTACT_N
         self.gripping = both
         o.held_s = o.held_s + dt if both else 0.0 if not o.lifted else o.held_s
         # crushing needs a squeeze between both pads (a pinch, mean of the two normal forces)
-        pinch = float(f.mean()) if both else 0.0
+        pinch = (f0 + f1) / 2 if both else 0.0
         if pinch > self.hidden.crush_n and not o.damaged:
             o.damaged, o.damage_time = True, t
             o.cracked = self.scene.task == "egg"
@@ -183,7 +205,7 @@ class TaskMonitor:
         z = float(data.xpos[self.scene.object_body][2])
         if both and o.held_s >= HOLD_S and z - self.z0 > LIFT_M:
             o.lifted = True
-        return f
+        return np.array([f0, f1])
 
     def tactile_tick(self, state: np.ndarray) -> None:
         """Sensor-based pinch peak: mean over fingers of the resultant force norm (N), counted

@@ -17,6 +17,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from hapticwam.sim.controller import as_index, solve
 from hapticwam.sim.scene import Scene
 
 
@@ -34,6 +35,11 @@ class ArmWrenchEstimator:
         self._rne = np.zeros(m.nv)
         self._jp = np.zeros((3, m.nv))
         self._jr = np.zeros((3, m.nv))
+        self._dof = as_index(scene.arm_dof)
+        self._ndof = len(scene.arm_dof)
+        self._armature = m.dof_armature[scene.arm_dof].copy()
+        self._J = np.empty((6, len(scene.arm_dof)), order="F")      # [J_pos; J_rot] at the TCP
+        self._alpha = (None, 0.0)                                     # (dt, filter gain) of the last tick
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -46,31 +52,37 @@ class ArmWrenchEstimator:
     def update(self, data: mujoco.MjData, dt: float) -> np.ndarray:
         """One controller tick: returns the filtered wrench estimate (6,)."""
         m, s = self.scene.model, self.scene
-        dof = s.arm_dof
+        dof = self._dof
         qd = data.qvel[dof].copy()
-        alpha = dt / (dt + 1.0 / (2 * np.pi * self.filter_hz))
+        if self._alpha[0] != dt:
+            self._alpha = (dt, dt / (dt + 1.0 / (2 * np.pi * self.filter_hz)))
+        alpha = self._alpha[1]
         if self.qd_prev is not None:
             self.qdd += alpha * ((qd - self.qd_prev) / dt - self.qdd)
         self.qd_prev = qd
         # inverse dynamics with the estimated acceleration (robot dofs only)
-        saved = data.qacc.copy()
-        data.qacc[:] = 0.0
-        data.qacc[dof] = self.qdd
+        qacc = data.qacc
+        saved = qacc.copy()
+        qacc[:] = 0.0
+        qacc[dof] = self.qdd
         mujoco.mj_rne(m, data, 1, self._rne)
-        data.qacc[:] = saved                      # leave the simulation state untouched
+        qacc[:] = saved                           # leave the simulation state untouched
         tau_act = data.qfrc_actuator[dof]
-        tau_meas = tau_act * (1.0 + self.noise_std * self.rng.standard_normal(len(dof))) \
-            + self.abs_noise * self.rng.standard_normal(len(dof))
+        n = self._ndof
+        tau_meas = tau_act * (1.0 + self.noise_std * self.rng.standard_normal(n)) \
+            + self.abs_noise * self.rng.standard_normal(n)
         # mj_rne leaves out the rotor inertia (armature): add it for the estimated acceleration
-        tau_id = self._rne[dof] + m.dof_armature[dof] * self.qdd
+        tau_id = self._rne[dof] + self._armature * self.qdd
         tau_ext = tau_id - tau_meas - data.qfrc_passive[dof]
         mujoco.mj_jacSite(m, data, self._jp, self._jr, s.tcp_site)
-        J = np.vstack([self._jp[:, dof], self._jr[:, dof]])            # (6, 6)
+        J = self._J
+        J[:3] = self._jp[:, dof]
+        J[3:] = self._jr[:, dof]
         try:
-            F = np.linalg.solve(J.T, tau_ext)
+            F = solve(J.T, tau_ext)
         except np.linalg.LinAlgError:            # at a singular configuration
             F, *_ = np.linalg.lstsq(J.T, tau_ext, rcond=None)
         self.value += alpha * (F - self.value)
         # like a drive's current measurement, the estimate saturates (impacts, diverging policies)
-        np.clip(self.value, -SATURATION, SATURATION, out=self.value)
+        np.minimum(np.maximum(self.value, -SATURATION, out=self.value), SATURATION, out=self.value)
         return self.value.copy()

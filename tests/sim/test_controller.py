@@ -219,3 +219,23 @@ def test_guard_is_configurable_and_does_not_trip_on_a_nominal_grasp():
     assert env.executor.guard.peak_force > 0.8 * ex.f_target
     with pytest.raises(ValueError, match="guard_action"):
         SimConfig(guard_action="stop")
+
+
+def test_the_controllers_solve_is_numpys_bit_for_bit_and_raises_on_a_singular_system():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        J = rng.normal(size=(6, 6))
+        a = J @ J.T + 1e-4 * np.eye(6) if rng.uniform() < 0.5 else J
+        b = rng.normal(size=6)
+        assert ctl.solve(a, b).tobytes() == np.linalg.solve(a, b).tobytes()
+    singular = np.ones((6, 6))
+    with pytest.raises(np.linalg.LinAlgError):
+        ctl.solve(singular, np.ones(6))
+
+
+def test_as_index_turns_a_contiguous_index_into_the_same_slice():
+    x = np.arange(20.0)
+    for idx in ([3, 4, 5, 6], [0], [2, 5, 7], [4, 3]):
+        sel = ctl.as_index(idx)
+        assert np.array_equal(x[sel], x[np.asarray(idx)])
+    assert isinstance(ctl.as_index([3, 4, 5]), slice) and not isinstance(ctl.as_index([2, 5]), slice)

@@ -211,3 +211,48 @@ def test_fingertips_pushed_into_the_box_read_no_pad_force(waffles_env):
     assert np.max(gripped) < tasks.CONTACT_N, np.max(gripped)
     out = env.monitor.out
     assert out.touched and out.held_s == 0.0 and not out.damaged
+
+
+def test_the_monitors_plain_python_pad_forces_follow_the_tactile_sensing_face_rule(waffles_env):
+    """The 125 Hz task monitor sums pad-object forces on plain floats (``_pad_object_forces``); along
+    an expert grasp and a push of the fingertips into the box, every tick agrees exactly with the
+    NumPy rule of :func:`hapticwam.sim.tactile.on_sensing_face` and ``mj_contactForce``."""
+    import mujoco
+
+    from hapticwam.sim.tactile import on_sensing_face
+    env = waffles_env
+    s = env.scene
+
+    def reference(data):
+        face, every = np.zeros(2), np.zeros(2)
+        g = data.contact.geom
+        f6 = np.zeros(6)
+        for k in range(2):
+            pad = s.pad_geoms[k]
+            hit = np.flatnonzero(((g[:, 0] == s.object_geom) & (g[:, 1] == pad))
+                                 | ((g[:, 1] == s.object_geom) & (g[:, 0] == pad)))
+            for i, sensed in zip(hit, on_sensing_face(data, hit, pad, s.pad_sites[k])):
+                mujoco.mj_contactForce(s.model, data, int(i), f6)
+                every[k] += f6[0]
+                face[k] += f6[0] if sensed else 0.0
+        return face, every
+
+    env.reset(seed=101)
+    ex = ScriptedExpert(env, "nominal", seed=101)
+    seen_face = seen_side = 0
+    for _ in range(90):                                     # approach, close, lift
+        env.step(ex.act())
+        face, every = tasks.pad_object_contact_forces(s, env.data)
+        ref_face, ref_every = reference(env.data)
+        assert np.array_equal(face, ref_face) and np.array_equal(every, ref_every)
+        seen_face += bool(face.min() > tasks.CONTACT_N)
+    env.reset(seed=101)                                     # the tips pushed into the box: side contacts
+    above = np.r_[env.privileged()["object_pos"][:2], 0.12]
+    for target in [above] * 10 + [np.r_[above[:2], 0.02]] * 7:
+        d = np.clip(target - env.executor.target_pos, -0.05, 0.05)
+        env.step(np.r_[d, 0, 0, 0, 0.03].astype(np.float32))
+        face, every = tasks.pad_object_contact_forces(s, env.data)
+        ref_face, ref_every = reference(env.data)
+        assert np.array_equal(face, ref_face) and np.array_equal(every, ref_every)
+        seen_side += bool(every.max() > 100.0 and face.max() < tasks.CONTACT_N)
+    assert seen_face > 5 and seen_side > 0                  # both branches of the rule were exercised
