@@ -82,12 +82,14 @@ def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
 def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
     q = np.empty(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).reshape(-1))
-    if q[0] < 0:
-        q = -q
-    s = float(np.sqrt(q[1] * q[1] + q[2] * q[2] + q[3] * q[3]))
+    w, x, y, z = q.tolist()
+    if w < 0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
         return np.zeros(3)
-    return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
+    c = 2.0 * float(np.arctan2(s, w))            # NumPy's arctan2: math.atan2 differs in the last bit
+    return np.array([c * x / s, c * y / s, c * z / s])
 
 
 def mat_to_quat(R: np.ndarray) -> np.ndarray:
@@ -193,12 +195,12 @@ class ProtectiveStop:
         """Which limit ``wrench`` (6,) exceeds (``"force 212.3 N > 200 N"``), or None."""
         if not self.enabled:
             return None
-        w = np.asarray(wrench, dtype=float)
-        f = float(np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
-        tq = float(np.sqrt(w[3] * w[3] + w[4] * w[4] + w[5] * w[5]))
-        if not np.isfinite(f) or f > self.force_n:
+        fx, fy, fz, tx, ty, tz = np.asarray(wrench, dtype=float).tolist()
+        f = math.sqrt(fx * fx + fy * fy + fz * fz)
+        tq = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if not math.isfinite(f) or f > self.force_n:
             return f"force {f:.1f} N > {self.force_n:g} N"
-        if not np.isfinite(tq) or tq > self.torque_nm:
+        if not math.isfinite(tq) or tq > self.torque_nm:
             return f"torque {tq:.2f} N m > {self.torque_nm:g} N m"
         return None
 

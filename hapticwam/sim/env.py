@@ -39,6 +39,7 @@ tasks are registered as ``HapticWAM/Waffles-v0``, ``HapticWAM/Carton-v0`` and ``
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import gymnasium
@@ -270,7 +271,7 @@ class HapticEnv(gymnasium.Env):
 
     def _control_tick(self, t: float) -> None:
         d, s = self.data, self.scene
-        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+        if not math.isfinite(d.qpos.sum() + d.qvel.sum()):       # a NaN or an infinity in the state
             self._diverged(t)
             return
         ctrl_dt = STEPS_PER_TICK * schema.PHYSICS_DT
