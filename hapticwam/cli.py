@@ -58,8 +58,8 @@ def _tasks(value: str) -> list[str]:
     return tasks
 
 
-def _seed_range(value: str) -> list[int]:
-    """``"101-120"`` (A <= B) or ``"101,105"`` -> seeds; a :class:`UsageError` otherwise."""
+def _seed_range(value: str, option: str = "--seeds") -> list[int]:
+    """``"101-120"`` (A <= B) or ``"101,105"`` -> seeds; a :class:`UsageError` naming ``option`` otherwise."""
     try:
         if "-" in value:
             a, b = (int(v) for v in value.split("-", 1))
@@ -67,9 +67,9 @@ def _seed_range(value: str) -> list[int]:
         else:
             seeds = [int(v) for v in value.split(",") if v.strip()]
     except ValueError:
-        raise UsageError(f"--seeds {value!r}: expected A-B or a comma-separated list of integers") from None
+        raise UsageError(f"{option} {value!r}: expected A-B or a comma-separated list of integers") from None
     if not seeds:
-        raise UsageError(f"--seeds {value!r}: no seeds; expected A-B with A <= B or a comma-separated list")
+        raise UsageError(f"{option} {value!r}: no seeds; expected A-B with A <= B or a comma-separated list")
     return seeds
 
 
@@ -115,7 +115,13 @@ def cmd_study(args) -> int:
             print(f"{r['task']:<8} expert placed {r['successes']}/{r['trials']} "
                   f"({100 * r['success_rate']:.0f} %) on seeds {seeds[0]}-{seeds[-1]}")
     else:
-        res = [studies.touch_matters(t, workers=args.workers) for t in tasks]
+        seeds = _seed_range(args.seeds)
+        calib = _seed_range(args.calib_seeds, "--calib-seeds")
+        shared = sorted(set(seeds) & set(calib))
+        if shared:
+            raise UsageError(f"--calib-seeds {args.calib_seeds!r}: shares seeds {shared} with --seeds {args.seeds!r}; "
+                             f"the fixed grip is tuned on calibration seeds and tested on others")
+        res = [studies.touch_matters(t, calib_seeds=calib, test_seeds=seeds, workers=args.workers) for t in tasks]
         print(studies.summarize_touch(res))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
@@ -214,7 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("study", help="measure the rig: expert success, touch-matters")
     s.add_argument("what", choices=["expert", "touch"])
     s.add_argument("--tasks", default="all")
-    s.add_argument("--seeds", default="101-120")
+    s.add_argument("--seeds", default="101-120", help="test starts, A-B or a comma list (default 101-120)")
+    s.add_argument("--calib-seeds", default="1-10",
+                   help="touch: the starts the fixed image-chosen grip is tuned on (default 1-10; not in --seeds)")
     s.add_argument("--workers", type=_count(1), default=2)
     s.add_argument("--json", default=None)
     s.set_defaults(fn=cmd_study)

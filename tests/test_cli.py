@@ -22,6 +22,8 @@ BAD_ARGUMENTS = [
     (["study", "expert", "--seeds", "120-101"], "--seeds '120-101': no seeds"),
     (["study", "expert", "--seeds", "a-b"], "--seeds 'a-b': expected A-B"),
     (["study", "sideways"], "invalid choice: 'sideways'"),
+    (["study", "touch", "--seeds", "5-12"], "--calib-seeds '1-10': shares seeds [5, 6, 7, 8, 9, 10] with --seeds"),
+    (["study", "touch", "--calib-seeds", "x"], "--calib-seeds 'x': expected A-B"),
     (["tour", "--profile", "nope", "--out", "{tmp}/t"], "--profile 'nope': unknown profile"),
     (["pretrain", "--data", "{tmp}/none", "--out", "{tmp}/p"], "none/manifest.json: no manifest"),
     (["train-teacher", "--data", str(DATA), "--backbone", str(CKPTS / "teacher"), "--out", "{tmp}/t"],

@@ -78,6 +78,7 @@ def touch_matters(task: str, calib_seeds=range(1, 11), test_seeds=range(101, 121
         "task": task,
         "calibration": calib,
         "chosen_squeeze_m": sq,
+        "calibration_seeds": [int(s) for s in calib_seeds],
         "test_seeds": [int(s) for s in test_seeds],
         "expert_successes": sum(e["success"] for e in expert),
         "fixed_successes": sum(f["success"] for f in fixed),
@@ -92,13 +93,27 @@ def touch_matters(task: str, calib_seeds=range(1, 11), test_seeds=range(101, 121
 
 
 def summarize_touch(results: list[dict]) -> str:
-    lines = ["task     expert   fixed-aperture  fixed fails where expert succeeds  (squeeze)"]
+    """The per-task table of :func:`touch_matters` results, with the seeds it ran on."""
+    lines = []
+    if results:
+        r0 = results[0]
+        lines.append(f"fixed grip tuned on seeds {_seed_text(r0['calibration_seeds'])}, "
+                     f"tested on seeds {_seed_text(r0['test_seeds'])}")
+    lines.append("task     expert   fixed-aperture  fixed fails where expert succeeds  (squeeze)")
     for r in results:
         lines.append(f"{r['task']:<8} {r['expert_successes']:>2}/{r['trials']:<5} {r['fixed_successes']:>2}/{r['trials']:<13}"
                      f" {r['fixed_fails_where_expert_succeeds']:>2}/{r['trials']} = "
                      f"{100 * r['share_fixed_fails_where_expert_succeeds']:.0f} %"
                      f"                  ({r['chosen_squeeze_m'] * 1000:.0f} mm)")
     return "\n".join(lines)
+
+
+def _seed_text(seeds) -> str:
+    """``[101, ..., 120]`` -> ``"101-120"`` when consecutive, else the comma list."""
+    s = [int(x) for x in seeds]
+    if len(s) > 1 and s == list(range(s[0], s[-1] + 1)):
+        return f"{s[0]}-{s[-1]}"
+    return ",".join(map(str, s))
 
 
 def pinch_window(task: str, seeds) -> np.ndarray:

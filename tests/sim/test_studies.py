@@ -1,0 +1,17 @@
+"""``hapticwam study touch``: the fixed image-chosen grip against the force-aware expert, on the seeds given."""
+import json
+
+from hapticwam import cli
+
+
+def test_study_touch_runs_on_the_seeds_it_is_given_and_prints_them(tmp_path, capsys):
+    out = tmp_path / "touch.json"
+    assert cli.main(["study", "touch", "--tasks", "carton", "--seeds", "131,133", "--calib-seeds", "7-8",
+                     "--workers", "1", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "fixed grip tuned on seeds 7-8, tested on seeds 131,133" in text
+    (res,) = json.loads(out.read_text())
+    assert res["task"] == "carton" and res["test_seeds"] == [131, 133] and res["calibration_seeds"] == [7, 8]
+    assert res["trials"] == 2 and len(res["expert_pinch_peak_n"]) == 2
+    assert all(c["trials"] == 2 for c in res["calibration"].values())
+    assert f"carton    {res['expert_successes']}/2" in text
