@@ -21,6 +21,9 @@ Keys
 * ``render_ms``: one 64 x 64 render of the scene camera (``update_scene`` + ``render``).
 * ``realtime_factor``: a whole recorded expert episode (reset, physics, controller, wrench,
   tactile at 8 Hz, 15 Hz rendering, gel images, stream arrays) at 48 x 36: sim s / wall s.
+* ``eval_realtime_factor``: an evaluation episode -- the same expert's rows replayed on a rig that
+  does not record, drawing the scene image only at every 8th row, where a deployed policy replans
+  (:attr:`HapticEnv.image_demand`) -- sim s / wall s.
 * ``realtime_factor_full``: the same episode at 384 x 288 (not recorded: the float32 field
   lists of a full-grid episode hold ~0.8 GB; recording is list appends and costs no time).
 * ratios ``tactile_cost_ratio`` = physics_only / tactile, ``tactile_8hz_cost_ratio`` =
@@ -43,7 +46,9 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-TARGETS = {"realtime_factor": 15.0, "realtime_factor_full": 1.0, "tactile_8hz_cost_ratio": 1.5}
+TARGETS = {"realtime_factor": 15.0, "realtime_factor_full": 1.0, "tactile_8hz_cost_ratio": 1.5,
+           "eval_realtime_factor": 30.0}
+REPLAN_EVERY = 8          # rows between two replans of the deployed HapticWAM policies (PolicyConfig.n_execute)
 # loop lengths (physics steps / renders / action steps), full run and --quick
 LOOPS = {
     False: dict(physics=20000, tactile=3000, tactile_8hz=20000, tactile_full=100, render=200,
@@ -195,6 +200,32 @@ def episode_rate(task: str, seed: int, grid, record: bool, max_actions: int | No
         env.close()
 
 
+def eval_episode_rate(task: str, seed: int, max_actions: int | None) -> dict:
+    """The expert's rows of ``seed`` (run untimed first) replayed on a rig without recording that draws
+    the scene image only at every ``REPLAN_EVERY``-th row: sim s / wall s (and / CPU s)."""
+    from hapticwam.configs import SimConfig
+    from hapticwam.sim.env import make_env
+    from hapticwam.sim.expert import run_expert_episode
+
+    env = make_env(task, SimConfig(render=True), record=False)
+    try:
+        _, _, expert = run_expert_episode(env, seed, max_steps=max_actions)
+        rows = list(expert.trace["action"])
+        want = {"keys": ("rgb",)}
+        env.image_demand = lambda: want["keys"]
+        w0, c0 = time.perf_counter(), time.process_time()
+        env.reset(seed=seed)
+        for i, a in enumerate(rows):
+            want["keys"] = ("rgb",) if i % REPLAN_EVERY == 0 else ()
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        return {"sim_s": env.time, "wall_s": wall, "cpu_s": cpu, "rate": (env.time / wall, env.time / cpu)}
+    finally:
+        env.close()
+
+
 def run(args) -> dict:
     import cv2
     import mujoco
@@ -217,10 +248,12 @@ def run(args) -> dict:
         r_ms = render_ms(env, state, spec, loops["render"], loops["repeats"])
         ep = episode_rate(args.task, args.seed, SimConfig().tactile_grid, True, loops["episode_actions"])
         ep_full = episode_rate(args.task, args.seed, FULL_GRID, False, loops["full_episode_actions"])
+        ep_eval = eval_episode_rate(args.task, args.seed, loops["episode_actions"])
     finally:
         cv2.setNumThreads(threads0)
 
     result = summarize(rates, r_ms, ep, ep_full, clock=0)
+    result["eval_realtime_factor"] = round(ep_eval["rate"][0], 2)
     result.update({
         "episode_sim_s": round(ep["sim_s"], 3),
         "episode_wall_s": round(ep["wall_s"], 3),
@@ -229,7 +262,8 @@ def run(args) -> dict:
         # share of the wall clock this process got on its core while timed: well below 1 means
         # other jobs competed for the CPU and the wall-clock numbers above are pessimistic
         "cpu_share": round((ep["cpu_s"] + ep_full["cpu_s"]) / (ep["wall_s"] + ep_full["wall_s"]), 3),
-        "cpu_time_based": summarize(rates, r_ms, ep, ep_full, clock=1),
+        "cpu_time_based": {**summarize(rates, r_ms, ep, ep_full, clock=1),
+                           "eval_realtime_factor": round(ep_eval["rate"][1], 2)},
         "grasp_state": grasp,
         "mujoco_version": mujoco.__version__,
         "threads": 1,
@@ -240,6 +274,7 @@ def run(args) -> dict:
         "realtime_factor": result["realtime_factor"] >= TARGETS["realtime_factor"],
         "realtime_factor_full": result["realtime_factor_full"] >= TARGETS["realtime_factor_full"],
         "tactile_8hz_cost_ratio": result["tactile_8hz_cost_ratio"] <= TARGETS["tactile_8hz_cost_ratio"],
+        "eval_realtime_factor": result["eval_realtime_factor"] >= TARGETS["eval_realtime_factor"],
     }
     return result
 

@@ -15,7 +15,7 @@ from hapticwam.bench.__main__ import build_parser
 ROOT = Path(__file__).resolve().parents[2]
 RATES = ("physics_only_steps_per_s", "tactile_native_steps_per_s", "tactile_steps_per_s",
          "tactile_8hz_steps_per_s", "tactile_full_steps_per_s")
-POSITIVE = RATES + ("render_ms", "realtime_factor", "realtime_factor_full", "tactile_cost_ratio",
+POSITIVE = RATES + ("render_ms", "realtime_factor", "realtime_factor_full", "eval_realtime_factor", "tactile_cost_ratio",
                     "tactile_8hz_cost_ratio", "tactile_full_cost_ratio", "tactile_eval_ms",
                     "tactile_full_eval_ms", "steps_per_episode", "threads", "cpu_share")
 
@@ -63,7 +63,7 @@ def test_bench_sim_numbers_are_consistent(result):
     g = r["grasp_state"]
     assert g["ncon"] >= 2 and min(g["pad_forces_n"]) > 1.0
     assert set(r["meets_targets"]) == set(r["targets"]) == {"realtime_factor", "realtime_factor_full",
-                                                             "tactile_8hz_cost_ratio"}
+                                                             "tactile_8hz_cost_ratio", "eval_realtime_factor"}
 
 
 def test_dispatcher_lists_sim():
