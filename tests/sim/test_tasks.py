@@ -256,3 +256,28 @@ def test_the_monitors_plain_python_pad_forces_follow_the_tactile_sensing_face_ru
         assert np.array_equal(face, ref_face) and np.array_equal(every, ref_every)
         seen_side += bool(every.max() > 100.0 and face.max() < tasks.CONTACT_N)
     assert seen_face > 5 and seen_side > 0                  # both branches of the rule were exercised
+
+
+@pytest.mark.parametrize("task", schema.TASKS)
+def test_the_scene_image_does_not_reveal_the_hidden_physics(task):
+    """The lightest / most slippery / hardest object and the heaviest / grippiest / softest one, at
+    the same start, resting 1 s under the open gripper: the camera sees the same picture (measured:
+    identical for waffles and carton; the egg settles differently by one grey level on one pixel)."""
+    from hapticwam.sim.env import HOME_APERTURE
+    env = make_env(task, SimConfig(render=True))
+    hold = np.array([0, 0, 0, 0, 0, 0, HOME_APERTURE], np.float32)
+    r = tasks.HIDDEN_RANGES[task]
+    images = []
+    try:
+        for end in (0, 1):
+            h = {k: r[k][end] for k in ("mass", "friction", "softness")}
+            h["crush_n"] = h["mass"] * tasks.G / (2 * h["friction"]) * r["crush_ratio"][end]
+            env.reset(seed=101, options={"hidden": h})
+            for _ in range(10):
+                obs, *_ = env.step(hold)
+            images.append(obs["rgb"].astype(int))
+    finally:
+        env.close()
+    diff = np.abs(images[0] - images[1])
+    assert images[0].std() > 5                               # a real picture of the scene
+    assert diff.max() <= 1 and int(diff.any(-1).sum()) <= 2, (diff.max(), int(diff.any(-1).sum()))
