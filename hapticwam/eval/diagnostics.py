@@ -28,6 +28,28 @@ APPROACH_Z_M = 0.06
 DIVERGE_M = 0.05
 
 
+# how a trial ended, first match wins (trial_ending)
+ENDINGS = ("placed", "protective stop", "cracked", "held, not placed", "touched, never held", "never touched")
+
+
+def trial_ending(row) -> str:
+    """How one trial ended, one of :data:`ENDINGS`, from its summary row (``success``,
+    ``protective_stop``, ``cracked``, ``phase``; booleans or the ``"True"`` / ``"False"`` of trials.csv)."""
+    def flag(key: str) -> bool:
+        v = row.get(key, False)
+        return v == "True" if isinstance(v, str) else bool(v)
+    if flag("success"):
+        return "placed"
+    if flag("protective_stop"):
+        return "protective stop"
+    if flag("cracked"):
+        return "cracked"
+    phase = row.get("phase")
+    if phase in ("grasped", "lifted", "placed"):
+        return "held, not placed"
+    return "touched, never held" if phase == "touched" else "never touched"
+
+
 def phase_reached(arrays: dict, outcome: dict) -> dict:
     """``{"phase", "approached", ...}`` from a recorded trial's arrays and outcome dict."""
     ee = arrays["robot/ee_pos"]

@@ -209,6 +209,41 @@ def _plot(table: list[dict], path: Path):
     return path
 
 
+ENDING_COLOURS = ("tab:green", "tab:red", "gold", "tab:blue", "0.55", "0.85")     # in the order of ENDINGS
+
+
+def plot_trial_endings(groups: Sequence[tuple[str, Sequence[Mapping]]], tasks: Sequence[str] = schema.TASKS,
+                       starts_per_task: int = 20):
+    """How the trials of each group ended, per task: one stacked bar a group (``groups``: ``(label,
+    trial rows)``; :func:`hapticwam.eval.diagnostics.trial_ending` of every row of that task).
+    Returns a Matplotlib ``Figure`` on its own Agg canvas (no pyplot state)."""
+    from collections import Counter
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from hapticwam.eval.diagnostics import ENDINGS, trial_ending
+    fig = Figure(figsize=(4.3 * len(tasks), 0.45 * len(groups) + 0.75))
+    FigureCanvasAgg(fig)
+    axes = np.atleast_1d(fig.subplots(1, len(tasks), sharey=True))
+    for ax, task in zip(axes, tasks):
+        for j, (_, rows) in enumerate(groups):
+            c = Counter(trial_ending(r) for r in rows if r["task"] == task)
+            left = 0
+            for e, col in zip(ENDINGS, ENDING_COLOURS):
+                ax.barh(j, c[e], left=left, color=col, label=e if (ax is axes[0] and j == 0) else None)
+                left += c[e]
+        ax.set_yticks(range(len(groups)), [g[0] for g in groups], fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlim(0, starts_per_task)
+        ax.set_xticks(range(0, starts_per_task + 1, max(1, starts_per_task // 4)))
+        ax.set_title(task)
+        ax.set_xlabel(f"trials (of {starts_per_task})")
+    fig.legend(loc="lower center", ncol=len(ENDINGS), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    return fig
+
+
 def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks: Sequence[str] = schema.TASKS,
                seeds: Sequence[int] | Mapping[str, Sequence[int]] = LADDER_SEEDS, profile: str = "quick",
                episode_seconds: float | None = 14.0, bc_train=None,

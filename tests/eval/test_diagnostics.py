@@ -3,7 +3,7 @@ tracking slope that tells a policy following the object from one closing at a fi
 import numpy as np
 import pytest
 
-from hapticwam.eval.diagnostics import grasp_attempt, phase_reached, tracking_slope
+from hapticwam.eval.diagnostics import ENDINGS, grasp_attempt, phase_reached, tracking_slope, trial_ending
 
 
 def _arrays(ap, tcp_xy=(0.30, -0.14), obj=(0.31, -0.15, 0.02)):
@@ -35,3 +35,29 @@ def test_phase_reached_counts_furthest_phase():
     a = _arrays([0.08] * 4, tcp_xy=(0.31, -0.15))
     ph = phase_reached(a, {"touched": True, "level": 0, "lifted": False, "success": False})
     assert ph["phase"] == "touched" and ph["approached"]
+
+
+@pytest.mark.parametrize("row,ending", [
+    (dict(success=True, protective_stop=False, cracked=False, phase="placed"), "placed"),
+    (dict(success="False", protective_stop="True", cracked="False", phase="touched"), "protective stop"),
+    (dict(success=False, protective_stop=False, cracked=True, phase="lifted"), "cracked"),
+    (dict(success=False, protective_stop=False, cracked=False, phase="lifted"), "held, not placed"),
+    # placed in the bin but crushed (not a success): it was held, not "never touched"
+    (dict(success="False", protective_stop="False", cracked="False", phase="placed"), "held, not placed"),
+    (dict(success=False, protective_stop=False, cracked=False, phase="touched"), "touched, never held"),
+    (dict(success=False, protective_stop=False, cracked=False, phase="approached"), "never touched"),
+])
+def test_trial_ending_reads_the_summary_row_booleans_or_csv_strings(row, ending):
+    assert trial_ending(row) == ending and ending in ENDINGS
+
+
+def test_plot_trial_endings_stacks_every_trial_of_a_task():
+    from hapticwam.eval.ladder import plot_trial_endings
+    rows = ([dict(task="carton", success=True, phase="placed")] * 3
+            + [dict(task="carton", success=False, phase="touched")] * 2 + [dict(task="egg", success=False, phase="none")])
+    fig = plot_trial_endings([("a", rows), ("b", rows[:1])], tasks=("carton", "egg"), starts_per_task=5)
+    ax_carton, ax_egg = fig.axes
+    widths = [p.get_width() for p in ax_carton.patches]
+    assert sum(widths) == 6 and sorted(w for w in widths if w) == [1, 2, 3]   # a: 3 placed + 2 touched; b: 1
+    assert sum(p.get_width() for p in ax_egg.patches) == 1
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == list(ENDINGS)
