@@ -39,7 +39,6 @@ class ArmWrenchEstimator:
         self._ndof = len(scene.arm_dof)
         self._armature = m.dof_armature[scene.arm_dof].copy()
         self._J = np.empty((6, len(scene.arm_dof)), order="F")      # [J_pos; J_rot] at the TCP
-        self._alpha = (None, 0.0)                                     # (dt, filter gain) of the last tick
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -54,9 +53,7 @@ class ArmWrenchEstimator:
         m, s = self.scene.model, self.scene
         dof = self._dof
         qd = data.qvel[dof].copy()
-        if self._alpha[0] != dt:
-            self._alpha = (dt, dt / (dt + 1.0 / (2 * np.pi * self.filter_hz)))
-        alpha = self._alpha[1]
+        alpha = dt / (dt + 1.0 / (2 * np.pi * self.filter_hz))
         if self.qd_prev is not None:
             self.qdd += alpha * ((qd - self.qd_prev) / dt - self.qdd)
         self.qd_prev = qd
