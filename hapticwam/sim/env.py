@@ -25,7 +25,8 @@ Safety (the same for every policy): the executor's tactile pinch guard, and its 
 estimate at the TCP exceeds its limits the arm holds where it is, later actions are ignored, and
 ``step`` returns ``terminated=True`` (``info["protective_stop"]``; the outcome's keys in
 :meth:`HapticEnv.safety_outcome`).  A simulation instability (MuJoCo's "Nan, Inf or huge value"
-warnings, or a non-finite ``qpos`` / ``qvel``) stops the physics clock at once: the rig is put back
+warnings, a non-finite ``qpos`` / ``qvel``, or the object moving faster than
+``OBJECT_SPEED_LIMIT``, which no grasp, drop or throw on this table reaches) stops the physics clock at once: the rig is put back
 to the state of the last controller tick (never the reset state MuJoCo jumps to, never a NaN),
 ``step`` returns ``terminated=True`` with ``info["sim_unstable"]`` and every later ``step`` is a no-op.
 
@@ -55,6 +56,10 @@ from hapticwam.sim.controller import Executor, ProtectiveStop, mat_to_quat
 from hapticwam.sim.scene import CAMERA_NAME, build_scene
 from hapticwam.sim.wrench import ArmWrenchEstimator
 
+# an object faster than this (m/s) was shot out by a diverging contact, not moved by the gripper: the
+# rig's objects never pass about 2 m/s in a grasp, a drop or a push, while a diverging contact throws
+# them at tens to thousands of m/s for several ticks before MuJoCo's own warning fires
+OBJECT_SPEED_LIMIT = 20.0
 STEPS_PER_TICK = int(round(1.0 / schema.RATES["robot"] / schema.PHYSICS_DT))       # 8
 STEPS_PER_ACTION = int(round(1.0 / schema.RATES["action"] / schema.PHYSICS_DT))    # 100
 HOME_TCP = np.array([0.30, -0.02, 0.22])     # start pose of the TCP (m), tool pointing down
@@ -110,6 +115,8 @@ class HapticEnv(gymnasium.Env):
         # live views of MuJoCo's "Nan, Inf or huge value" warning counters (checked every step)
         counts = self.data.warning.number
         self._bad_state_counts = tuple(counts[i:i + 1] for i in _BAD_STATE_WARNINGS)
+        od = self.scene.object_dof
+        self._object_lin_vel = self.data.qvel[od:od + 3]          # a live view (the free joint's velocity)
         self.executor = Executor(self.scene, self.cfg, protective_stop)
         self.wrench = ArmWrenchEstimator(self.scene, self.cfg.wrench_noise_std, self.cfg.wrench_filter_hz)
         self.tactile = tactile_mod.TactileSensor(self.model, ("left", "right"), tuple(self.cfg.tactile_grid),
@@ -272,6 +279,10 @@ class HapticEnv(gymnasium.Env):
     def _control_tick(self, t: float) -> None:
         d, s = self.data, self.scene
         if not math.isfinite(d.qpos.sum() + d.qvel.sum()):       # a NaN or an infinity in the state
+            self._diverged(t)
+            return
+        v = self._object_lin_vel
+        if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > OBJECT_SPEED_LIMIT * OBJECT_SPEED_LIMIT:
             self._diverged(t)
             return
         ctrl_dt = STEPS_PER_TICK * schema.PHYSICS_DT

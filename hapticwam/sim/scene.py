@@ -151,7 +151,7 @@ def scene_xml(task: str, cfg: SimConfig) -> tuple[str, dict]:
     xml = f'''
 <mujoco model="hapticwam_{task}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{schema.PHYSICS_DT}" integrator="implicitfast" cone="elliptic" impratio="3"/>
+  <option timestep="{schema.PHYSICS_DT}" integrator="implicit" cone="elliptic" impratio="3"/>
   <visual>
     <global offwidth="{max(rw, 640)}" offheight="{max(rh, 480)}"/>
     <quality shadowsize="0" offsamples="0"/>

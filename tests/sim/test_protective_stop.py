@@ -7,6 +7,7 @@ policy from pushing into the table, so the tests that push lower the plane to th
 the TCP (the workspace floor before session 7) -- and one shows the same push stopped by the plane."""
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -15,7 +16,7 @@ from hapticwam.data.episode import validate_episode
 from hapticwam.sim.collect import record_episode
 from hapticwam.sim import controller as ctl
 from hapticwam.sim.controller import ProtectiveStop
-from hapticwam.sim.env import HOME_APERTURE, make_env
+from hapticwam.sim.env import HOME_APERTURE, OBJECT_SPEED_LIMIT, make_env
 
 SIM = SimConfig(render=False)
 DOWN = np.array([0, 0, -0.05, 0, 0, 0, HOME_APERTURE], np.float32)     # the executor's largest step, down
@@ -174,18 +175,40 @@ def test_a_simulation_instability_ends_the_episode_with_a_named_outcome(carton):
     assert term and not trunc and info["sim_unstable"] and env.time == t
 
 
-def test_a_real_blowup_of_an_expert_start_is_named_not_silent():
-    """Start 1000 of waffles diverges (MuJoCo: "Nan, Inf or huge value in QVEL") near t = 10.9 s;
-    collection replaces it, and the episode now ends there instead of running on in MuJoCo's
-    reset state."""
+def test_the_expert_start_that_diverged_under_implicitfast_now_places():
+    """Start 1000 of waffles diverged (MuJoCo: "Nan, Inf or huge value in QVEL") near t = 10.9 s
+    with the ``implicitfast`` integrator, which leaves out the derivatives of the Coriolis and
+    centripetal forces: a box spinning on its edge gained energy each step.  The ``implicit``
+    integrator keeps them, and the expert places the waffles from that start."""
     env = make_env("waffles", SIM, record=True)
     try:
+        assert env.model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICIT
         arrays, meta = record_episode(env, 1000)
     finally:
         env.close()
-    assert meta["sim_unstable"] is True and 9.0 < meta["sim_unstable_time"] < 12.0
-    assert meta["duration"] <= meta["sim_unstable_time"] < env.cfg.episode_seconds
-    assert np.all(np.isfinite(arrays["robot/q"])) and np.all(np.isfinite(arrays["object/pos"]))
+    assert meta["sim_unstable"] is False and meta["outcome"]["success"]
+    assert np.all(np.isfinite(arrays["object/pos"])) and np.abs(arrays["object/pos"]).max() < 1.0
+
+
+def test_an_object_thrown_faster_than_the_speed_limit_is_an_instability(carton):
+    """A diverging contact throws the object at tens of m/s for several ticks before MuJoCo's own
+    warning (a value beyond 1e10) fires; the rig names it at the next controller tick."""
+    env = carton
+    s = env.scene
+    env.reset(seed=102)
+    for _ in range(3):
+        env.step(DOWN)
+    env.data.qvel[s.object_dof:s.object_dof + 3] = [0.0, 0.0, 1.5 * OBJECT_SPEED_LIMIT]
+    t = env.time
+    _, _, term, trunc, info = env.step(DOWN)
+    assert term and not trunc and info["sim_unstable"]
+    assert t <= env.unstable_time <= t + 0.008 + 1e-9
+    # below the limit nothing happens: a fast but physical object speed is not an instability
+    env.reset(seed=102)
+    env.step(DOWN)
+    env.data.qvel[s.object_dof:s.object_dof + 3] = [0.0, 0.0, 0.5 * OBJECT_SPEED_LIMIT]
+    _, _, term, _, info = env.step(DOWN)
+    assert not info["sim_unstable"]
 
 
 class _PushDown:
