@@ -132,6 +132,11 @@ class ModelConfig:
     # adaLN of a briefly pretrained backbone barely responds to its input: weights ~4e-3 RMS);
     # beyond the paper, which reads the state only through the HHT proprio frame; False: off
     state_film: bool = False
+    # weight of the gripper channels in the action frames' flow loss (teacher L_act, the student's
+    # L_beh and L_act), the other action channels 1, normalised to a mean of 1 so the term keeps
+    # its scale; 1: the paper's unweighted loss (beyond the paper: a 2 mm aperture error decides
+    # whether a 44 mm egg is held, 2 mm of position rarely decides anything)
+    grip_loss_weight: float = 1.0
 
     def __post_init__(self):
         _check(self.action_repr in ("residual", "delta", "target"),
@@ -141,6 +146,8 @@ class ModelConfig:
                "ModelConfig: object_locator and privileged_object are alternatives, not both")
         _check(isinstance(self.state_tokens, int) and self.state_tokens >= 0,
                f"ModelConfig.state_tokens must be an integer >= 0, got {self.state_tokens!r}")
+        _check(self.grip_loss_weight > 0.0,
+               f"ModelConfig.grip_loss_weight must be > 0, got {self.grip_loss_weight}")
         _check(0.0 <= self.nu <= 1.0, f"ModelConfig.nu must be in [0, 1], got {self.nu}")
         _check(self.n_candidates >= 1 and self.flow_steps >= 1, "ModelConfig.n_candidates and flow_steps must be >= 1")
 

@@ -471,6 +471,16 @@ class ContactCodec:
         frames[:, :, 8:8 + d] = grid
         return frames
 
+    @staticmethod
+    def action_channel_weights(grip_weight: float = 1.0) -> torch.Tensor:
+        """``(LATENT_C,)`` loss weights of the action frames' channels: the gripper's two copies
+        ``grip_weight``, every other channel (the pose's copies and the zero padding) 1, scaled
+        to a mean of 1 (all ones for ``grip_weight`` 1)."""
+        w = torch.ones(LATENT_C, dtype=torch.float64)
+        g = schema.ACTION_DIM - 1
+        w[g] = w[8 + g] = float(grip_weight)
+        return (w / w.mean()).float()
+
     def unpack_actions(self, frames: torch.Tensor) -> torch.Tensor:
         """``(B, 4, 16, 8, 8) -> (B, 16, 7)`` physical actions (both copies averaged)."""
         B = frames.shape[0]

@@ -273,6 +273,14 @@ class HapticWAM(nn.Module):
         self.sl_contact = slice(L.N_VIDEO, L.N_VIDEO + L.N_CONTACT)
         self.sl_action = slice(L.N_VIDEO + L.N_CONTACT, N_GEN)
 
+    def action_loss(self, sq: torch.Tensor) -> torch.Tensor:
+        """Per-sample mean of squared errors ``sq (B, 4, 16, 8, 8)`` on the action frames, the
+        gripper channels weighted by ``ModelConfig.grip_loss_weight`` (mean weight 1) -> ``(B,)``."""
+        if self.cfg.grip_loss_weight == 1.0:
+            return sq.flatten(1).mean(1)
+        w = self.codec.action_channel_weights(self.cfg.grip_loss_weight).to(sq.device, sq.dtype)
+        return (sq * w[None, None, :, None, None]).flatten(1).mean(1)
+
     # --- bookkeeping ----------------------------------------------------------------------
     def set_locator(self, locator: ObjectLocator) -> None:
         """Load a trained :class:`ObjectLocator`'s weights (frozen); the model must have one."""
@@ -483,7 +491,7 @@ class HapticWAM(nn.Module):
         sq = (v - v_star) ** 2
         w_act = b["action_weight"].float().reshape(B)
         w_vid = b["has_rgb"].float().reshape(B) if "has_rgb" in b else torch.ones(B, device=dev)
-        l_act = _weighted_mean(sq[:, self.sl_action].flatten(1).mean(1), w_act)
+        l_act = _weighted_mean(self.action_loss(sq[:, self.sl_action]), w_act)
         l_vid = _weighted_mean(sq[:, self.sl_video].flatten(1).mean(1), w_vid)
 
         x0_hat_c = self.flow.x0_estimate(x_tau[:, self.sl_contact], tau, v[:, self.sl_contact])

@@ -279,12 +279,12 @@ class HIDObjective(nn.Module):
         kl = F.kl_div(pred.event_logits.log_softmax(-1), tt.event_probs, reduction="none").sum(-1)   # (B, 3)
         l_evt_kl = _weighted_mean(kl.mean(1), has_t)
         act = s.sl_action
-        l_beh = ((pred.v[:, act] - v_t[:, act]) ** 2).flatten(1).mean(1).mean()
+        l_beh = s.action_loss((pred.v[:, act] - v_t[:, act]) ** 2).mean()
 
         # ground-truth terms (failed episodes: action_weight 0)
         sq = (pred.v - s.flow.target(x_tgt, noise)) ** 2
         w_vid = b["has_rgb"].float().reshape(B) if "has_rgb" in b else torch.ones(B, device=dev)
-        l_act = _weighted_mean(sq[:, act].flatten(1).mean(1), b["action_weight"].float().reshape(B))
+        l_act = _weighted_mean(s.action_loss(sq[:, act]), b["action_weight"].float().reshape(B))
         l_vid = _weighted_mean(sq[:, s.sl_video].flatten(1).mean(1), w_vid)
         arm = GROUPS.index("arm_wrench")
         d_arm = ((split_groups(pred.x0_contact)[arm] - split_groups(x0_c)[arm]) ** 2).mean(-1)   # (B, 3)

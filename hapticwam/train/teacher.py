@@ -114,6 +114,9 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
     if finetune:
         state, cfg, norms, _ = load_checkpoint(finetune_from, expected_kind=KIND)
         model = wam_from_checkpoint(state, cfg, norms)
+        # the checkpoint's model, trained on: the gripper loss weight is the one setting of the
+        # objective a fine-tune may change (``ModelConfig.grip_loss_weight`` of ``config``)
+        model.cfg = dataclasses.replace(model.cfg, grip_loss_weight=exp.model.grip_loss_weight)
     else:
         if backbone_dir is None:
             raise ValueError("train_teacher needs backbone_dir (or finetune_from)")

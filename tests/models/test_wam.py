@@ -1,5 +1,6 @@
 """HapticWAM composition: loss terms, gradient routing, ACC at μ = 0, student isolation, masks,
 sampling shapes and ablations, teacher -> student initialisation, checkpoint round trip."""
+import dataclasses
 import math
 
 import numpy as np
@@ -7,6 +8,7 @@ import pytest
 import torch
 
 from hapticwam.configs import ModelConfig
+from hapticwam.data import schema
 from hapticwam.data.episode import Episode
 from hapticwam.data.synthetic import synthetic_episode
 from hapticwam.data.windows import collate, make_window
@@ -265,3 +267,26 @@ def test_action_frames_are_relative_to_the_last_executed_action(backbone, batch)
     model.integrate = lambda obs, acc, noise, n, zero_contact=False, backbone=None: (torch.zeros_like(noise), zeros_h[:noise.shape[0]])
     out = model.sample(batch, n_candidates=2, n_steps=2, prev_package=torch.zeros(4, 3, 16, 8, 8))
     assert torch.equal(out.actions, ref[:, None].expand(4, 2, 16, 7))
+
+
+def test_the_gripper_loss_weight_scales_only_the_gripper_channels(backbone):
+    """``ModelConfig.grip_loss_weight``: the gripper's two channel copies of each action frame
+    weigh g, every other channel 1, mean weight 1; g = 1 is the plain mean (the paper's loss)."""
+    from hapticwam.models.contact_codec import ContactCodec
+    w = ContactCodec.action_channel_weights(4.0)
+    g = schema.ACTION_DIM - 1
+    assert w.shape == (16,) and float(w.mean()) == pytest.approx(1.0)
+    assert float(w[g]) == pytest.approx(4 * float(w[0])) and float(w[8 + g]) == float(w[g])
+    assert torch.equal(ContactCodec.action_channel_weights(1.0), torch.ones(16))
+    plain = teacher(backbone)
+    weighted = HapticWAM(dataclasses.replace(CFG, grip_loss_weight=4.0), student=False, vae=backbone[0],
+                         dit=backbone[1])
+    sq = torch.zeros(2, 4, 16, 8, 8)
+    sq[:, :, 0] = 1.0                                   # an error on the x channel only
+    assert torch.allclose(plain.action_loss(sq), sq.flatten(1).mean(1))
+    assert torch.allclose(weighted.action_loss(sq), plain.action_loss(sq) * float(w[0]))
+    sq = torch.zeros(2, 4, 16, 8, 8)
+    sq[:, :, g] = 1.0                                   # the same error on the gripper channel
+    assert torch.allclose(weighted.action_loss(sq), plain.action_loss(sq) * float(w[g]))
+    with pytest.raises(ValueError, match="grip_loss_weight"):
+        ModelConfig(grip_loss_weight=0.0)
