@@ -79,29 +79,52 @@ def _stage_teacher(out: Path, cfg) -> dict:
                          locator_dir=out / "locator" if cfg.model.object_locator else None)
 
 
-ROLLOUT_SEEDS = range(3001, 3003)     # teacher rollouts for DAgger-style aggregation (not eval starts)
+ROLLOUT_SEEDS = range(3001, 3003)     # DAgger-style rollouts (not evaluation starts), teacher and student
 
 
-def _stage_rollouts(out: Path, cfg) -> dict:
+def _rollouts(out: Path, cfg, policy: str) -> dict:
     from hapticwam.data import schema
     from hapticwam.policy.rollout import rollout
     res = {}
     for task in schema.TASKS:
-        r = rollout(out / "teacher", task, list(ROLLOUT_SEEDS), out / "rollouts" / "teacher", profile=cfg.name)
+        r = rollout(out / policy, task, list(ROLLOUT_SEEDS), out / "rollouts" / policy, profile=cfg.name)
         res[task] = r.get("success_rate") if isinstance(r, dict) else r
     return {"success_rate": res}
 
 
+def _stage_rollouts(out: Path, cfg) -> dict:
+    """The teacher's rollouts (the paper's teacher rollouts in the student's data)."""
+    return _rollouts(out, cfg, "teacher")
+
+
+def _stage_student_draft(out: Path, cfg) -> dict:
+    """The earlier student: distilled on the demonstrations and the teacher's rollouts."""
+    from hapticwam.train.distill import distill
+    return distill(out / "teacher", out / "dataset", out / "student_draft", rollouts=(out / "rollouts" / "teacher",),
+                   profile=cfg.name, resume=True)
+
+
+def _stage_student_rollouts(out: Path, cfg) -> dict:
+    """The earlier student's rollouts (the paper's earlier-student rollouts)."""
+    return _rollouts(out, cfg, "student_draft")
+
+
+# the deployed student's data, as the paper's: demonstrations, teacher and earlier-student rollouts
+# (failed ones with zero ground-truth action weight, the frozen teacher supervising every state)
+STUDENT_ROLLOUTS = ("teacher", "student_draft")
+
+
 def _stage_student(out: Path, cfg) -> dict:
     from hapticwam.train.distill import distill
-    return distill(out / "teacher", out / "dataset", out / "student", rollouts=(out / "rollouts" / "teacher",),
-                   profile=cfg.name, resume=True)
+    return distill(out / "teacher", out / "dataset", out / "student",
+                   rollouts=tuple(out / "rollouts" / r for r in STUDENT_ROLLOUTS), profile=cfg.name, resume=True)
 
 
 def _stage_action_only(out: Path, cfg) -> dict:
     from hapticwam.train.distill import distill
-    return distill(out / "teacher", out / "dataset", out / "action_only", rollouts=(out / "rollouts" / "teacher",),
-                   profile=cfg.name, resume=True, action_only=True)
+    return distill(out / "teacher", out / "dataset", out / "action_only",
+                   rollouts=tuple(out / "rollouts" / r for r in STUDENT_ROLLOUTS), profile=cfg.name, resume=True,
+                   action_only=True)
 
 
 def _stage_dp(out: Path, cfg) -> dict:
@@ -166,6 +189,8 @@ STAGES = [
     ("locator", _stage_locator),
     ("teacher", _stage_teacher),
     ("rollouts", _stage_rollouts),
+    ("student_draft", _stage_student_draft),
+    ("student_rollouts", _stage_student_rollouts),
     ("student", _stage_student),
     ("action_only", _stage_action_only),
     ("dp", _stage_dp),

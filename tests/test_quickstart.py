@@ -85,3 +85,30 @@ def test_stage_marks_record_the_profile_and_another_profile_is_refused(tmp_path,
     (tmp_path / "stages" / "collect.json").write_text(json.dumps({"seconds": 1.0}))
     with pytest.raises(WorkbenchError, match="profile None"):
         qs.quickstart(tmp_path, "ci")
+
+
+def test_the_student_is_distilled_on_teacher_and_earlier_student_rollouts(tmp_path, monkeypatch):
+    """The paper's student data: demonstrations, the teacher's rollouts and an earlier student's
+    (distilled on demonstrations and teacher rollouts, then rolled out) -- for the deployed
+    student and the action-only student alike."""
+    import hapticwam.train.distill as td
+    import hapticwam.policy.rollout as pr
+    names = [n for n, _ in qs.STAGES]
+    assert (names.index("teacher") < names.index("rollouts") < names.index("student_draft")
+            < names.index("student_rollouts") < names.index("student") < names.index("action_only"))
+    calls = []
+    monkeypatch.setattr(td, "distill", lambda teacher, data, out, rollouts=(), **k:
+                        calls.append((out.name, tuple(r.relative_to(tmp_path) for r in rollouts),
+                                      k.get("action_only", False))) or {})
+    rolled = []
+    monkeypatch.setattr(pr, "rollout", lambda policy, task, seeds, out, **k:
+                        rolled.append((policy.name, out.relative_to(tmp_path))) or {"success_rate": 0.0})
+    cfg = qs.get_profile("ci")
+    for stage in ("student_draft", "student_rollouts", "student", "action_only"):
+        dict(qs.STAGES)[stage](tmp_path, cfg)
+    from pathlib import Path
+    teacher_ro, student_ro = Path("rollouts/teacher"), Path("rollouts/student_draft")
+    assert calls == [("student_draft", (teacher_ro,), False), ("student", (teacher_ro, student_ro), False),
+                     ("action_only", (teacher_ro, student_ro), True)]
+    assert {p for p, _ in rolled} == {"student_draft"} and {o for _, o in rolled} == {student_ro}
+    assert len(rolled) == 3                                          # one call per task
