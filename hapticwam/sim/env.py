@@ -419,6 +419,33 @@ class HapticEnv(gymnasium.Env):
         self._rgb_tick(0.0)
         return self._obs()
 
+    def pose_arm(self, tcp_pos, yaw: float, aperture: float) -> dict:
+        """Put the arm at the TCP pose ``tcp_pos`` (m), tool down turned by ``yaw`` (rad), the
+        fingers at ``aperture`` (m), right after :meth:`reset` (before any step), and return the
+        observation with the scene image re-rendered; nothing is simulated.  Frames of the arm near
+        an object whose position it does not follow (object locator training,
+        :func:`hapticwam.train.locator.near_frames`)."""
+        if self.step_count != 0:
+            raise RuntimeError("HapticEnv.pose_arm: only right after reset(), before any step")
+        if self.streams is not None:
+            raise RuntimeError("HapticEnv.pose_arm: not on a recording rig (make_env(record=False))")
+        pos = np.asarray(tcp_pos, np.float64).reshape(3)
+        if not np.all(np.isfinite(pos)) or not math.isfinite(float(yaw)):
+            raise ValueError(f"HapticEnv.pose_arm: tcp_pos {pos} and yaw {yaw} must be finite")
+        if not 0.0 <= float(aperture) <= schema.GRIPPER_MAX:
+            raise ValueError(f"HapticEnv.pose_arm: aperture {aperture} m outside [0, {schema.GRIPPER_MAX}]")
+        s, d = self.scene, self.data
+        R = tool_down_rotation(float(yaw))
+        q = d.qpos[s.arm_qpos].copy()
+        for _ in range(20):
+            q, _ = self.executor.ik.solve(pos, R, q)
+        d.qpos[s.arm_qpos] = q
+        d.qpos[s.finger_qpos] = float(aperture) / 2
+        mujoco.mj_forward(self.model, d)
+        if self.renderer is not None:
+            self._rgb_tick(0.0)
+        return self._obs()
+
     def episode_arrays(self) -> dict[str, np.ndarray]:
         if self.streams is None:
             raise RuntimeError("episode_arrays() needs make_env(..., record=True)")

@@ -57,6 +57,12 @@ class LocatorTrainConfig:
     # trained on 1,500 start frames per task it follows a 3 cm shift within a few millimetres
     start_frames: int = 1500
     dataset_frames: bool = False       # train on the dataset's frames too (they teach the shortcut)
+    # rendered frames per task with the arm near the object at a pose drawn independently of the
+    # object's position (:func:`near_frames`): the gripper beside, above and around the object the
+    # way an approach and a grasp show it, but with no pose that tells where the object is.  The
+    # start-frame locator never saw the gripper near the object (86.6 mm mean error before the
+    # first touch); 0: off (the shipped locator)
+    near_frames: int = 0
     seed: int = 0
     max_episodes: int | None = None    # per split (tests)
 
@@ -95,6 +101,40 @@ def start_frames(n_per_task: int, sim=None, progress: bool = False) -> dict[str,
             env.close()
     out = {k: np.stack(v) for k, v in parts.items()}
     out["t"] = np.zeros(len(out["t"]))            # each frame its own episode start
+    return out
+
+
+NEAR_SEED_BASE = 400_000                 # near frames' seeds (never a demonstration's or evaluation's)
+NEAR_XY_M = 0.06                         # the TCP within this of the start range's centre in x and y
+NEAR_Z_M = (0.03, 0.15)                  # and at this height (the pads' tips 18 mm below it)
+
+
+def near_frames(n_per_task: int, sim=None, progress: bool = False, seed: int = 0) -> dict[str, np.ndarray]:
+    """Rendered frames of ``n_per_task`` fresh starts per task with the arm posed near the object
+    (:meth:`hapticwam.sim.env.HapticEnv.pose_arm`): TCP uniform within ``NEAR_XY_M`` of the start
+    range's centre in x and y (the objects start within 3 cm of it) and ``NEAR_Z_M`` high, yaw
+    within ±0.5 rad, aperture 30–85 mm, all drawn independently of where the object is, so the
+    arm's pose carries no information about the label.  Keys as :func:`start_frames`."""
+    from hapticwam.configs import get_profile
+    from hapticwam.sim.env import make_env
+    from hapticwam.sim.scene import START_CENTER
+    rng = np.random.default_rng([seed, 4049])
+    parts = {k: [] for k in ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")}
+    for ti, task in enumerate(schema.TASKS):
+        env = make_env(task, sim or get_profile("quick").sim)
+        env.privileged_obs = True
+        try:
+            for i in tqdm(range(n_per_task), desc=f"near frames {task}", disable=not progress):
+                env.reset(seed=NEAR_SEED_BASE + 10_000 * ti + i)
+                xy = np.asarray(START_CENTER[:2], np.float64) + rng.uniform(-NEAR_XY_M, NEAR_XY_M, 2)
+                pos = np.array([xy[0], xy[1], rng.uniform(*NEAR_Z_M)])
+                obs = env.pose_arm(pos, rng.uniform(-0.5, 0.5), rng.uniform(0.030, 0.085))
+                for k in ("rgb", "task", "object_pos", "robot_state", "contact_state", "t"):
+                    parts[k].append(np.asarray(obs[k]))
+        finally:
+            env.close()
+    out = {k: np.stack(v) for k, v in parts.items()}
+    out["t"] = np.zeros(len(out["t"]))
     return out
 
 
@@ -159,12 +199,17 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
     rng = np.random.default_rng(tcfg.seed)
     t0 = time.perf_counter()
     tr = load_samples(data_dir, "train", True, tcfg.max_episodes)
+    keys = ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")
+    rendered = []
     if tcfg.start_frames:
-        sf = start_frames(tcfg.start_frames, progress=progress)
-        keys = ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")
-        tr = ({k: np.concatenate([tr[k], sf[k]]) for k in keys} if tcfg.dataset_frames else sf)
+        rendered.append(start_frames(tcfg.start_frames, progress=progress))
+    if tcfg.near_frames:
+        rendered.append(near_frames(tcfg.near_frames, progress=progress, seed=tcfg.seed))
+    if rendered:
+        parts = ([tr] if tcfg.dataset_frames else []) + rendered
+        tr = {k: np.concatenate([p[k] for p in parts]) for k in keys}
     elif not tcfg.dataset_frames:
-        raise ValueError("LocatorTrainConfig: dataset_frames=False needs start_frames > 0")
+        raise ValueError("LocatorTrainConfig: dataset_frames=False needs start_frames > 0 or near_frames > 0")
     try:
         va = load_samples(data_dir, "val", True, tcfg.max_episodes)
     except ValueError:

@@ -192,3 +192,21 @@ def test_every_task_is_registered_with_gymnasium(task):
     obs, _ = env.reset(seed=5)
     assert obs["task"] == task and obs in env.observation_space
     env.close()
+
+
+def test_pose_arm_puts_the_tcp_there_and_rerenders_only_after_reset():
+    env = make_env("egg", SimConfig(render=True))
+    try:
+        obs0, _ = env.reset(seed=3)
+        target = np.array([0.31, -0.15, 0.08])
+        obs = env.pose_arm(target, 0.3, 0.05)
+        np.testing.assert_allclose(obs["robot_state"][:3], target, atol=1e-3)
+        assert abs(float(env.data.qpos[env.scene.finger_qpos].sum()) - 0.05) < 1e-9
+        assert np.abs(obs["rgb"].astype(int) - obs0["rgb"].astype(int)).max() > 50
+        with pytest.raises(ValueError, match="aperture"):
+            env.pose_arm(target, 0.0, 0.2)
+        env.step(np.array([0, 0, 0, 0, 0, 0, 0.05], np.float32))
+        with pytest.raises(RuntimeError, match="after reset"):
+            env.pose_arm(target, 0.0, 0.05)
+    finally:
+        env.close()

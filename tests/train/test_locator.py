@@ -80,3 +80,30 @@ def test_start_frames_are_fresh_starts_labelled_with_the_object_position(tmp_pat
     with pytest.raises(ValueError, match="start_frames"):
         train_locator(DATA, tmp_path / "loc2", LocatorTrainConfig(steps=2, start_frames=0, dataset_frames=False), TINY,
                       progress=False)
+
+
+def test_near_frames_pose_the_arm_near_the_object_independently_of_it(tmp_path):
+    """Near frames: fresh starts with the TCP near the objects' start range at poses drawn
+    independently of the object (the arm's pose does not predict the label), the scene image
+    re-rendered with the arm there; train_locator takes them beside the start frames."""
+    from hapticwam.configs import get_profile
+    from hapticwam.sim.scene import START_CENTER
+    from hapticwam.train.locator import NEAR_XY_M, NEAR_Z_M, near_frames, start_frames
+    sim = get_profile("ci").sim
+    nf = near_frames(3, sim=sim)
+    sf = start_frames(3, sim=sim)
+    assert nf["rgb"].shape == (9, 64, 64, 3) and list(nf["task"]) == [t for t in ("waffles", "carton", "egg")
+                                                                       for _ in range(3)]
+    tcp = nf["robot_state"][:, :3]
+    assert np.all(np.abs(tcp[:, :2] - START_CENTER[:2]) <= NEAR_XY_M + 2e-3)      # the IK reached the pose
+    assert np.all((tcp[:, 2] >= NEAR_Z_M[0] - 2e-3) & (tcp[:, 2] <= NEAR_Z_M[1] + 2e-3))
+    assert np.all(np.linalg.norm(tcp - sf["robot_state"][:, :3], axis=1) > 0.05)   # not the home pose
+    # the same starts as their seeds give, the gripper in the picture: the images differ
+    assert np.abs(nf["rgb"].astype(int) - sf["rgb"].astype(int)).max() > 50
+    again = near_frames(3, sim=sim)
+    assert np.array_equal(again["rgb"], nf["rgb"]) and np.array_equal(again["robot_state"], nf["robot_state"])
+    rep = train_locator(DATA, tmp_path / "loc", LocatorTrainConfig(steps=2, batch_size=4, max_episodes=1,
+                                                                    start_frames=2, near_frames=2,
+                                                                    dataset_frames=False),
+                        TINY, progress=False)
+    assert rep["train_samples"] == 12
