@@ -61,7 +61,9 @@ class LocatorTrainConfig:
     # object's position (:func:`near_frames`): the gripper beside, above and around the object the
     # way an approach and a grasp show it, but with no pose that tells where the object is.  The
     # start-frame locator never saw the gripper near the object (86.6 mm mean error before the
-    # first touch); 0: off (the shipped locator)
+    # first touch).  Measured (session 9, 1,500 start + 1,500 near frames per task, 3,000 updates,
+    # the shipped LocatorConfig): training loss 0.52 against 0.04, from afar 18.9 mm against 8.3 mm,
+    # before the first touch 90.9 mm against 86.6 mm -- worse at this size; 0: off (the shipped locator)
     near_frames: int = 0
     seed: int = 0
     max_episodes: int | None = None    # per split (tests)
