@@ -85,25 +85,34 @@ def _task_ids(tasks) -> np.ndarray:
     return np.asarray([schema.TASKS.index(str(t)) for t in tasks], np.int64)
 
 
-def start_frames(n_per_task: int, sim=None, progress: bool = False) -> dict[str, np.ndarray]:
-    """Rendered first frames of ``n_per_task`` fresh starts per task: ``{"rgb", "task", "object_pos",
-    "robot_state", "contact_state", "t"}`` like :func:`hapticwam.train.bc.load_samples`."""
+FRAME_KEYS = ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")
+
+
+def _rendered_frames(n_per_task: int, sim, progress: bool, what: str, frame) -> dict[str, np.ndarray]:
+    """``frame(env, task_index, i) -> obs`` for ``n_per_task`` frames of every task, stacked."""
     from hapticwam.configs import get_profile
     from hapticwam.sim.env import make_env
-    parts = {k: [] for k in ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")}
+    parts = {k: [] for k in FRAME_KEYS}
     for ti, task in enumerate(schema.TASKS):
         env = make_env(task, sim or get_profile("quick").sim)
         env.privileged_obs = True
         try:
-            for i in tqdm(range(n_per_task), desc=f"start frames {task}", disable=not progress):
-                obs, _ = env.reset(seed=START_SEED_BASE + 10_000 * ti + i)
-                for k in ("rgb", "task", "object_pos", "robot_state", "contact_state", "t"):
+            for i in tqdm(range(n_per_task), desc=f"{what} frames {task}", disable=not progress):
+                obs = frame(env, ti, i)
+                for k in FRAME_KEYS:
                     parts[k].append(np.asarray(obs[k]))
         finally:
             env.close()
     out = {k: np.stack(v) for k, v in parts.items()}
     out["t"] = np.zeros(len(out["t"]))            # each frame its own episode start
     return out
+
+
+def start_frames(n_per_task: int, sim=None, progress: bool = False) -> dict[str, np.ndarray]:
+    """Rendered first frames of ``n_per_task`` fresh starts per task: ``{"rgb", "task", "object_pos",
+    "robot_state", "contact_state", "t"}`` like :func:`hapticwam.train.bc.load_samples`."""
+    return _rendered_frames(n_per_task, sim, progress, "start",
+                            lambda env, ti, i: env.reset(seed=START_SEED_BASE + 10_000 * ti + i)[0])
 
 
 NEAR_SEED_BASE = 400_000                 # near frames' seeds (never a demonstration's or evaluation's)
@@ -117,27 +126,16 @@ def near_frames(n_per_task: int, sim=None, progress: bool = False, seed: int = 0
     range's centre in x and y (the objects start within 3 cm of it) and ``NEAR_Z_M`` high, yaw
     within ±0.5 rad, aperture 30–85 mm, all drawn independently of where the object is, so the
     arm's pose carries no information about the label.  Keys as :func:`start_frames`."""
-    from hapticwam.configs import get_profile
-    from hapticwam.sim.env import make_env
     from hapticwam.sim.scene import START_CENTER
     rng = np.random.default_rng([seed, 4049])
-    parts = {k: [] for k in ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")}
-    for ti, task in enumerate(schema.TASKS):
-        env = make_env(task, sim or get_profile("quick").sim)
-        env.privileged_obs = True
-        try:
-            for i in tqdm(range(n_per_task), desc=f"near frames {task}", disable=not progress):
-                env.reset(seed=NEAR_SEED_BASE + 10_000 * ti + i)
-                xy = np.asarray(START_CENTER[:2], np.float64) + rng.uniform(-NEAR_XY_M, NEAR_XY_M, 2)
-                pos = np.array([xy[0], xy[1], rng.uniform(*NEAR_Z_M)])
-                obs = env.pose_arm(pos, rng.uniform(-0.5, 0.5), rng.uniform(0.030, 0.085))
-                for k in ("rgb", "task", "object_pos", "robot_state", "contact_state", "t"):
-                    parts[k].append(np.asarray(obs[k]))
-        finally:
-            env.close()
-    out = {k: np.stack(v) for k, v in parts.items()}
-    out["t"] = np.zeros(len(out["t"]))
-    return out
+
+    def frame(env, ti, i):
+        env.reset(seed=NEAR_SEED_BASE + 10_000 * ti + i)
+        xy = np.asarray(START_CENTER[:2], np.float64) + rng.uniform(-NEAR_XY_M, NEAR_XY_M, 2)
+        pos = np.array([xy[0], xy[1], rng.uniform(*NEAR_Z_M)])
+        return env.pose_arm(pos, rng.uniform(-0.5, 0.5), rng.uniform(0.030, 0.085))
+
+    return _rendered_frames(n_per_task, sim, progress, "near", frame)
 
 
 def at_rest(samples: dict, tol_m: float = 0.005) -> np.ndarray:
@@ -201,7 +199,7 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
     rng = np.random.default_rng(tcfg.seed)
     t0 = time.perf_counter()
     tr = load_samples(data_dir, "train", True, tcfg.max_episodes)
-    keys = ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")
+    keys = FRAME_KEYS
     rendered = []
     if tcfg.start_frames:
         rendered.append(start_frames(tcfg.start_frames, progress=progress))
