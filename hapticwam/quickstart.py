@@ -114,16 +114,20 @@ def _stage_student_rollouts(out: Path, cfg) -> dict:
 STUDENT_ROLLOUTS = ("teacher", "student_draft")
 
 
+def _student_data(out: Path) -> tuple[Path, ...]:
+    return tuple(out / "rollouts" / r for r in STUDENT_ROLLOUTS)
+
+
 def _stage_student(out: Path, cfg) -> dict:
     from hapticwam.train.distill import distill
     return distill(out / "teacher", out / "dataset", out / "student",
-                   rollouts=tuple(out / "rollouts" / r for r in STUDENT_ROLLOUTS), profile=cfg.name, resume=True)
+                   rollouts=_student_data(out), profile=cfg.name, resume=True)
 
 
 def _stage_action_only(out: Path, cfg) -> dict:
     from hapticwam.train.distill import distill
     return distill(out / "teacher", out / "dataset", out / "action_only",
-                   rollouts=tuple(out / "rollouts" / r for r in STUDENT_ROLLOUTS), profile=cfg.name, resume=True,
+                   rollouts=_student_data(out), profile=cfg.name, resume=True,
                    action_only=True)
 
 
