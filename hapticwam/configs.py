@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 from hapticwam.data import schema
 
+LOCATOR_FRAMES = ("current", "start")    # ModelConfig.locator_frame / BCConfig.locator_frame
+
 
 def _check(cond: bool, msg: str) -> None:
     if not cond:
@@ -119,6 +121,10 @@ class ModelConfig:
     # a frozen, separately pretrained object locator (hapticwam.models.locator) whose estimate of
     # the object's position from the scene image enters the proprio frame (beyond the paper)
     object_locator: bool = False
+    # which scene image the locator reads: "current" (the frame of the replan) or "start" (the
+    # episode's first frame, the object at rest and unoccluded: the shipped locator errs by ~2 mm
+    # there and by ~20 mm once the gripper is within 4 cm of the object; beyond the paper)
+    locator_frame: str = "current"
     # robot state, previous chunk (and the locator's estimate) as this many extra cross-attention
     # context tokens beside the task text: a global path to every token of every block (beyond the
     # paper, which reads them only through the HHT proprio frame); 0: off
@@ -144,6 +150,8 @@ class ModelConfig:
         _check(self.lora_rank >= 1, f"ModelConfig.lora_rank must be >= 1, got {self.lora_rank}")
         _check(not (self.object_locator and self.privileged_object),
                "ModelConfig: object_locator and privileged_object are alternatives, not both")
+        _check(self.locator_frame in LOCATOR_FRAMES,
+               f"ModelConfig.locator_frame must be one of {LOCATOR_FRAMES}, got {self.locator_frame!r}")
         _check(isinstance(self.state_tokens, int) and self.state_tokens >= 0,
                f"ModelConfig.state_tokens must be an integer >= 0, got {self.state_tokens!r}")
         _check(self.grip_loss_weight > 0.0,

@@ -22,6 +22,7 @@ object_quat      (T, 4) float32      object/quat at t_i (privileged)
 min_grip_n       (T,) float32        the hidden physics' holding force (meta; privileged)
 crush_n          (T,) float32        and crushing force (N)
 rgb              (T, H, W, 3) uint8  rgb/frames < t_i (only if the episode has rgb)
+rgb_start        (T, H, W, 3) uint8  the episode's first frame (a read-only broadcast view)
 actions          (T, N, 7) float32   rows issued at t_i .. t_{i+N-1}; past the end: zero
                                      deltas and the last aperture
 ===============  ==================  ====================================================
@@ -81,4 +82,5 @@ def tick_samples(ep: Episode, n_actions: int = 16, with_rgb: bool = True) -> dic
         out[k] = np.full(T, float(hidden.get(k, np.nan)), np.float32)
     if with_rgb and ep.has("rgb"):
         out["rgb"] = _before(a["rgb/t"], a["rgb/frames"], t)
+        out["rgb_start"] = np.broadcast_to(a["rgb/frames"][0], out["rgb"].shape)   # the object at rest
     return out

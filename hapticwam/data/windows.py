@@ -8,6 +8,8 @@ One window is taken at an *anchor* time ``a`` of an episode (``H x W`` the RGB s
 key                shape, dtype                content
 =================  ==========================  ===============================================
 rgb                (13, H, W, 3) uint8         frames at a + k / 4 s, k = 0..12
+rgb_start          (H, W, 3) uint8             the episode's first frame (the object at rest:
+                                               what ``ModelConfig.locator_frame="start"`` reads)
 robot_state        (16,) float32               robot/state at a
 wrench_hist        (K, 6) float32              the last K controller ticks <= a, oldest first
                                                (edge-padded at the episode start)
@@ -119,8 +121,10 @@ def make_window(ep: Episode, anchor: float, cfg: WindowConfig) -> dict:
     if ep.has("rgb"):
         idx = np.maximum(tick_at(a["rgb/t"], frame_times(anchor, cfg)), 0)
         w["rgb"] = a["rgb/frames"][idx]
+        w["rgb_start"] = a["rgb/frames"][0]
     else:
         w["rgb"] = np.zeros((cfg.n_future_frames + 1, rh, rw, 3), np.uint8)
+        w["rgb_start"] = np.zeros((rh, rw, 3), np.uint8)
 
     w["robot_state"] = a["robot/state"][max(int(tick_at(a["robot/t"], anchor)), 0)].astype(np.float32)
     iw = int(tick_at(a["wrench/t"], anchor))

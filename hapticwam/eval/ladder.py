@@ -15,8 +15,8 @@ rung   name         what it tells
 2      bc_image     the same head on the scene image and proprioception, no object pose:
                     perception learned end to end from the demonstrations
 2      bc_locator   the same head on proprioception and the object locator's estimate from the
-                    scene image (:mod:`hapticwam.models.locator`, pretrained apart): perception
-                    as the standard profile's WAMs get it
+                    episode's first scene image (:mod:`hapticwam.models.locator`, pretrained
+                    apart; ``BCConfig.locator_frame="start"``: the object at rest, unoccluded)
 3      dp           Diffusion Policy (given checkpoint)
 4      teacher      the tactile HapticWAM teacher (given checkpoint)
 5      student      the tactile-free student (given checkpoint)
@@ -85,8 +85,10 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
             locator_dir = out_dir / "locator"
             train_locator(data_dir, locator_dir, locator_train or LocatorTrainConfig(), progress=progress)
         # no image shift: a shifted image moves the locator's estimate by centimetres while the
-        # demonstrated action stays, which teaches the head to ignore the estimate
-        train_bc(data_dir, out_dir / "bc_locator", tcfg, BCConfig(privileged=False, locator=True, crop=0),
+        # demonstrated action stays, which teaches the head to ignore the estimate; the first frame:
+        # the locator errs by ~2 mm there and by ~20 mm once the gripper is within 4 cm of the object
+        train_bc(data_dir, out_dir / "bc_locator", tcfg,
+                 BCConfig(privileged=False, locator=True, crop=0, locator_frame="start"),
                  progress=progress, locator_dir=locator_dir)
         ckpts["bc_locator"] = str(out_dir / "bc_locator")
     return ckpts

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from hapticwam.configs import LOCATOR_FRAMES
 from hapticwam.data import schema
 from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
 from hapticwam.models.locator import ObjectLocator, soft_argmax_keypoints
@@ -132,6 +133,9 @@ class BCConfig:
     privileged: bool = True         # rung 1: object pose in the features
     image: bool = False             # rung 2: a CNN over the scene image
     locator: bool = False           # rung 2b: the pretrained object locator's estimate from the image
+    # which image the locator reads: "current" (the replan's frame) or "start" (the episode's first
+    # frame, the object at rest and unoccluded; ModelConfig.locator_frame)
+    locator_frame: str = "current"
     hidden: int = 512
     layers: int = 3
     image_dim: int = 128
@@ -147,6 +151,11 @@ class BCConfig:
         if self.locator and self.crop:
             raise ValueError(f"BCConfig.crop must be 0 with the locator (a shifted image moves its estimate "
                              f"while the demonstrated action stays), got {self.crop}")
+        if self.locator_frame not in LOCATOR_FRAMES:
+            raise ValueError(f"BCConfig.locator_frame must be one of {LOCATOR_FRAMES}, got {self.locator_frame!r}")
+        if self.locator_frame == "start" and (self.image or not self.locator):
+            raise ValueError("BCConfig.locator_frame='start' needs locator=True and image=False (the rung "
+                             "then reads only the episode's first frame)")
         if not (self.privileged or self.image or self.locator):
             raise ValueError("BCConfig: a rung needs the object pose (privileged), the image or the locator")
         if self.hidden < 1 or self.layers < 1:

@@ -135,7 +135,7 @@ def obs_to_batch(observations: list[dict]) -> dict:
            for k in ("rgb", "robot_state", "wrench_hist", "prev_chunk")}
     out["task_id"] = np.asarray([o["task_id"] if "task_id" in o else schema.TASKS.index(o["task"])
                                  for o in observations], np.int64)
-    for k in TACTILE_KEYS + ("object_pos",):
+    for k in TACTILE_KEYS + ("object_pos", "rgb_start"):
         if all(k in o for o in observations):
             out[k] = np.stack([np.asarray(o[k]) for o in observations])
     return out
@@ -355,7 +355,13 @@ class HapticWAM(nn.Module):
         prev_chunk = batch["prev_chunk"].float()
         extra = None
         if self.locator is not None:
-            rgb = batch["rgb"]
+            if self.cfg.locator_frame == "start":
+                if "rgb_start" not in batch:
+                    raise ValueError("this HapticWAM's locator reads the episode's first frame "
+                                     "(ModelConfig.locator_frame='start'); batch lacks rgb_start")
+                rgb = batch["rgb_start"]
+            else:
+                rgb = batch["rgb"]
             with torch.no_grad():
                 extra = self.locator.features(rgb[:, 0] if rgb.dim() == 5 else rgb, batch["task_id"],
                                               batch["robot_state"][:, :3])             # (B, 6)

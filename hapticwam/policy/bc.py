@@ -45,11 +45,14 @@ class BCPolicy(PolicyBase):
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
         self._plan, self._i = None, 0
+        self._rgb_start = None                     # the episode's first scene image (locator_frame="start")
 
     def _replans_next(self) -> bool:
         return self._plan is None or self._i >= self.n_execute
 
     def image_keys(self) -> tuple[str, ...]:
+        if self.net.cfg.locator_frame == "start":              # only the first frame is ever read
+            return ("rgb",) if self._rgb_start is None else ()
         return ("rgb",) if self._replans_next() and (self.net.cfg.image or self.net.cfg.locator) else ()
 
     def select_action(self, obs: Mapping) -> np.ndarray:
@@ -67,7 +70,14 @@ class BCPolicy(PolicyBase):
         if self.needs_privileged:
             for k in ("object_pos", "object_quat", "min_grip_n", "crush_n"):
                 b[k] = np.asarray(obs[k])[None]
-        rgb = np.asarray(obs["rgb"])[None] if (self.net.cfg.image or self.net.cfg.locator) else None
+        rgb = None
+        if self.net.cfg.image or self.net.cfg.locator:
+            if self.net.cfg.locator_frame == "start":
+                if self._rgb_start is None:
+                    self._rgb_start = np.asarray(obs["rgb"]).copy()
+                rgb = self._rgb_start[None]
+            else:
+                rgb = np.asarray(obs["rgb"])[None]
         feats = obs_features(b, self.net.cfg.privileged)
         z = (feats[0] - self.net.feat_mean.numpy()) / self.net.feat_std.numpy()
         self.monitor.check({name: z[s] for name, s in self._slices})

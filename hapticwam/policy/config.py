@@ -41,6 +41,13 @@ larger of the two).  The executed chunk of a vetoed choice has its aperture rows
 current aperture (``max(row, current)``: it may open, not close); its pose rows are unchanged.
 ``veto=False`` switches the veto off (flags are still recorded).
 
+Grip consensus (beyond the paper)
+---------------------------------
+``grip_consensus=True`` executes the chosen chunk's pose rows with the element-wise median of the
+surviving candidates' aperture rows.  The demonstrator's squeeze depends on hidden mass and
+friction that no observation shows before the lift, so each candidate's aperture is a draw from
+the demonstrators' spread of grips; their median is the more central grip (applied before the veto).
+
 Uncertainty-dependent playback
 ------------------------------
 ``s`` = mean predicted log σ of the chosen candidate over the 3 contact steps and 7 groups.
@@ -82,6 +89,7 @@ class PolicyConfig:
     min_execute: int = 4               # rows executed per replan when uncertain
     sigma_low: float = 0.0             # mean log σ at or below which n_execute rows are played
     sigma_high: float = 0.75           # mean log σ at or above which min_execute rows are played
+    grip_consensus: bool = False       # aperture rows: the median over the surviving candidates
     veto: bool = True                  # apply the contact-probability closing veto
     veto_threshold: float = 0.5        # contact probability below which closing is vetoed
     veto_close_mm: float = 5.0         # aperture decrease over the chunk that counts as closing
@@ -129,7 +137,7 @@ class PolicyConfig:
                f"must be an integer in [1, {CHUNK}], got {self.continuity_steps!r}")
         for name in ("continuity_pos_m", "continuity_rot_rad", "continuity_grip_m"):
             _check(getattr(self, name) > 0.0, name, f"must be > 0, got {getattr(self, name)}")
-        for name in ("veto", "zero_contact", "zero_acc", "compile"):
+        for name in ("grip_consensus", "veto", "zero_contact", "zero_acc", "compile"):
             _check(isinstance(getattr(self, name), bool), name, f"must be a bool, got {getattr(self, name)!r}")
         _check(isinstance(self.seed, int) and not isinstance(self.seed, bool), "seed",
                f"must be an integer, got {self.seed!r}")

@@ -162,6 +162,7 @@ class HapticWAMPolicy(PolicyBase):
         self._playback = 0                            # rows to return before the next replan
         self._prev_package: torch.Tensor | None = None   # (1, 3, 16, 8, 8)
         self._history: deque | None = None            # last 16 executed rows
+        self._rgb_start: np.ndarray | None = None     # the episode's first scene image (locator_frame="start")
         self._generator = torch.Generator().manual_seed(int(self.cfg.seed if seed is None else seed))
 
     # --- LeRobot contract ------------------------------------------------------------------
@@ -190,6 +191,9 @@ class HapticWAMPolicy(PolicyBase):
         obs = {k: v for k, v in obs.items() if not (self.model.student and k in TACTILE_KEYS)}
         prev_chunk = self._prev_chunk(obs)                                     # (16, 7)
         obs["prev_chunk"] = prev_chunk
+        if self._rgb_start is None:
+            self._rgb_start = np.asarray(obs["rgb"]).copy()
+        obs["rgb_start"] = self._rgb_start
         first = self._prev_package is None
         out = self.model.sample(obs_to_batch([obs]), n_candidates=K, n_steps=cfg.flow_steps,
                                 prev_package=self._prev_package, zero_contact=cfg.zero_contact,
@@ -226,6 +230,8 @@ class HapticWAMPolicy(PolicyBase):
                   "max": np.maximum(p_contact, gate)}[cfg.veto_source]
         vetoed = (close_m * 1000.0 > cfg.veto_close_mm) & (p_veto < cfg.veto_threshold)
         chunk = actions[chosen].copy()
+        if cfg.grip_consensus:                     # the aperture rows: the surviving candidates' median
+            chunk[:, APERTURE] = np.median(actions[pool, :, APERTURE], axis=0)
         veto_applied = bool(cfg.veto and vetoed[chosen])
         if veto_applied:
             chunk[:, APERTURE] = np.maximum(chunk[:, APERTURE], ap_now)

@@ -144,7 +144,8 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, tcfg.steps) / tcfg.steps)))
     F = torch.as_tensor(f_tr)
     Y = torch.as_tensor(y_tr)
-    img = torch.as_tensor(tr["rgb"]) if with_rgb else None                # (N, H, W, 3) uint8
+    img_key = "rgb_start" if mcfg.locator_frame == "start" else "rgb"
+    img = torch.as_tensor(np.ascontiguousarray(tr[img_key])) if with_rgb else None   # (N, H, W, 3) uint8
     fstd = net.feat_std
     losses = []
     bar = tqdm(range(tcfg.steps), desc=f"train {kind}", disable=not progress)
@@ -188,7 +189,8 @@ def _augment(im: torch.Tensor, crop: int, rng) -> torch.Tensor:
 @torch.no_grad()
 def validate_bc(net: BCNet, va: dict) -> dict:
     f = obs_features(va, net.cfg.privileged)
-    pred = net.predict(f, va.get("rgb") if (net.cfg.image or net.cfg.locator) else None)
+    key = "rgb_start" if net.cfg.locator_frame == "start" else "rgb"
+    pred = net.predict(f, va.get(key) if (net.cfg.image or net.cfg.locator) else None)
     y = va["actions"]
     pos_err = np.linalg.norm(np.cumsum(pred[..., :3], 1) - np.cumsum(y[..., :3], 1), axis=-1)   # (N, 16)
     still = np.linalg.norm(np.cumsum(y[..., :3], 1), axis=-1)

@@ -93,6 +93,10 @@ def _write_json(path: Path, obj) -> None:
     write_json(path, obj, indent=1, default=float)
 
 
+# ModelConfig settings a fine-tune takes from its ``config`` rather than from the checkpoint
+FINETUNE_MODEL_FIELDS = ("grip_loss_weight", "locator_frame")
+
+
 def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resume: bool = False,
                   finetune_from=None, rollouts=(), config: ExperimentConfig | None = None,
                   progress: bool = True, locator_dir=None) -> dict:
@@ -114,9 +118,9 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
     if finetune:
         state, cfg, norms, _ = load_checkpoint(finetune_from, expected_kind=KIND)
         model = wam_from_checkpoint(state, cfg, norms)
-        # the checkpoint's model, trained on: the gripper loss weight is the one setting of the
-        # objective a fine-tune may change (``ModelConfig.grip_loss_weight`` of ``config``)
-        model.cfg = dataclasses.replace(model.cfg, grip_loss_weight=exp.model.grip_loss_weight)
+        # the checkpoint's model, trained on; a fine-tune may change only the settings that add no
+        # weights (FINETUNE_MODEL_FIELDS: the gripper loss weight, the image the locator reads)
+        model.cfg = dataclasses.replace(model.cfg, **{k: getattr(exp.model, k) for k in FINETUNE_MODEL_FIELDS})
     else:
         if backbone_dir is None:
             raise ValueError("train_teacher needs backbone_dir (or finetune_from)")

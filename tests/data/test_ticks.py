@@ -37,6 +37,8 @@ def test_samples_equal_closed_loop_observations(expert_run):
         np.testing.assert_allclose(s["wrench"][i], o["wrench_hist"][-1], atol=1e-6)
         np.testing.assert_allclose(np.nan_to_num(s["contact_state"][i]), np.nan_to_num(o["contact_state"]), atol=1e-6)
         np.testing.assert_array_equal(s["rgb"][i], o["rgb"])
+        # the episode's first frame is the image a policy saw at its first step (locator_frame="start")
+        np.testing.assert_array_equal(s["rgb_start"][i], seen[0]["rgb"])
         np.testing.assert_allclose(s["prev_action"][i, :6], o["prev_action"][:6], atol=1e-7)
         # robot/state is sampled at 125 Hz: at most 4 ms older than the live observation
         np.testing.assert_allclose(s["robot_state"][i, :10], o["robot_state"][:10], atol=2e-3)

@@ -26,7 +26,7 @@ def expected_shapes(cfg=CFG):
         "c_wrench": ((c, 2, 6), np.float32), "c_arm_wrench": ((c, 6), np.float32),
         "c_contact": ((), np.float32), "action_weight": ((), np.float32),
         "has_tactile": ((), np.float32), "has_rgb": ((), np.float32), "task_id": ((), np.int64),
-        "object_pos": ((3,), np.float32),
+        "object_pos": ((3,), np.float32), "rgb_start": ((RH, RW, 3), np.uint8),
     }
 
 
@@ -53,6 +53,7 @@ def test_keys_shapes_dtypes(tagged):
     np.testing.assert_array_equal(w["object_pos"], tagged.arrays["object/pos"][i])
     assert w["task_id"] == schema.TASKS.index("egg") and w["action_weight"] == 1.0
     assert w["has_tactile"] == 1.0 and w["has_rgb"] == 1.0
+    np.testing.assert_array_equal(w["rgb_start"], tagged.arrays["rgb/frames"][0])   # the first frame
 
 
 @pytest.mark.parametrize("anchor", [0.0, 0.05, 1.234, 2.0, 4.999])

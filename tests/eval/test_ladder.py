@@ -29,6 +29,9 @@ def test_every_rung_runs_and_the_replay_rung_places(ladder):
     assert set(pooled) == RUNG_NAMES
     assert [pooled[m]["rung"] for m in ("replay", "bc_state", "bc_image", "bc_locator")] == [0, 1, 2, 2]
     assert (out / "locator" / "config.json").is_file()          # trained here when none is given
+    from hapticwam.train.checkpoint import read_checkpoint_config
+    # rung 2's locator reads the episode's first frame (the object at rest, unoccluded)
+    assert read_checkpoint_config(out / "bc_locator", "bc_locator")["config"]["model"]["locator_frame"] == "start"
     # rung 0: the expert's rows replayed from its own start place what the expert placed
     assert pooled["replay"]["placed"] == pooled["replay"]["expert_placed"] == 1
     assert pooled["replay"]["reached_placed"] == 1.0 and pooled["replay"]["expert_dist_mm"] < 1.0

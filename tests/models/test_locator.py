@@ -197,3 +197,36 @@ def test_privileged_object_variant_reads_the_object_position():
     assert not torch.allclose(a, b)
     with pytest.raises(ValueError, match="alternatives"):
         dataclasses.replace(CFG, privileged_object=True, object_locator=True)
+
+
+def test_locator_frame_start_reads_the_first_frame_not_the_current_one():
+    """ModelConfig.locator_frame="start": the locator reads batch["rgb_start"] (the episode's first
+    frame), the rest of the model the current frame; a batch without it is a named error."""
+    from hapticwam.models.wam import HapticWAM, obs_to_batch
+    from tests.models.test_wam import CFG, tiny_backbone
+    vae, dit = tiny_backbone()
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="locator_frame"):
+        dataclasses.replace(CFG, object_locator=True, locator_frame="first")
+    model = HapticWAM(dataclasses.replace(CFG, object_locator=True, locator_frame="start"), student=True,
+                      vae=vae, dit=dit).eval()
+    with torch.no_grad():
+        for p in model.locator.parameters():
+            p.normal_(0, 0.3)
+        for p in model.hht.proprio.extra_mlp.parameters():
+            p.normal_(0, 0.5)
+    rng = np.random.default_rng(0)
+    im = lambda: rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)   # noqa: E731
+    base = {"robot_state": rng.normal(size=16).astype(np.float32), "wrench_hist": np.zeros((32, 6), np.float32),
+            "prev_chunk": np.zeros((16, 7), np.float32), "task": "egg"}
+    cur, start, other = im(), im(), im()
+    g = lambda: torch.Generator().manual_seed(1)   # noqa: E731
+    run = lambda o: model.sample(obs_to_batch([{**base, **o}]), n_candidates=1, n_steps=2, generator=g()).actions  # noqa: E731
+    with pytest.raises(ValueError, match="rgb_start"):
+        run({"rgb": cur})
+    a = run({"rgb": cur, "rgb_start": start})
+    assert not torch.equal(a, run({"rgb": cur, "rgb_start": other}))          # the locator reads rgb_start
+    with torch.no_grad():                                                   # ... and only the locator does:
+        model.hht.proprio.extra_mlp[-1].weight.zero_()
+        model.hht.proprio.extra_mlp[-1].bias.zero_()
+    assert torch.equal(run({"rgb": cur, "rgb_start": start}), run({"rgb": cur, "rgb_start": other}))

@@ -60,6 +60,44 @@ def test_loader_dispatches_on_kind_and_bc_replans_every_n_rows(tmp_path):
     assert img.select_action(_obs(rng, privileged=False)).shape == (7,)
 
 
+def test_bc_locator_on_the_start_frame_reads_only_the_first_image():
+    """BCConfig.locator_frame="start": the rung asks the rig for the scene image at its first step
+    only and hands the locator that image at every replan, until the next reset."""
+    from hapticwam.models.locator import ObjectLocator
+    rng = np.random.default_rng(0)
+    n_f = sum(w for _, w, _ in feature_layout(False))
+    norm = BCNorm((0.0,) * n_f, (1.0,) * n_f, ((0.0,) * 7,) * 16, ((0.01,) * 7,) * 16)
+    with pytest.raises(ValueError, match="locator_frame"):
+        BCConfig(privileged=False, locator=True, crop=0, locator_frame="later")
+    with pytest.raises(ValueError, match="locator_frame='start' needs"):
+        BCConfig(privileged=False, image=True, locator_frame="start")
+    net = BCNet(BCConfig(privileged=False, locator=True, crop=0, locator_frame="start", hidden=16, layers=1,
+                         n_execute=2), norm)
+    loc = ObjectLocator()
+    with torch.no_grad():
+        for p in loc.parameters():
+            p.normal_(0, 0.3)
+    net.set_locator(loc)
+    seen = []
+    orig = net.locator.features
+    net.locator.features = lambda im, *a: seen.append(im.clone()) or orig(im, *a)
+    pol = BCPolicy(net, "bc_locator", n_execute=2)
+    first = _obs(rng, privileged=False)
+    first["rgb"] = rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    assert pol.image_keys() == ("rgb",)
+    pol.select_action(first)
+    assert pol.image_keys() == ()                                   # no more renders this episode
+    later = {**first, "rgb": 255 - first["rgb"]}
+    for _ in range(3):
+        pol.select_action(later)
+    assert len(seen) == 2 and all(torch.equal(im, seen[0]) for im in seen)
+    assert torch.equal(seen[0][0].permute(1, 2, 0).to(torch.uint8), torch.as_tensor(first["rgb"]))
+    pol.reset(1)
+    assert pol.image_keys() == ("rgb",)
+    pol.select_action(later)
+    assert torch.equal(seen[-1][0].permute(1, 2, 0).to(torch.uint8), torch.as_tensor(later["rgb"]))
+
+
 def test_loader_refuses_a_kind_it_cannot_run(tmp_path):
     save_checkpoint(tmp_path / "bb", torch.nn.Linear(1, 1), "backbone", {}, {})
     assert policy_kind(tmp_path / "bb") == "backbone"

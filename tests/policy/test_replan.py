@@ -122,6 +122,40 @@ def test_prev_package_none_first_then_the_chosen_one(student, env_obs, monkeypat
     assert spy.calls[2]["prev_package"] is None
 
 
+def test_the_episode_first_scene_image_is_kept_as_rgb_start(student, env_obs, monkeypatch):
+    """Every replan passes the first replan's scene image as ``rgb_start`` (what a locator with
+    ``locator_frame="start"`` reads); a reset forgets it."""
+    spy = SampleSpy(student, monkeypatch)
+    policy = HapticWAMPolicy(student, PolicyConfig(flow_steps=2))
+    later = {**env_obs, "rgb": 255 - env_obs["rgb"]}
+    policy.predict_action_chunk(env_obs)
+    policy.predict_action_chunk(later)
+    for call in spy.calls:
+        np.testing.assert_array_equal(call["batch"]["rgb_start"][0], env_obs["rgb"])
+    np.testing.assert_array_equal(spy.calls[1]["batch"]["rgb"][0], later["rgb"])
+    policy.reset()
+    policy.predict_action_chunk(later)
+    np.testing.assert_array_equal(spy.calls[2]["batch"]["rgb_start"][0], later["rgb"])
+
+
+def test_grip_consensus_executes_the_candidates_median_aperture(student, env_obs, monkeypatch):
+    """PolicyConfig.grip_consensus: the chosen chunk's pose rows with the element-wise median of the
+    candidates' aperture rows; off (the default), the chosen candidate's own apertures."""
+    cand = torch.cat([chunks(aperture_end=e, n=1) for e in (0.030, 0.040, 0.050, 0.070)], 1)   # (1, 4, 16, 7)
+    cand[0, :, :, 0] = torch.arange(4.0)[:, None] * 1e-3                      # tell the candidates apart
+    for consensus in (False, True):
+        monkeypatch.undo()
+        SampleSpy(student, monkeypatch, fabricate(actions=cand, p_none=0.1))   # contact likely: no veto
+        policy = HapticWAMPolicy(student, PolicyConfig(flow_steps=2, grip_consensus=consensus))
+        chunk = policy.predict_action_chunk(obs_at(env_obs))
+        rec = policy.records[0]
+        assert not rec.veto_applied and not rec.rejected.any()
+        np.testing.assert_array_equal(chunk[:, :6], cand[0, rec.chosen, :, :6].numpy())
+        want = np.median(cand[0, :, :, 6].numpy(), axis=0) if consensus else cand[0, rec.chosen, :, 6].numpy()
+        np.testing.assert_allclose(chunk[:, 6], want, atol=1e-7)
+    assert chunk[-1, 6] == pytest.approx(0.045)
+
+
 def test_closing_veto_holds_the_aperture_when_contact_is_unlikely(student, env_obs, monkeypatch):
     closing = chunks(aperture_end=0.03)
     SampleSpy(student, monkeypatch, fabricate(actions=closing, p_none=0.9))      # p_contact 0.1
