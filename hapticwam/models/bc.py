@@ -146,6 +146,9 @@ class BCConfig:
     # (0: off).  With relative targets a hold predicted at -0.05 mm per replan integrates into a
     # squeeze over a 5 s transport; the Robotiq 2F-85 itself resolves 85 mm / 255 = 0.33 mm.
     aperture_deadband_m: float = 0.0
+    # deployment: replan at the step after the gripper detects an object while closing
+    # (hapticwam.policy.base.GripContactTrigger), whatever is left of the chunk
+    contact_replan: bool = False
 
     def __post_init__(self):
         if self.locator and self.crop:

@@ -63,6 +63,39 @@ class InputMonitor:
                 "n_flags": int(sum(self.flags.values()))}
 
 
+class GripContactTrigger:
+    """A gripper's own object detection, no touch sensing: fires once when, while closing, the
+    measured aperture (``robot_state[9]``) has stopped shrinking (by less than ``stall_m`` since the
+    previous step) with the commanded one (``prev_action[6]``) more than ``lag_m`` below it -- the
+    fingers have met something (a Robotiq 2F-85 reports the same as its object-detection status).
+    Re-armed once the command is back at or above the measured aperture (the gripper opened).
+    A policy with ``contact_replan`` replans at the step after it fires, so the chunk that squeezes
+    is planned from an observation in contact rather than from one before it."""
+
+    def __init__(self, lag_m: float = 0.001, stall_m: float = 0.0002):
+        self.lag_m, self.stall_m = float(lag_m), float(stall_m)
+        self.reset()
+
+    def reset(self) -> None:
+        self._prev: float | None = None
+        self._armed = True
+        self.fired = 0
+
+    def update(self, obs: Mapping) -> bool:
+        meas = float(np.asarray(obs["robot_state"]).reshape(-1)[9])
+        cmd = float(np.asarray(obs["prev_action"]).reshape(-1)[6])
+        fire = False
+        if self._prev is not None:
+            blocked = meas - cmd > self.lag_m and self._prev - meas < self.stall_m
+            if blocked and self._armed:
+                fire, self._armed = True, False
+                self.fired += 1
+            elif cmd >= meas:
+                self._armed = True
+        self._prev = meas
+        return fire
+
+
 class PolicyBase:
     """Shared state of the interface (records, latencies, monitor); subclasses implement
     :meth:`select_action` and :meth:`describe` and call ``super().reset(seed)``."""

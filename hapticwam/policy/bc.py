@@ -18,7 +18,7 @@ from typing import Mapping
 import numpy as np
 
 from hapticwam.models.bc import BCConfig, BCNet, BCNorm, feature_layout, obs_features
-from hapticwam.policy.base import PolicyBase
+from hapticwam.policy.base import GripContactTrigger, PolicyBase
 from hapticwam.train.checkpoint import load_checkpoint, load_into
 
 KINDS = ("bc_state", "bc_image", "bc_locator")
@@ -45,10 +45,12 @@ class BCPolicy(PolicyBase):
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
         self._plan, self._i = None, 0
+        self._contact = GripContactTrigger()      # BCConfig.contact_replan
+        self._replan_now = False
         self._rgb_start = None                     # the episode's first scene image (locator_frame="start")
 
     def _replans_next(self) -> bool:
-        return self._plan is None or self._i >= self.n_execute
+        return self._plan is None or self._i >= self.n_execute or self._replan_now
 
     def image_keys(self) -> tuple[str, ...]:
         if self.net.cfg.locator_frame == "start":              # only the first frame is ever read
@@ -60,10 +62,13 @@ class BCPolicy(PolicyBase):
             self.predict_action_chunk(obs)
         row = self._plan[self._i].copy()
         self._i += 1
+        if self.net.cfg.contact_replan and self._contact.update(obs):
+            self._replan_now = True                 # the next step replans, in contact
         return row
 
     def predict_action_chunk(self, obs: Mapping) -> np.ndarray:
         t0 = time.perf_counter()
+        contact = bool(self._replan_now and self._plan is not None and self._i < self.n_execute)
         b = {"robot_state": obs["robot_state"][None], "ee_target": obs["ee_target"][None],
              "contact_state": obs["contact_state"][None], "wrench": np.asarray(obs["wrench_hist"])[-1:],
              "prev_action": obs["prev_action"][None], "task": [obs["task"]]}
@@ -86,11 +91,12 @@ class BCPolicy(PolicyBase):
         ap_cmd = float(np.asarray(obs["prev_action"]).reshape(-1)[6])
         if band > 0 and np.abs(chunk[:, 6] - ap_cmd).max() < band:
             chunk[:, 6] = ap_cmd
-        self._plan, self._i = chunk, 0
+        self._plan, self._i, self._replan_now = chunk, 0, False
         ee = np.asarray(obs["robot_state"], np.float32)[:3]
         ms = 1e3 * (time.perf_counter() - t0)
         self.replan_ms.append(ms)
         self.records.append({"index": len(self.records), "t": float(obs.get("t", float("nan"))), "wall_ms": ms,
+                             "contact_replan": contact,
                              "ee_pos": ee.tolist(), "chunk": chunk.tolist(),
                              "polyline": (np.asarray(obs["ee_target"]) + np.cumsum(chunk[:, :3], 0)).tolist()})
         return chunk.copy()

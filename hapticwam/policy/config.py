@@ -48,6 +48,13 @@ surviving candidates' aperture rows.  The demonstrator's squeeze depends on hidd
 friction that no observation shows before the lift, so each candidate's aperture is a draw from
 the demonstrators' spread of grips; their median is the more central grip (applied before the veto).
 
+Contact replan (beyond the paper)
+---------------------------------
+``contact_replan=True`` replans at the step after the gripper detects an object while closing
+(:class:`hapticwam.policy.base.GripContactTrigger`: the measured aperture stalls above the
+command -- proprioception, no touch sensing), whatever is left of the plan: the chunk that squeezes
+is then planned from an observation in contact, not from one before it.
+
 Uncertainty-dependent playback
 ------------------------------
 ``s`` = mean predicted log σ of the chosen candidate over the 3 contact steps and 7 groups.
@@ -90,6 +97,7 @@ class PolicyConfig:
     sigma_low: float = 0.0             # mean log σ at or below which n_execute rows are played
     sigma_high: float = 0.75           # mean log σ at or above which min_execute rows are played
     grip_consensus: bool = False       # aperture rows: the median over the surviving candidates
+    contact_replan: bool = False       # replan at the step after the gripper detects an object
     veto: bool = True                  # apply the contact-probability closing veto
     veto_threshold: float = 0.5        # contact probability below which closing is vetoed
     veto_close_mm: float = 5.0         # aperture decrease over the chunk that counts as closing
@@ -137,7 +145,7 @@ class PolicyConfig:
                f"must be an integer in [1, {CHUNK}], got {self.continuity_steps!r}")
         for name in ("continuity_pos_m", "continuity_rot_rad", "continuity_grip_m"):
             _check(getattr(self, name) > 0.0, name, f"must be > 0, got {getattr(self, name)}")
-        for name in ("grip_consensus", "veto", "zero_contact", "zero_acc", "compile"):
+        for name in ("grip_consensus", "contact_replan", "veto", "zero_contact", "zero_acc", "compile"):
             _check(isinstance(getattr(self, name), bool), name, f"must be a bool, got {getattr(self, name)!r}")
         _check(isinstance(self.seed, int) and not isinstance(self.seed, bool), "seed",
                f"must be an integer, got {self.seed!r}")

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam, obs_to_batch
-from hapticwam.policy.base import PolicyBase
+from hapticwam.policy.base import GripContactTrigger, PolicyBase
 from hapticwam.policy.config import CHUNK, PolicyConfig
 
 ACTION_DIM = 7
@@ -101,6 +101,7 @@ class ReplanRecord:
     playback: int                    # rows executed before the next replan
     chunk: np.ndarray                # (16, 7) the plan as executed (after the veto)
     package: dict = field(default_factory=dict)   # chosen candidate's unpacked package (numpy)
+    contact_replan: bool = False     # replanned early: the gripper detected an object (contact_replan)
 
     def to_dict(self) -> dict:
         """Strict-JSON dict (NaN -> None), e.g. for the viewer and reports."""
@@ -112,8 +113,10 @@ class ReplanRecord:
         kw = dict(d)
         ints = {"index", "chosen", "playback"}
         scalars = {"t", "wall_ms", "aperture", "gate"}
-        bools = {"first", "veto_applied"}
+        bools = {"first", "veto_applied", "contact_replan"}
         for f in dataclasses.fields(ReplanRecord):
+            if f.name not in kw and f.default is not dataclasses.MISSING:
+                continue                                   # a record written before the field existed
             v = kw[f.name]
             if f.name in ints:
                 kw[f.name] = int(v)
@@ -163,6 +166,8 @@ class HapticWAMPolicy(PolicyBase):
         self._prev_package: torch.Tensor | None = None   # (1, 3, 16, 8, 8)
         self._history: deque | None = None            # last 16 executed rows
         self._rgb_start: np.ndarray | None = None     # the episode's first scene image (locator_frame="start")
+        self._contact = GripContactTrigger()          # PolicyConfig.contact_replan
+        self._replan_now = False
         self._generator = torch.Generator().manual_seed(int(self.cfg.seed if seed is None else seed))
 
     # --- LeRobot contract ------------------------------------------------------------------
@@ -173,7 +178,7 @@ class HapticWAMPolicy(PolicyBase):
         return ()
 
     def _replans_next(self) -> bool:
-        return self._plan is None or self._executed >= self._playback
+        return self._plan is None or self._executed >= self._playback or self._replan_now
 
     def select_action(self, obs: Mapping) -> np.ndarray:
         """The next action row ``(7,)`` float32; replans when the playback length is used up."""
@@ -182,6 +187,8 @@ class HapticWAMPolicy(PolicyBase):
         row = self._plan[self._executed].copy()
         self._executed += 1
         self._history.append(row.copy())
+        if self.cfg.contact_replan and self._contact.update(obs):
+            self._replan_now = True                   # the next step replans, in contact
         return row
 
     def predict_action_chunk(self, obs: Mapping) -> np.ndarray:
@@ -242,7 +249,8 @@ class HapticWAMPolicy(PolicyBase):
         self._prev_package = out.contact_frames[:, chosen].detach().clone()    # (1, 3, 16, 8, 8)
         package = {k: v[0, chosen].detach().float().cpu().numpy() if v.is_floating_point()
                    else v[0, chosen].detach().cpu().numpy() for k, v in out.package.items()}
-        self._plan, self._executed, self._playback = chunk, 0, playback
+        contact = bool(self._replan_now and self._plan is not None and self._executed < self._playback)
+        self._plan, self._executed, self._playback, self._replan_now = chunk, 0, playback, False
         rec = ReplanRecord(
             index=len(self.records), t=float(obs.get("t", float("nan"))), wall_ms=0.0, first=first,
             ee_pos=ee.copy(), aperture=ap_now, actions=actions, polylines=polylines.astype(np.float32),
@@ -250,7 +258,7 @@ class HapticWAMPolicy(PolicyBase):
             penalty_contact=pen_contact, penalty_descent=pen_descent, continuity=continuity,
             scores=scores, rejected=rejected, vetoed=vetoed, gate=gate,
             p_evt=out.p_evt[0].float().cpu().numpy(), chosen=chosen, veto_applied=veto_applied,
-            playback=playback, chunk=chunk.copy(), package=package)
+            playback=playback, chunk=chunk.copy(), package=package, contact_replan=contact)
         rec.wall_ms = 1e3 * (time.perf_counter() - t0)
         self.records.append(rec)
         self.replan_ms.append(rec.wall_ms)

@@ -98,6 +98,46 @@ def test_bc_locator_on_the_start_frame_reads_only_the_first_image():
     assert torch.equal(seen[-1][0].permute(1, 2, 0).to(torch.uint8), torch.as_tensor(later["rgb"]))
 
 
+def _grip_obs(measured, commanded):
+    rs = np.zeros(16, np.float32)
+    rs[9] = measured
+    return {"robot_state": rs, "prev_action": np.array([0, 0, 0, 0, 0, 0, commanded], np.float32)}
+
+
+def test_grip_contact_trigger_fires_once_per_closing_on_an_object():
+    from hapticwam.policy.base import GripContactTrigger
+    trig = GripContactTrigger(lag_m=0.001, stall_m=0.0002)
+    # free closing: the measured aperture follows the command down -- no contact
+    fired = [trig.update(_grip_obs(m, m - 0.004)) for m in (0.080, 0.076, 0.072, 0.068, 0.064)]
+    # the fingers meet a 44 mm egg: the measurement stalls while the command goes on down
+    fired += [trig.update(_grip_obs(0.044, c)) for c in (0.0435, 0.0425, 0.0420, 0.0415, 0.0415)]
+    assert fired == [False] * 6 + [True] + [False] * 3          # once, when the lag passes 1 mm
+    assert trig.fired == 1
+    assert not trig.update(_grip_obs(0.050, 0.070))              # released: the command opens, re-armed
+    trig.update(_grip_obs(0.044, 0.044))
+    assert trig.update(_grip_obs(0.044, 0.0425))                 # the next grasp fires again
+    # a slow closing (0.6 mm a step) that follows its command is not a contact
+    trig.reset()
+    assert not any(trig.update(_grip_obs(0.050 - 6e-4 * i, 0.050 - 6e-4 * (i + 1))) for i in range(10))
+
+
+def test_bc_contact_replan_replans_at_the_step_after_the_gripper_detects_the_object(tmp_path):
+    rng = np.random.default_rng(0)
+    n_f = sum(w for _, w, _ in feature_layout(True))
+    norm = BCNorm((0.0,) * n_f, (1.0,) * n_f, ((0.0,) * 7,) * 16, ((0.01,) * 7,) * 16)
+    for contact_replan, want in ((False, 1), (True, 2)):
+        net = BCNet(BCConfig(hidden=16, layers=1, n_execute=16, contact_replan=contact_replan), norm)
+        pol = BCPolicy(net, "bc_state", n_execute=16)
+        o = _obs(rng)
+        for i, (meas, cmd) in enumerate([(0.07, 0.066), (0.066, 0.062), (0.044, 0.043), (0.044, 0.042),
+                                         (0.044, 0.041), (0.044, 0.041)]):
+            o["robot_state"][9], o["prev_action"][6] = meas, cmd
+            pol.select_action(o)
+        assert len(pol.records) == want
+        if contact_replan:                       # fired at step 3 (lag 2 mm, stalled): replanned at step 4
+            assert pol.records[1]["contact_replan"] and not pol.records[0]["contact_replan"]
+
+
 def test_loader_refuses_a_kind_it_cannot_run(tmp_path):
     save_checkpoint(tmp_path / "bb", torch.nn.Linear(1, 1), "backbone", {}, {})
     assert policy_kind(tmp_path / "bb") == "backbone"

@@ -156,6 +156,28 @@ def test_grip_consensus_executes_the_candidates_median_aperture(student, env_obs
     assert chunk[-1, 6] == pytest.approx(0.045)
 
 
+def test_contact_replan_replans_once_the_gripper_detects_an_object(student, env_obs, monkeypatch):
+    """PolicyConfig.contact_replan: the step after the measured aperture stalls above the command
+    is a replan (recorded as such), whatever is left of the plan; off, the plan plays out."""
+    steps = [(0.07, 0.066), (0.066, 0.062), (0.044, 0.043), (0.044, 0.042), (0.044, 0.041), (0.044, 0.041)]
+    for on in (False, True):
+        monkeypatch.undo()
+        spy = SampleSpy(student, monkeypatch)
+        policy = HapticWAMPolicy(student, PolicyConfig(flow_steps=2, min_execute=8, contact_replan=on))
+        for meas, cmd in steps:
+            o = obs_at(env_obs, aperture=cmd)
+            o["robot_state"] = np.array(o["robot_state"], np.float32)
+            o["robot_state"][9] = meas
+            policy.select_action(o)
+        assert len(spy.calls) == (2 if on else 1)
+        assert [r.contact_replan for r in policy.records] == ([False, True] if on else [False])
+    back = ReplanRecord.from_dict(policy.records[1].to_dict())
+    assert back.contact_replan
+    old = policy.records[0].to_dict()
+    del old["contact_replan"]                                  # a record from before the field
+    assert not ReplanRecord.from_dict(old).contact_replan
+
+
 def test_closing_veto_holds_the_aperture_when_contact_is_unlikely(student, env_obs, monkeypatch):
     closing = chunks(aperture_end=0.03)
     SampleSpy(student, monkeypatch, fabricate(actions=closing, p_none=0.9))      # p_contact 0.1
