@@ -71,13 +71,19 @@ def _episodes(data_dir, split: str, limit: int | None) -> list[dict]:
     return ents[:limit] if limit else ents
 
 
-def load_samples(data_dir, split: str, image: bool, limit: int | None = None) -> dict[str, np.ndarray]:
-    """Every action tick of the split's successful nominal episodes, concatenated."""
+def load_samples(data_dir, split: str, image: bool, limit: int | None = None,
+                 start_frame: bool = False) -> dict[str, np.ndarray]:
+    """Every action tick of the split's successful nominal episodes, concatenated; with
+    ``start_frame`` the ``rgb`` key holds each episode's first frame (``BCConfig.locator_frame``)."""
     root = Path(data_dir).resolve()
     parts = []
     for e in _episodes(data_dir, split, limit):
         ep = load_episode(root / e["file"])
         s = tick_samples(ep, with_rgb=image)
+        if "rgb_start" in s:                      # keep one image per tick: the one the rung reads
+            start = s.pop("rgb_start")
+            if start_frame:
+                s["rgb"] = start
         s["task"] = np.asarray([ep.meta["task"]] * len(s["t"]))
         parts.append(s)
     if not parts:
@@ -121,9 +127,10 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     rng = np.random.default_rng(tcfg.seed)
     t0 = time.perf_counter()
     with_rgb = mcfg.image or mcfg.locator
-    tr = load_samples(data_dir, "train", with_rgb, tcfg.max_episodes)
+    start = mcfg.locator_frame == "start"
+    tr = load_samples(data_dir, "train", with_rgb, tcfg.max_episodes, start)
     try:
-        va = load_samples(data_dir, "val", with_rgb, tcfg.max_episodes)
+        va = load_samples(data_dir, "val", with_rgb, tcfg.max_episodes, start)
     except ValueError:
         va = None
     f_tr = obs_features(tr, mcfg.privileged)
@@ -144,8 +151,7 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, tcfg.steps) / tcfg.steps)))
     F = torch.as_tensor(f_tr)
     Y = torch.as_tensor(y_tr)
-    img_key = "rgb_start" if mcfg.locator_frame == "start" else "rgb"
-    img = torch.as_tensor(np.ascontiguousarray(tr[img_key])) if with_rgb else None   # (N, H, W, 3) uint8
+    img = torch.as_tensor(tr["rgb"]) if with_rgb else None                # (N, H, W, 3) uint8
     fstd = net.feat_std
     losses = []
     bar = tqdm(range(tcfg.steps), desc=f"train {kind}", disable=not progress)
@@ -189,8 +195,7 @@ def _augment(im: torch.Tensor, crop: int, rng) -> torch.Tensor:
 @torch.no_grad()
 def validate_bc(net: BCNet, va: dict) -> dict:
     f = obs_features(va, net.cfg.privileged)
-    key = "rgb_start" if net.cfg.locator_frame == "start" else "rgb"
-    pred = net.predict(f, va.get(key) if (net.cfg.image or net.cfg.locator) else None)
+    pred = net.predict(f, va.get("rgb") if (net.cfg.image or net.cfg.locator) else None)
     y = va["actions"]
     pos_err = np.linalg.norm(np.cumsum(pred[..., :3], 1) - np.cumsum(y[..., :3], 1), axis=-1)   # (N, 16)
     still = np.linalg.norm(np.cumsum(y[..., :3], 1), axis=-1)
