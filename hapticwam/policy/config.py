@@ -55,6 +55,13 @@ Contact replan (beyond the paper)
 command -- proprioception, no touch sensing), whatever is left of the plan: the chunk that squeezes
 is then planned from an observation in contact, not from one before it.
 
+Pose smoothing (beyond the paper)
+---------------------------------
+``pose_smoothing=lam > 0`` executes the chosen chunk with its cumulative pose targets smoothed
+(:mod:`hapticwam.policy.smoothing`: an anchored Whittaker smoother, third differences): sampled
+rows jitter about 1.7 mm from row to row where the demonstrator holds still, and the TCP then
+wanders while the pads close.  The aperture rows are left as sampled.
+
 Uncertainty-dependent playback
 ------------------------------
 ``s`` = mean predicted log σ of the chosen candidate over the 3 contact steps and 7 groups.
@@ -98,6 +105,7 @@ class PolicyConfig:
     sigma_high: float = 0.75           # mean log σ at or above which min_execute rows are played
     grip_consensus: bool = False       # aperture rows: the median over the surviving candidates
     contact_replan: bool = False       # replan at the step after the gripper detects an object
+    pose_smoothing: float = 0.0        # Whittaker smoothing (lam) of the chosen chunk's pose rows; 0: off
     veto: bool = True                  # apply the contact-probability closing veto
     veto_threshold: float = 0.5        # contact probability below which closing is vetoed
     veto_close_mm: float = 5.0         # aperture decrease over the chunk that counts as closing
@@ -128,7 +136,7 @@ class PolicyConfig:
                f"must be an integer in [1, n_execute={self.n_execute}], got {self.min_execute!r}")
         for name in ("sigma_low", "sigma_high", "veto_threshold", "veto_close_mm", "contact_weight",
                      "descent_weight", "descent_floor_z", "screen_reject", "continuity_weight",
-                     "continuity_pos_m", "continuity_rot_rad", "continuity_grip_m"):
+                     "continuity_pos_m", "continuity_rot_rad", "continuity_grip_m", "pose_smoothing"):
             v = getattr(self, name)
             _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), name,
                    f"must be a finite number, got {v!r}")
@@ -140,6 +148,7 @@ class PolicyConfig:
                f"must be one of {VETO_SOURCES}, got {self.veto_source!r}")
         for name in ("contact_weight", "descent_weight", "continuity_weight"):
             _check(getattr(self, name) >= 0.0, name, f"must be >= 0, got {getattr(self, name)}")
+        _check(self.pose_smoothing >= 0.0, "pose_smoothing", f"must be >= 0, got {self.pose_smoothing}")
         _check(self.screen_reject > 0.0, "screen_reject", f"must be > 0, got {self.screen_reject}")
         _check(isinstance(self.continuity_steps, int) and 1 <= self.continuity_steps <= CHUNK, "continuity_steps",
                f"must be an integer in [1, {CHUNK}], got {self.continuity_steps!r}")

@@ -40,6 +40,7 @@ import torch
 from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam, obs_to_batch
 from hapticwam.policy.base import GripContactTrigger, PolicyBase
 from hapticwam.policy.config import CHUNK, PolicyConfig
+from hapticwam.policy.smoothing import smooth_pose_rows
 
 ACTION_DIM = 7
 APERTURE = 6                      # action column of the absolute gripper aperture (m)
@@ -239,6 +240,8 @@ class HapticWAMPolicy(PolicyBase):
         chunk = actions[chosen].copy()
         if cfg.grip_consensus:                     # the aperture rows: the surviving candidates' median
             chunk[:, APERTURE] = np.median(actions[pool, :, APERTURE], axis=0)
+        if cfg.pose_smoothing > 0.0:               # the pose rows without their row-to-row jitter
+            chunk = smooth_pose_rows(chunk, cfg.pose_smoothing)
         veto_applied = bool(cfg.veto and vetoed[chosen])
         if veto_applied:
             chunk[:, APERTURE] = np.maximum(chunk[:, APERTURE], ap_now)
