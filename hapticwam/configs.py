@@ -143,6 +143,13 @@ class ModelConfig:
     # its scale; 1: the paper's unweighted loss (beyond the paper: a 2 mm aperture error decides
     # whether a 44 mm egg is held, 2 mm of position rarely decides anything)
     grip_loss_weight: float = 1.0
+    # training only: Gaussian noise (m per row on the position deltas; the rotation deltas get
+    # history_noise / 1 m rad) added to the previous chunk where the model *reads* it (HHT, state
+    # FiLM / tokens, ACC), not where the action frames are encoded: in closed loop that chunk holds
+    # the model's own rows, which jitter ~1.7 mm from row to row where the demonstrator's are
+    # smooth, and the shipped teacher's sampled chunk errs 39 % more offline when its history
+    # carries that jitter (beyond the paper); 0: off
+    history_noise: float = 0.0
 
     def __post_init__(self):
         _check(self.action_repr in ("residual", "delta", "target"),
@@ -156,6 +163,8 @@ class ModelConfig:
                f"ModelConfig.state_tokens must be an integer >= 0, got {self.state_tokens!r}")
         _check(self.grip_loss_weight > 0.0,
                f"ModelConfig.grip_loss_weight must be > 0, got {self.grip_loss_weight}")
+        _check(isinstance(self.history_noise, (int, float)) and 0.0 <= self.history_noise < 0.05,
+               f"ModelConfig.history_noise must be a number of metres in [0, 0.05), got {self.history_noise!r}")
         _check(0.0 <= self.nu <= 1.0, f"ModelConfig.nu must be in [0, 1], got {self.nu}")
         _check(self.n_candidates >= 1 and self.flow_steps >= 1, "ModelConfig.n_candidates and flow_steps must be >= 1")
 

@@ -281,6 +281,12 @@ class HapticWAM(nn.Module):
         w = self.codec.action_channel_weights(self.cfg.grip_loss_weight).to(sq.device, sq.dtype)
         return (sq * w[None, None, :, None, None]).flatten(1).mean(1)
 
+    def noisy_history(self, prev_chunk: torch.Tensor) -> torch.Tensor:
+        """``prev_chunk (B, 16, 7)`` with Gaussian noise on its pose deltas (``cfg.history_noise``
+        m on position, the same number in rad on rotation; the aperture column untouched)."""
+        noise = torch.randn_like(prev_chunk[..., :6]) * self.cfg.history_noise
+        return torch.cat([prev_chunk[..., :6] + noise, prev_chunk[..., 6:]], -1)
+
     # --- bookkeeping ----------------------------------------------------------------------
     def set_locator(self, locator: ObjectLocator) -> None:
         """Load a trained :class:`ObjectLocator`'s weights (frozen); the model must have one."""
@@ -353,6 +359,8 @@ class HapticWAM(nn.Module):
             state = batch["contact_state"].float()                             # (B, 2, 11)
             change = mean_abs_field_change(batch["fields"], batch["fields_prev"], self.mech_scale)
         prev_chunk = batch["prev_chunk"].float()
+        if self.training and self.cfg.history_noise > 0.0:      # the input only (ModelConfig.history_noise)
+            prev_chunk = self.noisy_history(prev_chunk)
         extra = None
         if self.locator is not None:
             if self.cfg.locator_frame == "start":

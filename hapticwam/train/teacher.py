@@ -94,7 +94,7 @@ def _write_json(path: Path, obj) -> None:
 
 
 # ModelConfig settings a fine-tune takes from its ``config`` rather than from the checkpoint
-FINETUNE_MODEL_FIELDS = ("grip_loss_weight", "locator_frame")
+FINETUNE_MODEL_FIELDS = ("grip_loss_weight", "locator_frame", "history_noise")
 
 
 def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resume: bool = False,
@@ -119,7 +119,8 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
         state, cfg, norms, _ = load_checkpoint(finetune_from, expected_kind=KIND)
         model = wam_from_checkpoint(state, cfg, norms)
         # the checkpoint's model, trained on; a fine-tune may change only the settings that add no
-        # weights (FINETUNE_MODEL_FIELDS: the gripper loss weight, the image the locator reads)
+        # weights (FINETUNE_MODEL_FIELDS: the gripper loss weight, the image the locator reads, the
+        # training noise on the previous chunk)
         model.cfg = dataclasses.replace(model.cfg, **{k: getattr(exp.model, k) for k in FINETUNE_MODEL_FIELDS})
     else:
         if backbone_dir is None:

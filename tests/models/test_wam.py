@@ -290,3 +290,31 @@ def test_the_gripper_loss_weight_scales_only_the_gripper_channels(backbone):
     assert torch.allclose(weighted.action_loss(sq), plain.action_loss(sq) * float(w[g]))
     with pytest.raises(ValueError, match="grip_loss_weight"):
         ModelConfig(grip_loss_weight=0.0)
+
+
+def test_history_noise_perturbs_only_the_read_history_in_training(backbone, batch):
+    """``ModelConfig.history_noise``: in training the model reads the previous chunk with Gaussian
+    noise on its pose deltas (the aperture column and the encoded action targets untouched); in
+    evaluation it reads the chunk as given."""
+    b = {k: torch.as_tensor(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+    torch.manual_seed(0)
+    model = HapticWAM(dataclasses.replace(CFG, history_noise=0.002), student=False, vae=backbone[0],
+                      dit=backbone[1])
+    pc = b["prev_chunk"].float()
+    torch.manual_seed(1)
+    noisy = model.noisy_history(pc)
+    d = noisy - pc
+    assert torch.equal(d[..., 6], torch.zeros_like(d[..., 6]))
+    assert 0.0015 < float(d[..., :6].std()) < 0.0025
+    model.train()
+    a, c = model.encode_observation(b), model.encode_observation(b)
+    assert not torch.allclose(a.prev_chunk, c.prev_chunk)             # fresh noise per call
+    assert torch.equal(a.prev_chunk[..., 6], pc[..., 6])
+    x0_train, _ = model.targets(b)
+    model.eval()
+    e1, e2 = model.encode_observation(b), model.encode_observation(b)
+    assert torch.equal(e1.prev_chunk, pc) and torch.equal(e1.frames, e2.frames)
+    x0_eval, _ = model.targets(b)
+    assert torch.equal(x0_train, x0_eval)
+    with pytest.raises(ValueError, match="history_noise"):
+        ModelConfig(history_noise=-0.001)

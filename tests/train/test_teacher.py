@@ -82,13 +82,14 @@ def test_resume_and_finetune(trained, dataset, backbone_dir, tmp_path):
     assert again["val_loss"]["loss"]["initial"] == report["val_loss"]["loss"]["initial"]
     assert again["final"] == report["final"]                    # same deployed weights
     assert len((out / "metrics.jsonl").read_text().splitlines()) == n_lines
-    exp = get_profile("ci").replace("model", grip_loss_weight=4.0, locator_frame="start")
+    exp = get_profile("ci").replace("model", grip_loss_weight=4.0, locator_frame="start", history_noise=0.002)
     ft = train_teacher(dataset, None, tmp_path / "ft", config=exp, finetune_from=out, progress=False)
     assert ft["stage"] == "finetune" and ft["steps"] == 4
     cfg = read_checkpoint_config(tmp_path / "ft", expected_kind="teacher")["config"]
     assert cfg["finetune_from"] == str(out) and cfg["stage"] == "finetune"
     # the fine-tune trained with the config's gripper loss weight, on the checkpoint's model
     assert cfg["model"]["grip_loss_weight"] == 4.0 and cfg["model"]["locator_frame"] == "start"
+    assert cfg["model"]["history_noise"] == 0.002
     assert read_checkpoint_config(out, expected_kind="teacher")["config"]["model"]["grip_loss_weight"] == 1.0
     lines = [json.loads(ln) for ln in (tmp_path / "ft" / "metrics.jsonl").read_text().splitlines()]
     lr_lora = [r["lr/lora"] for r in lines if "lr/lora" in r]
