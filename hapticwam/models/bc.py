@@ -43,15 +43,19 @@ STATE_FEATURES = (("tcp_pos", 3, 1e-3), ("tcp_rot6d", 6, 1e-2), ("aperture", 1, 
                   ("target_minus_tcp", 3, 1e-3), ("aperture_cmd", 1, 1e-3),
                   ("pad_fz_area_slip_mask", 2 * len(PAD_COLS), 0.1), ("wrench", 6, 0.1),
                   ("task", len(schema.TASKS), 1.0))
-PRIVILEGED_FEATURES = (("object_pos", 3, 1e-3), ("object_minus_tcp", 3, 1e-3), ("object_xaxis_xy", 2, 1e-2),
-                       ("log_min_grip_crush_n", 2, 0.05))
+OBJECT_FEATURES = (("object_pos", 3, 1e-3), ("object_minus_tcp", 3, 1e-3), ("object_xaxis_xy", 2, 1e-2))
+HIDDEN_FEATURES = (("log_min_grip_crush_n", 2, 0.05),)
+PRIVILEGED_FEATURES = OBJECT_FEATURES + HIDDEN_FEATURES
 TARGET_FLOORS = (1e-3,) * 3 + (1e-2,) * 3 + (1e-3,)     # m, rad, m per action column
 APERTURE_CMD = 3 + 6 + 1 + 3                            # feature column of the commanded aperture
 TASK_COL = sum(w for name, w, _ in STATE_FEATURES if name != "task")   # first task one-hot column
 
 
-def feature_layout(privileged: bool) -> tuple[tuple[str, int, float], ...]:
-    return STATE_FEATURES + (PRIVILEGED_FEATURES if privileged else ())
+def feature_layout(privileged: bool, hidden_forces: bool | None = None) -> tuple[tuple[str, int, float], ...]:
+    """The feature columns: the state, then the object pose (``privileged``), then the hidden
+    holding / crushing forces (``hidden_forces``; None: with the object pose)."""
+    hidden = privileged if hidden_forces is None else hidden_forces
+    return STATE_FEATURES + (OBJECT_FEATURES if privileged else ()) + (HIDDEN_FEATURES if hidden else ())
 
 
 def _quat_xaxis(q: np.ndarray) -> np.ndarray:
@@ -60,7 +64,7 @@ def _quat_xaxis(q: np.ndarray) -> np.ndarray:
     return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z)], axis=1)
 
 
-def obs_features(b: Mapping, privileged: bool) -> np.ndarray:
+def obs_features(b: Mapping, privileged: bool, hidden_forces: bool | None = None) -> np.ndarray:
     """(B, F) float32 features from a batch of observations (keys of
     :func:`hapticwam.data.ticks.tick_samples` or env observations stacked; ``task`` as names
     or ``task_id`` ints)."""
@@ -77,8 +81,10 @@ def obs_features(b: Mapping, privileged: bool) -> np.ndarray:
              np.asarray(b["wrench"], np.float32), np.eye(len(schema.TASKS), dtype=np.float32)[tid]]
     if privileged:
         op = np.asarray(b["object_pos"], np.float32)
+        parts += [op, op - tcp, _quat_xaxis(np.asarray(b["object_quat"], np.float32))]
+    if privileged if hidden_forces is None else hidden_forces:
         hid = np.stack([np.asarray(b["min_grip_n"], np.float32).reshape(B), np.asarray(b["crush_n"], np.float32).reshape(B)], 1)
-        parts += [op, op - tcp, _quat_xaxis(np.asarray(b["object_quat"], np.float32)), np.log(np.maximum(hid, 1e-3))]
+        parts.append(np.log(np.maximum(hid, 1e-3)))
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
@@ -109,8 +115,8 @@ class BCNorm:
     target_std: tuple[tuple[float, ...], ...]
 
     @staticmethod
-    def fit(feats: np.ndarray, targets: np.ndarray, privileged: bool) -> "BCNorm":
-        floors = np.concatenate([np.full(w, f) for _, w, f in feature_layout(privileged)])
+    def fit(feats: np.ndarray, targets: np.ndarray, privileged: bool, hidden_forces: bool | None = None) -> "BCNorm":
+        floors = np.concatenate([np.full(w, f) for _, w, f in feature_layout(privileged, hidden_forces)])
         if floors.shape[0] != feats.shape[1]:
             raise ValueError(f"BCNorm.fit: {feats.shape[1]} features, layout has {floors.shape[0]}")
         fs = np.maximum(feats.std(0), floors)
@@ -131,6 +137,9 @@ class BCNorm:
 @dataclass(frozen=True)
 class BCConfig:
     privileged: bool = True         # rung 1: object pose in the features
+    # the hidden holding / crushing forces the expert closes on (privileged physics): None follows
+    # ``privileged``; set apart, it tells what the pose costs from what the force knowledge costs
+    hidden_forces: bool | None = None
     image: bool = False             # rung 2: a CNN over the scene image
     locator: bool = False           # rung 2b: the pretrained object locator's estimate from the image
     # which image the locator reads: "current" (the replan's frame) or "start" (the episode's first
@@ -150,7 +159,13 @@ class BCConfig:
     # (hapticwam.policy.base.GripContactTrigger), whatever is left of the chunk
     contact_replan: bool = False
 
+    @property
+    def uses_hidden_forces(self) -> bool:
+        return self.privileged if self.hidden_forces is None else bool(self.hidden_forces)
+
     def __post_init__(self):
+        if self.hidden_forces is not None and not isinstance(self.hidden_forces, bool):
+            raise ValueError(f"BCConfig.hidden_forces must be None, True or False, got {self.hidden_forces!r}")
         if self.locator and self.crop:
             raise ValueError(f"BCConfig.crop must be 0 with the locator (a shifted image moves its estimate "
                              f"while the demonstrated action stays), got {self.crop}")

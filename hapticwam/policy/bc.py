@@ -31,9 +31,9 @@ class BCPolicy(PolicyBase):
         if not 1 <= n_execute <= 16:
             raise ValueError(f"BCPolicy: n_execute must be in 1..16, got {n_execute}")
         self.net, self.kind, self.ckpt, self.n_execute = net.eval(), kind, ckpt, int(n_execute)
-        self.needs_privileged = bool(net.cfg.privileged)
+        self.needs_privileged = bool(net.cfg.privileged or net.cfg.uses_hidden_forces)
         self._slices, i = [], 0
-        for name, w, _ in feature_layout(net.cfg.privileged):
+        for name, w, _ in feature_layout(net.cfg.privileged, net.cfg.uses_hidden_forces):
             self._slices.append((name, slice(i, i + w)))
             i += w
         self.reset()
@@ -83,7 +83,7 @@ class BCPolicy(PolicyBase):
                 rgb = self._rgb_start[None]
             else:
                 rgb = np.asarray(obs["rgb"])[None]
-        feats = obs_features(b, self.net.cfg.privileged)
+        feats = obs_features(b, self.net.cfg.privileged, self.net.cfg.uses_hidden_forces)
         z = (feats[0] - self.net.feat_mean.numpy()) / self.net.feat_std.numpy()
         self.monitor.check({name: z[s] for name, s in self._slices})
         chunk = self.net.predict(feats, rgb)[0]

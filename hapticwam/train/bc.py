@@ -133,14 +133,14 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         va = load_samples(data_dir, "val", with_rgb, tcfg.max_episodes, start)
     except ValueError:
         va = None
-    f_tr = obs_features(tr, mcfg.privileged)
+    f_tr = obs_features(tr, mcfg.privileged, mcfg.uses_hidden_forces)
     if not np.isfinite(f_tr).all():
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack what rung "
                          f"{'1' if mcfg.privileged else '2'} reads (meta.hidden min_grip_n / crush_n or object "
                          f"poses): non-finite features")
     ap_ref = tr["prev_action"][:, 6] if mcfg.relative_aperture else 0.0
     y_tr = chunk_to_target(tr["actions"], ap_ref)
-    norm = BCNorm.fit(f_tr, y_tr, mcfg.privileged)
+    norm = BCNorm.fit(f_tr, y_tr, mcfg.privileged, mcfg.uses_hidden_forces)
     net = BCNet(mcfg, norm)
     if mcfg.locator:
         from hapticwam.train.locator import load_locator
@@ -194,7 +194,7 @@ def _augment(im: torch.Tensor, crop: int, rng) -> torch.Tensor:
 
 @torch.no_grad()
 def validate_bc(net: BCNet, va: dict) -> dict:
-    f = obs_features(va, net.cfg.privileged)
+    f = obs_features(va, net.cfg.privileged, net.cfg.uses_hidden_forces)
     pred = net.predict(f, va.get("rgb") if (net.cfg.image or net.cfg.locator) else None)
     y = va["actions"]
     pos_err = np.linalg.norm(np.cumsum(pred[..., :3], 1) - np.cumsum(y[..., :3], 1), axis=-1)   # (N, 16)

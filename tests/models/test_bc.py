@@ -25,6 +25,24 @@ def test_features_match_layout_and_have_no_nan():
         assert np.isfinite(f).all()
 
 
+def test_hidden_forces_apart_from_the_object_pose():
+    """``BCConfig.hidden_forces`` splits rung 1's privileged features: the object pose without the
+    hidden holding / crushing forces, or the forces beside the locator; None keeps the rung-1 layout."""
+    b = _batch(6, np.random.default_rng(3))
+    full = obs_features(b, True)
+    assert BCConfig(privileged=True).uses_hidden_forces and not BCConfig(privileged=False, locator=True, crop=0).uses_hidden_forces
+    np.testing.assert_array_equal(obs_features(b, True, True), full)
+    pose_only = obs_features(b, True, False)
+    np.testing.assert_array_equal(pose_only, full[:, :-2])
+    forces = obs_features(b, False, True)
+    np.testing.assert_array_equal(forces[:, -2:], full[:, -2:])
+    np.testing.assert_array_equal(forces[:, :-2], obs_features(b, False))
+    assert [n for n, _, _ in feature_layout(False, True)][-1] == "log_min_grip_crush_n"
+    assert "object_pos" not in [n for n, _, _ in feature_layout(False, True)]
+    with pytest.raises(ValueError, match="hidden_forces"):
+        BCConfig(hidden_forces=1)
+
+
 def test_target_chunk_round_trip():
     c = np.random.default_rng(1).normal(size=(5, 16, 7)).astype(np.float32)
     ap = np.array([0.01, 0.02, 0.03, 0.04, 0.05], np.float32)
