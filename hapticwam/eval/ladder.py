@@ -17,6 +17,9 @@ rung   name         what it tells
 2      bc_locator   the same head on proprioception and the object locator's estimate from the
                     episode's first scene image (:mod:`hapticwam.models.locator`, pretrained
                     apart; ``BCConfig.locator_frame="start"``: the object at rest, unoccluded)
+1, 2   bc_pose,     optional (``rungs=SPLIT_RUNGS``): rung 1 without / rung 2 with the hidden
+       bc_locator_  holding and crushing forces the expert closes on (``BCConfig.hidden_forces``):
+       forces       what the object pose costs apart from what the force knowledge costs
 3      dp           Diffusion Policy (given checkpoint)
 4      teacher      the tactile HapticWAM teacher (given checkpoint)
 5      student      the tactile-free student (given checkpoint)
@@ -46,8 +49,11 @@ from hapticwam.eval.diagnostics import PHASES, tracking_slope
 from hapticwam.fileio import write_json, write_text
 
 RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1, "BC on privileged state"),
+         ("bc_pose", 1, "BC on state + object pose, without the hidden forces"),
          ("bc_image", 2, "BC on image + proprioception"),
-         ("bc_locator", 2, "BC on proprioception + object locator (image)"), ("dp", 3, "Diffusion Policy"),
+         ("bc_locator", 2, "BC on proprioception + object locator (image)"),
+         ("bc_locator_forces", 2, "BC on proprioception + object locator + the hidden forces"),
+         ("dp", 3, "Diffusion Policy"),
          ("teacher", 4, "HapticWAM teacher"), ("student", 5, "HapticWAM student"))
 RUNG_OF = {name: (i, desc) for name, i, desc in RUNGS}
 LADDER_SEEDS = tuple(range(101, 121))
@@ -57,6 +63,9 @@ COLUMNS = ("rung", "model", "task", "n", "placed", "success_rate", "ci_low", "ci
 
 
 DEFAULT_RUNGS = ("replay", "bc_state", "bc_image", "bc_locator")
+# optional: rung 1 without, rung 2 with the hidden holding / crushing forces (BCConfig.hidden_forces),
+# which split what the object pose costs from what the expert's force knowledge costs
+SPLIT_RUNGS = ("bc_pose", "bc_locator_forces")
 
 
 def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
@@ -75,11 +84,13 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
             write_replay_checkpoint(out_dir / "replay")
         ckpts["replay"] = str(out_dir / "replay")
     tcfg = bc_train or BCTrainConfig()
-    for name, mcfg in (("bc_state", BCConfig(privileged=True)), ("bc_image", BCConfig(privileged=False, image=True))):
+    for name, mcfg in (("bc_state", BCConfig(privileged=True)), ("bc_image", BCConfig(privileged=False, image=True)),
+                       ("bc_pose", BCConfig(privileged=True, hidden_forces=False))):
         if name in rungs:
             train_bc(data_dir, out_dir / name, tcfg, mcfg, progress=progress)
             ckpts[name] = str(out_dir / name)
-    if "bc_locator" in rungs:
+    locator_rungs = [n for n in ("bc_locator", "bc_locator_forces") if n in rungs]
+    if locator_rungs:
         if locator_dir is None:
             from hapticwam.train.locator import LocatorTrainConfig, train_locator
             locator_dir = out_dir / "locator"
@@ -87,10 +98,12 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
         # no image shift: a shifted image moves the locator's estimate by centimetres while the
         # demonstrated action stays, which teaches the head to ignore the estimate; the first frame:
         # the locator errs by ~2 mm there and by ~20 mm once the gripper is within 4 cm of the object
-        train_bc(data_dir, out_dir / "bc_locator", tcfg,
-                 BCConfig(privileged=False, locator=True, crop=0, locator_frame="start"),
-                 progress=progress, locator_dir=locator_dir)
-        ckpts["bc_locator"] = str(out_dir / "bc_locator")
+        for name in locator_rungs:
+            train_bc(data_dir, out_dir / name, tcfg,
+                     BCConfig(privileged=False, locator=True, crop=0, locator_frame="start",
+                              hidden_forces=name == "bc_locator_forces"),
+                     progress=progress, locator_dir=locator_dir)
+            ckpts[name] = str(out_dir / name)
     return ckpts
 
 
@@ -299,8 +312,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--profile", default="quick", help="rig / evaluation profile (default quick)")
     p.add_argument("--episode-seconds", type=float, default=14.0, help="episode cap (default 14 s)")
     p.add_argument("--bc-steps", type=int, default=None, help="updates per BC rung (default 4000)")
-    p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS), choices=list(DEFAULT_RUNGS),
-                   help="the ladder's own rungs to train and evaluate (default all)")
+    p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS), choices=list(DEFAULT_RUNGS + SPLIT_RUNGS),
+                   help=f"the ladder's own rungs to train and evaluate (default {' '.join(DEFAULT_RUNGS)}; "
+                        f"{' and '.join(SPLIT_RUNGS)} split rung 1 -> 2 into the object pose and the hidden forces)")
     p.add_argument("--locator", default=None,
                    help="trained object locator for bc_locator (default: train one in OUT/locator)")
     p.add_argument("--workers", type=int, default=1, help="evaluation processes (default 1; same trials)")

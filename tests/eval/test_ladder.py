@@ -98,3 +98,21 @@ def test_the_ladder_plot_leaves_the_matplotlib_backend_alone(tmp_path):
         assert matplotlib.get_backend() == "svg"
     finally:
         matplotlib.use(before)
+
+
+def test_split_rungs_train_with_and_without_the_hidden_forces(ladder):
+    """The optional rungs ``bc_pose`` (rung 1 without the hidden forces) and ``bc_locator_forces``
+    (rung 2 with them) train beside the ladder's own, reusing its locator."""
+    from hapticwam.eval.ladder import SPLIT_RUNGS, prepare_rungs
+    from hapticwam.train.checkpoint import read_checkpoint_config
+    out, _ = ladder
+    ckpts = prepare_rungs(DATA, out, BCTrainConfig(steps=5), progress=False, rungs=SPLIT_RUNGS,
+                          locator_dir=out / "locator")
+    assert set(ckpts) == set(SPLIT_RUNGS)
+    pose = read_checkpoint_config(out / "bc_pose", "bc_state")["config"]["model"]
+    forces = read_checkpoint_config(out / "bc_locator_forces", "bc_locator")["config"]["model"]
+    assert pose["privileged"] and pose["hidden_forces"] is False
+    assert not forces["privileged"] and forces["hidden_forces"] is True and forces["locator_frame"] == "start"
+    rows = [{"model": m, "task": "carton", "success": True, "phase": "placed"} for m in SPLIT_RUNGS]
+    assert {r["model"]: r["rung"] for r in ladder_table(rows) if r["task"] == "pooled"} == {"bc_pose": 1,
+                                                                                           "bc_locator_forces": 2}
