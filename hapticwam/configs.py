@@ -148,7 +148,8 @@ class ModelConfig:
     # FiLM / tokens, ACC), not where the action frames are encoded: in closed loop that chunk holds
     # the model's own rows, which jitter ~1.7 mm from row to row where the demonstrator's are
     # smooth, and the shipped teacher's sampled chunk errs 39 % more offline when its history
-    # carries that jitter (beyond the paper); 0: off
+    # carries that jitter (beyond the paper; a fine-tune with 0.002 removed that sensitivity offline
+    # and placed as often as without, README Session 11); 0: off
     history_noise: float = 0.0
 
     def __post_init__(self):

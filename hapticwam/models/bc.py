@@ -51,11 +51,15 @@ APERTURE_CMD = 3 + 6 + 1 + 3                            # feature column of the 
 TASK_COL = sum(w for name, w, _ in STATE_FEATURES if name != "task")   # first task one-hot column
 
 
+def _with_forces(privileged: bool, hidden_forces: bool | None) -> bool:
+    return bool(privileged if hidden_forces is None else hidden_forces)
+
+
 def feature_layout(privileged: bool, hidden_forces: bool | None = None) -> tuple[tuple[str, int, float], ...]:
     """The feature columns: the state, then the object pose (``privileged``), then the hidden
     holding / crushing forces (``hidden_forces``; None: with the object pose)."""
-    hidden = privileged if hidden_forces is None else hidden_forces
-    return STATE_FEATURES + (OBJECT_FEATURES if privileged else ()) + (HIDDEN_FEATURES if hidden else ())
+    return (STATE_FEATURES + (OBJECT_FEATURES if privileged else ())
+            + (HIDDEN_FEATURES if _with_forces(privileged, hidden_forces) else ()))
 
 
 def _quat_xaxis(q: np.ndarray) -> np.ndarray:
@@ -82,7 +86,7 @@ def obs_features(b: Mapping, privileged: bool, hidden_forces: bool | None = None
     if privileged:
         op = np.asarray(b["object_pos"], np.float32)
         parts += [op, op - tcp, _quat_xaxis(np.asarray(b["object_quat"], np.float32))]
-    if privileged if hidden_forces is None else hidden_forces:
+    if _with_forces(privileged, hidden_forces):
         hid = np.stack([np.asarray(b["min_grip_n"], np.float32).reshape(B), np.asarray(b["crush_n"], np.float32).reshape(B)], 1)
         parts.append(np.log(np.maximum(hid, 1e-3)))
     return np.concatenate(parts, axis=1).astype(np.float32)
@@ -161,7 +165,7 @@ class BCConfig:
 
     @property
     def uses_hidden_forces(self) -> bool:
-        return self.privileged if self.hidden_forces is None else bool(self.hidden_forces)
+        return _with_forces(self.privileged, self.hidden_forces)
 
     def __post_init__(self):
         if self.hidden_forces is not None and not isinstance(self.hidden_forces, bool):

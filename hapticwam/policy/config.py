@@ -60,7 +60,8 @@ Pose smoothing (beyond the paper)
 ``pose_smoothing=lam > 0`` executes the chosen chunk with its cumulative pose targets smoothed
 (:mod:`hapticwam.policy.smoothing`: an anchored Whittaker smoother, third differences): sampled
 rows jitter about 1.7 mm from row to row where the demonstrator holds still, and the TCP then
-wanders while the pads close.  The aperture rows are left as sampled.
+wanders while the pads close.  The aperture rows are left as sampled.  Measured (README, *Session 11*):
+the TCP closes half as fast but higher, and the shipped pair places less; off by default.
 
 Uncertainty-dependent playback
 ------------------------------
