@@ -394,6 +394,9 @@ def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir, e
 
 
 def _resolve_seeds(tasks, seeds, cfg: EvalConfig) -> dict[str, list[int]]:
+    if seeds is not None and not isinstance(seeds, Mapping):
+        raise ValueError(f"evaluate: seeds must map each task to its start seeds ({{'carton': [101, 102]}}), "
+                         f"got {type(seeds).__name__} {seeds!r:.60}")
     out = {}
     for t in tasks:
         if seeds is not None and t in seeds:

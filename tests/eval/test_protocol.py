@@ -63,6 +63,14 @@ def test_eval_config_profiles_and_order_rule():
         eval_config("huge")
 
 
+def test_seeds_must_name_their_tasks(ckpts, tmp_path):
+    """A plain list of seeds is refused (it used to fall back to the profile's starts unnoticed)."""
+    with pytest.raises(ValueError, match="seeds must map each task"):
+        evaluate({"dp": ckpts["dp"]}, tmp_path / "ev", tasks=["carton"], seeds=[101, 102],
+                 profile="ci", progress=False)
+    assert not (tmp_path / "ev" / "trials").exists() or not any((tmp_path / "ev" / "trials").iterdir())
+
+
 def test_trials_csv_rows_columns_and_alternated_order(first):
     out, res = first
     rows = _csv(out / "trials.csv")
