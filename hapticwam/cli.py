@@ -7,6 +7,7 @@
     hapticwam tour      [--out DIR]            rig pictures: scene, tactile modalities, a grasp
     hapticwam pretrain  --data DIR --out DIR [--profile P] [--resume]
     hapticwam train-teacher --data DIR --backbone DIR --out DIR [--profile P] [--resume]
+    hapticwam train-readout --model DIR --data DIR --out DIR [--hidden-pcs K]   a WAM's action readout
     hapticwam distill   --teacher DIR --data DIR [--rollouts DIR ...] --out DIR [--action-only]
     hapticwam train-dp  --data DIR --out DIR [--profile P] [--resume]
     hapticwam rollout   --policy DIR --task T --seeds A-B --out DIR
@@ -159,6 +160,15 @@ def cmd_train_locator(args) -> int:
     return 0
 
 
+def cmd_train_readout(args) -> int:
+    from hapticwam.models.readout import ReadoutConfig
+    from hapticwam.train.readout import readout_train_config, train_readout
+    report = train_readout(args.model, args.data, args.out, readout_train_config(_profile(args.profile).name),
+                           ReadoutConfig(hidden_pcs=args.hidden_pcs))
+    print(json.dumps(report, indent=1))
+    return 0
+
+
 def cmd_distill(args) -> int:
     from hapticwam.train.distill import distill
     report = distill(args.teacher, args.data, args.out, rollouts=tuple(args.rollouts or ()),
@@ -255,6 +265,15 @@ def build_parser() -> argparse.ArgumentParser:
     lc.add_argument("--out", required=True)
     lc.add_argument("--profile", default=None)
     lc.set_defaults(fn=cmd_train_locator)
+
+    rd = sub.add_parser("train-readout", help="fit a frozen teacher's or student's action readout (beyond the paper)")
+    rd.add_argument("--model", required=True, help="teacher or student checkpoint")
+    rd.add_argument("--data", required=True)
+    rd.add_argument("--out", required=True, help="the WAM with its readout (a checkpoint of the same kind)")
+    rd.add_argument("--profile", default=None)
+    rd.add_argument("--hidden-pcs", type=_count(0), default=8,
+                    help="principal components of the pooled DiT hidden states it reads (0: the state alone)")
+    rd.set_defaults(fn=cmd_train_readout)
 
     ds = sub.add_parser("distill", help="Haptic-Imagination Distillation of a student from a teacher")
     ds.add_argument("--teacher", required=True)

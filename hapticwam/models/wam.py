@@ -63,6 +63,7 @@ from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
 from hapticwam.models.locator import OFFSET_SCALE_M as LOCATOR_OFFSET_M
 from hapticwam.models.locator import ObjectLocator
 from hapticwam.models.lora import apply_lora, lora_parameters
+from hapticwam.models.readout import ActionReadout
 from hapticwam.models.text import TextEncoder
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 
@@ -173,6 +174,7 @@ class ObsEncoding(NamedTuple):
     prev_chunk: torch.Tensor             # (B, 16, 7)
     text: torch.Tensor                   # (B, L, text_dim)
     film: torch.Tensor | None = None     # (B, 2 hht_width) state FiLM embedding (state_film)
+    state: torch.Tensor | None = None    # (B, S) standardised state vector (FiLM's input; the readout's)
 
     def repeat(self, k: int) -> "ObsEncoding":
         """Each sample repeated ``k`` times (candidate-major within a sample): B -> B k."""
@@ -266,6 +268,7 @@ class HapticWAM(nn.Module):
                        wrench_dim=cfg.hht_width, hidden=cfg.acc_hidden, tactile=not student,
                        norm=self.hht_norm)
         self.heads = ContactHeads(W)
+        self.readout: ActionReadout | None = None     # attach_readout (hapticwam.train.readout)
         self.register_buffer("frame_types", self.layout.frame_types_tensor(), persistent=False)   # (F,)
         self.register_buffer("attn_mask", L.structural_mask(self.layout, T), persistent=False)   # (N, N)
         self.register_buffer("mech_scale", torch.tensor(self.hht_norm.mech_scale), persistent=False)
@@ -288,6 +291,12 @@ class HapticWAM(nn.Module):
         return torch.cat([prev_chunk[..., :6] + noise, prev_chunk[..., 6:]], -1)
 
     # --- bookkeeping ----------------------------------------------------------------------
+    def attach_readout(self, readout: ActionReadout | None) -> None:
+        """Read every candidate's actions with ``readout`` (frozen; None: back to the flow's own)."""
+        if readout is not None:
+            readout = readout.to(self.device).eval().requires_grad_(False)
+        self.readout = readout
+
     def set_locator(self, locator: ObjectLocator) -> None:
         """Load a trained :class:`ObjectLocator`'s weights (frozen); the model must have one."""
         if self.locator is None:
@@ -319,7 +328,8 @@ class HapticWAM(nn.Module):
                 "acc_inner_steps": self.acc_inner_steps, "action_repr": self.action_repr,
                 "action_residual": self.action_repr == "residual", "flow": dataclasses.asdict(self.flow),
                 "backbone": {"vae": dataclasses.asdict(self.vae.cfg), "dit": dataclasses.asdict(self.backbone.cfg),
-                             "text": text_config(self.text)}}
+                             "text": text_config(self.text)},
+                **({"readout": self.readout.config_dict()} if self.readout is not None else {})}
 
     def normalizers(self) -> dict:
         return {"codec": self.codec_scales.to_dict(), "hht": self.hht_norm.to_dict()}
@@ -383,19 +393,19 @@ class HapticWAM(nn.Module):
                        gel_lat, fields, state, extra)
         text = self.text_embedding(batch["task_id"]).to(rgb0.device)                     # (B, L, text_dim)
         film = None
+        pr = self.hht.proprio
+        parts = [(batch["robot_state"].float() - pr.robot_offset) / pr.robot_scale, pr.normalize_chunk(prev_chunk)]
+        if extra is not None:
+            parts.append(extra.float())
+        state_vec = torch.cat(parts, 1).clamp(-10.0, 10.0)
         if self.state_ctx is not None or self.state_film is not None:
-            pr = self.hht.proprio
-            parts = [(batch["robot_state"].float() - pr.robot_offset) / pr.robot_scale, pr.normalize_chunk(prev_chunk)]
-            if extra is not None:
-                parts.append(extra.float())
-            state_vec = torch.cat(parts, 1).clamp(-10.0, 10.0)
             if self.state_ctx is not None:
                 ctx = self.state_ctx(state_vec)
                 ctx = self.state_ctx_norm(ctx.view(ctx.shape[0], self.cfg.state_tokens, -1))  # (B, n, text_dim)
                 text = torch.cat([text, ctx.to(text.dtype)], 1)
             if self.state_film is not None:
                 film = self.state_film(state_vec)                                        # (B, E)
-        return ObsEncoding(hht.obs_frames(), hht.wrench_vec, change, prev_chunk, text, film)
+        return ObsEncoding(hht.obs_frames(), hht.wrench_vec, change, prev_chunk, text, film, state_vec)
 
     def patch_tokens(self, obs_frames: torch.Tensor) -> torch.Tensor:
         """ACC's conditioning tokens: observation latents cut into the backbone's patches,
@@ -415,14 +425,16 @@ class HapticWAM(nn.Module):
 
     # --- the denoiser ---------------------------------------------------------------------
     def denoise(self, obs: ObsEncoding, x_gen: torch.Tensor, tau: torch.Tensor,
-                acc_out: ACCOutput | None, tau_gen: torch.Tensor | None = None, backbone=None):
+                acc_out: ACCOutput | None, tau_gen: torch.Tensor | None = None, backbone=None,
+                full_hidden: bool = False):
         """Velocity of the generated frames.
 
         ``x_gen (B, 10, 16, 8, 8)`` noisy video | contact | action frames at noise level
         ``tau (B,)`` (or per generated frame ``tau_gen (B, 10)``); ``acc_out`` None disables
         the ACC key bias; ``backbone``: a stand-in for ``self.backbone`` with its call signature
         (e.g. :class:`hapticwam.models.compiled.CompiledBackbone`).  Returns ``v (B, 10, 16, 8, 8)``
-        and the contact-frame hidden states ``h^c (B, 3, T, width)``.
+        and the contact-frame hidden states ``h^c (B, 3, T, width)`` (``full_hidden``: every
+        frame's, ``(B, F, T, width)``).
         """
         B = x_gen.shape[0]
         frames = torch.cat([obs.frames, x_gen], 1)                             # (B, F, 16, 8, 8)
@@ -441,26 +453,36 @@ class HapticWAM(nn.Module):
                                           o[:, None].expand(B, N_GEN, o.shape[1])], 1))   # (B, F, .)
         v, hidden = net(frames, tau_f.to(frames.dtype), self.frame_types, obs.text,
                         attn_mask=self.attn_mask, key_bias=kb, key_bias_scale=ks, mod_offsets=offsets)
+        if full_hidden:
+            return v[:, self.n_obs:], hidden
         c = self.n_obs + L.N_VIDEO
         return v[:, self.n_obs:], hidden[:, c:c + L.N_CONTACT]
 
     def integrate(self, obs: ObsEncoding, acc_out: ACCOutput | None, noise: torch.Tensor, n_steps: int,
-                  zero_contact: bool = False, backbone=None):
+                  zero_contact: bool = False, backbone=None, first_pooled: bool = False):
         """Euler from τ = 1 (``noise (B, 10, 16, 8, 8)``) to τ = 0.  Returns the sample and the
-        contact hidden states of the last step.  ``zero_contact`` holds the contact frames at
-        the zero package as clean (τ = 0) conditioning throughout."""
+        contact hidden states of the last step (``first_pooled``: also the first pass's hidden
+        states of every frame averaged over its tokens, ``(B, F, width)``, the readout's input).
+        ``zero_contact`` holds the contact frames at the zero package as clean (τ = 0)
+        conditioning throughout."""
         taus = self.flow.timesteps(n_steps, device=noise.device)
         x = noise.clone()
         keep = torch.ones(N_GEN, dtype=x.dtype, device=x.device)
         if zero_contact:
             keep[self.sl_contact] = 0.0
         x = x * keep[None, :, None, None, None]
-        h = None
+        h = pooled = None
+        c = self.n_obs + L.N_VIDEO
         for i in range(n_steps):
             tau = taus[i].expand(x.shape[0])
-            v, h = self.denoise(obs, x, tau, acc_out, tau_gen=tau[:, None] * keep[None], backbone=backbone)
+            v, h = self.denoise(obs, x, tau, acc_out, tau_gen=tau[:, None] * keep[None], backbone=backbone,
+                                full_hidden=first_pooled)
+            if first_pooled:
+                if i == 0:
+                    pooled = h.mean(2)
+                h = h[:, c:c + L.N_CONTACT]
             x = self.flow.step(x, v * keep[None, :, None, None, None], tau, taus[i + 1].expand(x.shape[0]))
-        return x, h
+        return (x, h, pooled) if first_pooled else (x, h)
 
     @property
     def action_residual(self) -> bool:
@@ -571,14 +593,23 @@ class HapticWAM(nn.Module):
             summary = package_summary(prev, self.codec)
         acc_out = self.run_acc(obs, summary)
         acc_k = _acc_rows(acc_out, torch.arange(B, device=dev).repeat_interleave(K))
-        x, h_c = self.integrate(obs.repeat(K), acc_k, _randn((B * K,) + shape, generator, dev), n_steps,
-                                zero_contact, backbone)
+        obs_k = obs.repeat(K)
+        noise = _randn((B * K,) + shape, generator, dev)
+        if self.readout is None:
+            x, h_c = self.integrate(obs_k, acc_k, noise, n_steps, zero_contact, backbone)
+        else:
+            x, h_c, pooled = self.integrate(obs_k, acc_k, noise, n_steps, zero_contact, backbone, first_pooled=True)
         ev_logits, log_sigma = self.heads(h_c)                                 # (BK, 3, 5), (BK, 3, 7)
         contact = x[:, self.sl_contact]
         split = lambda t: t.unflatten(0, (B, K))                               # noqa: E731
         package = {k: split(v) for k, v in self.codec.unpack(contact).items()}
         prev_rows = obs.prev_chunk.float().repeat_interleave(K, 0)             # (BK, 16, 7)
-        actions = decode_action_rows(self.codec.unpack_actions(x[:, self.sl_action]), prev_rows, self.action_repr)
+        if self.readout is None:
+            actions = decode_action_rows(self.codec.unpack_actions(x[:, self.sl_action]), prev_rows, self.action_repr)
+        else:                                  # the action readout (models.readout) on each candidate
+            rows = self.readout(obs_k.state, b["task_id"].reshape(B).repeat_interleave(K), pooled,
+                                acc_k.gate, acc_k.p_evt)
+            actions = decode_action_rows(rows, prev_rows, "target")
         return SampleOutput(actions=split(actions), package=package,
                             event_probs=split(ev_logits.softmax(-1)), log_sigma=split(log_sigma),
                             contact_frames=split(contact), video=split(x[:, self.sl_video]),
@@ -644,6 +675,8 @@ def wam_from_checkpoint(state_dict: Mapping[str, torch.Tensor], config: Mapping,
                       # a checkpoint without the key predates relative actions: absolute ones
                       action_repr=config.get("action_repr") or ("residual" if config.get("action_residual") else "delta"),
                       flow=_dataclass_from_dict(RectifiedFlow, config["flow"]) if "flow" in config else None)
+    if config.get("readout"):
+        model.attach_readout(ActionReadout.from_config(config["readout"]))
     model.load_state_dict(dict(state_dict), strict=True)
     return model
 

@@ -1,0 +1,244 @@
+"""Train a frozen WAM's action readout (:mod:`hapticwam.models.readout`) on a dataset.
+
+    report = train_readout("data_samples/checkpoints/teacher", "runs/dataset", "runs/teacher_ro")
+    hapticwam train-readout --model DIR --data DIR --out DIR
+
+Two stages.  *Features*: on ``windows_per_episode`` windows at seeded uniform anchors of every
+successful nominal episode, the WAM encodes the observation, self-generates the previous package
+(as :meth:`HapticWAM.sample` does at a first replan), runs ACC and one DiT pass at tau = 1; the
+state vector, ACC's gate and event distribution and the per-frame pooled hidden states are kept
+with the expert's chunk (cached in ``out_dir/state/features_{split}.npz``, so an interrupted run
+resumes there).  *Fit*: principal axes and floored normalisers, then an MLP by L1 on standardised
+targets (the BC rungs' recipe).  ``out_dir`` gets a checkpoint of the same kind as the WAM (its
+weights plus the readout's) that :func:`hapticwam.models.wam.load_wam`, ``evaluate`` and the ladder
+use as is.  A finished run with the same settings, WAM and data is reused; another one refused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from hapticwam.configs import WindowConfig
+from hapticwam.data.episode import load_episode
+from hapticwam.data.manifest import read_manifest
+from hapticwam.data.windows import collate, make_window
+from hapticwam.fileio import write_json
+from hapticwam.models import layout as L
+from hapticwam.models.acc import package_summary
+from hapticwam.models.contact_codec import SUMMARY_DIM, encode_action_rows
+from hapticwam.models.readout import ActionReadout, ReadoutConfig
+from hapticwam.models.wam import N_GEN, HapticWAM, _to_tensors, wam_from_checkpoint
+from hapticwam.train.bc import data_fingerprint
+from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
+
+KEYS = ("state", "task", "gate", "p_evt", "pooled", "target")
+
+
+@dataclass(frozen=True)
+class ReadoutTrainConfig:
+    steps: int = 4000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    feature_noise: float = 0.05          # Gaussian noise on the standardised inputs
+    windows_per_episode: int = 40
+    batch_windows: int = 20              # windows per forward pass while extracting
+    seed: int = 0
+    max_episodes: int | None = None      # cap per split (tests)
+
+    def __post_init__(self):
+        if min(self.steps, self.batch_size, self.windows_per_episode, self.batch_windows) < 1 or not self.lr > 0:
+            raise ValueError(f"ReadoutTrainConfig: steps, batch sizes, windows_per_episode >= 1 and lr > 0 "
+                             f"required, got {self}")
+
+
+READOUT_STEPS = {"ci": 40, "quick": 4000, "standard": 4000, "paper": 4000}
+
+
+def readout_train_config(profile: str, **overrides) -> ReadoutTrainConfig:
+    if profile not in READOUT_STEPS:
+        raise ValueError(f"unknown profile {profile!r}; expected one of {sorted(READOUT_STEPS)}")
+    extra = {"windows_per_episode": 4, "max_episodes": 4} if profile == "ci" else {}
+    return ReadoutTrainConfig(**{"steps": READOUT_STEPS[profile], **extra, **overrides})
+
+
+def _episodes(data_dir, split: str, limit: int | None) -> list[dict]:
+    ents = [e for e in read_manifest(data_dir)["episodes"] if e.get("split") == split
+            and e["kind"] == "nominal" and e.get("outcome", {}).get("success", False)]
+    return ents[:limit] if limit else ents
+
+
+@torch.no_grad()
+def window_features(model: HapticWAM, batch: dict, generator: torch.Generator) -> dict[str, np.ndarray]:
+    """The readout's inputs on a collated window batch (module docstring) and the expert's
+    chunk in the ``"target"`` representation."""
+    b = _to_tensors(batch, model.device)
+    obs = model.encode_observation(b)
+    B = obs.frames.shape[0]
+    shape = (B, N_GEN, L.LATENT_C, L.LATENT_H, L.LATENT_W)
+    zeros = torch.zeros(B, SUMMARY_DIM, device=model.device)
+    quick, _ = model.integrate(obs, model.run_acc(obs, zeros), torch.randn(shape, generator=generator),
+                               max(1, model.cfg.flow_steps // 2))
+    acc = model.run_acc(obs, package_summary(quick[:, model.sl_contact], model.codec))
+    _, hidden = model.denoise(obs, torch.randn(shape, generator=generator), torch.ones(B), acc, full_hidden=True)
+    target = encode_action_rows(b["actions"].float(), b["prev_chunk"].float(), "target")
+    return {"state": obs.state.numpy(), "task": b["task_id"].reshape(B).numpy(),
+            "gate": acc.gate.reshape(B).numpy(), "p_evt": acc.p_evt.reshape(B, -1).numpy(),
+            "pooled": hidden.mean(2).flatten(1).numpy(), "target": target.numpy()}
+
+
+def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainConfig,
+                     progress: bool = True) -> dict[str, np.ndarray]:
+    """Features of every successful nominal ``split`` episode (module docstring)."""
+    wcfg = WindowConfig()
+    root = Path(data_dir).resolve()
+    ents = _episodes(data_dir, split, cfg.max_episodes)
+    if not ents:
+        raise ValueError(f"{root / 'manifest.json'}: no successful nominal {split!r} episodes to read out")
+    parts = {k: [] for k in KEYS}
+    model.eval()
+    split_seed = {"train": 0, "val": 1}.get(split, 2)
+    for i, e in enumerate(tqdm(ents, desc=f"readout features ({split})", disable=not progress)):
+        ep = load_episode(root / e["file"])
+        rng = np.random.default_rng([cfg.seed, split_seed, i])
+        t_end = float(ep.arrays["action/t"][-1])
+        anchors = np.sort(rng.uniform(0.0, max(t_end - 0.2, 0.0), size=cfg.windows_per_episode))
+        g = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
+        for s in range(0, len(anchors), cfg.batch_windows):
+            b = collate([make_window(ep, float(a), wcfg) for a in anchors[s:s + cfg.batch_windows]])
+            b["rgb"] = b["rgb"][:, 0]
+            for k, v in window_features(model, b, g).items():
+                parts[k].append(v)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def _cached(path: Path, run_key: str, make) -> dict[str, np.ndarray]:
+    if path.is_file():
+        with np.load(path) as z:
+            if str(z["run_key"]) == run_key:
+                return {k: z[k] for k in KEYS}
+    d = make()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, run_key=np.asarray(run_key), **d)
+    tmp.replace(path)
+    return d
+
+
+def _tensors(d: dict) -> tuple[torch.Tensor, ...]:
+    return tuple(torch.as_tensor(d[k]) for k in ("state", "task", "pooled", "gate", "p_evt"))
+
+
+def chunk_errors(pred: np.ndarray, target: np.ndarray) -> dict:
+    """Mean over windows of the RMS over rows of the cumulative position error (mm) and of the
+    aperture error (mm), both in the ``"target"`` representation ``(N, 16, 7)``."""
+    pos = np.sqrt(((pred[..., :3] - target[..., :3]) ** 2).sum(-1).mean(-1)) * 1e3
+    grip = np.sqrt(((pred[..., 6] - target[..., 6]) ** 2).mean(-1)) * 1e3
+    return {"pos_mm": float(pos.mean()), "aperture_mm": float(grip.mean())}
+
+
+def fit_readout(tr: dict, cfg: ReadoutConfig, tcfg: ReadoutTrainConfig, progress: bool = True,
+                desc: str = "train readout") -> tuple[ActionReadout, list[float]]:
+    """Fit an :class:`ActionReadout` on extracted training features; returns it and the losses."""
+    torch.manual_seed(tcfg.seed)
+    rng = np.random.default_rng(tcfg.seed)
+    state, task, pooled, gate, p_evt = _tensors(tr)
+    ro = ActionReadout(cfg, state.shape[1], pooled.shape[1])
+    ro.fit_normalisation(pooled, lambda: ro.raw_features(state, task, pooled, gate, p_evt),
+                         torch.as_tensor(tr["target"]))
+    with torch.no_grad():
+        Z = ro.standardised(ro.raw_features(state, task, pooled, gate, p_evt))
+        Y = (torch.as_tensor(tr["target"]).reshape(len(Z), -1) - ro.target_mean) / ro.target_std
+    opt = torch.optim.AdamW(ro.net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, tcfg.steps) / tcfg.steps)))
+    losses = []
+    bar = tqdm(range(tcfg.steps), desc=desc, disable=not progress)
+    ro.train()
+    for step in bar:
+        idx = torch.as_tensor(rng.integers(0, len(Z), tcfg.batch_size))
+        z = Z[idx] + tcfg.feature_noise * torch.as_tensor(rng.standard_normal((len(idx), Z.shape[1])),
+                                                          dtype=torch.float32)
+        loss = (ro.predict_standardised(z) - Y[idx]).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+    ro.eval()
+    return ro, losses
+
+
+@torch.no_grad()
+def predict(ro: ActionReadout, d: dict) -> np.ndarray:
+    return ro(*_tensors(d)).numpy()
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None = None,
+                  cfg: ReadoutConfig | None = None, progress: bool = True) -> dict:
+    """Fit the readout of the WAM checkpoint ``model_dir`` on ``data_dir``; write the WAM with
+    it to ``out_dir``; return the report (also ``out_dir/report.json``)."""
+    tcfg, cfg = tcfg or ReadoutTrainConfig(), cfg or ReadoutConfig()
+    model_dir, out_dir = Path(model_dir), Path(out_dir)
+    doc = read_checkpoint_config(model_dir, ("teacher", "student"))
+    if doc["config"].get("readout"):
+        raise CheckpointError(f"{model_dir}: already has an action readout; give the WAM it was fitted on")
+    kind = doc["kind"]
+    run = {"readout_train": dataclasses.asdict(tcfg), "readout_model": dataclasses.asdict(cfg),
+           "source": {"dir": str(model_dir), "weights_sha256": _sha(model_dir / "weights.safetensors")},
+           "data": str(data_dir), "data_fingerprint": data_fingerprint(data_dir)}
+    if (out_dir / "config.json").is_file():
+        have = read_checkpoint_config(out_dir, kind)["config"].get("readout_run")
+        if have == json.loads(json.dumps(run)) and (out_dir / "report.json").is_file():
+            return json.loads((out_dir / "report.json").read_text())
+        raise CheckpointError(f"{out_dir}: holds another readout run (other settings, WAM or dataset); "
+                              f"use another --out or delete it")
+    t0 = time.perf_counter()
+    state, config, normalizers, _ = load_checkpoint(model_dir, kind)
+    model = wam_from_checkpoint(state, config, normalizers).eval()
+    key = hashlib.sha256(json.dumps({k: run[k] for k in ("source", "data_fingerprint")} |
+                                    {"t": {k: v for k, v in run["readout_train"].items()
+                                           if k in ("windows_per_episode", "seed", "max_episodes")}},
+                                    sort_keys=True).encode()).hexdigest()[:16]
+    tr = _cached(out_dir / "state" / "features_train.npz", key,
+                 lambda: extract_features(model, data_dir, "train", tcfg, progress))
+    try:
+        va = _cached(out_dir / "state" / "features_val.npz", key,
+                     lambda: extract_features(model, data_dir, "val", tcfg, progress))
+    except ValueError:
+        va = None
+    t_feat = time.perf_counter() - t0
+    ro, losses = fit_readout(tr, cfg, tcfg, progress)
+    w = max(1, min(50, tcfg.steps // 4))
+    report = {"kind": kind, "source": str(model_dir), "steps": tcfg.steps, "train_windows": int(len(tr["state"])),
+              "train_loss_first": float(np.mean(losses[:w])), "train_loss_last": float(np.mean(losses[-w:])),
+              "feature_seconds": round(t_feat, 1), "seconds": round(time.perf_counter() - t0, 1)}
+    if va is not None:
+        report["val_windows"] = int(len(va["state"]))
+        report["val_readout"] = chunk_errors(predict(ro, va), va["target"])
+        report["val_no_move"] = chunk_errors(np.zeros_like(va["target"]), va["target"])
+    model.attach_readout(ro)
+    config = dict(config)
+    config.update(model.checkpoint_config())
+    config["readout_run"] = run
+    save_checkpoint(out_dir, model, kind, config, normalizers, extra={"readout_report": report})
+    for name in ("metrics.jsonl",):
+        if (model_dir / name).is_file():
+            (out_dir / name).write_bytes((model_dir / name).read_bytes())
+    write_json(out_dir / "report.json", report, indent=1)
+    return report

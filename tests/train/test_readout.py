@@ -1,0 +1,159 @@
+"""The action readout of a frozen WAM: features, fit, checkpoint, reuse / refusal, determinism,
+and HapticWAM.sample reading its actions from the readout."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hapticwam.configs import ModelConfig
+from hapticwam.data.manifest import read_manifest
+from hapticwam.data.synthetic import write_synthetic_dataset
+from hapticwam.models.contact_codec import decode_action_rows
+from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
+from hapticwam.models.readout import ActionReadout, ReadoutConfig
+from hapticwam.models.vae import CausalVideoVAE, VAEConfig
+from hapticwam.models.wam import HapticWAM, load_wam
+from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hapticwam.train.readout import ReadoutTrainConfig, chunk_errors, extract_features, train_readout
+
+GRID = (12, 9)
+CFG = ModelConfig(text_dim=32, hht_width=16, acc_hidden=16, lora_rank=4, lora_alpha=4.0)
+TCFG = ReadoutTrainConfig(steps=30, windows_per_episode=3, batch_size=16)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("ro") / "data", tactile_grid=GRID)
+
+
+@pytest.fixture(scope="module")
+def wam_dir(tmp_path_factory):
+    torch.manual_seed(0)
+    dit = DiT(DiTConfig(width=32, depth=2, heads=2, text_dim=32))
+    perturb_zero_init(dit, torch.Generator().manual_seed(1), std=0.05)
+    m = HapticWAM(CFG, student=False, vae=CausalVideoVAE(VAEConfig(base_channels=8)), dit=dit)
+    out = tmp_path_factory.mktemp("ro") / "teacher"
+    save_checkpoint(out, m, "teacher", m.checkpoint_config(), m.normalizers())
+    return out
+
+
+@pytest.fixture(scope="module")
+def fitted(dataset, wam_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ro") / "teacher_ro"
+    return out, train_readout(wam_dir, dataset, out, TCFG, ReadoutConfig(hidden_pcs=4, width=32, layers=2),
+                              progress=False)
+
+
+def test_features_cover_every_successful_nominal_window(dataset, wam_dir):
+    model = load_wam(wam_dir)
+    f = extract_features(model, dataset, "train", TCFG, progress=False)
+    n_eps = sum(1 for e in read_manifest(dataset)["episodes"] if e["split"] == "train" and e["kind"] == "nominal"
+                and e["outcome"]["success"])
+    n = n_eps * TCFG.windows_per_episode
+    assert f["state"].shape[0] == f["target"].shape[0] == n and f["target"].shape[1:] == (16, 7)
+    assert f["pooled"].shape == (n, model.layout.n_frames * 32) and np.isfinite(f["pooled"]).all()
+    again = extract_features(load_wam(wam_dir), dataset, "train", TCFG, progress=False)
+    assert all(np.array_equal(f[k], again[k]) for k in f)          # same seed, same features
+
+
+def test_train_readout_writes_a_loadable_wam_and_reuses_or_refuses(fitted, dataset, wam_dir, tmp_path):
+    out, report = fitted
+    assert report["kind"] == "teacher" and report["train_windows"] > 0 and report["steps"] == TCFG.steps
+    assert report["train_loss_last"] < report["train_loss_first"]
+    assert set(report["val_readout"]) == {"pos_mm", "aperture_mm"}
+    m = load_wam(out, expected_kind="teacher")
+    assert isinstance(m.readout, ActionReadout) and m.readout.cfg.hidden_pcs == 4
+    # the WAM's own weights are the source's
+    src, _, _, _ = load_checkpoint(wam_dir)
+    got = m.state_dict()
+    assert all(torch.equal(src[k], got[k]) for k in src)
+    assert train_readout(wam_dir, dataset, out, TCFG, ReadoutConfig(hidden_pcs=4, width=32, layers=2),
+                         progress=False) == report                 # a finished run is reused
+    before = (out / "weights.safetensors").read_bytes()
+    with pytest.raises(CheckpointError, match="another readout run"):
+        train_readout(wam_dir, dataset, out, TCFG, ReadoutConfig(hidden_pcs=2, width=32, layers=2), progress=False)
+    assert (out / "weights.safetensors").read_bytes() == before     # nothing on disk lost
+    with pytest.raises(CheckpointError, match="already has an action readout"):
+        train_readout(out, dataset, tmp_path / "x", TCFG, progress=False)
+
+
+def test_same_seed_same_readout(fitted, dataset, wam_dir, tmp_path):
+    out, report = fitted
+    again = train_readout(wam_dir, dataset, tmp_path / "again", TCFG, ReadoutConfig(hidden_pcs=4, width=32, layers=2),
+                          progress=False)
+    a, b = load_wam(out).readout.state_dict(), load_wam(tmp_path / "again").readout.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert again["val_readout"] == report["val_readout"]
+
+
+def _obs_batch(dataset):
+    from hapticwam.data.episode import load_episode
+    from hapticwam.data.manifest import episode_paths
+    from hapticwam.data.windows import collate, make_window
+    from hapticwam.configs import WindowConfig
+    ep = load_episode(episode_paths(dataset, split="train")[0])
+    b = collate([make_window(ep, 0.5, WindowConfig()), make_window(ep, 1.5, WindowConfig())])
+    b["rgb"] = b["rgb"][:, 0]
+    return b
+
+
+def test_sample_reads_actions_from_the_readout(fitted, dataset):
+    out, _ = fitted
+    m = load_wam(out)
+    b = _obs_batch(dataset)
+    ro = m.readout
+    with torch.no_grad():                         # a readout that always answers one chunk
+        ro.net[-1].weight.zero_()
+        ro.net[-1].bias.zero_()
+        ro.target_mean.copy_(torch.linspace(-0.01, 0.01, 112))
+    s = m.sample(b, n_candidates=3, n_steps=2, generator=torch.Generator().manual_seed(0))
+    prev = torch.as_tensor(b["prev_chunk"]).float()
+    want = decode_action_rows(ro.target_mean.reshape(1, 16, 7).expand(2, 16, 7), prev, "target")
+    assert s.actions.shape == (2, 3, 16, 7)
+    assert torch.allclose(s.actions, want[:, None].expand(2, 3, 16, 7), atol=1e-6)
+    m.attach_readout(None)                        # the flow's own actions again
+    own = m.sample(b, n_candidates=3, n_steps=2, generator=torch.Generator().manual_seed(0))
+    assert not torch.allclose(own.actions, s.actions)
+
+
+def test_the_readout_sees_the_imagined_contact(fitted, dataset):
+    m = load_wam(fitted[0])
+    b = _obs_batch(dataset)
+    intact = m.sample(b, n_candidates=2, n_steps=2, generator=torch.Generator().manual_seed(0))
+    zero = m.sample(b, n_candidates=2, n_steps=2, zero_contact=True, generator=torch.Generator().manual_seed(0))
+    assert not torch.allclose(intact.actions, zero.actions)
+
+
+def test_readout_shape_errors_and_config_round_trip():
+    ro = ActionReadout(ReadoutConfig(hidden_pcs=2, width=8, layers=1), state_dim=5, hidden_dim=12)
+    again = ActionReadout.from_config(json.loads(json.dumps(ro.config_dict())))
+    assert again.cfg == ro.cfg and again.in_dim == ro.in_dim
+    with pytest.raises(ValueError, match=r"expected state \(B, 5\)"):
+        ro(torch.zeros(2, 4), torch.zeros(2), torch.zeros(2, 3, 4), torch.zeros(2), torch.zeros(2, 5))
+    with pytest.raises(ValueError, match="hidden_pcs"):
+        ReadoutConfig(hidden_pcs=-1)
+
+
+def test_fit_normalisation_floors_constant_targets():
+    ro = ActionReadout(ReadoutConfig(hidden_pcs=2, width=8, layers=1), state_dim=3, hidden_dim=6)
+    g = torch.Generator().manual_seed(0)
+    n = 50
+    state, pooled = torch.randn(n, 3, generator=g), torch.randn(n, 6, generator=g)
+    task, gate, p_evt = torch.zeros(n, dtype=torch.long), torch.rand(n, generator=g), torch.rand(n, 5, generator=g)
+    target = torch.zeros(n, 16, 7)                # a still expert: every column constant
+    ro.fit_normalisation(pooled, lambda: ro.raw_features(state, task, pooled, gate, p_evt), target)
+    std = ro.target_std.reshape(16, 7)
+    assert torch.allclose(std[:, :3], torch.full((16, 3), 1e-3)) and torch.allclose(std[:, 3:6], torch.full((16, 3), 1e-2))
+    assert (ro.feat_std >= 1e-2).all()            # the constant task one-hot columns are floored too
+    # principal axes are orthonormal
+    assert torch.allclose(ro.pc_axes.T @ ro.pc_axes, torch.eye(2), atol=1e-5)
+
+
+def test_chunk_errors_by_hand():
+    t = np.zeros((1, 16, 7))
+    p = t.copy()
+    p[..., 0] = 0.003                             # 3 mm off in x on every row
+    p[..., 6] = 0.001
+    e = chunk_errors(p, t)
+    assert e["pos_mm"] == pytest.approx(3.0) and e["aperture_mm"] == pytest.approx(1.0)
