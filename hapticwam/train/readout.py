@@ -34,12 +34,13 @@ from hapticwam.data.windows import collate, make_window
 from hapticwam.fileio import write_json
 from hapticwam.models import layout as L
 from hapticwam.models.acc import package_summary
-from hapticwam.models.contact_codec import SUMMARY_DIM, encode_action_rows
+from hapticwam.models.contact_codec import SUMMARY_DIM, decode_action_rows, encode_action_rows
 from hapticwam.models.readout import ActionReadout, ReadoutConfig
 from hapticwam.models.wam import N_GEN, HapticWAM, _to_tensors, wam_from_checkpoint
 from hapticwam.train.bc import data_fingerprint
 from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
 
+REPORT = "readout.json"      # the readout's report; report.json stays the WAM's
 KEYS = ("state", "task", "gate", "p_evt", "pooled", "target")
 
 
@@ -89,11 +90,16 @@ def window_features(model: HapticWAM, batch: dict, generator: torch.Generator) -
     quick, _ = model.integrate(obs, model.run_acc(obs, zeros), torch.randn(shape, generator=generator),
                                max(1, model.cfg.flow_steps // 2))
     acc = model.run_acc(obs, package_summary(quick[:, model.sl_contact], model.codec))
-    _, hidden = model.denoise(obs, torch.randn(shape, generator=generator), torch.ones(B), acc, full_hidden=True)
-    target = encode_action_rows(b["actions"].float(), b["prev_chunk"].float(), "target")
+    x1 = torch.randn(shape, generator=generator)
+    v, hidden = model.denoise(obs, x1, torch.ones(B), acc, full_hidden=True)
+    prev = b["prev_chunk"].float()
+    target = encode_action_rows(b["actions"].float(), prev, "target")
+    # the WAM's own chunk from the same pass (its x0 estimate at tau = 1), for comparison
+    own = decode_action_rows(model.codec.unpack_actions((x1 - v)[:, model.sl_action]), prev, model.action_repr)
     return {"state": obs.state.numpy(), "task": b["task_id"].reshape(B).numpy(),
             "gate": acc.gate.reshape(B).numpy(), "p_evt": acc.p_evt.reshape(B, -1).numpy(),
-            "pooled": hidden.mean(2).flatten(1).numpy(), "target": target.numpy()}
+            "pooled": hidden.mean(2).flatten(1).numpy(), "target": target.numpy(),
+            "wam_x0": encode_action_rows(own, prev, "target").numpy()}
 
 
 def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainConfig,
@@ -104,7 +110,7 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
     ents = _episodes(data_dir, split, cfg.max_episodes)
     if not ents:
         raise ValueError(f"{root / 'manifest.json'}: no successful nominal {split!r} episodes to read out")
-    parts = {k: [] for k in KEYS}
+    parts = {k: [] for k in KEYS + ("wam_x0",)}
     model.eval()
     split_seed = {"train": 0, "val": 1}.get(split, 2)
     for i, e in enumerate(tqdm(ents, desc=f"readout features ({split})", disable=not progress)):
@@ -125,7 +131,7 @@ def _cached(path: Path, run_key: str, make) -> dict[str, np.ndarray]:
     if path.is_file():
         with np.load(path) as z:
             if str(z["run_key"]) == run_key:
-                return {k: z[k] for k in KEYS}
+                return {k: z[k] for k in KEYS + ("wam_x0",) if k in z.files}
     d = make()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
@@ -192,7 +198,8 @@ def _sha(path: Path) -> str:
 def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None = None,
                   cfg: ReadoutConfig | None = None, progress: bool = True) -> dict:
     """Fit the readout of the WAM checkpoint ``model_dir`` on ``data_dir``; write the WAM with
-    it to ``out_dir``; return the report (also ``out_dir/report.json``)."""
+    it to ``out_dir``; return the report (also ``out_dir/readout.json``; ``report.json`` and
+    ``metrics.jsonl`` are the WAM's, copied)."""
     tcfg, cfg = tcfg or ReadoutTrainConfig(), cfg or ReadoutConfig()
     model_dir, out_dir = Path(model_dir), Path(out_dir)
     doc = read_checkpoint_config(model_dir, ("teacher", "student"))
@@ -204,8 +211,8 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
            "data": str(data_dir), "data_fingerprint": data_fingerprint(data_dir)}
     if (out_dir / "config.json").is_file():
         have = read_checkpoint_config(out_dir, kind)["config"].get("readout_run")
-        if have == json.loads(json.dumps(run)) and (out_dir / "report.json").is_file():
-            return json.loads((out_dir / "report.json").read_text())
+        if have == json.loads(json.dumps(run)) and (out_dir / REPORT).is_file():
+            return json.loads((out_dir / REPORT).read_text())
         raise CheckpointError(f"{out_dir}: holds another readout run (other settings, WAM or dataset); "
                               f"use another --out or delete it")
     t0 = time.perf_counter()
@@ -232,13 +239,15 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
         report["val_windows"] = int(len(va["state"]))
         report["val_readout"] = chunk_errors(predict(ro, va), va["target"])
         report["val_no_move"] = chunk_errors(np.zeros_like(va["target"]), va["target"])
+        if "wam_x0" in va:
+            report["val_wam_x0"] = chunk_errors(va["wam_x0"], va["target"])
     model.attach_readout(ro)
     config = dict(config)
     config.update(model.checkpoint_config())
     config["readout_run"] = run
     save_checkpoint(out_dir, model, kind, config, normalizers, extra={"readout_report": report})
-    for name in ("metrics.jsonl",):
+    for name in ("report.json", "metrics.jsonl"):          # the WAM's own training record
         if (model_dir / name).is_file():
             (out_dir / name).write_bytes((model_dir / name).read_bytes())
-    write_json(out_dir / "report.json", report, indent=1)
+    write_json(out_dir / REPORT, report, indent=1)
     return report

@@ -61,7 +61,7 @@ def test_train_readout_writes_a_loadable_wam_and_reuses_or_refuses(fitted, datas
     out, report = fitted
     assert report["kind"] == "teacher" and report["train_windows"] > 0 and report["steps"] == TCFG.steps
     assert report["train_loss_last"] < report["train_loss_first"]
-    assert set(report["val_readout"]) == {"pos_mm", "aperture_mm"}
+    assert set(report["val_readout"]) == set(report["val_wam_x0"]) == {"pos_mm", "aperture_mm"}
     m = load_wam(out, expected_kind="teacher")
     assert isinstance(m.readout, ActionReadout) and m.readout.cfg.hidden_pcs == 4
     # the WAM's own weights are the source's

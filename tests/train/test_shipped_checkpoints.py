@@ -1,6 +1,7 @@
 """The shipped teacher and student (data_samples/checkpoints, standard profile) load and their
 reports say what the README and data_samples/README.md claim: both beat the majority-class
-event baseline and the repeat-last-action baseline on their dataset's validation windows."""
+event baseline and the repeat-last-action baseline on their dataset's validation windows, and
+each carries an action readout that reads the expert's chunks far closer than not moving."""
 from __future__ import annotations
 
 import json
@@ -25,9 +26,13 @@ def test_shipped_checkpoint_loads_and_beats_both_baselines(kind):
     model = load_wam(CKPTS / kind, expected_kind=kind)
     assert model.student == (kind == "student")
     assert model.action_repr == "target" and not model.action_residual
-    # the report was written for these weights: same parameter counts
+    # the report was written for these weights: same parameter counts (the readout, fitted after, apart)
     trainable, total = model.report_params()
-    assert (trainable, total) == (report["params"]["trainable"], report["params"]["total"])
+    n_readout = sum(p.numel() for p in model.readout.parameters())
+    assert (trainable, total - n_readout) == (report["params"]["trainable"], report["params"]["total"])
+    # the action readout (models.readout) beats not moving on its validation windows
+    ro = json.loads((CKPTS / kind / "readout.json").read_text())
+    assert ro["kind"] == kind and ro["val_readout"]["pos_mm"] < 0.2 * ro["val_no_move"]["pos_mm"]
 
 
 def test_shipped_locator_follows_the_object():
