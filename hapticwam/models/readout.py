@@ -115,7 +115,11 @@ class ActionReadout(nn.Module):
         """Standardised inputs -> standardised targets ``(B, 112)`` (the training loss's space)."""
         return self.net(z)
 
+    def rows(self, z: torch.Tensor) -> torch.Tensor:
+        """Standardised inputs ``(B, in_dim)`` -> ``(B, 16, 7)`` chunk in the ``"target"``
+        representation (physical units)."""
+        return (self.net(z) * self.target_std + self.target_mean).reshape(-1, CHUNK, schema.ACTION_DIM)
+
     def forward(self, state, task_id, pooled, gate, p_evt) -> torch.Tensor:
         """-> ``(B, 16, 7)`` chunk in the ``"target"`` representation (physical units)."""
-        y = self.net(self.standardised(self.raw_features(state, task_id, pooled, gate, p_evt)))
-        return (y * self.target_std + self.target_mean).reshape(-1, CHUNK, schema.ACTION_DIM)
+        return self.rows(self.standardised(self.raw_features(state, task_id, pooled, gate, p_evt)))

@@ -192,6 +192,7 @@ class SampleOutput:
     gate: torch.Tensor             # (B,) ACC gate g
     p_evt: torch.Tensor            # (B, 5) ACC event distribution
     prev_package: torch.Tensor     # (B, 3, 16, 8, 8) the previous-package input ACC used
+    readout_inputs: torch.Tensor | None = None   # (B, K, D) the action readout's standardised inputs
 
 
 # --- the model --------------------------------------------------------------------------------
@@ -604,16 +605,19 @@ class HapticWAM(nn.Module):
         split = lambda t: t.unflatten(0, (B, K))                               # noqa: E731
         package = {k: split(v) for k, v in self.codec.unpack(contact).items()}
         prev_rows = obs.prev_chunk.float().repeat_interleave(K, 0)             # (BK, 16, 7)
+        readout_inputs = None
         if self.readout is None:
             actions = decode_action_rows(self.codec.unpack_actions(x[:, self.sl_action]), prev_rows, self.action_repr)
         else:                                  # the action readout (models.readout) on each candidate
-            rows = self.readout(obs_k.state, b["task_id"].reshape(B).repeat_interleave(K), pooled,
-                                acc_k.gate, acc_k.p_evt)
-            actions = decode_action_rows(rows, prev_rows, "target")
+            ro = self.readout
+            z = ro.standardised(ro.raw_features(obs_k.state, b["task_id"].reshape(B).repeat_interleave(K), pooled,
+                                                acc_k.gate, acc_k.p_evt))
+            actions = decode_action_rows(ro.rows(z), prev_rows, "target")
+            readout_inputs = split(z)
         return SampleOutput(actions=split(actions), package=package,
                             event_probs=split(ev_logits.softmax(-1)), log_sigma=split(log_sigma),
                             contact_frames=split(contact), video=split(x[:, self.sl_video]),
-                            gate=acc_out.gate, p_evt=acc_out.p_evt, prev_package=prev)
+                            gate=acc_out.gate, p_evt=acc_out.p_evt, prev_package=prev, readout_inputs=readout_inputs)
 
 
 def _acc_rows(out: ACCOutput, rows: torch.Tensor) -> ACCOutput:

@@ -265,18 +265,21 @@ class HapticWAMPolicy(PolicyBase):
         rec.wall_ms = 1e3 * (time.perf_counter() - t0)
         self.records.append(rec)
         self.replan_ms.append(rec.wall_ms)
-        self._monitor(obs)
+        self._monitor(obs, out.readout_inputs)
         return chunk.copy()
 
     # --- helpers -----------------------------------------------------------------------------
-    def _monitor(self, obs: Mapping) -> None:
-        """Model inputs in the units the tokenizer standardises them to (HHTNorm)."""
+    def _monitor(self, obs: Mapping, readout_inputs=None) -> None:
+        """Model inputs in the units the tokenizer standardises them to (HHTNorm); with an
+        action readout, also its standardised inputs (every candidate's)."""
         n = self.model.hht_norm
         z = {"robot_state": (np.asarray(obs["robot_state"], np.float64) - n.robot_offset) / n.robot_scale,
              "prev_chunk": (np.asarray(obs["prev_chunk"], np.float64) - n.action_offset) / n.action_scale,
              "wrench_hist": np.asarray(obs["wrench_hist"], np.float64) / n.wrench_scale}
         if not self.model.student and "contact_state" in obs:
             z["contact_state"] = np.nan_to_num(np.asarray(obs["contact_state"], np.float64)) / n.state_scale
+        if readout_inputs is not None:
+            z["readout_inputs"] = readout_inputs.float().cpu().numpy()
         self.monitor.check(z)
 
     def _prev_chunk(self, obs: Mapping) -> np.ndarray:

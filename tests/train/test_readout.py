@@ -157,3 +157,21 @@ def test_chunk_errors_by_hand():
     p[..., 6] = 0.001
     e = chunk_errors(p, t)
     assert e["pos_mm"] == pytest.approx(3.0) and e["aperture_mm"] == pytest.approx(1.0)
+
+
+def test_the_policy_monitors_the_readout_inputs(fitted, dataset):
+    from hapticwam.policy.config import PolicyConfig
+    from hapticwam.policy.replan import HapticWAMPolicy
+    b = _obs_batch(dataset)
+    obs = {"rgb": b["rgb"][0], "robot_state": b["robot_state"][0], "wrench_hist": b["wrench_hist"][0],
+           "prev_action": b["prev_chunk"][0][-1].copy(), "t": 0.5, "task": "waffles",
+           **{k: b[k][0] for k in ("gel", "fields", "fields_prev", "contact_state")}}
+    m = load_wam(fitted[0])
+    policy = HapticWAMPolicy(m, PolicyConfig(flow_steps=2, n_candidates=2))
+    policy.reset(0)
+    row = policy.select_action(obs)
+    assert row.shape == (7,) and np.isfinite(row).all()
+    summary = policy.monitor.summary()
+    assert summary["replans_checked"] == 1 and "readout_inputs" in summary["max_sigma"]
+    s = m.sample(b, n_candidates=2, n_steps=2, generator=torch.Generator().manual_seed(0))
+    assert s.readout_inputs.shape == (2, 2, m.readout.in_dim)
