@@ -29,7 +29,6 @@ from tqdm.auto import tqdm
 
 from hapticwam.configs import WindowConfig
 from hapticwam.data.episode import load_episode
-from hapticwam.data.manifest import read_manifest
 from hapticwam.data.windows import collate, make_window
 from hapticwam.fileio import write_json
 from hapticwam.models import layout as L
@@ -37,7 +36,7 @@ from hapticwam.models.acc import package_summary
 from hapticwam.models.contact_codec import SUMMARY_DIM, decode_action_rows, encode_action_rows
 from hapticwam.models.readout import ActionReadout, ReadoutConfig
 from hapticwam.models.wam import N_GEN, HapticWAM, _to_tensors, wam_from_checkpoint
-from hapticwam.train.bc import data_fingerprint
+from hapticwam.train.bc import _episodes, data_fingerprint
 from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
 
 REPORT = "readout.json"      # the readout's report; report.json stays the WAM's
@@ -70,12 +69,6 @@ def readout_train_config(profile: str, **overrides) -> ReadoutTrainConfig:
         raise ValueError(f"unknown profile {profile!r}; expected one of {sorted(READOUT_STEPS)}")
     extra = {"windows_per_episode": 4, "max_episodes": 4} if profile == "ci" else {}
     return ReadoutTrainConfig(**{"steps": READOUT_STEPS[profile], **extra, **overrides})
-
-
-def _episodes(data_dir, split: str, limit: int | None) -> list[dict]:
-    ents = [e for e in read_manifest(data_dir)["episodes"] if e.get("split") == split
-            and e["kind"] == "nominal" and e.get("outcome", {}).get("success", False)]
-    return ents[:limit] if limit else ents
 
 
 @torch.no_grad()
