@@ -275,7 +275,9 @@ class ChunkPolylines:
     """Candidate end-effector paths of one replan: ``(K, T, 3)``; the chosen one highlighted.
 
     Candidates draw as thin grey polylines, the chosen chunk as a thicker green one, and
-    every vetoed gripper closing as a red sphere at the step where the chunk would close.
+    every vetoed gripper closing as a red sphere at the step where the chunk would close.  A
+    candidate within 1 mm of the chosen path at every step is not drawn (it would hide it: with
+    an action readout the candidates' chunks often coincide).
     """
 
     def __init__(self, server: viser.ViserServer, name: str = "/overlays/chunks", *,
@@ -294,6 +296,7 @@ class ChunkPolylines:
             visible=False, lod="off", cast_shadow=False)
         self.veto_radius = veto_radius
         self.veto_points = np.zeros((0, 3))
+        self.same_m = 1e-3
 
     @staticmethod
     def segments(path: np.ndarray) -> np.ndarray:
@@ -309,7 +312,9 @@ class ChunkPolylines:
         if c.ndim != 3 or c.shape[-1] != 3:
             raise ValueError(f"chunks must have shape (K, T, 3), got {c.shape}")
         k, t = c.shape[:2]
-        others = [self.segments(c[i]) for i in range(k) if i != chosen and t > 1]
+        # a candidate within ``same_m`` of the chosen path everywhere would only be drawn over it
+        others = [self.segments(c[i]) for i in range(k) if i != chosen and t > 1
+                  and not (chosen is not None and 0 <= chosen < k and np.abs(c[i] - c[chosen]).max() <= self.same_m)]
         vet = np.zeros(k, bool) if vetoed is None else np.asarray(vetoed, bool).reshape(k)
         steps = np.full(k, t - 1) if close_step is None else np.clip(np.asarray(close_step, int).reshape(k), 0, t - 1)
         self.veto_points = c[np.flatnonzero(vet), steps[vet]]

@@ -4,15 +4,15 @@
 
 The pictures in docs/ (from the repository root; Chromium from ``.ci/install_chromium``)::
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python -m workbench.screenshot docs/viewer_student.png
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python -m workbench.screenshot docs/viewer_student.png data_samples/checkpoints/student 30
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python -m workbench.screenshot docs/viewer_live.png expert
 
 POLICY: "expert" or a checkpoint dir (default: the shipped student, else the expert).  The trial
 (waffles, seed 101, ci profile) runs until both fingers press with > 3 N or MAX_STEPS steps, then
 three more.  MAX_STEPS defaults to 140 for the expert (it presses at ~5 s) and to
 ``REPLAN_MAX_STEPS`` (30) for a replanning policy (by step 30 it has made a few replans with the
-gripper low over the object); ``docs/viewer_student.png`` passes 60, where the shipped standard-profile
-student has reached the waffles.
+gripper low over the object); ``docs/viewer_student.png`` is the shipped student at that default (since
+session 12 it grasps by about 4.5 s, where its candidate paths are too short to see in the close-up).
 
 Camera: the picture is framed as the live view (``hapticwam view``, :data:`workbench.live.CAMERA` at
 Viser's default field of view): the UR3, the object and the bin, with a close-up inset of the pads in

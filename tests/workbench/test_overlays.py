@@ -245,6 +245,10 @@ def test_chunk_polylines(server):
     assert lines.vetoed.visible and lines.chosen.visible
     lines.set(chunks[:1], chosen=0)
     assert not lines.candidates.visible and not lines.vetoed.visible and lines.chosen.visible
+    same = np.concatenate([chunks[:2], chunks[1:2] + 5e-4])         # candidate 2 within 1 mm of the chosen 1
+    lines.set(same, chosen=1)
+    assert lines.candidates.points.shape == (15, 2, 3)                # only candidate 0 drawn beside it
+    np.testing.assert_allclose(lines.candidates.points[:, 0], chunks[0, :-1], atol=1e-6)
 
 
 def test_image_panels(server):
