@@ -118,6 +118,9 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
     if finetune:
         state, cfg, norms, _ = load_checkpoint(finetune_from, expected_kind=KIND)
         model = wam_from_checkpoint(state, cfg, norms)
+        # an action readout was fitted on the old weights' features: the fine-tune leaves it behind
+        # (refit it on the new teacher with hapticwam train-readout)
+        model.attach_readout(None)
         # the checkpoint's model, trained on; a fine-tune may change only the settings that add no
         # weights (FINETUNE_MODEL_FIELDS: the gripper loss weight, the image the locator reads, the
         # training noise on the previous chunk)

@@ -175,3 +175,12 @@ def test_the_policy_monitors_the_readout_inputs(fitted, dataset):
     assert summary["replans_checked"] == 1 and "readout_inputs" in summary["max_sigma"]
     s = m.sample(b, n_candidates=2, n_steps=2, generator=torch.Generator().manual_seed(0))
     assert s.readout_inputs.shape == (2, 2, m.readout.in_dim)
+
+
+def test_a_fine_tune_leaves_the_readout_behind(fitted, dataset, tmp_path):
+    from hapticwam.configs import get_profile
+    from hapticwam.train.checkpoint import read_checkpoint_config
+    from hapticwam.train.teacher import train_teacher
+    train_teacher(dataset, None, tmp_path / "ft", config=get_profile("ci"), finetune_from=fitted[0], progress=False)
+    assert "readout" not in read_checkpoint_config(tmp_path / "ft", "teacher")["config"]
+    assert load_wam(tmp_path / "ft").readout is None     # its features moved: refit with train-readout
