@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from hapticwam.data.manifest import read_manifest
 from hapticwam.data.ticks import tick_samples
 from hapticwam.models.bc import BCConfig, BCNet, BCNorm, chunk_to_target, obs_features
 from hapticwam.train.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
+from hapticwam.train.schedule import head_schedule
 
 KINDS = ("bc_state", "bc_image", "bc_locator")
 
@@ -147,8 +147,7 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         net.set_locator(load_locator(locator_dir))
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, tcfg.steps) / tcfg.steps)))
+    sched = head_schedule(opt, tcfg.steps)
     F = torch.as_tensor(f_tr)
     Y = torch.as_tensor(y_tr)
     img = torch.as_tensor(tr["rgb"]) if with_rgb else None                # (N, H, W, 3) uint8

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from hapticwam.models.locator import LocatorConfig, ObjectLocator
 from hapticwam.train.bc import _augment, data_fingerprint, load_samples
 from hapticwam.train.checkpoint import (CheckpointError, load_checkpoint, read_checkpoint_config,
                                         save_checkpoint)
+from hapticwam.train.schedule import head_schedule
 
 KIND = "locator"
 START_SEED_BASE = 300_000               # start frames' seeds: never a demonstration's or evaluation's
@@ -229,8 +229,7 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
     img = torch.as_tensor(tr["rgb"])                                           # (N, H, W, 3) uint8
     tid = torch.as_tensor(_task_ids(tr["task"]))
     opt = torch.optim.AdamW(loc.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, tcfg.steps) / tcfg.steps)))
+    sched = head_schedule(opt, tcfg.steps)
     losses = []
     bar = tqdm(range(tcfg.steps), desc="train locator", disable=not progress)
     loc.train()

@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from hapticwam.models.readout import ActionReadout, ReadoutConfig
 from hapticwam.models.wam import N_GEN, HapticWAM, _to_tensors, wam_from_checkpoint
 from hapticwam.train.bc import _episodes, data_fingerprint
 from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
+from hapticwam.train.schedule import head_schedule
 
 REPORT = "readout.json"      # the readout's report; report.json stays the WAM's
 KEYS = ("state", "task", "gate", "p_evt", "pooled", "target")
@@ -158,8 +158,7 @@ def fit_readout(tr: dict, cfg: ReadoutConfig, tcfg: ReadoutTrainConfig, progress
         Z = ro.standardised(ro.raw_features(state, task, pooled, gate, p_evt))
         Y = (torch.as_tensor(tr["target"]).reshape(len(Z), -1) - ro.target_mean) / ro.target_std
     opt = torch.optim.AdamW(ro.net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, tcfg.steps) / tcfg.steps)))
+    sched = head_schedule(opt, tcfg.steps)
     losses = []
     bar = tqdm(range(tcfg.steps), desc=desc, disable=not progress)
     ro.train()

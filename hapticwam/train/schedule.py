@@ -46,3 +46,12 @@ def make_scheduler(optimizer: torch.optim.Optimizer, warmup: int, total: int,
                    min_ratio: float = 0.0) -> torch.optim.lr_scheduler.LambdaLR:
     """LambdaLR with :class:`WarmupCosine`; call ``scheduler.step()`` after every ``optimizer.step()``."""
     return torch.optim.lr_scheduler.LambdaLR(optimizer, WarmupCosine(warmup, total, min_ratio))
+
+
+def head_schedule(opt: torch.optim.Optimizer, total: int, warmup: int = 100) -> torch.optim.lr_scheduler.LambdaLR:
+    """The small heads' schedule (BC rungs, object locator, action readout): the factor
+    ``min(1, (k + 1) / warmup) * 0.5 * (1 + cos(pi * min(k, total) / total))`` -- a linear ramp
+    multiplied by a cosine over the whole run (unlike :class:`WarmupCosine`, whose cosine starts
+    after the warm-up)."""
+    return torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: min(1.0, (k + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(k, total) / total)))
