@@ -35,6 +35,13 @@ class HeadlessChromium:
              "--remote-debugging-port=0", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self.ws, self._id, self.events = None, 0, []
+        try:
+            self._connect(profile, window)
+        except BaseException:
+            self.close()                       # no browser is left running when it cannot be driven
+            raise
+
+    def _connect(self, profile: Path, window: tuple[int, int]) -> None:
         port_file = profile / "DevToolsActivePort"
         deadline = time.monotonic() + 30
         while not (port_file.exists() and port_file.read_text().strip()):
@@ -42,12 +49,17 @@ class HeadlessChromium:
                 raise RuntimeError("chromium did not open its DevTools port")
             time.sleep(0.1)
         port = int(port_file.read_text().split()[0])
-        while True:   # the first page target appears shortly after the port
-            pages = [t for t in json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list"))
-                     if t["type"] == "page"]
-            if pages or time.monotonic() > deadline:
-                break
-            time.sleep(0.1)
+        pages = []
+        while not pages:   # the first page target appears shortly after the port
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
+                    pages = [t for t in json.load(r) if t["type"] == "page"]
+            except OSError:                      # the port is written a moment before it listens
+                pages = []
+            if not pages:
+                if time.monotonic() > deadline or self.proc.poll() is not None:
+                    raise RuntimeError("chromium opened its DevTools port but showed no page")
+                time.sleep(0.1)
         self.ws = connect(pages[0]["webSocketDebuggerUrl"], max_size=None, open_timeout=10)
         self.call("Emulation.setDeviceMetricsOverride",
                   width=window[0], height=window[1], deviceScaleFactor=1, mobile=False)

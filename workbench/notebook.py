@@ -39,6 +39,7 @@ from hapticwam.data.schema import CONTACT_STATE
 
 SNAPSHOT_WINDOW = (960, 420)      # px: the snapshot's size (the initial camera is framed for it)
 SNAPSHOT_TIMEOUT_S = 60.0         # the longest a snapshot waits for the browser to draw the scene
+SNAPSHOT_ATTEMPTS = 2             # browsers tried before the PNG becomes a note saying why
 SNAPSHOT_COLORS = 256            # palette PNG (encode_png): ~50 kB per snapshot in a committed notebook
 SNAPSHOTS_ENV = "HAPTICWAM_SNAPSHOTS"   # "0": no browser is started, the note is written instead
 # Viser's "software WebGL rendering" notification would cover the top left of every snapshot
@@ -100,12 +101,31 @@ def snapshot_png(obj: Any, window: tuple[int, int] = SNAPSHOT_WINDOW,
     if not os.path.exists(chromium.CHROMIUM):
         raise SnapshotUnavailable(f"no Chromium at {chromium.CHROMIUM} (.ci/install_chromium installs it)")
     docs = snapshot_documents(_server(obj))
+    reasons = []
+    for _ in range(SNAPSHOT_ATTEMPTS):               # a fresh browser when one fails (a loaded machine)
+        try:
+            images = _draw_documents(docs, window, timeout_s)
+            break
+        except SnapshotUnavailable as e:
+            reasons.append(str(e))
+    else:
+        raise SnapshotUnavailable("; then ".join(reasons))
+    if len(images) == 1:
+        return encode_png(images[0])
+    from workbench.screenshot import with_inset
+    close, wide = images
+    return encode_png(with_inset(wide, close, panel_px=0))
+
+
+def _draw_documents(docs: list[str], window: tuple[int, int], timeout_s: float) -> list[np.ndarray]:
+    """One headless Chromium drawing each document in turn; :class:`SnapshotUnavailable` says why not."""
+    from workbench import browser as chromium
     images = []
     with tempfile.TemporaryDirectory(prefix="hapticwam-snapshot-") as tmp:
         try:
             b = chromium.HeadlessChromium(Path(tmp) / "profile", window)
         except Exception as e:                               # a browser that does not start
-            raise SnapshotUnavailable(f"Chromium did not start ({e})") from e
+            raise SnapshotUnavailable(f"Chromium did not start ({type(e).__name__}: {e})") from e
         try:
             for i, doc in enumerate(docs):
                 page = Path(tmp) / f"scene{i}.html"
@@ -118,11 +138,7 @@ def snapshot_png(obj: Any, window: tuple[int, int] = SNAPSHOT_WINDOW,
             raise SnapshotUnavailable(f"rendering failed ({type(e).__name__}: {e})") from e
         finally:
             b.close()
-    if len(images) == 1:
-        return encode_png(images[0])
-    from workbench.screenshot import with_inset
-    close, wide = images
-    return encode_png(with_inset(wide, close, panel_px=0))
+    return images
 
 
 def snapshot_documents(server) -> list[str]:

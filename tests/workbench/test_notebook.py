@@ -105,6 +105,42 @@ def test_without_a_browser_the_snapshot_is_a_one_line_note(server, monkeypatch, 
     assert f"{SNAPSHOTS_ENV}=0" in show_viewer(server).outputs()[1][0]["text/plain"]
 
 
+def test_a_browser_that_fails_is_replaced_once_before_the_note(server, monkeypatch, tmp_path):
+    monkeypatch.setattr(browser, "CHROMIUM", __file__)                 # "installed"; never started
+    picture = np.full((SNAPSHOT_WINDOW[1], SNAPSHOT_WINDOW[0], 3), 255, np.uint8)
+    picture[::2] = 0                                                   # stripes: std > 10
+    starts = []
+
+    class Flaky:
+        def __init__(self, profile, window):
+            starts.append(window)
+            if len(starts) == 1:
+                raise RuntimeError("chromium did not open its DevTools port")
+
+        def open(self, url):
+            pass
+
+        def screenshot(self):
+            return picture
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(browser, "HeadlessChromium", Flaky)
+    _, (png, meta) = show_viewer(server).outputs()
+    assert len(starts) == 2 and "image/png" in png and meta["image/png"]["width"] == SNAPSHOT_WINDOW[0]
+
+    class Broken(Flaky):
+        def __init__(self, profile, window):
+            starts.append(window)
+            raise RuntimeError(f"start {len(starts)} failed")
+
+    monkeypatch.setattr(browser, "HeadlessChromium", Broken)
+    _, (note, _) = show_viewer(server).outputs()
+    assert len(starts) == 4 and set(note) == {"text/plain"} and "\n" not in note["text/plain"]
+    assert "start 3 failed" in note["text/plain"] and "start 4 failed" in note["text/plain"]
+
+
 def test_the_snapshot_document_leaves_the_live_scene_as_it_was(server):
     server.scene.configure_environment_map()                       # Viser's default, stated (as restored)
     before = server.scene.as_html()
@@ -159,6 +195,7 @@ def test_the_snapshot_is_a_png_of_the_pressing_fingers(monkeypatch):
         (_, _), (png, meta) = v.outputs()
     finally:
         v.shutdown()
+    assert "image/png" in png, png.get("text/plain")          # the note says why there is no PNG
     image = cv2.imdecode(np.frombuffer(base64.b64decode(png["image/png"]), np.uint8), cv2.IMREAD_COLOR)
     assert image.shape == (SNAPSHOT_WINDOW[1], SNAPSHOT_WINDOW[0], 3) and image.std() > 10
     assert meta == {"image/png": {"width": SNAPSHOT_WINDOW[0], "height": SNAPSHOT_WINDOW[1]}}
