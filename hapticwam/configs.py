@@ -270,12 +270,21 @@ def _ci() -> ExperimentConfig:
 QUICK_LR = 2e-3
 
 
+# Since session 13 the quick profile (the main job) trains the recipe that places (README, sessions
+# 6-12): 40 demonstrations per task, pose targets instead of residuals, the start-frame object
+# locator, the state FiLM and start windows -- at the quick profile's update counts -- and the main
+# job fits an action readout on each frozen WAM (hapticwam.train.readout).
+QUICK_MODEL = dict(flow_steps=4, tau_logit_mean=1.0)    # the standard profile's model keeps only these
+
+
 def _quick() -> ExperimentConfig:
     return ExperimentConfig(
         name="quick",
-        collect=CollectConfig(nominal=16, failures=3, seed=0, workers=2),
+        collect=CollectConfig(nominal=40, failures=3, seed=0, workers=2),
+        window=WindowConfig(windows_per_episode=32, anchor_tail_s=0.2, start_windows=10, start_span_s=1.5),
         # 4 Euler steps per replan (the paper gives no count): a quick evaluation is ~120 trials
-        model=ModelConfig(flow_steps=4, tau_logit_mean=1.0),
+        model=ModelConfig(**QUICK_MODEL, action_repr="target", object_locator=True, locator_frame="start",
+                          state_film=True),
         pretrain=PretrainConfig(vae_steps=400, vae_batch=4, backbone_steps=500, backbone_batch=8),
         train=TrainConfig(steps=400, batch_size=8, lr_lora=QUICK_LR, lr_new=QUICK_LR, warmup=40, log_every=10,
                           eval_every=200, ckpt_every=100, eval_batches=6, finetune_steps=100),
@@ -298,7 +307,7 @@ def _standard() -> ExperimentConfig:
         name="standard",
         collect=CollectConfig(nominal=40, failures=3, seed=0, workers=2),
         window=WindowConfig(windows_per_episode=32, anchor_tail_s=0.2),
-        model=dataclasses.replace(q.model, action_repr="target"),
+        model=ModelConfig(**QUICK_MODEL, action_repr="target"),
         pretrain=q.pretrain,
         train=dataclasses.replace(q.train, steps=2000, warmup=100, eval_every=500, ckpt_every=250),
         distill=dataclasses.replace(q.distill, steps=400, warmup=40, eval_every=200, ckpt_every=100),

@@ -79,22 +79,46 @@ def _stage_teacher(out: Path, cfg) -> dict:
                          locator_dir=out / "locator" if cfg.model.object_locator else None)
 
 
+# The deployed WAMs: each frozen WAM with an action readout fitted on the demonstrations
+# (hapticwam.models.readout, beyond the paper: README, session 12), in ``OUT/<wam>_ro``.
+READOUT_SUFFIX = "_ro"
+
+
+def _readout(out: Path, cfg, wam: str) -> dict:
+    from hapticwam.train.readout import readout_train_config, train_readout
+    return train_readout(out / wam, out / "dataset", out / (wam + READOUT_SUFFIX),
+                         readout_train_config(cfg.name))
+
+
+def _stage_teacher_readout(out: Path, cfg) -> dict:
+    return _readout(out, cfg, "teacher")
+
+
+def _stage_student_readout(out: Path, cfg) -> dict:
+    return _readout(out, cfg, "student")
+
+
+def _stage_action_only_readout(out: Path, cfg) -> dict:
+    return _readout(out, cfg, "action_only")
+
+
 ROLLOUT_SEEDS = range(3001, 3003)     # DAgger-style rollouts (not evaluation starts), teacher and student
 
 
-def _rollouts(out: Path, cfg, policy: str) -> dict:
+def _rollouts(out: Path, cfg, policy: str, name: str | None = None) -> dict:
     from hapticwam.data import schema
     from hapticwam.policy.rollout import rollout
     res = {}
     for task in schema.TASKS:
-        r = rollout(out / policy, task, list(ROLLOUT_SEEDS), out / "rollouts" / policy, profile=cfg.name)
+        r = rollout(out / policy, task, list(ROLLOUT_SEEDS), out / "rollouts" / (name or policy), profile=cfg.name)
         res[task] = r.get("success_rate") if isinstance(r, dict) else r
     return {"success_rate": res}
 
 
 def _stage_rollouts(out: Path, cfg) -> dict:
-    """The teacher's rollouts (the paper's teacher rollouts in the student's data)."""
-    return _rollouts(out, cfg, "teacher")
+    """The teacher's rollouts (the paper's teacher rollouts in the student's data), by the deployed
+    teacher (with its readout); written to ``rollouts/teacher``."""
+    return _rollouts(out, cfg, "teacher" + READOUT_SUFFIX, "teacher")
 
 
 def _stage_student_draft(out: Path, cfg) -> dict:
@@ -136,37 +160,39 @@ def _stage_dp(out: Path, cfg) -> dict:
     return train_dp(out / "dataset", out / "dp", profile=cfg.name, resume=True)
 
 
-LADDER_RUNGS = ("replay", "bc_state", "bc_image")
+def ladder_rungs(cfg) -> tuple[str, ...]:
+    """The learning ladder's own rungs: replay, BC on state and, as rung 2, BC on the image -- through
+    the object locator when the profile's WAMs read one (quick), else end to end (ci)."""
+    return ("replay", "bc_state", "bc_locator" if cfg.model.object_locator else "bc_image")
 
 
 def _stage_ladder_rungs(out: Path, cfg) -> dict:
-    """The learning ladder's own rungs (replay, BC on state, BC on image), trained on the dataset."""
+    """The learning ladder's own rungs (:func:`ladder_rungs`), trained on the dataset."""
     from hapticwam.eval.ladder import prepare_rungs
     from hapticwam.train.bc import bc_train_config
-    rungs = LADDER_RUNGS + (("bc_locator",) if cfg.model.object_locator else ())
-    return prepare_rungs(out / "dataset", out / "ladder", bc_train=bc_train_config(cfg.name), rungs=rungs,
+    return prepare_rungs(out / "dataset", out / "ladder", bc_train=bc_train_config(cfg.name), rungs=ladder_rungs(cfg),
                          locator_dir=out / "locator" if cfg.model.object_locator else None)
 
 
-def _eval_models(out: Path) -> dict[str, str]:
-    models = {"teacher": out / "teacher", "student": out / "student", "action_only": out / "action_only",
-              "dp": out / "dp", **{r: out / "ladder" / r for r in LADDER_RUNGS}}
-    if (out / "ladder" / "bc_locator" / "config.json").is_file():
-        models["bc_locator"] = out / "ladder" / "bc_locator"
+def _eval_models(out: Path, cfg) -> dict[str, str]:
+    """What the evaluation compares: the deployed WAMs (with their readouts), Diffusion Policy and
+    the ladder's rungs."""
+    models = {w: out / (w + READOUT_SUFFIX) for w in ("teacher", "student", "action_only")}
+    models.update({"dp": out / "dp", **{r: out / "ladder" / r for r in ladder_rungs(cfg)}})
     return {k: str(v) for k, v in models.items()}
 
 
 def _stage_evaluate(out: Path, cfg) -> dict:
     from hapticwam.eval.protocol import evaluate
     # the profile's worker count (quick: 2): starts side by side, the same trial files as one process
-    return evaluate(_eval_models(out), out / "eval", profile=cfg.name, workers=cfg.collect.workers)
+    return evaluate(_eval_models(out, cfg), out / "eval", profile=cfg.name, workers=cfg.collect.workers)
 
 
 def _stage_ladder(out: Path, cfg) -> dict:
     """The ladder table (``ladder/report.md``) from the evaluation's trials (none are re-run)."""
     from hapticwam.eval.ladder import run_ladder
     from hapticwam.eval.protocol import eval_config
-    models = {k: v for k, v in _eval_models(out).items() if k != "action_only"}
+    models = {k: v for k, v in _eval_models(out, cfg).items() if k != "action_only"}
     res = run_ladder(None, out / "ladder", models=models, seeds=dict(eval_config(cfg.name).seeds),
                      profile=cfg.name, episode_seconds=None, eval_dir=out / "eval")
     return {"report": res["report"], "pooled": {r["model"]: f"{r['placed']}/{r['n']}" for r in res["table"]
@@ -175,7 +201,7 @@ def _stage_ladder(out: Path, cfg) -> dict:
 
 def _stage_ablate(out: Path, cfg) -> dict:
     from hapticwam.eval.ablate import ablate
-    return ablate(out / "student", out / "ablation", data_dir=out / "dataset", profile=cfg.name,
+    return ablate(out / ("student" + READOUT_SUFFIX), out / "ablation", data_dir=out / "dataset", profile=cfg.name,
                   workers=cfg.collect.workers)
 
 
@@ -192,11 +218,14 @@ STAGES = [
     ("pretrain", _stage_pretrain),
     ("locator", _stage_locator),
     ("teacher", _stage_teacher),
+    ("teacher_readout", _stage_teacher_readout),
     ("rollouts", _stage_rollouts),
     ("student_draft", _stage_student_draft),
     ("student_rollouts", _stage_student_rollouts),
     ("student", _stage_student),
+    ("student_readout", _stage_student_readout),
     ("action_only", _stage_action_only),
+    ("action_only_readout", _stage_action_only_readout),
     ("dp", _stage_dp),
     ("ladder_rungs", _stage_ladder_rungs),
     ("evaluate", _stage_evaluate),
@@ -264,7 +293,8 @@ def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[s
     print("\nDone. Outputs:")
     for label, rel in (("rig tour plots", "tour"), ("dataset + outcomes.md", "dataset"),
                        ("backbone report", "backbone/report.json"), ("teacher report", "teacher/report.json"),
-                       ("student report", "student/report.json"), ("DP report", "dp/report.json"),
+                       ("teacher readout", "teacher_ro/readout.json"),
+                       ("student report", "student/report.json"), ("student readout", "student_ro/readout.json"), ("DP report", "dp/report.json"),
                        ("evaluation report", "eval/report.md"), ("evaluation plots", "eval"),
                        ("learning ladder", "ladder/report.md"),
                        ("ablation report", "ablation/report.md"), ("timings and memory", "quickstart.json")):

@@ -48,8 +48,26 @@ def test_ladder_stages_train_profile_sized_rungs_and_evaluate_them_with_the_mode
     qs._stage_ladder_rungs(tmp_path, qs.get_profile("ci"))
     assert seen["steps"] == 50 and seen["rungs"] == ("replay", "bc_state", "bc_image")
     assert seen["data"] == tmp_path / "dataset" and seen["out"] == tmp_path / "ladder"
-    models = qs._eval_models(tmp_path)
+    models = qs._eval_models(tmp_path, qs.get_profile("ci"))
     assert {"teacher", "student", "action_only", "dp", "replay", "bc_state", "bc_image"} == set(models)
+    # the main job's WAMs read the object locator: its rung 2 is BC through the same locator
+    assert qs.ladder_rungs(qs.get_profile("quick")) == ("replay", "bc_state", "bc_locator")
+    assert "bc_locator" in qs._eval_models(tmp_path, qs.get_profile("quick"))
+
+
+def test_the_evaluated_wams_are_the_frozen_ones_with_their_readouts(tmp_path, monkeypatch):
+    import hapticwam.train.readout as tr
+    seen = []
+    monkeypatch.setattr(tr, "train_readout", lambda model, data, out, tcfg: seen.append(
+        (model.name, data.name, out.name, tcfg.windows_per_episode)) or {})
+    names = [n for n, _ in qs.STAGES]
+    for wam in ("teacher", "student", "action_only"):
+        assert names.index(wam) < names.index(wam + "_readout") < names.index("evaluate")
+        dict(qs.STAGES)[wam + "_readout"](tmp_path, qs.get_profile("ci"))
+    assert names.index("teacher_readout") < names.index("rollouts")        # the teacher rolls out with it
+    assert seen == [(w, "dataset", w + "_ro", 4) for w in ("teacher", "student", "action_only")]
+    models = qs._eval_models(tmp_path, qs.get_profile("ci"))
+    assert all(models[w] == str(tmp_path / (w + "_ro")) for w in ("teacher", "student", "action_only"))
     assert [n for n, _ in qs.STAGES].index("ladder_rungs") < [n for n, _ in qs.STAGES].index("evaluate") \
         < [n for n, _ in qs.STAGES].index("ladder")
 
@@ -112,3 +130,6 @@ def test_the_student_is_distilled_on_teacher_and_earlier_student_rollouts(tmp_pa
                      ("action_only", (teacher_ro, student_ro), True)]
     assert {p for p, _ in rolled} == {"student_draft"} and {o for _, o in rolled} == {student_ro}
     assert len(rolled) == 3                                          # one call per task
+    rolled.clear()
+    dict(qs.STAGES)["rollouts"](tmp_path, cfg)                        # the deployed teacher, with its readout
+    assert {p for p, _ in rolled} == {"teacher_ro"} and {o for _, o in rolled} == {teacher_ro} and len(rolled) == 3

@@ -34,7 +34,7 @@ from hapticwam.train.schedule import head_schedule
 
 KIND = "locator"
 START_SEED_BASE = 300_000               # start frames' seeds: never a demonstration's or evaluation's
-LOCATOR_STEPS = {"ci": 30, "quick": 3000, "standard": 3000, "paper": 10000}
+LOCATOR_STEPS = {"ci": 30, "quick": 1500, "standard": 3000, "paper": 10000}   # quick: the main job's budget
 
 
 @dataclass(frozen=True)

@@ -67,7 +67,8 @@ READOUT_STEPS = {"ci": 40, "quick": 4000, "standard": 4000, "paper": 4000}
 def readout_train_config(profile: str, **overrides) -> ReadoutTrainConfig:
     if profile not in READOUT_STEPS:
         raise ValueError(f"unknown profile {profile!r}; expected one of {sorted(READOUT_STEPS)}")
-    extra = {"windows_per_episode": 4, "max_episodes": 4} if profile == "ci" else {}
+    extra = ({"windows_per_episode": 4, "max_episodes": 4} if profile == "ci" else
+             {"windows_per_episode": 32} if profile == "quick" else {})        # quick: the main job's budget
     return ReadoutTrainConfig(**{"steps": READOUT_STEPS[profile], **extra, **overrides})
 
 
