@@ -1,8 +1,8 @@
 """Action readout: a small head that reads a frozen HapticWAM's action chunk (beyond the paper).
 
-    ro = ActionReadout(ReadoutConfig(), state_dim, hidden_dim, norm)   # fitted by train.readout
+    ro = ActionReadout(ReadoutConfig(), state_dim, hidden_dim, touch_dim)   # fitted by train.readout
     model.attach_readout(ro)             # HapticWAM.sample then reads every candidate's actions here
-    rows = ro(state, task_id, pooled, gate, p_evt)   # (B, 16, 7) "target" rows
+    rows = ro(state, task_id, pooled, gate, p_evt, touch)   # (B, 16, 7) "target" rows (touch: optional)
 
 Why it exists.  On the workbench's two CPU cores a WAM sees about 30 k training windows (4,000
 updates at batch 8) where a behaviour-cloning head sees 250 k-1 M, and its chunk, decoded from
@@ -16,6 +16,11 @@ task reads them to 5.3 mm.  The readout is that MLP, trained after the WAM on it
   and event distribution, and ``hidden_pcs`` principal components of the DiT's last hidden states
   pooled per frame at the first Euler pass (tau = 1) -- observation, video, contact and action
   frames, so what the teacher feels and what the model imagines can enter the chunk;
+* with ``ReadoutConfig.touch`` also touch, as numbers: the summary of the contact package ACC reads
+  (:func:`~hapticwam.models.acc.package_summary`, 35 numbers: imagined event bands, forces, CoP, slip,
+  wrenches) for every WAM, and for a teacher the measured contact state of both pads (2 x 11) -- the
+  imagined touch of the paper's student and the felt touch of its teacher in the action path; the
+  ``zero_contact`` / ``zero_acc`` ablations reach the imagined part;
 * output: the chunk in the ``"target"`` representation (:func:`~hapticwam.models.contact_codec.encode_action_rows`),
   standardised with floored scales (1 mm, 0.01 rad, 1 mm), trained by L1 as the BC rungs are.
 
@@ -44,6 +49,7 @@ class ReadoutConfig:
     hidden_pcs: int = 8       # principal components of the pooled hidden states (0: state alone)
     width: int = 512
     layers: int = 3
+    touch: bool = False       # + ACC's contact-package summary (and a teacher's measured contact state)
 
     def __post_init__(self):
         if self.hidden_pcs < 0 or self.width < 1 or self.layers < 1:
@@ -55,11 +61,12 @@ class ActionReadout(nn.Module):
     the pooled hidden states.  Normalisation and the principal axes are buffers (set by
     :meth:`fit_normalisation`), so a checkpoint carries everything inference needs."""
 
-    def __init__(self, cfg: ReadoutConfig, state_dim: int, hidden_dim: int):
+    def __init__(self, cfg: ReadoutConfig, state_dim: int, hidden_dim: int, touch_dim: int = 0):
         super().__init__()
         self.cfg, self.state_dim, self.hidden_dim = cfg, int(state_dim), int(hidden_dim)
+        self.touch_dim = int(touch_dim) if cfg.touch else 0
         k = cfg.hidden_pcs
-        self.in_dim = self.state_dim + len(schema.TASKS) + 1 + N_EVENTS + k
+        self.in_dim = self.state_dim + len(schema.TASKS) + 1 + N_EVENTS + k + self.touch_dim
         self.register_buffer("pc_mean", torch.zeros(self.hidden_dim))
         self.register_buffer("pc_axes", torch.zeros(self.hidden_dim, k))
         self.register_buffer("feat_mean", torch.zeros(self.in_dim))
@@ -74,22 +81,31 @@ class ActionReadout(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def config_dict(self) -> dict:
-        return {"cfg": dataclasses.asdict(self.cfg), "state_dim": self.state_dim, "hidden_dim": self.hidden_dim}
+        return {"cfg": dataclasses.asdict(self.cfg), "state_dim": self.state_dim, "hidden_dim": self.hidden_dim,
+                "touch_dim": self.touch_dim}
 
     @staticmethod
     def from_config(d: Mapping) -> "ActionReadout":
-        return ActionReadout(ReadoutConfig(**d["cfg"]), int(d["state_dim"]), int(d["hidden_dim"]))
+        return ActionReadout(ReadoutConfig(**d["cfg"]), int(d["state_dim"]), int(d["hidden_dim"]),
+                             int(d.get("touch_dim", 0)))
 
     def raw_features(self, state: torch.Tensor, task_id: torch.Tensor, pooled: torch.Tensor,
-                     gate: torch.Tensor, p_evt: torch.Tensor) -> torch.Tensor:
-        """Unstandardised inputs ``(B, in_dim)``; ``pooled (B, F, W)``, ``gate (B,)`` or ``(B, 1)``."""
+                     gate: torch.Tensor, p_evt: torch.Tensor, touch: torch.Tensor | None = None) -> torch.Tensor:
+        """Unstandardised inputs ``(B, in_dim)``; ``pooled (B, F, W)``, ``gate (B,)`` or ``(B, 1)``,
+        ``touch (B, touch_dim)`` (:func:`touch_inputs`; read only when the config has ``touch``)."""
         B = state.shape[0]
         if state.shape[1] != self.state_dim or pooled.flatten(1).shape[1] != self.hidden_dim:
             raise ValueError(f"ActionReadout: expected state (B, {self.state_dim}) and pooled hidden states of "
                              f"{self.hidden_dim} numbers, got {tuple(state.shape)} and {tuple(pooled.shape)}")
         task = torch.nn.functional.one_hot(task_id.long().reshape(B), len(schema.TASKS)).to(state)
         pcs = (pooled.flatten(1).float() - self.pc_mean) @ self.pc_axes
-        return torch.cat([state.float(), task, gate.reshape(B, 1).float(), p_evt.reshape(B, -1).float(), pcs], 1)
+        parts = [state.float(), task, gate.reshape(B, 1).float(), p_evt.reshape(B, -1).float(), pcs]
+        if self.touch_dim:
+            if touch is None or touch.shape != (B, self.touch_dim):
+                raise ValueError(f"ActionReadout: expected touch inputs (B, {self.touch_dim}), "
+                                 f"got {None if touch is None else tuple(touch.shape)}")
+            parts.append(touch.float())
+        return torch.cat(parts, 1)
 
     @torch.no_grad()
     def fit_normalisation(self, pooled: torch.Tensor, feats_fn, targets: torch.Tensor) -> None:
@@ -120,6 +136,15 @@ class ActionReadout(nn.Module):
         representation (physical units)."""
         return (self.net(z) * self.target_std + self.target_mean).reshape(-1, CHUNK, schema.ACTION_DIM)
 
-    def forward(self, state, task_id, pooled, gate, p_evt) -> torch.Tensor:
+    def forward(self, state, task_id, pooled, gate, p_evt, touch=None) -> torch.Tensor:
         """-> ``(B, 16, 7)`` chunk in the ``"target"`` representation (physical units)."""
-        return self.rows(self.standardised(self.raw_features(state, task_id, pooled, gate, p_evt)))
+        return self.rows(self.standardised(self.raw_features(state, task_id, pooled, gate, p_evt, touch)))
+
+
+def touch_inputs(summary: torch.Tensor, contact_state: torch.Tensor | None) -> torch.Tensor:
+    """The readout's touch inputs ``(B, touch_dim)``: ACC's package summary ``(B, 35)`` and, for a
+    teacher, the measured contact state ``(B, 2, 11)`` of both pads (None for a student)."""
+    parts = [summary.float()]
+    if contact_state is not None:
+        parts.append(torch.nan_to_num(contact_state.float().flatten(1), nan=0.0))   # no contact: NaN CoP
+    return torch.cat(parts, 1)

@@ -63,7 +63,7 @@ from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
 from hapticwam.models.locator import OFFSET_SCALE_M as LOCATOR_OFFSET_M
 from hapticwam.models.locator import ObjectLocator
 from hapticwam.models.lora import apply_lora, lora_parameters
-from hapticwam.models.readout import ActionReadout
+from hapticwam.models.readout import ActionReadout, touch_inputs
 from hapticwam.models.text import TextEncoder
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 
@@ -610,8 +610,11 @@ class HapticWAM(nn.Module):
             actions = decode_action_rows(self.codec.unpack_actions(x[:, self.sl_action]), prev_rows, self.action_repr)
         else:                                  # the action readout (models.readout) on each candidate
             ro = self.readout
+            touch = None
+            if ro.touch_dim:                   # the summary ACC read; a teacher's measured contact state
+                touch = touch_inputs(summary, None if self.student else b["contact_state"]).repeat_interleave(K, 0)
             z = ro.standardised(ro.raw_features(obs_k.state, b["task_id"].reshape(B).repeat_interleave(K), pooled,
-                                                acc_k.gate, acc_k.p_evt))
+                                                acc_k.gate, acc_k.p_evt, touch))
             actions = decode_action_rows(ro.rows(z), prev_rows, "target")
             readout_inputs = split(z)
         return SampleOutput(actions=split(actions), package=package,

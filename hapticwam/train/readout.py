@@ -33,14 +33,14 @@ from hapticwam.fileio import write_json
 from hapticwam.models import layout as L
 from hapticwam.models.acc import package_summary
 from hapticwam.models.contact_codec import SUMMARY_DIM, decode_action_rows, encode_action_rows
-from hapticwam.models.readout import ActionReadout, ReadoutConfig
+from hapticwam.models.readout import ActionReadout, ReadoutConfig, touch_inputs
 from hapticwam.models.wam import N_GEN, HapticWAM, _to_tensors, wam_from_checkpoint
 from hapticwam.train.bc import _episodes, data_fingerprint
 from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
 from hapticwam.train.schedule import head_schedule
 
 REPORT = "readout.json"      # the readout's report; report.json stays the WAM's
-KEYS = ("state", "task", "gate", "p_evt", "pooled", "target")
+KEYS = ("state", "task", "gate", "p_evt", "pooled", "target", "summary", "measured")
 
 
 @dataclass(frozen=True)
@@ -83,14 +83,18 @@ def window_features(model: HapticWAM, batch: dict, generator: torch.Generator) -
     zeros = torch.zeros(B, SUMMARY_DIM, device=model.device)
     quick, _ = model.integrate(obs, model.run_acc(obs, zeros), torch.randn(shape, generator=generator),
                                max(1, model.cfg.flow_steps // 2))
-    acc = model.run_acc(obs, package_summary(quick[:, model.sl_contact], model.codec))
+    summary = package_summary(quick[:, model.sl_contact], model.codec)
+    acc = model.run_acc(obs, summary)
     x1 = torch.randn(shape, generator=generator)
     v, hidden = model.denoise(obs, x1, torch.ones(B), acc, full_hidden=True)
     prev = b["prev_chunk"].float()
     target = encode_action_rows(b["actions"].float(), prev, "target")
     # the WAM's own chunk from the same pass (its x0 estimate at tau = 1), for comparison
     own = decode_action_rows(model.codec.unpack_actions((x1 - v)[:, model.sl_action]), prev, model.action_repr)
+    measured = (torch.nan_to_num(b["contact_state"].float().flatten(1), nan=0.0) if not model.student
+                else torch.zeros(B, 0))
     return {"state": obs.state.numpy(), "task": b["task_id"].reshape(B).numpy(),
+            "summary": summary.numpy(), "measured": measured.numpy(),
             "gate": acc.gate.reshape(B).numpy(), "p_evt": acc.p_evt.reshape(B, -1).numpy(),
             "pooled": hidden.mean(2).flatten(1).numpy(), "target": target.numpy(),
             "wam_x0": encode_action_rows(own, prev, "target").numpy()}
@@ -124,7 +128,7 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
 def _cached(path: Path, run_key: str, make) -> dict[str, np.ndarray]:
     if path.is_file():
         with np.load(path) as z:
-            if str(z["run_key"]) == run_key:
+            if str(z["run_key"]) == run_key and set(KEYS) <= set(z.files):
                 return {k: z[k] for k in KEYS + ("wam_x0",) if k in z.files}
     d = make()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -135,7 +139,10 @@ def _cached(path: Path, run_key: str, make) -> dict[str, np.ndarray]:
 
 
 def _tensors(d: dict) -> tuple[torch.Tensor, ...]:
-    return tuple(torch.as_tensor(d[k]) for k in ("state", "task", "pooled", "gate", "p_evt"))
+    """``(state, task, pooled, gate, p_evt, touch)`` of extracted features (:func:`touch_inputs`)."""
+    measured = torch.as_tensor(d["measured"])
+    touch = touch_inputs(torch.as_tensor(d["summary"]), measured if measured.shape[1] else None)
+    return tuple(torch.as_tensor(d[k]) for k in ("state", "task", "pooled", "gate", "p_evt")) + (touch,)
 
 
 def chunk_errors(pred: np.ndarray, target: np.ndarray) -> dict:
@@ -151,12 +158,12 @@ def fit_readout(tr: dict, cfg: ReadoutConfig, tcfg: ReadoutTrainConfig, progress
     """Fit an :class:`ActionReadout` on extracted training features; returns it and the losses."""
     torch.manual_seed(tcfg.seed)
     rng = np.random.default_rng(tcfg.seed)
-    state, task, pooled, gate, p_evt = _tensors(tr)
-    ro = ActionReadout(cfg, state.shape[1], pooled.shape[1])
-    ro.fit_normalisation(pooled, lambda: ro.raw_features(state, task, pooled, gate, p_evt),
+    state, task, pooled, gate, p_evt, touch = _tensors(tr)
+    ro = ActionReadout(cfg, state.shape[1], pooled.shape[1], touch.shape[1])
+    ro.fit_normalisation(pooled, lambda: ro.raw_features(state, task, pooled, gate, p_evt, touch),
                          torch.as_tensor(tr["target"]))
     with torch.no_grad():
-        Z = ro.standardised(ro.raw_features(state, task, pooled, gate, p_evt))
+        Z = ro.standardised(ro.raw_features(state, task, pooled, gate, p_evt, touch))
         Y = (torch.as_tensor(tr["target"]).reshape(len(Z), -1) - ro.target_mean) / ro.target_std
     opt = torch.optim.AdamW(ro.net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     sched = head_schedule(opt, tcfg.steps)

@@ -184,3 +184,63 @@ def test_a_fine_tune_leaves_the_readout_behind(fitted, dataset, tmp_path):
     train_teacher(dataset, None, tmp_path / "ft", config=get_profile("ci"), finetune_from=fitted[0], progress=False)
     assert "readout" not in read_checkpoint_config(tmp_path / "ft", "teacher")["config"]
     assert load_wam(tmp_path / "ft").readout is None     # its features moved: refit with train-readout
+
+
+@pytest.fixture(scope="module")
+def touch_fitted(dataset, wam_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ro") / "teacher_touch"
+    train_readout(wam_dir, dataset, out, TCFG, ReadoutConfig(hidden_pcs=4, width=32, layers=2, touch=True),
+                  progress=False)
+    return out
+
+
+def test_a_touch_readout_reads_the_felt_and_the_imagined_contact(touch_fitted, dataset):
+    from hapticwam.models.contact_codec import SUMMARY_DIM
+    m = load_wam(touch_fitted)
+    assert m.readout.cfg.touch and m.readout.touch_dim == SUMMARY_DIM + 2 * 11      # teacher: + both pads
+    b = _obs_batch(dataset)
+    g = lambda: torch.Generator().manual_seed(0)                                # noqa: E731
+    intact = m.sample(b, n_candidates=2, n_steps=2, generator=g())
+    assert intact.readout_inputs.shape == (2, 2, m.readout.in_dim)
+    pressed = dict(b, contact_state=np.asarray(b["contact_state"]) + 1.0)       # other felt contact only
+    felt = m.sample(pressed, n_candidates=2, n_steps=2, generator=g())
+    z = m.readout.in_dim - 2 * 11
+    assert not torch.allclose(felt.readout_inputs[..., z:], intact.readout_inputs[..., z:])
+    assert not torch.allclose(felt.actions, intact.actions)
+    # zero_acc takes the imagined package's summary away from the readout as well as from ACC
+    no_acc = m.sample(b, n_candidates=2, n_steps=2, zero_acc=True, generator=g())
+    s = slice(z - SUMMARY_DIM, z)
+    raw = no_acc.readout_inputs[..., s] * m.readout.feat_std[s] + m.readout.feat_mean[s]
+    assert torch.allclose(raw, torch.zeros_like(raw), atol=1e-5)
+    assert not torch.allclose(no_acc.actions, intact.actions)
+
+
+def test_a_students_touch_readout_reads_only_the_imagined_contact(dataset, tmp_path):
+    from hapticwam.models.contact_codec import SUMMARY_DIM
+    torch.manual_seed(0)
+    dit = DiT(DiTConfig(width=32, depth=2, heads=2, text_dim=32))
+    perturb_zero_init(dit, torch.Generator().manual_seed(1), std=0.05)
+    s = HapticWAM(CFG, student=True, vae=CausalVideoVAE(VAEConfig(base_channels=8)), dit=dit)
+    save_checkpoint(tmp_path / "student", s, "student", s.checkpoint_config(), s.normalizers())
+    train_readout(tmp_path / "student", dataset, tmp_path / "student_ro", TCFG,
+                  ReadoutConfig(hidden_pcs=2, width=32, layers=2, touch=True), progress=False)
+    m = load_wam(tmp_path / "student_ro", expected_kind="student")
+    assert m.readout.touch_dim == SUMMARY_DIM
+    b = {k: v for k, v in _obs_batch(dataset).items() if k not in ("gel", "fields", "fields_prev", "contact_state")}
+    out = m.sample(b, n_candidates=2, n_steps=2, generator=torch.Generator().manual_seed(0))
+    assert out.actions.shape == (2, 2, 16, 7) and torch.isfinite(out.actions).all()
+
+
+def test_a_touch_readout_needs_its_touch_inputs():
+    ro = ActionReadout(ReadoutConfig(hidden_pcs=2, width=8, layers=1, touch=True), state_dim=5, hidden_dim=12,
+                       touch_dim=7)
+    again = ActionReadout.from_config(json.loads(json.dumps(ro.config_dict())))
+    assert again.touch_dim == 7 and again.in_dim == ro.in_dim == 5 + 3 + 1 + 5 + 2 + 7
+    args = (torch.zeros(2, 5), torch.zeros(2), torch.zeros(2, 12), torch.zeros(2), torch.zeros(2, 5))
+    with pytest.raises(ValueError, match=r"expected touch inputs \(B, 7\), got None"):
+        ro(*args)
+    assert ro(*args, torch.zeros(2, 7)).shape == (2, 16, 7)
+    # a readout without touch ignores the argument (and the older checkpoints have no touch_dim)
+    plain = ActionReadout.from_config({"cfg": {"hidden_pcs": 2, "width": 8, "layers": 1}, "state_dim": 5,
+                                       "hidden_dim": 12})
+    assert plain.touch_dim == 0 and plain(*args).shape == (2, 16, 7)
