@@ -20,6 +20,7 @@ Windows are the first ``n_batches * batch_size`` of an even spread over the samp
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -118,10 +119,14 @@ def window_samplers(exp, data_dir, rollouts=(), seed: int = 0):
     dataset, validation windows over its val split, and a description of both (teacher and HID)."""
     from hapticwam.data.episode import read_meta
     from hapticwam.data.manifest import DatasetError, episode_paths, manifest_fingerprint
-    from hapticwam.data.windows import WindowSampler, action_weight
+    from hapticwam.data.windows import MIN_MARGIN_S, WindowSampler, action_weight, horizon
     train = list(episode_paths(data_dir, split="train"))
+    # a rollout that ended before one window fits (a protective stop in its first seconds) has no
+    # window to give; it is left out and named in the description (a demonstration is never skipped)
+    need, short = horizon(exp.window) + MIN_MARGIN_S, []
     for r in rollouts:
-        train += episode_paths(r)
+        for p in episode_paths(r):
+            (short if float(read_meta(p).get("duration", need)) < need else train).append(p)
     val = episode_paths(data_dir, split="val")
     if not train:
         raise DatasetError(f"{data_dir}: no training episodes (split 'train')")
@@ -132,7 +137,8 @@ def window_samplers(exp, data_dir, rollouts=(), seed: int = 0):
             "manifests": [manifest_fingerprint(d) for d in (data_dir, *rollouts)],   # a resume checks them
             "train_episodes": len(train),
             "train_episodes_zero_action_weight": sum(action_weight(read_meta(p)) == 0.0 for p in train),
-            "val_episodes": len(val), "train_windows": len(tr), "val_windows": len(va)}
+            "val_episodes": len(val), "train_windows": len(tr), "val_windows": len(va),
+            "rollout_episodes_too_short": [Path(p).stem for p in short]}
     return tr, va, info
 
 
