@@ -51,12 +51,17 @@ class ReadoutTrainConfig:
     weight_decay: float = 1e-4
     feature_noise: float = 0.05          # Gaussian noise on the standardised inputs
     windows_per_episode: int = 40
+    # extra windows per episode anchored around its closing (from 1 s before the commanded aperture
+    # first falls to when it stops falling): the phase that decides the grip is ~1 s of a ~12 s
+    # demonstration, so uniform anchors put about 3 of 40 windows there
+    close_windows: int = 0
     batch_windows: int = 20              # windows per forward pass while extracting
     seed: int = 0
     max_episodes: int | None = None      # cap per split (tests)
 
     def __post_init__(self):
-        if min(self.steps, self.batch_size, self.windows_per_episode, self.batch_windows) < 1 or not self.lr > 0:
+        if (min(self.steps, self.batch_size, self.windows_per_episode, self.batch_windows) < 1 or not self.lr > 0
+                or self.close_windows < 0):
             raise ValueError(f"ReadoutTrainConfig: steps, batch sizes, windows_per_episode >= 1 and lr > 0 "
                              f"required, got {self}")
 
@@ -115,7 +120,12 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
         ep = load_episode(root / e["file"])
         rng = np.random.default_rng([cfg.seed, split_seed, i])
         t_end = float(ep.arrays["action/t"][-1])
-        anchors = np.sort(rng.uniform(0.0, max(t_end - 0.2, 0.0), size=cfg.windows_per_episode))
+        anchors = rng.uniform(0.0, max(t_end - 0.2, 0.0), size=cfg.windows_per_episode)
+        if cfg.close_windows:
+            t0, t1 = closing_span(ep)
+            anchors = np.concatenate([anchors, rng.uniform(max(t0 - 1.0, 0.0), min(t1, t_end - 0.2),
+                                                          size=cfg.close_windows)])
+        anchors = np.sort(anchors)
         g = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
         for s in range(0, len(anchors), cfg.batch_windows):
             b = collate([make_window(ep, float(a), wcfg) for a in anchors[s:s + cfg.batch_windows]])
@@ -123,6 +133,21 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
             for k, v in window_features(model, b, g).items():
                 parts[k].append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def closing_span(ep, min_step_m: float = 1e-4) -> tuple[float, float]:
+    """``(t_first, t_last)`` (s) of the demonstration's closing: the last unbroken run of rows in
+    which the commanded aperture falls by more than ``min_step_m`` (the approach's narrowing to the
+    open aperture comes earlier, separated by the descent); an episode that never closes gives its
+    whole length."""
+    t = np.asarray(ep.arrays["action/t"], np.float64)
+    ap = np.asarray(ep.arrays["action/value"], np.float64)[:, -1]          # the absolute aperture (m)
+    falls = np.flatnonzero(np.diff(ap) < -min_step_m)
+    if not len(falls):
+        return float(t[0]), float(t[-1])
+    breaks = np.flatnonzero(np.diff(falls) > 1)
+    first = falls[breaks[-1] + 1] if len(breaks) else falls[0]
+    return float(t[first]), float(t[falls[-1] + 1])
 
 
 def _cached(path: Path, run_key: str, make) -> dict[str, np.ndarray]:
@@ -220,7 +245,8 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
     model = wam_from_checkpoint(state, config, normalizers).eval()
     key = hashlib.sha256(json.dumps({k: run[k] for k in ("source", "data_fingerprint")} |
                                     {"t": {k: v for k, v in run["readout_train"].items()
-                                           if k in ("windows_per_episode", "seed", "max_episodes")}},
+                                           if k in ("windows_per_episode", "close_windows", "seed",
+                                                    "max_episodes")}},
                                     sort_keys=True).encode()).hexdigest()[:16]
     tr = _cached(out_dir / "state" / "features_train.npz", key,
                  lambda: extract_features(model, data_dir, "train", tcfg, progress))

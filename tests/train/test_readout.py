@@ -1,5 +1,6 @@
 """The action readout of a frozen WAM: features, fit, checkpoint, reuse / refusal, determinism,
 and HapticWAM.sample reading its actions from the readout."""
+import dataclasses
 import json
 
 import numpy as np
@@ -244,3 +245,23 @@ def test_a_touch_readout_needs_its_touch_inputs():
     plain = ActionReadout.from_config({"cfg": {"hidden_pcs": 2, "width": 8, "layers": 1}, "state_dim": 5,
                                        "hidden_dim": 12})
     assert plain.touch_dim == 0 and plain(*args).shape == (2, 16, 7)
+
+
+def test_close_windows_add_anchors_around_the_closing(dataset, wam_dir):
+    from hapticwam.data.episode import load_episode
+    from hapticwam.data.manifest import episode_paths
+    from hapticwam.train.readout import closing_span
+    ep = load_episode(episode_paths(dataset, split="train")[0])
+    t0, t1 = closing_span(ep)
+    ap = np.asarray(ep.arrays["action/value"])[:, -1]
+    t = np.asarray(ep.arrays["action/t"])
+    assert 0.0 < t0 < t1 < t[-1]
+    i0, i1 = np.searchsorted(t, t0), np.searchsorted(t, t1)
+    assert ap[i0] > ap[i1] + 1e-3 and (np.diff(ap[i0:i1 + 1]) < 0).all()   # the aperture's last fall
+    assert closing_span(ep, min_step_m=1.0) == (t[0], t[-1])              # no fall: the whole episode
+    model = load_wam(wam_dir)
+    plain = extract_features(model, dataset, "train", TCFG, progress=False)
+    more = extract_features(model, dataset, "train", dataclasses.replace(TCFG, close_windows=2), progress=False)
+    assert len(more["state"]) == len(plain["state"]) + 2 * len(plain["state"]) // TCFG.windows_per_episode
+    with pytest.raises(ValueError, match="ReadoutTrainConfig"):
+        ReadoutTrainConfig(close_windows=-1)
