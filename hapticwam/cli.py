@@ -7,7 +7,7 @@
     hapticwam tour      [--out DIR]            rig pictures: scene, tactile modalities, a grasp
     hapticwam pretrain  --data DIR --out DIR [--profile P] [--resume]
     hapticwam train-teacher --data DIR --backbone DIR --out DIR [--profile P] [--resume]
-    hapticwam train-readout --model DIR --data DIR --out DIR [--hidden-pcs K] [--touch]   a WAM's action readout
+    hapticwam train-readout --model DIR --data DIR --out DIR [--hidden-pcs K] [--close-windows N] [--touch]   a WAM's action readout
     hapticwam distill   --teacher DIR --data DIR [--rollouts DIR ...] --out DIR [--action-only]
     hapticwam train-dp  --data DIR --out DIR [--profile P] [--resume]
     hapticwam rollout   --policy DIR --task T --seeds A-B --out DIR
@@ -163,7 +163,8 @@ def cmd_train_locator(args) -> int:
 def cmd_train_readout(args) -> int:
     from hapticwam.models.readout import ReadoutConfig
     from hapticwam.train.readout import readout_train_config, train_readout
-    report = train_readout(args.model, args.data, args.out, readout_train_config(_profile(args.profile).name),
+    report = train_readout(args.model, args.data, args.out,
+                           readout_train_config(_profile(args.profile).name, close_windows=args.close_windows),
                            ReadoutConfig(hidden_pcs=args.hidden_pcs, touch=args.touch))
     print(json.dumps(report, indent=1))
     return 0
@@ -273,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--profile", default=None)
     rd.add_argument("--hidden-pcs", type=_count(0), default=8,
                     help="principal components of the pooled DiT hidden states it reads (0: the state alone)")
+    rd.add_argument("--close-windows", type=_count(0), default=0,
+                    help="extra windows per demonstration around its closing (default 0)")
     rd.add_argument("--touch", action="store_true",
                     help="it also reads touch: ACC's contact-package summary and, for a teacher, the measured contact state")
     rd.set_defaults(fn=cmd_train_readout)

@@ -50,6 +50,10 @@ BAD_ARGUMENTS = [
     (["view", "--policy", "{tmp}/none", "--seconds", "1"], "none"),
     (["view", "--port", "eighty"], "invalid int value: 'eighty'"),
     (["quickstart", "--profile", "nope", "--out", "{tmp}/q"], "--profile 'nope': unknown profile"),
+    (["train-readout", "--model", str(CKPTS / "student"), "--data", str(DATA), "--out", "{tmp}/r", "--close-windows",
+      "-2"], "--close-windows: -2: expected an integer >= 0"),
+    (["train-readout", "--model", str(CKPTS / "student"), "--data", str(DATA), "--out", "{tmp}/r"],
+     "already has an action readout"),
 ]
 
 
