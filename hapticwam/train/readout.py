@@ -51,9 +51,9 @@ class ReadoutTrainConfig:
     weight_decay: float = 1e-4
     feature_noise: float = 0.05          # Gaussian noise on the standardised inputs
     windows_per_episode: int = 40
-    # extra windows per episode anchored around its closing (from 1 s before the commanded aperture
-    # first falls to when it stops falling): the phase that decides the grip is ~1 s of a ~12 s
-    # demonstration, so uniform anchors put about 3 of 40 windows there
+    # extra windows per episode anchored around its closing (:func:`closing_span`, from 1 s before
+    # to its end): the phase that decides the grip is ~1 s of a ~12 s demonstration, so uniform
+    # anchors put about 3 of 40 windows there
     close_windows: int = 0
     batch_windows: int = 20              # windows per forward pass while extracting
     seed: int = 0
@@ -62,8 +62,8 @@ class ReadoutTrainConfig:
     def __post_init__(self):
         if (min(self.steps, self.batch_size, self.windows_per_episode, self.batch_windows) < 1 or not self.lr > 0
                 or self.close_windows < 0):
-            raise ValueError(f"ReadoutTrainConfig: steps, batch sizes, windows_per_episode >= 1 and lr > 0 "
-                             f"required, got {self}")
+            raise ValueError(f"ReadoutTrainConfig: steps, batch sizes, windows_per_episode >= 1, close_windows >= 0 "
+                             f"and lr > 0 required, got {self}")
 
 
 READOUT_STEPS = {"ci": 40, "quick": 4000, "standard": 4000, "paper": 4000}
