@@ -1,22 +1,31 @@
 """The ``hapticwam`` command.
 
-    hapticwam collect   --task {waffles,carton,egg,all} --nominal N --failures M --seed S --out DIR
-                        [--workers W] [--profile P]
+    hapticwam collect   --task {waffles,carton,egg,all} --nominal N --failures M --seed S --out DIR [--workers W]
     hapticwam validate  DIR
-    hapticwam study     {expert,touch} [--tasks ...] [--json FILE]
+    hapticwam study     {expert,touch} [--tasks ...] [--seeds A-B] [--json FILE]
     hapticwam tour      [--out DIR]            rig pictures: scene, tactile modalities, a grasp
-    hapticwam pretrain  --data DIR --out DIR [--profile P] [--resume]
-    hapticwam train-teacher --data DIR --backbone DIR --out DIR [--profile P] [--resume]
+    hapticwam pretrain  --data DIR --out DIR [--resume]
+    hapticwam train-teacher --data DIR --backbone DIR --out DIR [--resume] [--finetune-from DIR] [--locator DIR]
+    hapticwam train-locator --data DIR --out DIR
     hapticwam train-readout --model DIR --data DIR --out DIR [--hidden-pcs K] [--close-windows N] [--touch]   a WAM's action readout
-    hapticwam distill   --teacher DIR --data DIR [--rollouts DIR ...] --out DIR [--action-only]
-    hapticwam train-dp  --data DIR --out DIR [--profile P] [--resume]
-    hapticwam rollout   --policy DIR --task T --seeds A-B --out DIR
+    hapticwam distill   --teacher DIR --data DIR [--rollouts DIR ...] --out DIR [--resume] [--action-only]
+    hapticwam train-dp  --data DIR --out DIR [--resume]
+    hapticwam rollout   --policy DIR --task T --seeds A-B --out DIR [--candidates K] [--flow-steps N] [--zero-contact]
+                        [--zero-acc] [--no-veto] [--seed S] [--episode-seconds S]
     hapticwam report    DIR [--out DIR]
-    hapticwam evaluate  --model NAME=DIR ... [--tasks ...] [--seeds A-B] [--profile P] --out DIR
-    hapticwam ablate    --student DIR --out DIR
-    hapticwam ladder    --data DIR --out DIR [--model NAME=DIR ...] [--seeds A-B]   the learning ladder
+    hapticwam evaluate  --model NAME=DIR ... [--tasks ...] [--seeds A-B] --out DIR [--workers N] [--video]
+                        [--conditions ...] [--episode-seconds S] [--policy FIELD=VALUE ...]
+    hapticwam ablate    --student DIR --out DIR [--data DIR] [--starts N] [--probe-only] [--workers N]
+    hapticwam ladder    --data DIR --out DIR [--model NAME=DIR ...] [--seeds A-B] [--rungs ...]   the learning ladder
     hapticwam view      [--replay PATH] [--policy DIR] [--port N]   (the UI lives in workbench/)
     hapticwam quickstart [--out DIR]          the README's main job
+
+Every command but validate, study, report and view takes ``--profile P`` (ci, quick, standard or
+paper; default ``$HAPTICWAM_PROFILE`` or quick) and ``--set SECTION.FIELD=VALUE`` (repeat; e.g.
+``--set model.lora_rank=8``, ``--set policy.veto=false``): the experiment config is resolved once
+(:func:`hapticwam.cliargs.resolve_config`) and passed to the stage as ``config=``; the stage's run
+directory records it.  Each sub-command registers its parser and a ``run(args)``
+(:data:`COMMANDS`), so ``python -m hapticwam.eval.protocol ARGS`` is ``hapticwam evaluate ARGS``.
 
 Every long command shows a progress bar; output directories are written atomically and
 can be resumed.
@@ -29,95 +38,74 @@ with 130; anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
 import time
 from pathlib import Path
 
-from hapticwam.data import schema
-from hapticwam.errors import UsageError, WorkbenchError
+from hapticwam.cliargs import (add_config_args, count, guarded, profile_name, resolve_config, seed_range,
+                               task_list)
+from hapticwam.errors import UsageError
 
 
 def _profile(name: str | None):
-    from hapticwam.configs import PROFILES, get_profile
-    name = name or os.environ.get("HAPTICWAM_PROFILE", "quick")
-    if name not in PROFILES:
-        where = "--profile" if name else "HAPTICWAM_PROFILE"
-        raise UsageError(f"{where} {name!r}: unknown profile; expected one of {sorted(PROFILES)}")
-    return get_profile(name)
+    """The :class:`~hapticwam.configs.ExperimentConfig` of ``--profile`` (or ``$HAPTICWAM_PROFILE``, or quick)."""
+    from hapticwam.configs import get_profile
+    return get_profile(profile_name(name))
 
 
-def _tasks(value: str) -> list[str]:
-    if value == "all":
-        return list(schema.TASKS)
-    tasks = [t.strip() for t in value.split(",") if t.strip()]
-    bad = [t for t in tasks if t not in schema.TASKS]
-    if bad or not tasks:
-        raise UsageError(f"--task {value!r}: unknown task(s) {bad}; expected one of {schema.TASKS} or 'all'")
-    return tasks
+# --- the sub-commands implemented here: add_<name>(sub) registers the parser, cmd_<name>(args) runs it
 
-
-def _seed_range(value: str, option: str = "--seeds") -> list[int]:
-    """``"101-120"`` (A <= B) or ``"101,105"`` -> seeds; a :class:`UsageError` naming ``option`` otherwise."""
-    try:
-        if "-" in value:
-            a, b = (int(v) for v in value.split("-", 1))
-            seeds = list(range(a, b + 1))
-        else:
-            seeds = [int(v) for v in value.split(",") if v.strip()]
-    except ValueError:
-        raise UsageError(f"{option} {value!r}: expected A-B or a comma-separated list of integers") from None
-    if not seeds:
-        raise UsageError(f"{option} {value!r}: no seeds; expected A-B with A <= B or a comma-separated list")
-    return seeds
-
-
-def _count(minimum: int):
-    """An argparse ``type``: an integer >= ``minimum``."""
-    def parse(value: str) -> int:
-        try:
-            n = int(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{value!r} is not an integer") from None
-        if n < minimum:
-            raise argparse.ArgumentTypeError(f"{n}: expected an integer >= {minimum}")
-        return n
-    parse.__name__ = f"integer >= {minimum}"
-    return parse
+def add_collect(sub):
+    c = sub.add_parser("collect", help="collect scripted-expert demonstrations")
+    c.add_argument("--task", default="all", help="waffles, carton, egg, a comma list, or all")
+    c.add_argument("--nominal", type=count(0), required=True, help="nominal demonstrations per task")
+    c.add_argument("--failures", type=count(0), default=0, help="deliberate failures per task")
+    c.add_argument("--seed", type=count(0), default=0)
+    c.add_argument("--out", required=True)
+    c.add_argument("--workers", type=count(1), default=None, help="processes (default: the profile's collect.workers)")
+    add_config_args(c)
+    return c
 
 
 def cmd_collect(args) -> int:
     from hapticwam.sim.collect import collect, outcome_table
-    cfg = _profile(args.profile)
+    cfg = resolve_config(args)
     workers = args.workers if args.workers is not None else cfg.collect.workers
     t0 = time.time()
-    manifest = collect(args.out, _tasks(args.task), args.nominal, args.failures, args.seed, workers, cfg,
-                       command=["hapticwam", *sys.argv[1:]])
+    manifest = collect(args.out, task_list(args.task), args.nominal, args.failures, args.seed, workers, cfg,
+                       command=["hapticwam", *args.argv])
     n = len(manifest["episodes"])
     print(outcome_table(manifest))
     print(f"{n} episodes in {args.out} ({time.time() - t0:.0f} s); manifest: {Path(args.out) / 'manifest.json'}")
     return 0
 
 
-def cmd_validate(args) -> int:
-    from hapticwam.data.validate import main as validate_main
-    return validate_main([args.dir])
+def add_study(sub):
+    s = sub.add_parser("study", help="measure the rig: expert success, touch-matters")
+    s.add_argument("what", choices=["expert", "touch"])
+    s.add_argument("--tasks", default="all")
+    s.add_argument("--seeds", default="101-120", help="test starts, A-B or a comma list (default 101-120)")
+    s.add_argument("--calib-seeds", default="1-10",
+                   help="touch: the starts the fixed image-chosen grip is tuned on (default 1-10; not in --seeds)")
+    s.add_argument("--workers", type=count(1), default=2)
+    s.add_argument("--json", default=None)
+    return s
 
 
 def cmd_study(args) -> int:
     from hapticwam.sim import studies
-    tasks = _tasks(args.tasks)
+    tasks = task_list(args.tasks, "--tasks")
     if args.what == "expert":
-        seeds = _seed_range(args.seeds)
+        seeds = seed_range(args.seeds)
         res = [studies.expert_success(t, seeds, workers=args.workers) for t in tasks]
         for r in res:
             print(f"{r['task']:<8} expert placed {r['successes']}/{r['trials']} "
                   f"({100 * r['success_rate']:.0f} %) on seeds {seeds[0]}-{seeds[-1]}")
     else:
-        seeds = _seed_range(args.seeds)
-        calib = _seed_range(args.calib_seeds, "--calib-seeds")
+        seeds = seed_range(args.seeds)
+        calib = seed_range(args.calib_seeds, "--calib-seeds")
         shared = sorted(set(seeds) & set(calib))
         if shared:
             raise UsageError(f"--calib-seeds {args.calib_seeds!r}: shares seeds {shared} with --seeds {args.seeds!r}; "
@@ -130,283 +118,187 @@ def cmd_study(args) -> int:
     return 0
 
 
+def add_tour(sub):
+    t = sub.add_parser("tour", help="pictures of the rig and its tactile modalities")
+    t.add_argument("--out", default="runs/tour")
+    add_config_args(t)
+    return t
+
+
 def cmd_tour(args) -> int:
     from hapticwam.sim.tour import write_tour
-    paths = write_tour(args.out, _profile(args.profile))
-    for p in paths:
+    for p in write_tour(args.out, resolve_config(args)):
         print(p)
     return 0
 
 
+def add_pretrain(sub):
+    pr = sub.add_parser("pretrain", help="pretrain the frozen VAE and video backbone")
+    pr.add_argument("--data", required=True)
+    pr.add_argument("--out", required=True)
+    add_config_args(pr)
+    pr.add_argument("--resume", action="store_true")
+    return pr
+
+
 def cmd_pretrain(args) -> int:
     from hapticwam.train.pretrain import pretrain
-    report = pretrain(args.data, args.out, profile=_profile(args.profile).name, resume=args.resume)
+    report = pretrain(args.data, args.out, config=resolve_config(args), resume=args.resume)
     print(json.dumps(report, indent=1))
     return 0
 
 
+def add_train_teacher(sub):
+    tt = sub.add_parser("train-teacher", help="train the tactile teacher")
+    tt.add_argument("--data", required=True)
+    tt.add_argument("--backbone", required=True)
+    tt.add_argument("--out", required=True)
+    add_config_args(tt)
+    tt.add_argument("--resume", action="store_true")
+    tt.add_argument("--finetune-from", default=None, help="teacher checkpoint to fine-tune (sim/rollout stage)")
+    tt.add_argument("--locator", default=None,
+                    help="trained object locator (train-locator) for a profile whose model has object_locator")
+    return tt
+
+
 def cmd_train_teacher(args) -> int:
     from hapticwam.train.teacher import train_teacher
-    report = train_teacher(args.data, args.backbone, args.out, profile=_profile(args.profile).name,
+    report = train_teacher(args.data, args.backbone, args.out, config=resolve_config(args),
                            resume=args.resume, finetune_from=args.finetune_from, locator_dir=args.locator)
     print(json.dumps(report, indent=1, default=str))
     return 0
 
 
+def add_train_locator(sub):
+    lc = sub.add_parser("train-locator", help="train the object locator (scene image -> object position)")
+    lc.add_argument("--data", required=True)
+    lc.add_argument("--out", required=True)
+    add_config_args(lc)
+    return lc
+
+
 def cmd_train_locator(args) -> int:
     from hapticwam.train.locator import locator_train_config, train_locator
-    report = train_locator(args.data, args.out, locator_train_config(_profile(args.profile).name))
+    report = train_locator(args.data, args.out, locator_train_config(resolve_config(args).name))
     print(json.dumps(report, indent=1, default=str))
     return 0
+
+
+def add_train_readout(sub):
+    rd = sub.add_parser("train-readout", help="fit a frozen teacher's or student's action readout (beyond the paper)")
+    rd.add_argument("--model", required=True, help="teacher or student checkpoint")
+    rd.add_argument("--data", required=True)
+    rd.add_argument("--out", required=True, help="the WAM with its readout (a checkpoint of the same kind)")
+    add_config_args(rd)
+    rd.add_argument("--hidden-pcs", type=count(0), default=8,
+                    help="principal components of the pooled DiT hidden states it reads (0: the state alone)")
+    rd.add_argument("--close-windows", type=count(0), default=0,
+                    help="extra windows per demonstration around its closing (default 0)")
+    rd.add_argument("--touch", action="store_true",
+                    help="it also reads touch: ACC's contact-package summary and, for a teacher, the measured contact state")
+    return rd
 
 
 def cmd_train_readout(args) -> int:
     from hapticwam.models.readout import ReadoutConfig
     from hapticwam.train.readout import readout_train_config, train_readout
     report = train_readout(args.model, args.data, args.out,
-                           readout_train_config(_profile(args.profile).name, close_windows=args.close_windows),
+                           readout_train_config(resolve_config(args).name, close_windows=args.close_windows),
                            ReadoutConfig(hidden_pcs=args.hidden_pcs, touch=args.touch))
     print(json.dumps(report, indent=1))
     return 0
 
 
-def cmd_distill(args) -> int:
-    from hapticwam.train.distill import distill
-    report = distill(args.teacher, args.data, args.out, rollouts=tuple(args.rollouts or ()),
-                     profile=_profile(args.profile).name, resume=args.resume, action_only=args.action_only)
-    print(json.dumps(report, indent=1, default=str))
-    return 0
+def add_train_dp(sub):
+    dp = sub.add_parser("train-dp", help="train the Diffusion Policy baseline (nominal demonstrations only)")
+    dp.add_argument("--data", required=True)
+    dp.add_argument("--out", required=True)
+    add_config_args(dp)
+    dp.add_argument("--resume", action="store_true")
+    return dp
 
 
 def cmd_train_dp(args) -> int:
     from hapticwam.train.dp import train_dp
-    report = train_dp(args.data, args.out, profile=_profile(args.profile).name, resume=args.resume)
+    report = train_dp(args.data, args.out, config=resolve_config(args), resume=args.resume)
     print(json.dumps(report, indent=1, default=str))
     return 0
 
 
-def cmd_rollout(args) -> int:
-    from hapticwam.policy.rollout import rollout
-    res = rollout(args.policy, args.task, _seed_range(args.seeds), args.out, profile=_profile(args.profile).name)
-    print(json.dumps(res, indent=1, default=str))
-    return 0
-
-
-def cmd_report(args) -> int:
-    from hapticwam.eval.report import main as report_main
-    return report_main([args.dir] + (["--out", args.out] if args.out else []))
-
-
-def cmd_passthrough(module: str):
-    """Subcommands whose module parses its own arguments (``main(argv)``)."""
-    def run(args) -> int:
-        import importlib
-        return int(importlib.import_module(module).main(args.rest) or 0)
-    return run
+def add_quickstart(sub):
+    q = sub.add_parser("quickstart", help="the main job on the quick profile")
+    q.add_argument("--out", default="runs/quickstart")
+    add_config_args(q)
+    return q
 
 
 def cmd_quickstart(args) -> int:
     from hapticwam.quickstart import quickstart
-    return quickstart(args.out, profile=_profile(args.profile).name)
+    return quickstart(args.out, config=resolve_config(args))
 
 
-def build_parser() -> argparse.ArgumentParser:
+# every sub-command, in --help order: (add_parser, run) here, or the module whose add_parser(sub) / run(args)
+# register it (hapticwam.bench's pattern); "view" is the UI's own parser (workbench.view.main(argv))
+COMMANDS = {
+    "collect": (add_collect, cmd_collect),
+    "validate": "hapticwam.data.validate",
+    "study": (add_study, cmd_study),
+    "tour": (add_tour, cmd_tour),
+    "pretrain": (add_pretrain, cmd_pretrain),
+    "train-teacher": (add_train_teacher, cmd_train_teacher),
+    "train-locator": (add_train_locator, cmd_train_locator),
+    "train-readout": (add_train_readout, cmd_train_readout),
+    "distill": "hapticwam.train.distill",
+    "train-dp": (add_train_dp, cmd_train_dp),
+    "rollout": "hapticwam.policy.rollout",
+    "report": "hapticwam.eval.report",
+    "evaluate": "hapticwam.eval.protocol",
+    "ablate": "hapticwam.eval.ablate",
+    "ladder": "hapticwam.eval.ladder",
+    "view": None,
+    "quickstart": (add_quickstart, cmd_quickstart),
+}
+PASSTHROUGH = {"view": "workbench.view"}        # parses its own arguments
+
+
+def _register(sub, name: str) -> None:
+    entry = COMMANDS[name]
+    if entry is None:
+        sp = sub.add_parser(name, help="Viser 3D view of the rig (live or replay); prints the URL", add_help=False)
+        sp.add_argument("rest", nargs=argparse.REMAINDER)
+        return
+    if isinstance(entry, str):
+        import importlib
+        mod = importlib.import_module(entry)
+        entry = (mod.add_parser, mod.run)
+    add, run = entry
+    add(sub).set_defaults(run=run)
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``hapticwam`` parser; with ``command`` (a known one), only that sub-command's parser is
+    built, so a command imports only its own module."""
     p = argparse.ArgumentParser(prog="hapticwam", description="HapticWAM workbench")
     sub = p.add_subparsers(dest="command", required=True)
-
-    c = sub.add_parser("collect", help="collect scripted-expert demonstrations")
-    c.add_argument("--task", default="all", help="waffles, carton, egg, a comma list, or all")
-    c.add_argument("--nominal", type=_count(0), required=True, help="nominal demonstrations per task")
-    c.add_argument("--failures", type=_count(0), default=0, help="deliberate failures per task")
-    c.add_argument("--seed", type=_count(0), default=0)
-    c.add_argument("--out", required=True)
-    c.add_argument("--workers", type=_count(1), default=None)
-    c.add_argument("--profile", default=None, help="ci, quick or paper (sensor sizes)")
-    c.set_defaults(fn=cmd_collect)
-
-    v = sub.add_parser("validate", help="check a dataset directory")
-    v.add_argument("dir")
-    v.set_defaults(fn=cmd_validate)
-
-    s = sub.add_parser("study", help="measure the rig: expert success, touch-matters")
-    s.add_argument("what", choices=["expert", "touch"])
-    s.add_argument("--tasks", default="all")
-    s.add_argument("--seeds", default="101-120", help="test starts, A-B or a comma list (default 101-120)")
-    s.add_argument("--calib-seeds", default="1-10",
-                   help="touch: the starts the fixed image-chosen grip is tuned on (default 1-10; not in --seeds)")
-    s.add_argument("--workers", type=_count(1), default=2)
-    s.add_argument("--json", default=None)
-    s.set_defaults(fn=cmd_study)
-
-    t = sub.add_parser("tour", help="pictures of the rig and its tactile modalities")
-    t.add_argument("--out", default="runs/tour")
-    t.add_argument("--profile", default=None)
-    t.set_defaults(fn=cmd_tour)
-
-    pr = sub.add_parser("pretrain", help="pretrain the frozen VAE and video backbone")
-    pr.add_argument("--data", required=True)
-    pr.add_argument("--out", required=True)
-    pr.add_argument("--profile", default=None)
-    pr.add_argument("--resume", action="store_true")
-    pr.set_defaults(fn=cmd_pretrain)
-
-    tt = sub.add_parser("train-teacher", help="train the tactile teacher")
-    tt.add_argument("--data", required=True)
-    tt.add_argument("--backbone", required=True)
-    tt.add_argument("--out", required=True)
-    tt.add_argument("--profile", default=None)
-    tt.add_argument("--resume", action="store_true")
-    tt.add_argument("--finetune-from", default=None, help="teacher checkpoint to fine-tune (sim/rollout stage)")
-    tt.add_argument("--locator", default=None,
-                    help="trained object locator (train-locator) for a profile whose model has object_locator")
-    tt.set_defaults(fn=cmd_train_teacher)
-
-    lc = sub.add_parser("train-locator", help="train the object locator (scene image -> object position)")
-    lc.add_argument("--data", required=True)
-    lc.add_argument("--out", required=True)
-    lc.add_argument("--profile", default=None)
-    lc.set_defaults(fn=cmd_train_locator)
-
-    rd = sub.add_parser("train-readout", help="fit a frozen teacher's or student's action readout (beyond the paper)")
-    rd.add_argument("--model", required=True, help="teacher or student checkpoint")
-    rd.add_argument("--data", required=True)
-    rd.add_argument("--out", required=True, help="the WAM with its readout (a checkpoint of the same kind)")
-    rd.add_argument("--profile", default=None)
-    rd.add_argument("--hidden-pcs", type=_count(0), default=8,
-                    help="principal components of the pooled DiT hidden states it reads (0: the state alone)")
-    rd.add_argument("--close-windows", type=_count(0), default=0,
-                    help="extra windows per demonstration around its closing (default 0)")
-    rd.add_argument("--touch", action="store_true",
-                    help="it also reads touch: ACC's contact-package summary and, for a teacher, the measured contact state")
-    rd.set_defaults(fn=cmd_train_readout)
-
-    ds = sub.add_parser("distill", help="Haptic-Imagination Distillation of a student from a teacher")
-    ds.add_argument("--teacher", required=True)
-    ds.add_argument("--data", required=True)
-    ds.add_argument("--rollouts", nargs="*", default=[])
-    ds.add_argument("--out", required=True)
-    ds.add_argument("--profile", default=None)
-    ds.add_argument("--resume", action="store_true")
-    ds.add_argument("--action-only", action="store_true", help="ablation: no contact/event matching")
-    ds.set_defaults(fn=cmd_distill)
-
-    dp = sub.add_parser("train-dp", help="train the Diffusion Policy baseline (nominal demonstrations only)")
-    dp.add_argument("--data", required=True)
-    dp.add_argument("--out", required=True)
-    dp.add_argument("--profile", default=None)
-    dp.add_argument("--resume", action="store_true")
-    dp.set_defaults(fn=cmd_train_dp)
-
-    ro = sub.add_parser("rollout", help="run a policy on the rig and record the rollouts as a dataset")
-    ro.add_argument("--policy", required=True)
-    ro.add_argument("--task", required=True, choices=list(schema.TASKS))
-    ro.add_argument("--seeds", default="101-110")
-    ro.add_argument("--out", required=True)
-    ro.add_argument("--profile", default=None)
-    ro.set_defaults(fn=cmd_rollout)
-
-    rp = sub.add_parser("report", help="render the paper's tables and plots from recorded trials")
-    rp.add_argument("dir")
-    rp.add_argument("--out", default=None)
-    rp.set_defaults(fn=cmd_report)
-
-    for name, module, help_ in (
-            ("evaluate", "hapticwam.eval.protocol", "closed-loop evaluation on shared starts (trials.csv)"),
-            ("ablate", "hapticwam.eval.ablate", "contact-imagination ablation and endpoint-error probe"),
-            ("ladder", "hapticwam.eval.ladder", "the learning ladder: replay, BC rungs and the models on shared starts"),
-            ("view", "workbench.view", "Viser 3D view of the rig (live or replay); prints the URL")):
-        sp = sub.add_parser(name, help=help_, add_help=False)
-        sp.add_argument("rest", nargs=argparse.REMAINDER)
-        sp.set_defaults(fn=cmd_passthrough(module))
-
-    q = sub.add_parser("quickstart", help="the main job on the quick profile")
-    q.add_argument("--out", default="runs/quickstart")
-    q.add_argument("--profile", default=None)
-    q.set_defaults(fn=cmd_quickstart)
+    for name in ([command] if command in COMMANDS else COMMANDS):
+        _register(sub, name)
     return p
 
 
-PASSTHROUGH = {"evaluate": "hapticwam.eval.protocol", "ablate": "hapticwam.eval.ablate", "view": "workbench.view",
-               "ladder": "hapticwam.eval.ladder"}
-
-
-def _one_line(message: str, command: str | None) -> str:
-    message = " ".join(str(message).split())             # one line, whatever the message held
-    if message.startswith("hapticwam"):
-        return message
-    return f"hapticwam{' ' + command if command else ''}: error: {message}"
-
-
-def _argparse_error(self: argparse.ArgumentParser, message: str):
-    raise UsageError(f"{self.prog}: error: {message} (see {self.prog} --help)")
-
-
-@contextlib.contextmanager
-def _argparse_raises():
-    """Every argparse parser (ours and the passthrough modules') raises :class:`UsageError`
-    instead of printing its usage block and exiting, while the command parses its arguments."""
-    saved = argparse.ArgumentParser.error
-    argparse.ArgumentParser.error = _argparse_error
-    try:
-        yield
-    finally:
-        argparse.ArgumentParser.error = saved
-
-
-def _check_profile_option(argv: list[str]) -> None:
-    """``--profile P`` of a passthrough command names a known profile (they parse it themselves)."""
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--profile", default=None)
-    known, _ = pre.parse_known_args(argv)
-    if known.profile is not None:
-        _profile(known.profile)
-
-
-def _check_model_options(argv: list[str]) -> None:
-    """Every ``--model NAME=DIR`` of ``evaluate`` / ``ladder`` is a checkpoint of a kind that can
-    be evaluated (a :class:`CheckpointError` naming the directory before any trial runs)."""
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--model", action="append", default=[])
-    known, _ = pre.parse_known_args(argv)
-    if not known.model:
-        return
-    from hapticwam.policy.base import LOADERS
-    from hapticwam.train.checkpoint import read_checkpoint_config
-    for value in known.model:
-        if "=" in value:
-            read_checkpoint_config(value.split("=", 1)[1], expected_kind=tuple(LOADERS))
-
-
 def _run(argv: list[str]) -> int:
-    if argv and argv[0] in PASSTHROUGH:          # these parse their own arguments
-        import importlib
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        _check_profile_option(argv[1:])
-        if argv[0] in ("evaluate", "ladder"):
-            _check_model_options(argv[1:])
-        return int(importlib.import_module(PASSTHROUGH[argv[0]]).main(argv[1:]) or 0)
-    args = build_parser().parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    return int(args.fn(args) or 0)
+    if argv and argv[0] in PASSTHROUGH:          # parses its own arguments
+        import importlib
+        return int(importlib.import_module(PASSTHROUGH[argv[0]]).main(argv[1:]) or 0)
+    args = build_parser(argv[0] if argv else None).parse_args(argv)
+    args.argv = argv                             # the command line, for the run records
+    return int(args.run(args) or 0)
 
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and not argv[0].startswith("-") else None
-    try:
-        with _argparse_raises():
-            return _run(argv)
-    except WorkbenchError as e:
-        print(_one_line(str(e), command), file=sys.stderr)
-        return 2
-    except SystemExit as e:                      # a module's own ``raise SystemExit("message")``
-        if isinstance(e.code, str):
-            print(_one_line(e.code, command), file=sys.stderr)
-            return 2
-        raise
-    except KeyboardInterrupt:
-        print(f"hapticwam{' ' + command if command else ''}: interrupted", file=sys.stderr)
-        return 130
+    return guarded(command, lambda: _run(argv))
 
 
 if __name__ == "__main__":

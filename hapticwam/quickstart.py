@@ -12,7 +12,7 @@ import resource
 import time
 from pathlib import Path
 
-from hapticwam.configs import get_profile
+from hapticwam.configs import ExperimentConfig, get_profile
 from hapticwam.fileio import write_json
 
 
@@ -33,6 +33,31 @@ def _done(out: Path, stage: str, profile: str | None = None) -> dict | None:
 def _mark(out: Path, stage: str, summary: dict, profile: str | None = None) -> None:
     write_json(out / "stages" / f"{stage}.json", {**summary, **({"profile": profile} if profile else {})},
                indent=1, default=str)
+
+
+RESOLVED_CONFIG = "resolved_config.json"
+
+
+def _record_config(out: Path, cfg: ExperimentConfig) -> None:
+    """``out/resolved_config.json``: the experiment this job runs; one recorded by an earlier run
+    must agree on every setting both record (its stages are reused), else a one-line error naming them."""
+    p = out / RESOLVED_CONFIG
+    now = json.loads(json.dumps(cfg.to_dict()))
+    if p.is_file():
+        prev = json.loads(p.read_text())
+        if prev.get("name") != now["name"]:      # another profile: its finished stages refuse the run (_done)
+            if not any((out / "stages").glob("*.json")):
+                write_json(p, now, indent=1)
+            return
+        # settings both record (a field added by a later version is not a difference)
+        diff = sorted(f"{s}.{k}" for s in set(prev) & set(now) if isinstance(now[s], dict)
+                      and isinstance(prev[s], dict) for k in set(prev[s]) & set(now[s]) if prev[s][k] != now[s][k])
+        if diff:
+            from hapticwam.errors import WorkbenchError
+            raise WorkbenchError(f"{p}: the earlier run used another configuration ({', '.join(diff[:6])} "
+                                 f"differ); use another --out or delete {out / 'stages'} and {p}")
+        return
+    write_json(p, now, indent=1)
 
 
 def _stage_tour(out: Path, cfg) -> dict:
@@ -62,7 +87,7 @@ def _stage_validate(out: Path, cfg) -> dict:
 
 def _stage_pretrain(out: Path, cfg) -> dict:
     from hapticwam.train.pretrain import pretrain
-    return pretrain(out / "dataset", out / "backbone", profile=cfg.name, resume=True)
+    return pretrain(out / "dataset", out / "backbone", config=cfg, resume=True)
 
 
 def _stage_locator(out: Path, cfg) -> dict:
@@ -75,7 +100,7 @@ def _stage_locator(out: Path, cfg) -> dict:
 
 def _stage_teacher(out: Path, cfg) -> dict:
     from hapticwam.train.teacher import train_teacher
-    return train_teacher(out / "dataset", out / "backbone", out / "teacher", profile=cfg.name, resume=True,
+    return train_teacher(out / "dataset", out / "backbone", out / "teacher", config=cfg, resume=True,
                          locator_dir=out / "locator" if cfg.model.object_locator else None)
 
 
@@ -110,7 +135,7 @@ def _rollouts(out: Path, cfg, policy: str, name: str | None = None) -> dict:
     from hapticwam.policy.rollout import rollout
     res = {}
     for task in schema.TASKS:
-        r = rollout(out / policy, task, list(ROLLOUT_SEEDS), out / "rollouts" / (name or policy), profile=cfg.name)
+        r = rollout(out / policy, task, list(ROLLOUT_SEEDS), out / "rollouts" / (name or policy), config=cfg)
         res[task] = r.get("success_rate") if isinstance(r, dict) else r
     return {"success_rate": res}
 
@@ -125,7 +150,7 @@ def _stage_student_draft(out: Path, cfg) -> dict:
     """The earlier student: distilled on the demonstrations and the teacher's rollouts."""
     from hapticwam.train.distill import distill
     return distill(out / "teacher", out / "dataset", out / "student_draft", rollouts=(out / "rollouts" / "teacher",),
-                   profile=cfg.name, resume=True)
+                   config=cfg, resume=True)
 
 
 def _stage_student_rollouts(out: Path, cfg) -> dict:
@@ -145,19 +170,19 @@ def _student_data(out: Path) -> tuple[Path, ...]:
 def _stage_student(out: Path, cfg) -> dict:
     from hapticwam.train.distill import distill
     return distill(out / "teacher", out / "dataset", out / "student",
-                   rollouts=_student_data(out), profile=cfg.name, resume=True)
+                   rollouts=_student_data(out), config=cfg, resume=True)
 
 
 def _stage_action_only(out: Path, cfg) -> dict:
     from hapticwam.train.distill import distill
     return distill(out / "teacher", out / "dataset", out / "action_only",
-                   rollouts=_student_data(out), profile=cfg.name, resume=True,
+                   rollouts=_student_data(out), config=cfg, resume=True,
                    action_only=True)
 
 
 def _stage_dp(out: Path, cfg) -> dict:
     from hapticwam.train.dp import train_dp
-    return train_dp(out / "dataset", out / "dp", profile=cfg.name, resume=True)
+    return train_dp(out / "dataset", out / "dp", config=cfg, resume=True)
 
 
 def ladder_rungs(cfg) -> tuple[str, ...]:
@@ -185,23 +210,22 @@ def _eval_models(out: Path, cfg) -> dict[str, str]:
 def _stage_evaluate(out: Path, cfg) -> dict:
     from hapticwam.eval.protocol import evaluate
     # the profile's worker count (quick: 2): starts side by side, the same trial files as one process
-    return evaluate(_eval_models(out, cfg), out / "eval", profile=cfg.name, workers=cfg.collect.workers)
+    return evaluate(_eval_models(out, cfg), out / "eval", config=cfg, workers=cfg.collect.workers)
 
 
 def _stage_ladder(out: Path, cfg) -> dict:
     """The ladder table (``ladder/report.md``) from the evaluation's trials (none are re-run)."""
     from hapticwam.eval.ladder import run_ladder
-    from hapticwam.eval.protocol import eval_config
     models = {k: v for k, v in _eval_models(out, cfg).items() if k != "action_only"}
-    res = run_ladder(None, out / "ladder", models=models, seeds=dict(eval_config(cfg.name).seeds),
-                     profile=cfg.name, episode_seconds=None, eval_dir=out / "eval")
+    res = run_ladder(None, out / "ladder", models=models, seeds=dict(cfg.eval.seeds),
+                     config=cfg, episode_seconds=None, eval_dir=out / "eval")
     return {"report": res["report"], "pooled": {r["model"]: f"{r['placed']}/{r['n']}" for r in res["table"]
                                                 if r["task"] == "pooled"}}
 
 
 def _stage_ablate(out: Path, cfg) -> dict:
     from hapticwam.eval.ablate import ablate
-    return ablate(out / ("student" + READOUT_SUFFIX), out / "ablation", data_dir=out / "dataset", profile=cfg.name,
+    return ablate(out / ("student" + READOUT_SUFFIX), out / "ablation", data_dir=out / "dataset", config=cfg,
                   workers=cfg.collect.workers)
 
 
@@ -253,12 +277,16 @@ def stage_threads(name: str, default: int, env: dict | None = None) -> int:
     return 1 if name in ONE_THREAD_STAGES else default
 
 
-def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[str] | None = None) -> int:
+def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[str] | None = None,
+               config: ExperimentConfig | None = None) -> int:
+    """Run the main job's stages on ``config`` (default: the profile ``profile``) in ``out_dir``;
+    ``out_dir/resolved_config.json`` records the experiment, and a rerun with another is refused."""
     import torch
     os.environ.setdefault("MUJOCO_GL", "egl")
-    cfg = get_profile(profile)
+    cfg = config if config is not None else get_profile(profile)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    _record_config(out, cfg)
     t_all = time.time()
     timings, threads = {}, {}
     default_threads = torch.get_num_threads()
@@ -285,7 +313,7 @@ def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[s
     peak_children_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     every = {name: (_done(out, name) or {}).get("seconds") for name, _ in STAGES}
     every = {k: v for k, v in every.items() if v is not None}
-    summary = {"profile": profile, "wall_s_this_run": time.time() - t_all, "stage_s": timings,
+    summary = {"profile": cfg.name, "wall_s_this_run": time.time() - t_all, "stage_s": timings,
                "torch_threads": threads, "stage_s_all_runs": every,
                "stage_s_total": sum(every.values()),
                "peak_rss_mb": peak_mb, "peak_rss_children_mb": peak_children_mb}

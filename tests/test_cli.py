@@ -41,7 +41,7 @@ BAD_ARGUMENTS = [
     (["evaluate", "--model", f"s={CKPTS / 'student'}", "--seeds", "120-101", "--out", "{tmp}/e"], "no seeds"),
     (["evaluate", "--out", "{tmp}/e"], "required: --model"),
     (["ablate", "--student", "{tmp}/none", "--out", "{tmp}/a", "--probe-only"], "none"),
-    (["ablate", "--student", str(CKPTS / "student"), "--out", "{tmp}/a", "--starts", "0"], "--starts 0"),
+    (["ablate", "--student", str(CKPTS / "student"), "--out", "{tmp}/a", "--starts", "0"], "--starts: 0: expected an integer >= 1"),
     (["ablate", "--student", str(CKPTS / "student"), "--out", "{tmp}/a", "--tasks", "x"], "unknown task"),
     (["ladder", "--data", "{tmp}/none", "--out", "{tmp}/l"], "none/manifest.json: no manifest"),
     (["ladder", "--data", str(DATA), "--out", "{tmp}/l", "--profile", "nope"], "unknown profile"),
@@ -54,6 +54,14 @@ BAD_ARGUMENTS = [
       "-2"], "--close-windows: -2: expected an integer >= 0"),
     (["train-readout", "--model", str(CKPTS / "student"), "--data", str(DATA), "--out", "{tmp}/r"],
      "already has an action readout"),
+    (["train-dp", "--data", str(DATA), "--out", "{tmp}/d", "--set", "model.nope=1"], "ModelConfig has no field 'nope'"),
+    (["train-dp", "--data", str(DATA), "--out", "{tmp}/d", "--set", "modle.lora_rank=8"], "no section 'modle'"),
+    (["train-dp", "--data", str(DATA), "--out", "{tmp}/d", "--set", "model.lora_rank=0"], "lora_rank must be >= 1"),
+    (["train-dp", "--data", str(DATA), "--out", "{tmp}/d", "--set", "model.lora_rank=x"], "expects a int"),
+    (["train-dp", "--data", str(DATA), "--out", "{tmp}/d", "--set", "lora_rank"], "SECTION.FIELD=VALUE"),
+    (["evaluate", "--model", f"s={CKPTS / 'student'}", "--out", "{tmp}/e", "--set", "eval.nope=1"], "no field 'nope'"),
+    (["rollout", "--policy", str(CKPTS / "student"), "--task", "egg", "--out", "{tmp}/r", "--set", "policy.veto=2"],
+     "policy.veto expects a bool"),
 ]
 
 
@@ -77,7 +85,8 @@ def test_a_bad_checkpoint_for_evaluate_is_refused_before_any_trial(tmp_path):
 def test_a_bug_keeps_its_traceback(monkeypatch):
     def broken(args):
         raise ValueError("a bug, not bad input")
-    monkeypatch.setattr(cli, "cmd_validate", broken)
+    from hapticwam.data import validate
+    monkeypatch.setattr(validate, "run", broken)
     with pytest.raises(ValueError, match="a bug"):
         cli.main(["validate", "x"])
 
@@ -97,23 +106,61 @@ def test_argparse_is_left_as_it_was(capsys):
 
 
 def test_seed_ranges():
-    assert cli._seed_range("101-103") == [101, 102, 103]
-    assert cli._seed_range("7,9") == [7, 9]
+    from hapticwam.cliargs import seed_range
+    assert seed_range("101-103") == [101, 102, 103]
+    assert seed_range("7,9") == [7, 9]
     for bad in ("120-101", "", "1-", "a"):
         with pytest.raises(cli.UsageError, match="--seeds"):
-            cli._seed_range(bad)
+            seed_range(bad)
+
+
+def test_every_module_main_is_the_hapticwam_command(capsys):
+    """``python -m hapticwam.<module>`` parses as ``hapticwam <command>``: one parser per command."""
+    import importlib
+    for name, module in cli.COMMANDS.items():
+        if isinstance(module, str):
+            with pytest.raises(SystemExit) as e:
+                importlib.import_module(module).main(["--help"])
+            assert e.value.code == 0 and f"usage: hapticwam {name}" in capsys.readouterr().out
+
+
+def test_set_reaches_the_stage_and_the_run_records_the_resolved_config(tmp_path, monkeypatch):
+    """``--set model.lora_rank=8`` reaches the stage as ``config=``; the run directory records the
+    config it ran with."""
+    import json
+    from hapticwam.configs import get_profile
+    from hapticwam.train import teacher
+    seen = {}
+
+    def fake_train_teacher(data, backbone, out, config=None, **kw):
+        seen["config"] = config
+        return {}
+    monkeypatch.setattr(teacher, "train_teacher", fake_train_teacher)
+    assert cli.main(["train-teacher", "--data", str(DATA), "--backbone", "b", "--out", str(tmp_path / "t"),
+                     "--profile", "ci", "--set", "model.lora_rank=8", "--set", "policy.veto=false"]) == 0
+    assert seen["config"] == get_profile("ci").replace("model", lora_rank=8).replace("policy", veto=False)
+    # a real (tiny) run: Diffusion Policy on the sample dataset, 2 updates
+    out = tmp_path / "dp"
+    assert cli.main(["train-dp", "--data", str(DATA), "--out", str(out), "--profile", "ci",
+                     "--set", "baseline.steps=2", "--set", "baseline.warmup=1", "--set", "baseline.eval_every=2",
+                     "--set", "baseline.ckpt_every=2", "--set", "baseline.eval_batches=1"]) == 0
+    ran = get_profile("ci").override(["baseline.steps=2", "baseline.warmup=1", "baseline.eval_every=2",
+                                      "baseline.ckpt_every=2", "baseline.eval_batches=1"])
+    stored = json.loads((out / "config.json").read_text())["config"]["experiment"]
+    assert stored == json.loads(json.dumps(ran.to_dict()))
+    assert json.loads((out / "report.json").read_text())["steps"] == 2
 
 
 def test_library_errors_for_profiles_and_unevaluable_kinds_are_workbench_errors(tmp_path):
     import pytest
     from hapticwam.configs import get_profile
     from hapticwam.errors import WorkbenchError
-    from hapticwam.eval.protocol import eval_config, load_eval_policies
-    from hapticwam.train.checkpoint import CheckpointError
+    from hapticwam.eval.protocol import load_eval_policies
+    from hapticwam.checkpoint import CheckpointError
     with pytest.raises(WorkbenchError, match="unknown profile 'nope'"):
         get_profile("nope")
     with pytest.raises(CheckpointError, match="cannot be evaluated"):
-        load_eval_policies("b", CKPTS / "backbone", ["intact"], eval_config("ci"))
+        load_eval_policies("b", CKPTS / "backbone", ["intact"], get_profile("ci").policy)
 
 
 def test_train_locator_bad_arguments(tmp_path, capsys):

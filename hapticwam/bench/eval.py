@@ -57,7 +57,7 @@ def _untrained_dp(out_dir: Path) -> Path:
     import torch
 
     from hapticwam.models.diffusion_policy import DiffusionPolicy, DPNormalizer, dp_config
-    from hapticwam.train.checkpoint import save_checkpoint
+    from hapticwam.checkpoint import save_checkpoint
     torch.manual_seed(0)
     stats = {"action": {"min": [-0.004] * 3 + [-0.02] * 3 + [0.04], "max": [0.004] * 3 + [0.02] * 3 + [0.08]},
              "robot_state": {"min": [-1.0] * 16, "max": [1.0] * 16}, "wrench": {"min": [-5.0] * 6, "max": [5.0] * 6}}
@@ -127,15 +127,16 @@ def _untimed_rows(csv_path) -> list[dict]:
 def run(args) -> dict:
     import torch
 
-    from hapticwam.eval.protocol import eval_config, evaluate
-    from hapticwam.policy.rollout import parse_seeds
+    from hapticwam.cliargs import seed_range
+    from hapticwam.configs import get_profile
+    from hapticwam.eval.protocol import evaluate
     try:
         workers = [int(w) for w in str(args.workers).split(",")]
     except ValueError:
         raise SystemExit(f"bench eval: --workers {args.workers!r}: expected a comma list of integers, e.g. 1,2")
     if not workers or workers[0] != 1 or any(w < 1 for w in workers) or len(set(workers)) != len(workers):
         raise SystemExit(f"bench eval: --workers {args.workers!r}: distinct counts >= 1, starting with 1")
-    seeds = parse_seeds("101-102" if args.quick else args.seeds)
+    seeds = seed_range("101-102" if args.quick else args.seeds)
     episode_s = 3.0 if args.quick else float(args.episode_seconds)
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_eval_"))
     root.mkdir(parents=True, exist_ok=True)
@@ -143,14 +144,14 @@ def run(args) -> dict:
     arms = {"student": student, "dp": args.dp or str(_untrained_dp(root / "ckpt_dp"))}
     rig = rig_realtime_factor(args.task, seeds, episode_s, record=False)
     rig_rec = rig_realtime_factor(args.task, seeds, episode_s, record=True)
-    cfg = eval_config("quick", episode_seconds=episode_s)
+    config = get_profile("quick").replace("eval", episode_seconds=episode_s)
     tpm, rtf, replan, rows = {a: {} for a in arms}, {}, {}, {a: {} for a in arms}
     for w in workers:
         for arm, ckpt in arms.items():
             out = root / f"{arm}_w{w}"
             t0 = time.perf_counter()
             res = evaluate({arm: ckpt}, out, tasks=[args.task], seeds={args.task: seeds}, profile="quick",
-                           progress=False, cfg=cfg, workers=w)
+                           progress=False, config=config, workers=w)
             wall = time.perf_counter() - t0
             if res["skipped"]:
                 raise SystemExit(f"bench eval: {out} already held trials; give a fresh --out")

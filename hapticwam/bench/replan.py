@@ -116,9 +116,8 @@ def _timed(result: dict, name: str, policy, obs, args) -> None:
 
 
 def run(args) -> dict:
-    from hapticwam.models import dit as dit_mod
     from hapticwam.models import lora
-    from hapticwam.policy.config import PolicyConfig
+    from hapticwam.configs import PolicyConfig
     from hapticwam.policy.replan import HapticWAMPolicy
     if args.n < 10:
         raise SystemExit(f"bench replan: --n must be >= 10 (medians over at least 10 replans), got {args.n}")
@@ -139,7 +138,7 @@ def run(args) -> dict:
                        f"{name}_dit": dataclasses.asdict(model.backbone.cfg)})
     # references, the same student replan: the training-path DiT forward under no_grad (no
     # in-place inference path), and the unmerged (two-path) LoRA forward on top of that
-    dit_mod.FAST_INFERENCE = False
+    student.backbone.fast_inference = False
     try:
         _timed(result, "student_plain", HapticWAMPolicy(student, cfg), obs, args)
         lora.MERGE_AT_INFERENCE = False
@@ -148,7 +147,7 @@ def run(args) -> dict:
         finally:
             lora.MERGE_AT_INFERENCE = True
     finally:
-        dit_mod.FAST_INFERENCE = True
+        student.backbone.fast_inference = True
     result["student_fast_path_speedup"] = result["student_plain_ms_median"] / result["student_ms_median"]
     result["student_merge_speedup"] = result["student_unmerged_lora_ms_median"] / result["student_plain_ms_median"]
     if args.compile:

@@ -32,12 +32,8 @@ RATES = {
     "tactile": 8.0,     # DM-Tac-like fingertips (capped at 8 Hz as on the real sensor)
 }
 
-TASKS = ("waffles", "carton", "egg")
-TASK_TEXT = {
-    "waffles": "pick the waffles and place them into the box",
-    "carton": "pick the carton and place it into the box",
-    "egg": "pick the egg and place it on the tray",
-}
+# TASKS (task names, registration order) and TASK_TEXT (name -> instruction) are views of the
+# task registry, hapticwam.data.tasks: see __getattr__ at the bottom of this module.
 KINDS = ("nominal", "failure")
 FAILURE_MODES = ("over_grasp", "under_grasp")
 
@@ -102,3 +98,12 @@ def stream_spec(tactile_grid: tuple[int, int] = (48, 36),
         "tactile/fields": ((N_FINGERS, N_MECH, gh, gw), "float16"),
         "tactile/state": ((N_FINGERS, N_CONTACT_STATE), "float32"),
     }
+
+
+def __getattr__(name: str):
+    """``TASKS`` and ``TASK_TEXT``, read from the task registry (:mod:`hapticwam.data.tasks`) on
+    every access, so that a task registered later appears in both."""
+    if name in ("TASKS", "TASK_TEXT"):
+        from hapticwam.data import tasks
+        return tasks.task_names() if name == "TASKS" else tasks.task_text()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

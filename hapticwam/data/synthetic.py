@@ -17,19 +17,22 @@ from __future__ import annotations
 import numpy as np
 
 from hapticwam.data import schema
+from hapticwam.data.tasks import ORIGINAL_TASKS, TaskSpec, get_task
 
 G = 9.81
-# per task: object width (m), mass (kg), friction, stiffness (N/m), crush force (N),
-# tactile patch sigma (x, y) in m, RGB colour
-_OBJECTS = {
-    "waffles": dict(width=0.050, mass=0.15, friction=0.6, stiffness=800.0, crush=25.0,
-                    patch=(0.008, 0.006), colour=(225, 175, 85)),
-    "carton": dict(width=0.060, mass=0.25, friction=0.5, stiffness=3000.0, crush=40.0,
-                   patch=(0.010, 0.004), colour=(200, 205, 225)),
-    "egg": dict(width=0.044, mass=0.06, friction=0.4, stiffness=20000.0, crush=30.0,
-                patch=(0.003, 0.003), colour=(245, 235, 210)),
-}
 _CONTACT_EPS_N = 0.05     # below this pinch force the finger touches nothing
+
+
+def _synthetic_object(spec: TaskSpec) -> dict:
+    """The fake object of ``spec``: width (m), mass (kg), friction, stiffness (N/m), crush force (N),
+    tactile patch sigma (x, y) in m, RGB colour -- ``spec.synthetic``, or derived from its object
+    geometry and the middle of its hidden-physics ranges where the task gives none."""
+    if spec.synthetic is not None:
+        return dict(spec.synthetic)
+    mid = {k: sum(v) / 2 for k, v in spec.hidden_ranges.items()}
+    return dict(width=2 * spec.object.size[1], mass=mid["mass"], friction=mid["friction"], stiffness=3000.0,
+                crush=mid["mass"] * G / (2 * mid["friction"]) * mid["crush_ratio"],
+                patch=(0.008, 0.005), colour=tuple(int(255 * c) for c in spec.object.rgba[:3]))
 
 
 def _smoothstep(x):
@@ -77,8 +80,9 @@ def synthetic_episode(task: str = "waffles", seed: int = 0, kind: str = "nominal
             raise ValueError(f"synthetic_episode: failure_mode must be one of {schema.FAILURE_MODES}")
     else:
         failure_mode = None
-    obj = _OBJECTS[task]
-    rng = np.random.default_rng([seed, schema.TASKS.index(task), schema.KINDS.index(kind)])
+    spec = get_task(task)
+    obj = _synthetic_object(spec)
+    rng = np.random.default_rng([seed, spec.seed_key, schema.KINDS.index(kind)])
     f = duration / 8.0
     jit = lambda s=0.08: float(rng.uniform(-s, s)) * f                      # noqa: E731
     T = dict(close=2.5 * f + jit(), contact=3.0 * f + jit(0.05), full=3.8 * f + jit(),
@@ -213,7 +217,7 @@ def synthetic_episode(task: str = "waffles", seed: int = 0, kind: str = "nominal
 
     peak = float(pinch(np.linspace(0, duration, 4001)).max())
     if failure_mode == "over_grasp":
-        outcome = dict(level=2, success=False, grasp_label="over_grasp", damaged=True, cracked=task == "egg")
+        outcome = dict(level=2, success=False, grasp_label="over_grasp", damaged=True, cracked=spec.damage == "crack")
     elif failure_mode == "under_grasp":
         outcome = dict(level=1, success=False, grasp_label="under_grasp", damaged=False, cracked=False)
     else:
@@ -221,7 +225,7 @@ def synthetic_episode(task: str = "waffles", seed: int = 0, kind: str = "nominal
     outcome["pinch_peak_n"] = round(peak, 4)
     meta = dict(
         schema_version=schema.SCHEMA_VERSION, task=task, seed=int(seed), kind=kind,
-        failure_mode=failure_mode, text=schema.TASK_TEXT[task], rates=dict(schema.RATES),
+        failure_mode=failure_mode, text=spec.text, rates=dict(schema.RATES),
         tactile_grid=[int(x) for x in tactile_grid], rgb_size=[int(x) for x in rgb_size],
         duration=float(duration), outcome=outcome, source="synthetic",
         hidden=dict(mass_kg=obj["mass"], friction=obj["friction"], stiffness_n_per_m=obj["stiffness"],
@@ -323,7 +327,7 @@ def _tactile(tt, pinch, slip, held, obj, T, grid, rng):
     return np.clip(gel, 0, 255).astype(np.uint8), fields.astype(np.float16), state
 
 
-def write_synthetic_dataset(root, tasks=("waffles", "carton", "egg"), kinds=("nominal", "nominal", "failure"),
+def write_synthetic_dataset(root, tasks=ORIGINAL_TASKS, kinds=("nominal", "nominal", "failure"),
                             tactile_grid=(48, 36), rgb_size=(64, 64), val_fraction: float = 0.11):
     """A small finalized dataset of synthetic episodes in ``root`` (tests, model development);
     episode ``i`` of each task has kind ``kinds[i]`` and seed ``i``.  Returns ``root``."""

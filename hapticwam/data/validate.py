@@ -86,10 +86,14 @@ def validate_dataset(directory) -> list[str]:
     return problems
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hapticwam validate", description=__doc__.splitlines()[0])
-    parser.add_argument("dir", help="dataset directory (holds manifest.json and episodes/)")
-    args = parser.parse_args(argv)
+def add_parser(sub) -> argparse.ArgumentParser:
+    """``hapticwam validate DIR`` (the registration pattern: :mod:`hapticwam.cliargs`)."""
+    p = sub.add_parser("validate", help="check a dataset directory", description=__doc__.splitlines()[0])
+    p.add_argument("dir", help="dataset directory (holds manifest.json and episodes/)")
+    return p
+
+
+def run(args) -> int:
     problems = validate_dataset(args.dir)
     for p in problems:
         print(p)
@@ -100,6 +104,12 @@ def main(argv: list[str] | None = None) -> int:
     n_val = sum(e["split"] == "val" for e in eps)
     print(f"{args.dir}: OK, {len(eps)} episodes ({len(eps) - n_val} train, {n_val} val)")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hapticwam.data.validate DIR`` == ``hapticwam validate DIR``."""
+    from hapticwam.cliargs import module_main
+    return module_main("validate", add_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -45,7 +45,9 @@ from typing import Sequence
 import numpy as np
 
 from hapticwam.data import schema
-from hapticwam.eval.protocol import CONDITIONS, PAPER_SEEDS, EvalConfig, eval_config, evaluate, write_json_atomic
+from hapticwam.data.tasks import get_task
+from hapticwam.configs import EvalConfig, ExperimentConfig, PolicyConfig
+from hapticwam.eval.protocol import CONDITIONS, evaluate, write_json_atomic
 
 PROBE_JSON = "probe.json"
 PROBE_DETAILS_JSON = "probe_details.json"
@@ -120,7 +122,7 @@ def default_data_dir(profile: str = "quick") -> Path:
     return SAMPLE_DATASET
 
 
-def _policies(student, conditions, cfg: EvalConfig):
+def _policies(student, conditions, policy: PolicyConfig):
     from hapticwam.eval.protocol import load_eval_policies
     if not isinstance(student, (str, Path)):
         from hapticwam.policy.replan import HapticWAMPolicy
@@ -129,7 +131,7 @@ def _policies(student, conditions, cfg: EvalConfig):
         return {c: HapticWAMPolicy(student.model, student.cfg.replace(zero_contact=c == "zero_contact",
                                                                        zero_acc=c == "zero_acc"), ckpt=student.ckpt)
                 for c in conditions}
-    arms = load_eval_policies("student", student, conditions, cfg)
+    arms = load_eval_policies("student", student, conditions, policy)
     if set(arms) != set(conditions):
         raise ValueError(f"{student}: the probe needs a teacher or student checkpoint (a HapticWAM policy)")
     return {c: a.policy for c, a in arms.items()}
@@ -137,7 +139,7 @@ def _policies(student, conditions, cfg: EvalConfig):
 
 def endpoint_probe(student, data_dir, profile: str = "quick", conditions: Sequence[str] = CONDITIONS,
                    cfg: EvalConfig | None = None, episodes: Sequence[str] | None = None,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, config: ExperimentConfig | None = None) -> dict:
     """The offline terminal-endpoint-error probe (module docstring) on ``data_dir``'s validation split.
 
     ``student``: a checkpoint directory (or a ready :class:`HapticWAMPolicy`, whose config is kept
@@ -150,8 +152,9 @@ def endpoint_probe(student, data_dir, profile: str = "quick", conditions: Sequen
     from hapticwam.configs import get_profile
     from hapticwam.data.episode import load_episode
     from hapticwam.data.manifest import episode_paths
-    cfg = cfg or eval_config(profile)
-    window_cfg = get_profile(profile).window
+    exp = config if config is not None else get_profile(profile)
+    cfg = cfg if cfg is not None else exp.eval
+    window_cfg = exp.window
     conditions = list(conditions)
     bad = [c for c in conditions if c not in CONDITIONS]
     if bad or not conditions:
@@ -161,7 +164,7 @@ def endpoint_probe(student, data_dir, profile: str = "quick", conditions: Sequen
         paths = paths[:cfg.probe_episodes]
     if not paths:
         raise ValueError(f"endpoint_probe: {data_dir} has no validation episodes")
-    policies = _policies(student, conditions, cfg)
+    policies = _policies(student, conditions, exp.policy)
     t0 = time.perf_counter()
     per_ep, skipped = [], []
     errs = {c: [] for c in conditions}
@@ -207,7 +210,7 @@ def endpoint_probe(student, data_dir, profile: str = "quick", conditions: Sequen
 
 def ablate(student_dir, out_dir, data_dir=None, profile: str = "quick", tasks: Sequence[str] = schema.TASKS,
            starts: int | None = None, closed_loop: bool = True, progress: bool = True,
-           cfg: EvalConfig | None = None, workers: int = 1) -> dict:
+           cfg: EvalConfig | None = None, workers: int = 1, config: ExperimentConfig | None = None) -> dict:
     """Closed-loop intact / zero-contact / zero-ACC trials and the endpoint probe of one student.
 
     ``workers``: evaluation processes for the closed-loop trials (the trials do not depend on it).
@@ -217,60 +220,59 @@ def ablate(student_dir, out_dir, data_dir=None, profile: str = "quick", tasks: S
     ``out_dir/probe.json``, ``out_dir/probe_details.json`` and the report; returns
     ``{"evaluation", "probe", "report"}``.
     """
+    from hapticwam.configs import get_profile
     from hapticwam.eval.report import render_report
-    cfg = cfg or eval_config(profile)
+    exp = config if config is not None else get_profile(profile)
+    if cfg is not None:
+        exp = exp.replace(eval=cfg)
+    cfg = exp.eval
     n = int(starts if starts is not None else cfg.ablation_starts)
     if n < 1:
         raise ValueError(f"ablate: starts must be >= 1, got {n}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    data_dir = Path(data_dir) if data_dir is not None else default_data_dir(profile)
+    data_dir = Path(data_dir) if data_dir is not None else default_data_dir(exp.name)
     evaluation = None
     if closed_loop:
-        seeds = {t: list(cfg.seeds.get(t, PAPER_SEEDS[t]))[:n] for t in tasks}
-        evaluation = evaluate({"student": student_dir}, out_dir, tasks=tasks, seeds=seeds, profile=profile,
-                              conditions=CONDITIONS, progress=progress, cfg=cfg, workers=workers)
-    probe = endpoint_probe(student_dir, data_dir, profile=profile, cfg=cfg, progress=progress)
+        seeds = {t: list(cfg.seeds.get(t, get_task(t).seeds("paper")))[:n] for t in tasks}
+        evaluation = evaluate({"student": student_dir}, out_dir, tasks=tasks, seeds=seeds,
+                              conditions=CONDITIONS, progress=progress, workers=workers, config=exp)
+    probe = endpoint_probe(student_dir, data_dir, progress=progress, config=exp)
     write_json_atomic(out_dir / PROBE_JSON, probe["means"])
-    write_json_atomic(out_dir / PROBE_DETAILS_JSON, {**probe, "student": str(student_dir), "profile": profile,
-                                                     "eval_config": cfg.to_dict()})
+    write_json_atomic(out_dir / PROBE_DETAILS_JSON, {**probe, "student": str(student_dir), "profile": exp.name,
+                                                     "eval_config": cfg.to_dict(), "config": exp.to_dict()})
     report = render_report(out_dir) if (out_dir / "trials.csv").is_file() else None
     return {"evaluation": evaluation, "probe": probe, "report": report}
 
 
 # --- command line ------------------------------------------------------------------------------
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hapticwam ablate", description=__doc__.splitlines()[0])
+def add_parser(sub) -> argparse.ArgumentParser:
+    """``hapticwam ablate`` (the registration pattern: :mod:`hapticwam.cliargs`)."""
+    from hapticwam.cliargs import add_config_args, count
+    p = sub.add_parser("ablate", help="contact-imagination ablation and endpoint-error probe",
+                       description=__doc__.splitlines()[0])
     p.add_argument("--student", required=True, help="student checkpoint directory")
     p.add_argument("--out", required=True, help="ablation directory (resumed when it exists)")
     p.add_argument("--data", default=None, help="dataset for the endpoint probe (default: the quick pipeline's "
                                                 "dataset if present, else data_samples/dataset)")
-    p.add_argument("--profile", default="quick", help="experiment / evaluation profile (ci, quick, paper)")
+    add_config_args(p)
     p.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default all: {' '.join(schema.TASKS)})")
-    p.add_argument("--starts", type=int, default=None, help="starts per task (default: the profile's; paper 10)")
+    p.add_argument("--starts", type=count(1), default=None, help="starts per task (default: the profile's; paper 10)")
     p.add_argument("--probe-only", action="store_true", help="only the offline probe, no closed-loop trials")
-    p.add_argument("--workers", type=int, default=1, help="closed-loop trial processes (default 1; same trials)")
+    p.add_argument("--workers", type=count(1), default=1, help="closed-loop trial processes (default 1; same trials)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    from hapticwam.eval.protocol import _parse_tasks
-    args = build_parser().parse_args(argv)
-    try:
-        tasks = _parse_tasks(args.tasks)
-    except ValueError as e:
-        raise SystemExit(f"hapticwam ablate: {e}")
-    if args.starts is not None and args.starts < 1:
-        raise SystemExit(f"hapticwam ablate: --starts {args.starts}: expected an integer >= 1")
-    if args.workers < 1:
-        raise SystemExit(f"hapticwam ablate: --workers {args.workers}: expected an integer >= 1")
+def run(args) -> int:
+    from hapticwam.cliargs import resolve_config, task_list
+    config = resolve_config(args)
+    tasks = task_list(args.tasks, "--tasks")
     # a bad checkpoint or dataset raises a WorkbenchError (one line from the hapticwam command);
     # anything else is a bug and keeps its traceback
-    res = ablate(args.student, args.out, data_dir=args.data, profile=args.profile, tasks=tasks,
-                 starts=args.starts, closed_loop=not args.probe_only, progress=not args.quiet,
-                 workers=args.workers)
+    res = ablate(args.student, args.out, data_dir=args.data, tasks=tasks, starts=args.starts,
+                 closed_loop=not args.probe_only, progress=not args.quiet, workers=args.workers, config=config)
     ev = res["evaluation"]
     if ev is not None:
         for c in CONDITIONS:
@@ -282,6 +284,12 @@ def main(argv: list[str] | None = None) -> int:
     if res["report"] is not None:
         print(f"report -> {res['report']['report']}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hapticwam.eval.ablate ARGS`` == ``hapticwam ablate ARGS``."""
+    from hapticwam.cliargs import module_main
+    return module_main("ablate", add_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -263,30 +263,35 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
                seeds: Sequence[int] | Mapping[str, Sequence[int]] = LADDER_SEEDS, profile: str = "quick",
                episode_seconds: float | None = 14.0, bc_train=None,
                rungs: Sequence[str] = DEFAULT_RUNGS, progress: bool = True,
-               eval_dir=None, locator_dir=None, locator_train=None, workers: int = 1) -> dict:
+               eval_dir=None, locator_dir=None, locator_train=None, workers: int = 1,
+               config=None) -> dict:
     """Train the cheap rungs, evaluate every rung on the shared starts, write the table (module docstring).
 
     ``data_dir`` None: no rungs are trained here, only ``models`` are evaluated; ``seeds``: one
     list for every task or ``{task: seeds}``; ``eval_dir`` (default ``out_dir/eval``): where the
     trials go -- the main job passes its evaluation directory, so rungs 3-5 are not run twice;
-    ``workers``: evaluation processes (:func:`hapticwam.eval.protocol.evaluate`).
+    ``workers``: evaluation processes (:func:`hapticwam.eval.protocol.evaluate`); ``config``: the
+    experiment (default: the profile ``profile``; ``episode_seconds`` replaces its ``eval`` cap).
     """
-    from hapticwam.eval.protocol import eval_config, evaluate
+    from hapticwam.configs import get_profile
+    from hapticwam.eval.protocol import evaluate
+    exp = config if config is not None else get_profile(profile)
+    if episode_seconds is not None:
+        exp = exp.replace("eval", episode_seconds=episode_seconds)
     out_dir = Path(out_dir)
     ckpts = (prepare_rungs(data_dir, out_dir, bc_train, progress, rungs, locator_dir, locator_train)
              if data_dir is not None else {})
     ckpts.update(models or {})
     if not ckpts:
         raise ValueError("run_ladder: no rungs to evaluate")
-    cfg = eval_config(profile, **({} if episode_seconds is None else {"episode_seconds": episode_seconds}))
+    cfg = exp.eval
     eval_dir = out_dir / "eval" if eval_dir is None else Path(eval_dir)
     per_task = {t: list(seeds[t]) for t in tasks} if isinstance(seeds, Mapping) else {t: list(seeds) for t in tasks}
-    res = evaluate(ckpts, eval_dir, tasks=list(tasks), seeds=per_task, profile=profile,
-                   progress=progress, cfg=cfg, workers=workers)
-    from hapticwam.configs import get_profile
+    res = evaluate(ckpts, eval_dir, tasks=list(tasks), seeds=per_task, progress=progress, workers=workers,
+                   config=exp)
     from hapticwam.eval.diagnostics import ExpertReferences
     from hapticwam.eval.protocol import EXPERT_DIR
-    sim = get_profile(profile).sim
+    sim = exp.sim
     if cfg.episode_seconds is not None:
         sim = dataclasses.replace(sim, episode_seconds=cfg.episode_seconds)
     refs = ExpertReferences(eval_dir / EXPERT_DIR, sim)
@@ -295,49 +300,64 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     table = ladder_table(rows, experts)
     paths = write_ladder_report(table, out_dir, eval_dir)
     write_json(out_dir / "ladder.json", {"rungs": ckpts, "tasks": list(tasks), "seeds": per_task,
-                                          "profile": profile, "table": table, **paths}, indent=1)
+                                          "profile": exp.name, "table": table, **paths,
+                                          "config": exp.to_dict()}, indent=1)
     return {"table": table, "rungs": ckpts, "eval": res, **paths}
 
 
-def main(argv: list[str] | None = None) -> int:
-    from hapticwam.eval.protocol import _parse_models, _parse_tasks
-    from hapticwam.policy.rollout import parse_seeds
-    p = argparse.ArgumentParser(prog="hapticwam ladder", description=__doc__.splitlines()[0])
+def add_parser(sub) -> argparse.ArgumentParser:
+    """``hapticwam ladder`` (the registration pattern: :mod:`hapticwam.cliargs`)."""
+    from hapticwam.cliargs import add_config_args, count
+    p = sub.add_parser("ladder", help="the learning ladder: replay, BC rungs and the models on shared starts",
+                       description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, help="demonstration dataset the BC rungs are trained on")
     p.add_argument("--out", required=True, help="ladder directory (resumed when it exists)")
     p.add_argument("--model", action="append", default=[], metavar="NAME=DIR",
                    help="a further rung: dp=DIR, teacher=DIR, student=DIR (repeat)")
     p.add_argument("--tasks", nargs="+", default=None)
     p.add_argument("--seeds", default="101-120", help="shared starts per task (default 101-120)")
-    p.add_argument("--profile", default="quick", help="rig / evaluation profile (default quick)")
+    add_config_args(p)
     p.add_argument("--episode-seconds", type=float, default=14.0, help="episode cap (default 14 s)")
-    p.add_argument("--bc-steps", type=int, default=None, help="updates per BC rung (default 4000)")
+    p.add_argument("--bc-steps", type=count(1), default=None, help="updates per BC rung (default 4000)")
     p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS), choices=list(DEFAULT_RUNGS + SPLIT_RUNGS),
                    help=f"the ladder's own rungs to train and evaluate (default {' '.join(DEFAULT_RUNGS)}; "
                         f"{' and '.join(SPLIT_RUNGS)} split rung 1 -> 2 into the object pose and the hidden forces)")
     p.add_argument("--locator", default=None,
                    help="trained object locator for bc_locator (default: train one in OUT/locator)")
-    p.add_argument("--workers", type=int, default=1, help="evaluation processes (default 1; same trials)")
+    p.add_argument("--workers", type=count(1), default=1, help="evaluation processes (default 1; same trials)")
     p.add_argument("--quiet", action="store_true")
-    args = p.parse_args(argv)
+    return p
+
+
+def run(args) -> int:
+    from hapticwam.cliargs import resolve_config, seed_range, task_list
+    from hapticwam.errors import UsageError
+    from hapticwam.eval.protocol import _parse_models, check_models
+    config = resolve_config(args)
     try:
-        if args.workers < 1:
-            raise ValueError(f"--workers must be >= 1, got {args.workers}")
         models = _parse_models(args.model)
-        tasks = _parse_tasks(args.tasks)
-        seeds = parse_seeds(args.seeds)
     except ValueError as e:
-        raise SystemExit(f"hapticwam ladder: {e}")
+        raise UsageError(str(e)) from None
+    check_models(models)
+    tasks = task_list(args.tasks, "--tasks")
+    seeds = seed_range(args.seeds)
     from hapticwam.train.bc import BCTrainConfig
     bc = BCTrainConfig() if args.bc_steps is None else BCTrainConfig(steps=args.bc_steps)
-    res = run_ladder(args.data, args.out, models, tasks, seeds, args.profile, args.episode_seconds, bc,
-                     rungs=args.rungs, progress=not args.quiet, locator_dir=args.locator, workers=args.workers)
+    res = run_ladder(args.data, args.out, models, tasks, seeds, episode_seconds=args.episode_seconds, bc_train=bc,
+                     rungs=args.rungs, progress=not args.quiet, locator_dir=args.locator, workers=args.workers,
+                     config=config)
     for r in res["table"]:
         if r["task"] == "pooled":
             print(f"rung {_fmt(r['rung']):>2} {r['model']:>10}: {r['placed']}/{r['n']} placed "
                   f"({100 * r['success_rate']:.0f} %)")
     print(f"report -> {res['report']}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hapticwam.eval.ladder ARGS`` == ``hapticwam ladder ARGS``."""
+    from hapticwam.cliargs import module_main
+    return module_main("ladder", add_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@
     hapticwam evaluate --model teacher=runs/teacher --model student=runs/student --out runs/eval
 
 Every model runs on the same starts per task (default seeds 101-120 for waffles and carton,
-101-110 for eggs; a profile scales them, :data:`EVAL_PROFILES`).  A start's launch order over
+101-110 for eggs; a profile scales them: its ``eval`` section, :data:`hapticwam.configs.PROFILES`).  A start's launch order over
 the evaluated *arms* (``(model, condition)`` pairs, in the order given) is reversed on every
 second start (start index 1, 3, ...; seeds 102, 104, ... by default), so no arm always runs
 first; each trial records its position (``order``, 0 = launched first at that start).
@@ -71,13 +71,15 @@ import os
 import re
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
+from hapticwam.configs import EvalConfig, ExperimentConfig, PolicyConfig
 from hapticwam.data import schema
+from hapticwam.data.tasks import ORIGINAL_TASKS, eval_seeds, get_task
 from hapticwam.fileio import write_json, write_text
 
 CONDITIONS = ("intact", "zero_contact", "zero_acc")
@@ -91,79 +93,16 @@ TRIAL_COLUMNS = ("model", "condition", "task", "seed", "order", "outcome_level",
                  "sim_unstable", "phase", "input_flags", "expert_dist_mm", "grasp_err_mm", "protective_stop")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
-PAPER_SEEDS = {"waffles": tuple(range(101, 121)), "carton": tuple(range(101, 121)), "egg": tuple(range(101, 111))}
+PAPER_SEEDS = eval_seeds("paper")   # the paper's starts per task, from the task registry (TaskSpec.eval_seeds)
 
 
 # --- configuration ----------------------------------------------------------------------------
 
-# PolicyConfig fields an evaluation sets itself (EvalConfig's n_candidates / flow_steps, the conditions)
-EVAL_SET_POLICY_FIELDS = ("n_candidates", "flow_steps", "zero_contact", "zero_acc")
+# EvalConfig (counts and sizes) and the evaluated models' replan settings (PolicyConfig) are the
+# experiment's ``eval`` and ``policy`` sections (hapticwam.configs), their values per profile there.
 
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """What a profile changes in the evaluation: counts and sizes only (one code path)."""
-    name: str
-    seeds: Mapping[str, tuple[int, ...]] = field(default_factory=lambda: dict(PAPER_SEEDS))
-    episode_seconds: float | None = None   # episode cap; None: the profile's SimConfig (14 s)
-    n_candidates: int | None = None        # replan candidates; None: the model's
-    flow_steps: int | None = None          # Euler steps per replan; None: the model's
-    ablation_starts: int = 10              # ablation: the first N starts per task (paper: ten)
-    probe_episodes: int | None = None      # probe: at most N validation episodes (None: all)
-    probe_window_s: float = 1.5            # probe: anchors in the last 1.5 s before the first close
-    probe_spacing_s: float = 0.1           # probe: one anchor every 0.1 s
-    close_step_mm: float = 3.0             # probe: a close is an aperture command step down > 3 mm
-    policy: Mapping[str, object] = field(default_factory=dict)   # PolicyConfig overrides for HapticWAM models
-
-    def __post_init__(self):
-        for task, seeds in self.seeds.items():
-            if task not in schema.TASKS:
-                raise ValueError(f"EvalConfig.seeds: unknown task {task!r}; expected one of {schema.TASKS}")
-            if not seeds:
-                raise ValueError(f"EvalConfig.seeds[{task!r}]: no seeds")
-        if self.episode_seconds is not None and not self.episode_seconds > 1.0:
-            raise ValueError(f"EvalConfig.episode_seconds must be > 1 s, got {self.episode_seconds}")
-        if self.ablation_starts < 1:
-            raise ValueError(f"EvalConfig.ablation_starts must be >= 1, got {self.ablation_starts}")
-        if not (self.probe_window_s > 0 and self.probe_spacing_s > 0 and self.close_step_mm > 0):
-            raise ValueError("EvalConfig.probe_window_s, probe_spacing_s and close_step_mm must be > 0")
-        if self.policy:
-            from hapticwam.policy.config import PolicyConfig
-            bad = sorted(set(self.policy) & set(EVAL_SET_POLICY_FIELDS))
-            if bad:
-                raise ValueError(f"EvalConfig.policy: {bad} are set by EvalConfig / the conditions, not here")
-            known = {f.name for f in dataclasses.fields(PolicyConfig)}
-            unknown = sorted(set(self.policy) - known)
-            if unknown:
-                raise ValueError(f"EvalConfig.policy: unknown PolicyConfig field(s) {unknown}")
-            PolicyConfig().replace(**self.policy)        # bad values fail here, by name
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["seeds"] = {k: list(v) for k, v in self.seeds.items()}
-        d["policy"] = dict(self.policy)
-        return d
-
-
-EVAL_PROFILES = {
-    # tests / nbval: two starts per task, 3 s episodes, 2 Euler steps
-    "ci": dict(seeds={"waffles": (101, 102), "carton": (101, 102), "egg": (101, 102)}, episode_seconds=3.0,
-               flow_steps=2, ablation_starts=2, probe_episodes=3),
-    # the README's main job: half the paper's starts, full-length episodes
-    "quick": dict(seeds={"waffles": tuple(range(101, 111)), "carton": tuple(range(101, 111)),
-                         "egg": tuple(range(101, 106))}, ablation_starts=5),
-    # the standard profile (the ladder's protocol): 20 starts on every task, 14 s episodes
-    "standard": dict(seeds={t: tuple(range(101, 121)) for t in schema.TASKS}, ablation_starts=10),
-    # the paper's protocol: 20 / 20 / 10 starts, ten ablation starts, every validation episode
-    "paper": dict(),
-}
-
-
-def eval_config(profile: str = "quick", **overrides) -> EvalConfig:
-    """The :class:`EvalConfig` of a profile (``ci``, ``quick``, ``paper``), with ``overrides``."""
-    if profile not in EVAL_PROFILES:
-        raise ValueError(f"unknown evaluation profile {profile!r}; expected one of {sorted(EVAL_PROFILES)}")
-    return EvalConfig(name=profile, **{**EVAL_PROFILES[profile], **overrides})
+# PolicyConfig fields an evaluation sets itself (the conditions) or that do not change the outcome
+EVAL_SET_POLICY_FIELDS = ("zero_contact", "zero_acc", "seed", "compile")
 
 
 # --- small helpers ----------------------------------------------------------------------------
@@ -205,7 +144,7 @@ def write_json_atomic(path: Path, obj) -> None:
 
 def checkpoint_kind(ckpt_dir) -> str:
     """The ``kind`` of a checkpoint directory (reads only its config.json)."""
-    from hapticwam.train.checkpoint import read_checkpoint_config
+    from hapticwam.checkpoint import read_checkpoint_config
     return read_checkpoint_config(ckpt_dir)["kind"]
 
 
@@ -251,20 +190,21 @@ class EvalPolicy:
         return self.policy.monitor.summary()
 
 
-def load_eval_policies(name: str, ckpt_dir, conditions: Sequence[str], cfg: EvalConfig,
+def load_eval_policies(name: str, ckpt_dir, conditions: Sequence[str], policy: PolicyConfig,
                        device: str = "cpu") -> dict[str, EvalPolicy]:
     """``{condition: EvalPolicy}`` for one checkpoint, whatever its kind
     (:func:`hapticwam.policy.base.load_any_policy`).
 
-    The HapticWAM model is loaded once and shared by the conditions (each has its own
-    :class:`PolicyConfig`); every other kind has no contact package and gets only ``"intact"``.
+    The HapticWAM model is loaded once and shared by the conditions (each runs ``policy``, the
+    experiment's policy section, with the condition's ``zero_contact`` / ``zero_acc``); every
+    other kind has no contact package and gets only ``"intact"``.
     """
     kind = checkpoint_kind(ckpt_dir)
     ckpt = str(ckpt_dir)
     if kind not in HAPTICWAM_KINDS:
         from hapticwam.policy.base import LOADERS, load_any_policy
         if kind not in LOADERS:
-            from hapticwam.train.checkpoint import CheckpointError
+            from hapticwam.checkpoint import CheckpointError
             raise CheckpointError(f"{ckpt_dir}: a {kind!r} checkpoint cannot be evaluated; expected one of "
                                   f"{tuple(LOADERS)}")
         if "intact" not in conditions:
@@ -272,14 +212,11 @@ def load_eval_policies(name: str, ckpt_dir, conditions: Sequence[str], cfg: Eval
         pol = load_any_policy(ckpt_dir)
         return {"intact": EvalPolicy(name, "intact", ckpt, kind, pol, pol.describe())}
     from hapticwam.models.wam import load_wam
-    from hapticwam.policy.config import PolicyConfig
     from hapticwam.policy.replan import HapticWAMPolicy
     model = load_wam(ckpt_dir, expected_kind=kind).to(device)
-    base = PolicyConfig(n_candidates=cfg.n_candidates or model.cfg.n_candidates,
-                        flow_steps=cfg.flow_steps or model.cfg.flow_steps).replace(**cfg.policy)
     out = {}
     for c in conditions:
-        pcfg = base.replace(zero_contact=c == "zero_contact", zero_acc=c == "zero_acc")
+        pcfg = policy.replace(zero_contact=c == "zero_contact", zero_acc=c == "zero_acc")
         pol = HapticWAMPolicy(model, pcfg, ckpt=ckpt)
         out[c] = EvalPolicy(name, c, ckpt, kind, pol, pol.describe())
     return out
@@ -404,22 +341,24 @@ def _resolve_seeds(tasks, seeds, cfg: EvalConfig) -> dict[str, list[int]]:
         elif t in cfg.seeds:
             s = [int(x) for x in cfg.seeds[t]]
         else:
-            s = list(PAPER_SEEDS[t])
+            s = list(get_task(t).seeds("paper"))
         if not s or len(set(s)) != len(s):
             raise ValueError(f"evaluate: seeds for {t!r} must be non-empty and distinct, got {s}")
         out[t] = s
     return out
 
 
-def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[str] = ("waffles", "carton", "egg"),
+def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[str] = ORIGINAL_TASKS,
              seeds: Mapping[str, Sequence[int]] | None = None, profile: str = "quick",
              conditions: Sequence[str] = ("intact",), progress: bool = True,
              cfg: EvalConfig | None = None, device: str = "cpu", diagnostics: bool = True,
-             workers: int = 1, video: bool = False) -> dict:
+             workers: int = 1, video: bool = False, config: ExperimentConfig | None = None) -> dict:
     """Evaluate ``models`` (``{name: checkpoint dir}``) closed-loop on shared starts (module docstring).
 
-    ``seeds``: ``{task: [seed, ...]}`` overriding the profile's starts per task; ``profile``: the
-    experiment profile of the rig and the :class:`EvalConfig` (``cfg`` overrides the latter);
+    ``config``: the experiment (default: the profile ``profile``) whose ``sim`` runs the rig,
+    ``eval`` section picks the starts and cap (``cfg`` replaces that section) and ``policy``
+    section replans the HapticWAM models; ``seeds``: ``{task: [seed, ...]}`` overriding the
+    profile's starts per task;
     ``conditions``: ablation conditions of :data:`CONDITIONS` applied to every HapticWAM model;
     ``workers``: processes running starts side by side (each start's arms, in their launch order,
     on one worker; the trial files do not depend on it: every trial resets its rig and its policy
@@ -432,6 +371,9 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
     from tqdm.auto import tqdm
 
     from hapticwam.configs import get_profile
+    exp = config if config is not None else get_profile(profile)
+    if cfg is not None:
+        exp = exp.replace(eval=cfg)
     if not models:
         raise ValueError("evaluate: no models given")
     if not (isinstance(workers, int) and workers >= 1):
@@ -446,8 +388,7 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
     badc = [c for c in conditions if c not in CONDITIONS]
     if badc or not conditions or len(set(conditions)) != len(conditions):
         raise ValueError(f"evaluate: conditions must be distinct values of {CONDITIONS}, got {conditions}")
-    cfg = cfg or eval_config(profile)
-    exp = get_profile(profile)
+    cfg = exp.eval
     sim = exp.sim if cfg.episode_seconds is None else dataclasses.replace(exp.sim, episode_seconds=cfg.episode_seconds)
     seeds_by_task = _resolve_seeds(tasks, seeds, cfg)
     out_dir = Path(out_dir)
@@ -459,7 +400,8 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
               for t in tasks}
     write_json_atomic(out_dir / PLAN_JSON, {
         "models": {m: str(p) for m, p in models.items()}, "kinds": kinds, "tasks": tasks,
-        "seeds": seeds_by_task, "conditions": conditions, "profile": profile, "eval_config": cfg.to_dict(),
+        "seeds": seeds_by_task, "conditions": conditions, "profile": exp.name, "eval_config": cfg.to_dict(),
+        "config": exp.to_dict(),
         "episode_seconds": sim.episode_seconds, "orders": orders,
         "order_rule": "arms (model, condition) in the given order on even start indices, reversed on odd ones"})
 
@@ -472,14 +414,14 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
                 stem = trial_stem(m, c, task, seed)
                 if trial_finished(out_dir, stem):
                     s = json.loads((out_dir / TRIALS_DIR / f"{stem}.json").read_text())
-                    _check_same_trial(s, stem, models[m], sim.episode_seconds, cfg.policy)
+                    _check_same_trial(s, stem, models[m], sim.episode_seconds, exp.policy)
                     rows.append(s)
                     skipped += 1
                 else:
                     todo.append((m, c, pos))
             if todo:
                 units.append((task, int(seed), todo))
-    job = _EvalJob({m: str(p) for m, p in models.items()}, tuple(conditions), cfg, sim, str(out_dir),
+    job = _EvalJob({m: str(p) for m, p in models.items()}, tuple(conditions), exp.policy, sim, str(out_dir),
                    diagnostics, device, bool(video))
     total = skipped + sum(len(u[2]) for u in units)
     bar = tqdm(total=total, initial=skipped, desc=f"evaluate -> {out_dir.name}", unit="trial",
@@ -544,7 +486,7 @@ class _EvalJob:
     """What a worker needs to run any start of one evaluation (picklable)."""
     models: Mapping[str, str]
     conditions: tuple
-    cfg: EvalConfig
+    policy: PolicyConfig
     sim: object
     out_dir: str
     diagnostics: bool
@@ -588,9 +530,9 @@ def _run_unit(job: _EvalJob, unit) -> list[dict]:
         experts = _WORKER["experts"][1]
     out = []
     for m, c, pos in todo:
-        pkey = (job.out_dir, m, job.models[m], job.conditions, repr(job.cfg), job.device)
+        pkey = (job.out_dir, m, job.models[m], job.conditions, repr(job.policy), job.device)
         if pkey not in policies:
-            policies[pkey] = load_eval_policies(m, job.models[m], job.conditions, job.cfg, job.device)
+            policies[pkey] = load_eval_policies(m, job.models[m], job.conditions, job.policy, job.device)
         ekey = (task, job.sim)
         if ekey not in envs:
             from hapticwam.sim.env import make_env
@@ -600,9 +542,9 @@ def _run_unit(job: _EvalJob, unit) -> list[dict]:
 
 
 def _check_same_trial(summary: dict, stem: str, ckpt, episode_seconds: float,
-                      policy: Mapping[str, object] | None = None) -> None:
+                      policy: PolicyConfig | None = None) -> None:
     """A finished trial is reused only if it ran the same checkpoint, cap and (for a HapticWAM
-    model) the same replanning settings that ``EvalConfig.policy`` asks for."""
+    model) the same replanning settings that the policy section asks for."""
     same_ckpt = Path(summary.get("ckpt", "")).resolve() == Path(ckpt).resolve()
     same_cap = abs(float(summary.get("episode_seconds", episode_seconds)) - float(episode_seconds)) < 1e-9
     if not (same_ckpt and same_cap):
@@ -611,9 +553,9 @@ def _check_same_trial(summary: dict, stem: str, ckpt, episode_seconds: float,
                          f"and {episode_seconds} s; use another --out or another model name")
     recorded = (summary.get("policy") or {}).get("config") or {}
     if summary.get("kind") in HAPTICWAM_KINDS and recorded:
-        from hapticwam.policy.config import PolicyConfig
-        want = PolicyConfig().replace(**dict(policy or {})).to_dict()
-        skip = (*EVAL_SET_POLICY_FIELDS, "seed", "compile")      # set per model / condition, or not in the outcome
+        want = (policy or PolicyConfig()).to_dict()
+        # set per condition or not in the outcome; n_candidates / flow_steps: as before session 14
+        skip = (*EVAL_SET_POLICY_FIELDS, "n_candidates", "flow_steps")
         diff = sorted(k for k in recorded if k in want and k not in skip and recorded[k] != want[k])
         if diff:
             raise ValueError(f"trial {stem!r} in this output directory ran with policy settings "
@@ -637,90 +579,58 @@ def _parse_models(values: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def _parse_tasks(values: Sequence[str] | None) -> list[str]:
-    if not values:
-        return list(schema.TASKS)
-    tasks = [t.strip() for v in values for t in v.split(",") if t.strip()]
-    if tasks == ["all"]:
-        return list(schema.TASKS)
-    bad = [t for t in tasks if t not in schema.TASKS]
-    if bad:
-        raise ValueError(f"--tasks: unknown task(s) {bad}; expected some of {schema.TASKS} or 'all'")
-    return tasks
+def check_models(models: Mapping[str, str]) -> None:
+    """Every ``--model NAME=DIR`` is a checkpoint of a kind that can be evaluated (a
+    :class:`CheckpointError` naming the directory before any trial runs)."""
+    from hapticwam.checkpoint import read_checkpoint_config
+    from hapticwam.policy.base import LOADERS
+    for path in models.values():
+        read_checkpoint_config(path, expected_kind=tuple(LOADERS))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hapticwam evaluate", description=__doc__.splitlines()[0])
+def add_parser(sub) -> argparse.ArgumentParser:
+    """``hapticwam evaluate`` (see :mod:`hapticwam.cliargs` for the registration pattern)."""
+    from hapticwam.cliargs import add_config_args, count
+    p = sub.add_parser("evaluate", help="closed-loop evaluation on shared starts (trials.csv)",
+                       description=__doc__.splitlines()[0])
     p.add_argument("--model", action="append", required=True, metavar="NAME=DIR",
                    help="a model to evaluate: its name in the tables and its checkpoint directory (repeat)")
     p.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default all: {' '.join(schema.TASKS)})")
     p.add_argument("--seeds", default=None, help="start seeds for every task, A-B or a comma list "
                                                   "(default: the profile's, e.g. 101-120 / 101-110 for eggs)")
-    p.add_argument("--profile", default="quick", help="experiment / evaluation profile (ci, quick, paper)")
+    add_config_args(p)
     p.add_argument("--conditions", nargs="+", default=["intact"], choices=CONDITIONS,
                    help="ablation conditions applied to the HapticWAM models (default intact)")
-    p.add_argument("--episode-seconds", type=float, default=None, help="override the profile's episode cap")
+    p.add_argument("--episode-seconds", type=float, default=None,
+                   help="override the profile's episode cap (--set eval.episode_seconds=S)")
     p.add_argument("--out", required=True, help="evaluation directory (resumed when it exists)")
     p.add_argument("--no-report", action="store_true", help="do not render the report afterwards")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--workers", type=count(1), default=1,
                    help="processes running starts side by side (default 1; the trial files do not depend on it)")
     p.add_argument("--video", action="store_true",
                    help="record the scene camera (15 Hz) and gel images (8 Hz) in every trial file")
     p.add_argument("--policy", action="append", default=[], metavar="FIELD=VALUE",
-                   help="a replanning setting (PolicyConfig field) for the HapticWAM models, e.g. n_execute=4 (repeat)")
+                   help="a replanning setting for the HapticWAM models, e.g. n_execute=4 "
+                        "(--set policy.FIELD=VALUE; repeat)")
     return p
 
 
-def parse_policy_overrides(values: Sequence[str]) -> dict[str, object]:
-    """``["n_execute=4", "veto=false"]`` -> ``{"n_execute": 4, "veto": False}``, typed by
-    :class:`PolicyConfig`'s defaults; a bad item is a one-line error naming it."""
-    import dataclasses as dc
-    from hapticwam.policy.config import PolicyConfig
-    fields = {f.name: f for f in dc.fields(PolicyConfig)}
-    default = PolicyConfig()
-    out: dict[str, object] = {}
-    for v in values:
-        if "=" not in v:
-            raise ValueError(f"--policy {v!r}: expected FIELD=VALUE")
-        k, raw = (x.strip() for x in v.split("=", 1))
-        if k not in fields:
-            raise ValueError(f"--policy {v!r}: PolicyConfig has no field {k!r}; expected one of {sorted(fields)}")
-        ref = getattr(default, k)
-        try:
-            if isinstance(ref, bool):
-                if raw.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                val = raw.lower() in ("true", "1")
-            elif isinstance(ref, int):
-                val = int(raw)
-            elif isinstance(ref, float):
-                val = float(raw)
-            else:
-                val = raw
-        except ValueError:
-            raise ValueError(f"--policy {v!r}: {k} expects a {type(ref).__name__}, got {raw!r}") from None
-        out[k] = val
-    return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    from hapticwam.policy.rollout import parse_seeds
-    args = build_parser().parse_args(argv)
+def run(args) -> int:
+    from hapticwam.cliargs import resolve_config, seed_range, task_list
+    from hapticwam.errors import UsageError
+    args.overrides = [*args.overrides, *(f"policy.{v}" for v in args.policy),
+                      *([] if args.episode_seconds is None else [f"eval.episode_seconds={args.episode_seconds}"])]
+    config = resolve_config(args)
     try:
         models = _parse_models(args.model)
-        tasks = _parse_tasks(args.tasks)
-        seeds = None if args.seeds is None else {t: parse_seeds(args.seeds) for t in tasks}
-        overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
-        if args.policy:
-            overrides["policy"] = parse_policy_overrides(args.policy)
-        if args.workers < 1:
-            raise ValueError(f"--workers must be >= 1, got {args.workers}")
-        cfg = eval_config(args.profile, **overrides)
     except ValueError as e:
-        raise SystemExit(f"hapticwam evaluate: {e}")
-    res = evaluate(models, args.out, tasks=tasks, seeds=seeds, profile=args.profile, conditions=args.conditions,
-                   progress=not args.quiet, cfg=cfg, workers=args.workers, video=args.video)
+        raise UsageError(str(e)) from None
+    check_models(models)
+    tasks = task_list(args.tasks, "--tasks")
+    seeds = None if args.seeds is None else {t: seed_range(args.seeds) for t in tasks}
+    res = evaluate(models, args.out, tasks=tasks, seeds=seeds, conditions=args.conditions,
+                   progress=not args.quiet, config=config, workers=args.workers, video=args.video)
     rows = res["rows"]
     for m in models:
         for c in args.conditions:
@@ -733,6 +643,12 @@ def main(argv: list[str] | None = None) -> int:
         from hapticwam.eval.report import render_report
         print(f"report -> {render_report(args.out)['report']}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hapticwam.eval.protocol ARGS`` == ``hapticwam evaluate ARGS``."""
+    from hapticwam.cliargs import module_main
+    return module_main("evaluate", add_parser, run, argv)
 
 
 if __name__ == "__main__":

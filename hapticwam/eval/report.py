@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from hapticwam.errors import WorkbenchError
-from hapticwam.eval.stats import (FORCE_REFERENCE_TASKS, force_reference, grasp_label, paired_sign_test,
-                                  wilson_interval_percent)
+from hapticwam.data.tasks import force_reference_tasks, task_names
+from hapticwam.eval.stats import force_reference, grasp_label, paired_sign_test, wilson_interval_percent
 from hapticwam.fileio import write_bytes
 
 REQUIRED_COLUMNS = ("model", "task", "seed", "outcome_level", "success", "pinch_peak_n", "grasp_label",
@@ -43,7 +43,6 @@ REQUIRED_COLUMNS = ("model", "task", "seed", "outcome_level", "success", "pinch_
 OPTIONAL_COLUMNS = ("condition", "touched", "sensor_placed", "phase", "input_flags", "expert_dist_mm")
 PHASE_ORDER = ("none", "approached", "touched", "grasped", "lifted", "placed")
 INTACT = "intact"
-TASK_ORDER = ("waffles", "carton", "egg")
 MODEL_ORDER = ("teacher", "student", "action_only", "dp")          # Table rigpairs row order
 SIGN_ORDER = ("student", "teacher", "action_only", "dp")           # sign tests: ours first
 MODEL_NAMES = {"teacher": "Teacher (Ours)", "student": "Student (Ours)", "action_only": "Action-only student",
@@ -189,7 +188,7 @@ def success_table(rows: list[dict]) -> list[dict]:
     for m in _ordered({r["model"] for r in intact}, MODEL_ORDER):
         rates = []
         mine = [r for r in intact if r["model"] == m]
-        for t in _ordered({r["task"] for r in mine}, TASK_ORDER) + ["pooled"]:
+        for t in _ordered({r["task"] for r in mine}, task_names()) + ["pooled"]:
             sel = mine if t == "pooled" else [r for r in mine if r["task"] == t]
             k, n = sum(r["success"] for r in sel), len(sel)
             lo, hi = wilson_interval_percent(k, n)
@@ -211,8 +210,9 @@ def sensor_placed(r: dict) -> bool:
 
 def placement_peaks(rows: list[dict]) -> list[float]:
     """Pinch peaks of the intact waffle/carton trials the sensor rule scores as placements."""
+    ref_tasks = force_reference_tasks()
     return [r["pinch_peak_n"] for r in rows
-            if r["condition"] == INTACT and r["task"] in FORCE_REFERENCE_TASKS and sensor_placed(r)]
+            if r["condition"] == INTACT and r["task"] in ref_tasks and sensor_placed(r)]
 
 
 def force_table(rows: list[dict]) -> list[dict]:
@@ -220,7 +220,7 @@ def force_table(rows: list[dict]) -> list[dict]:
     intact = [r for r in rows if r["condition"] == INTACT]
     out = []
     for m in _ordered({r["model"] for r in intact}, MODEL_ORDER):
-        for t in _ordered({r["task"] for r in intact}, TASK_ORDER):
+        for t in _ordered({r["task"] for r in intact}, task_names()):
             f = np.array([r["pinch_peak_n"] for r in intact if r["model"] == m and r["task"] == t and sensor_placed(r)])
             mean = float(f.mean()) if f.size else float("nan")
             sd = float(f.std(ddof=1)) if f.size >= 2 else float("nan")
@@ -236,7 +236,7 @@ def grasp_table(rows: list[dict], f_ref: float) -> list[dict]:
     conds = _ordered({r["condition"] for r in rows}, (INTACT, "zero_contact", "zero_acc"))
     for c in conds:
         for m in _ordered({r["model"] for r in rows if r["condition"] == c}, MODEL_ORDER):
-            for t in _ordered({r["task"] for r in rows if r["condition"] == c and r["model"] == m}, TASK_ORDER):
+            for t in _ordered({r["task"] for r in rows if r["condition"] == c and r["model"] == m}, task_names()):
                 sel = [r for r in rows if r["condition"] == c and r["model"] == m and r["task"] == t]
                 labels = [grasp_label(r, f_ref) for r in sel]
                 out.append(dict(condition=c, model=m, task=t, trials=len(sel),
@@ -253,7 +253,7 @@ def sign_test_table(rows: list[dict]) -> list[dict]:
     """Paired exact sign tests on the outcome level between every pair of models, per task."""
     intact = [r for r in rows if r["condition"] == INTACT]
     out = []
-    for t in _ordered({r["task"] for r in intact}, TASK_ORDER):
+    for t in _ordered({r["task"] for r in intact}, task_names()):
         levels = {}
         for r in intact:
             if r["task"] == t:
@@ -274,7 +274,7 @@ def ablation_table(rows: list[dict]) -> list[dict]:
         mine = [r for r in rows if r["model"] == m]
         conds = _ordered({r["condition"] for r in mine}, (INTACT, "zero_contact", "zero_acc"))
         per_task = {}
-        for t in _ordered({r["task"] for r in mine}, TASK_ORDER):
+        for t in _ordered({r["task"] for r in mine}, task_names()):
             by_c = {c: {r["seed"]: r for r in mine if r["task"] == t and r["condition"] == c} for c in conds}
             by_c = {c: v for c, v in by_c.items() if v}
             if INTACT not in by_c or len(by_c) < 2:
@@ -351,7 +351,7 @@ def _plots(rows, succ, f_ref, abl, probe, out: Path) -> dict[str, Path]:
 
     files = {}
     models = _ordered({r["model"] for r in succ}, MODEL_ORDER)
-    tasks = _ordered({r["task"] for r in succ if r["task"] != "per_task_mean"}, TASK_ORDER + ("pooled",))
+    tasks = _ordered({r["task"] for r in succ if r["task"] != "per_task_mean"}, task_names() + ("pooled",))
     look = {(r["model"], r["task"]): (r["successes"], r["trials"]) for r in succ if r["task"] != "per_task_mean"}
     fig, ax = subplots(figsize=(7, 3.6))
     _bars(ax, tasks, [_name(m) for m in models], lambda g, s: look.get((models[[_name(x) for x in models].index(s)], g)))
@@ -362,7 +362,7 @@ def _plots(rows, succ, f_ref, abl, probe, out: Path) -> dict[str, Path]:
     files["success_png"] = out / "success.png"
 
     intact = [r for r in rows if r["condition"] == INTACT]
-    ftasks = _ordered({r["task"] for r in intact}, TASK_ORDER)
+    ftasks = _ordered({r["task"] for r in intact}, task_names())
     fig, axes = subplots(1, len(ftasks), figsize=(3.6 * len(ftasks), 3.6), squeeze=False)
     for ax, t in zip(axes[0], ftasks):
         data = [[r["pinch_peak_n"] for r in intact if r["model"] == m and r["task"] == t and sensor_placed(r)]
@@ -375,7 +375,7 @@ def _plots(rows, succ, f_ref, abl, probe, out: Path) -> dict[str, Path]:
             ax.plot(i + jitter, d, "o", ms=3.5, alpha=0.75, color=f"C{i}", label="placements" if i == 0 else None)
             ax.plot(i + 0.3 + (np.arange(len(o)) % 3) * 0.04, o, "x", ms=4, color="0.45",
                     label="other trials" if i == 0 else None)
-        if t in FORCE_REFERENCE_TASKS and math.isfinite(f_ref):
+        if t in force_reference_tasks() and math.isfinite(f_ref):
             ax.axhline(f_ref, color="crimson", ls="--", lw=1, label=f"F_ref = {f_ref:.1f} N")
         top = max([f_ref if math.isfinite(f_ref) else 0.0] + [v for d in data + other for v in d])
         ax.set_ylim(0, 1.1 * top if top > 0 else 1.0)
@@ -452,7 +452,8 @@ def _diagnostics_md(intact: list[dict], models: list[str]) -> list[str]:
 
 def _markdown(rows, succ, force, grasp, signs, abl, probe, f_ref, n_ref, eval_dir) -> str:
     models = _ordered({r["model"] for r in succ}, MODEL_ORDER)
-    tasks = _ordered({r["task"] for r in succ} - {"pooled", "per_task_mean"}, TASK_ORDER)
+    tasks = _ordered({r["task"] for r in succ} - {"pooled", "per_task_mean"}, task_names())
+    ref_tasks = force_reference_tasks()
     S = {(r["model"], r["task"]): r for r in succ}
     intact = [r for r in rows if r["condition"] == INTACT]
     md = [f"# HapticWAM evaluation report", "",
@@ -493,7 +494,7 @@ def _markdown(rows, succ, force, grasp, signs, abl, probe, f_ref, n_ref, eval_di
             if math.isfinite(f_ref) else
             f"Force reference F_ref: not defined — it needs at least two waffle/carton placements and there are "
             f"{n_ref}; no waffle/carton trial is labelled an over-grasp."), ""]
-    wc = [r for r in intact if r["task"] in FORCE_REFERENCE_TASKS]
+    wc = [r for r in intact if r["task"] in ref_tasks]
     if has_sensor and wc:
         agree = sum(r["sensor_placed"] == r["success"] for r in wc)
         md += [f"The sensor rule agrees with the success verdict on {agree} of {len(wc)} waffle/carton trials.", ""]
@@ -505,8 +506,8 @@ def _markdown(rows, succ, force, grasp, signs, abl, probe, f_ref, n_ref, eval_di
                      + ["Exceedances (W/C)", "Egg exceedances", "Egg cracks"],
                      [[_name(m)] + [G[(m, t)][k] if (m, t) in G else 0 for t in tasks
                                     for k in ("over_grasp", "under_grasp")]
-                      + [sum(G[(m, t)]["exceedances"] for t in tasks if (m, t) in G and t in FORCE_REFERENCE_TASKS),
-                         sum(G[(m, t)]["exceedances"] for t in tasks if (m, t) in G and t not in FORCE_REFERENCE_TASKS),
+                      + [sum(G[(m, t)]["exceedances"] for t in tasks if (m, t) in G and t in ref_tasks),
+                         sum(G[(m, t)]["exceedances"] for t in tasks if (m, t) in G and t not in ref_tasks),
                          sum(G[(m, t)]["cracked"] for t in tasks if (m, t) in G)] for m in models]), ""]
 
     md += ["## Contact-imagination ablation (the paper's contact-imagination table)", ""]
@@ -571,20 +572,26 @@ def render_report(eval_dir: str | Path, out_dir: str | Path | None = None) -> di
                 success=succ, force=force, grasp=grasp, sign_tests=signs, ablation=abl, probe=probe)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``hapticwam report DIR [--out OUT]``."""
-    ap = argparse.ArgumentParser(prog="hapticwam report", description="render the evaluation report of DIR/trials.csv")
-    ap.add_argument("dir", help="evaluation directory holding trials.csv (and optionally probe.json)")
-    ap.add_argument("--out", default=None, help="output directory (default: DIR)")
-    args = ap.parse_args(argv)
-    try:
-        res = render_report(args.dir, args.out)
-    except TrialsError as e:
-        print(f"hapticwam report: {e}", file=sys.stderr)
-        return 2
+def add_parser(sub) -> argparse.ArgumentParser:
+    """``hapticwam report DIR [--out OUT]`` (the registration pattern: :mod:`hapticwam.cliargs`)."""
+    p = sub.add_parser("report", help="render the paper's tables and plots from recorded trials",
+                       description="render the evaluation report of DIR/trials.csv")
+    p.add_argument("dir", help="evaluation directory holding trials.csv (and optionally probe.json)")
+    p.add_argument("--out", default=None, help="output directory (default: DIR)")
+    return p
+
+
+def run(args) -> int:
+    res = render_report(args.dir, args.out)       # a TrialsError: one line from the hapticwam command
     fref = f"F_ref {res['f_ref']:.1f} N" if math.isfinite(res["f_ref"]) else "F_ref undefined"
     print(f"report: {res['report']} ({fref} over {res['f_ref_samples']} placements; {len(res['files'])} files)")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hapticwam.eval.report ARGS`` == ``hapticwam report ARGS``."""
+    from hapticwam.cliargs import module_main
+    return module_main("report", add_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -19,9 +19,11 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy import stats as _st
 
+from hapticwam.data.tasks import TASKS as _TASK_SPECS
+
 OUTCOME_LEVELS = ("no_held_grasp", "held", "lifted", "placed")   # level 0..3
-FORCE_REFERENCE_TASKS = ("waffles", "carton")                      # tasks that enter F_ref
-DAMAGE_TASKS = ("egg",)                                             # damage scored by cracking
+# which tasks enter F_ref (TaskSpec.force_reference) and whose damage is scored by cracking
+# (TaskSpec.damage == "crack"): the task registry, hapticwam.data.tasks
 CONTACT_N = 0.5   # pinch peak (N) above which a trial without a `touched` flag counts as contacted
 
 
@@ -171,9 +173,9 @@ def grasp_label(row: Mapping, f_ref: float) -> str:
 
     ``row`` needs ``task``, ``outcome_level``, ``pinch_peak_n`` and, for eggs, ``cracked``.
     """
-    task = str(row["task"])
+    spec = _TASK_SPECS.get(str(row["task"]))
     level = int(row["outcome_level"])
-    if task in DAMAGE_TASKS:
+    if spec is not None and spec.damage == "crack":
         over = _truthy(_get(row, "cracked", False))
     else:
         over = float(row["pinch_peak_n"]) > f_ref

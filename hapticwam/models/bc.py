@@ -32,6 +32,7 @@ import torch.nn as nn
 
 from hapticwam.configs import LOCATOR_FRAMES
 from hapticwam.data import schema
+from hapticwam.data.tasks import model_tasks, task_index
 from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
 from hapticwam.models.locator import ObjectLocator, soft_argmax_keypoints
 
@@ -41,24 +42,26 @@ PAD_COLS = [_CS["fz"], _CS["area"], _CS["slip"], _CS["mask_frac"]]
 # (name, width, std floor in the feature's unit)
 STATE_FEATURES = (("tcp_pos", 3, 1e-3), ("tcp_rot6d", 6, 1e-2), ("aperture", 1, 1e-3),
                   ("target_minus_tcp", 3, 1e-3), ("aperture_cmd", 1, 1e-3),
-                  ("pad_fz_area_slip_mask", 2 * len(PAD_COLS), 0.1), ("wrench", 6, 0.1),
-                  ("task", len(schema.TASKS), 1.0))
+                  ("pad_fz_area_slip_mask", 2 * len(PAD_COLS), 0.1), ("wrench", 6, 0.1))
+# then the task one-hot ("task", one column per task of the net's ``tasks``, floor 1.0): feature_layout
 OBJECT_FEATURES = (("object_pos", 3, 1e-3), ("object_minus_tcp", 3, 1e-3), ("object_xaxis_xy", 2, 1e-2))
 HIDDEN_FEATURES = (("log_min_grip_crush_n", 2, 0.05),)
 PRIVILEGED_FEATURES = OBJECT_FEATURES + HIDDEN_FEATURES
 TARGET_FLOORS = (1e-3,) * 3 + (1e-2,) * 3 + (1e-3,)     # m, rad, m per action column
 APERTURE_CMD = 3 + 6 + 1 + 3                            # feature column of the commanded aperture
-TASK_COL = sum(w for name, w, _ in STATE_FEATURES if name != "task")   # first task one-hot column
+TASK_COL = sum(w for _, w, _ in STATE_FEATURES)   # first task one-hot column
 
 
 def _with_forces(privileged: bool, hidden_forces: bool | None) -> bool:
     return bool(privileged if hidden_forces is None else hidden_forces)
 
 
-def feature_layout(privileged: bool, hidden_forces: bool | None = None) -> tuple[tuple[str, int, float], ...]:
-    """The feature columns: the state, then the object pose (``privileged``), then the hidden
-    holding / crushing forces (``hidden_forces``; None: with the object pose)."""
-    return (STATE_FEATURES + (OBJECT_FEATURES if privileged else ())
+def feature_layout(privileged: bool, hidden_forces: bool | None = None,
+                   tasks=None) -> tuple[tuple[str, int, float], ...]:
+    """The feature columns: the state and the one-hot of ``tasks`` (default: every registered task),
+    then the object pose (``privileged``), then the hidden holding / crushing forces
+    (``hidden_forces``; None: with the object pose)."""
+    return (STATE_FEATURES + (("task", len(model_tasks(tasks)), 1.0),) + (OBJECT_FEATURES if privileged else ())
             + (HIDDEN_FEATURES if _with_forces(privileged, hidden_forces) else ()))
 
 
@@ -68,10 +71,11 @@ def _quat_xaxis(q: np.ndarray) -> np.ndarray:
     return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z)], axis=1)
 
 
-def obs_features(b: Mapping, privileged: bool, hidden_forces: bool | None = None) -> np.ndarray:
+def obs_features(b: Mapping, privileged: bool, hidden_forces: bool | None = None, tasks=None) -> np.ndarray:
     """(B, F) float32 features from a batch of observations (keys of
     :func:`hapticwam.data.ticks.tick_samples` or env observations stacked; ``task`` as names
-    or ``task_id`` ints)."""
+    or ``task_id`` ints, positions in ``tasks``, the net's task names; default every registered task)."""
+    tasks = model_tasks(tasks)
     rs = np.asarray(b["robot_state"], np.float32)
     B = rs.shape[0]
     tcp = rs[:, :3]
@@ -79,10 +83,10 @@ def obs_features(b: Mapping, privileged: bool, hidden_forces: bool | None = None
     if "task_id" in b:
         tid = np.asarray(b["task_id"], np.int64).reshape(B)
     else:
-        tid = np.asarray([schema.TASKS.index(t) for t in b["task"]], np.int64)
+        tid = np.asarray([task_index(tasks, t, "BC features") for t in b["task"]], np.int64)
     parts = [tcp, rs[:, 3:9], rs[:, 9:10], np.asarray(b["ee_target"], np.float32) - tcp,
              np.asarray(b["prev_action"], np.float32)[:, 6:7], cs[:, :, PAD_COLS].reshape(B, -1),
-             np.asarray(b["wrench"], np.float32), np.eye(len(schema.TASKS), dtype=np.float32)[tid]]
+             np.asarray(b["wrench"], np.float32), np.eye(len(tasks), dtype=np.float32)[tid]]
     if privileged:
         op = np.asarray(b["object_pos"], np.float32)
         parts += [op, op - tcp, _quat_xaxis(np.asarray(b["object_quat"], np.float32))]
@@ -119,8 +123,9 @@ class BCNorm:
     target_std: tuple[tuple[float, ...], ...]
 
     @staticmethod
-    def fit(feats: np.ndarray, targets: np.ndarray, privileged: bool, hidden_forces: bool | None = None) -> "BCNorm":
-        floors = np.concatenate([np.full(w, f) for _, w, f in feature_layout(privileged, hidden_forces)])
+    def fit(feats: np.ndarray, targets: np.ndarray, privileged: bool, hidden_forces: bool | None = None,
+            tasks=None) -> "BCNorm":
+        floors = np.concatenate([np.full(w, f) for _, w, f in feature_layout(privileged, hidden_forces, tasks)])
         if floors.shape[0] != feats.shape[1]:
             raise ValueError(f"BCNorm.fit: {feats.shape[1]} features, layout has {floors.shape[0]}")
         fs = np.maximum(feats.std(0), floors)
@@ -200,11 +205,13 @@ class ImageEncoder(nn.Module):
 
 
 class BCNet(nn.Module):
-    """Features (+ image) -> normalised targets (B, 16, 7)."""
+    """Features (+ image) -> normalised targets (B, 16, 7); ``tasks``: the task names of the
+    features' one-hot (default every registered task; the checkpoint stores them)."""
 
-    def __init__(self, cfg: BCConfig, norm: BCNorm):
+    def __init__(self, cfg: BCConfig, norm: BCNorm, tasks=None):
         super().__init__()
         self.cfg = cfg
+        self.tasks = model_tasks(tasks)
         n_feat = len(norm.feat_mean)
         self.register_buffer("feat_mean", torch.tensor(norm.feat_mean, dtype=torch.float32))
         self.register_buffer("feat_std", torch.tensor(norm.feat_std, dtype=torch.float32))
@@ -212,7 +219,7 @@ class BCNet(nn.Module):
         self.register_buffer("target_std", torch.tensor(norm.target_std, dtype=torch.float32))
         self.image = ImageEncoder(cfg.image_dim) if cfg.image else None
         # frozen, pretrained apart (hapticwam.train.locator); weights from set_locator or the checkpoint
-        self.locator = ObjectLocator().requires_grad_(False) if cfg.locator else None
+        self.locator = ObjectLocator(tasks=self.tasks).requires_grad_(False) if cfg.locator else None
         d = n_feat + (cfg.image_dim if cfg.image else 0) + (LOCATOR_DIM if cfg.locator else 0)
         mods = []
         for _ in range(cfg.layers):
@@ -228,6 +235,8 @@ class BCNet(nn.Module):
         """Load a trained :class:`ObjectLocator`'s weights (frozen); the rung must read one."""
         if self.locator is None:
             raise ValueError("BCNet.set_locator: this rung has no object locator (BCConfig.locator)")
+        if locator.tasks != self.tasks:
+            raise ValueError(f"BCNet.set_locator: the locator's tasks {locator.tasks} != the rung's {self.tasks}")
         self.locator.load_state_dict(locator.state_dict(), strict=True)
         self.locator.eval().requires_grad_(False)
 
@@ -247,7 +256,7 @@ class BCNet(nn.Module):
         if self.locator is not None:
             if rgb is None:
                 raise ValueError("BCNet: this rung needs the scene image (rgb) for its locator")
-            task_id = feats[:, TASK_COL:TASK_COL + len(schema.TASKS)].argmax(1)
+            task_id = feats[:, TASK_COL:TASK_COL + len(self.tasks)].argmax(1)
             with torch.no_grad():
                 x = torch.cat([x, self.locator.features(rgb, task_id, feats[:, :3])], 1)
         return self.mlp(x).view(-1, CHUNK, schema.ACTION_DIM)

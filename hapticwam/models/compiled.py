@@ -25,24 +25,7 @@ import time
 import torch
 from torch import nn
 
-from hapticwam.models.lora import LoRALinear
-
-
-def merged_copy(dit: nn.Module) -> nn.Module:
-    """A frozen deep copy of ``dit`` with every :class:`LoRALinear` replaced by an ``nn.Linear``
-    carrying the merged weight (eval mode, no gradients)."""
-    out = copy.deepcopy(dit)
-    for _, parent in list(out.named_modules()):
-        for attr, child in list(parent.named_children()):
-            if isinstance(child, LoRALinear):
-                lin = nn.Linear(child.in_features, child.out_features, bias=child.base.bias is not None,
-                                dtype=child.base.weight.dtype, device=child.base.weight.device)
-                with torch.no_grad():
-                    lin.weight.copy_(child.merged_weight())
-                    if child.base.bias is not None:
-                        lin.bias.copy_(child.base.bias)
-                setattr(parent, attr, lin)
-    return out.eval().requires_grad_(False)
+from hapticwam.models.lora import merge_lora_
 
 
 class _FrozenDiT(nn.Module):
@@ -51,7 +34,9 @@ class _FrozenDiT(nn.Module):
 
     def __init__(self, dit: nn.Module, frame_types: torch.Tensor, attn_mask: torch.Tensor):
         super().__init__()
-        self.dit = merged_copy(dit)
+        self.dit = copy.deepcopy(dit)                       # frozen snapshot, LoRA folded into plain linears
+        merge_lora_(self.dit)
+        self.dit.eval().requires_grad_(False)
         with torch.no_grad():
             pos = self.dit.embed_positions(frame_types)                            # (F, T, W)
             N = attn_mask.shape[0]

@@ -71,6 +71,7 @@ import torch.nn.functional as Fn
 from torch import nn
 
 from hapticwam.data import schema
+from hapticwam.data.tasks import checkpoint_tasks, model_tasks, task_index
 
 KIND = "dp"
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
@@ -468,11 +469,16 @@ def _as_tensor(x, dtype=None) -> torch.Tensor:
 
 
 class DiffusionPolicy(nn.Module):
-    """Image + state + wrench conditioned DDPM over 16 x 7 action chunks (see the module docstring)."""
+    """Image + state + wrench conditioned DDPM over 16 x 7 action chunks (see the module docstring).
 
-    def __init__(self, cfg: DPConfig | None = None, normalizer: DPNormalizer | None = None):
+    ``tasks``: the task names of the task embedding, in order (``task_id`` is a position in it;
+    default every registered task; the checkpoint stores them); ``cfg.n_tasks`` follows them."""
+
+    def __init__(self, cfg: DPConfig | None = None, normalizer: DPNormalizer | None = None, tasks=None):
         super().__init__()
-        self.cfg = cfg = cfg or DPConfig()
+        self.tasks = model_tasks(tasks)
+        cfg = cfg or DPConfig()
+        self.cfg = cfg = cfg if cfg.n_tasks == len(self.tasks) else dataclasses.replace(cfg, n_tasks=len(self.tasks))
         self.normalizer = normalizer if normalizer is not None else DPNormalizer()
         self.image_encoder = ImageEncoder(cfg)
         low_in = cfg.obs_horizon * cfg.state_dim + cfg.wrench_history * schema.WRENCH_DIM
@@ -500,7 +506,7 @@ class DiffusionPolicy(nn.Module):
                 sum(p.numel() for p in self.parameters()))
 
     def checkpoint_config(self) -> dict:
-        return {"dp": dataclasses.asdict(self.cfg)}
+        return {"dp": dataclasses.asdict(self.cfg), "tasks": list(self.tasks)}
 
     def normalizers(self) -> dict:
         return self.normalizer.to_dict()
@@ -511,7 +517,7 @@ class DiffusionPolicy(nn.Module):
         """Rebuild from ``load_checkpoint`` contents (``config["dp"]`` and the normalizers)."""
         if "dp" not in config:
             raise ValueError(f"DiffusionPolicy.from_checkpoint: config has no 'dp' section (keys {sorted(config)})")
-        policy = cls(dp_config_from_dict(config["dp"]), DPNormalizer.from_dict(normalizers))
+        policy = cls(dp_config_from_dict(config["dp"]), DPNormalizer.from_dict(normalizers), checkpoint_tasks(config))
         policy.load_state_dict(dict(state_dict), strict=True)
         return policy
 
@@ -647,7 +653,7 @@ class DiffusionPolicy(nn.Module):
             if "task_id" in obs:
                 task = int(obs["task_id"])
             else:
-                task = schema.TASKS.index(obs["task"]) if obs.get("task") in schema.TASKS else 0
+                task = task_index(self.tasks, obs["task"], "DiffusionPolicy") if obs.get("task") is not None else 0
             batch = {"obs_rgb": torch.from_numpy(rgb)[None], "obs_state": torch.from_numpy(state)[None],
                      "wrench_hist": torch.as_tensor(np.asarray(obs["wrench_hist"], np.float32))[None],
                      "task_id": torch.tensor([task])}
@@ -659,6 +665,6 @@ class DiffusionPolicy(nn.Module):
 
 def load_dp(ckpt_dir: str | Path) -> DiffusionPolicy:
     """A ``"dp"`` checkpoint directory -> the deployed (EMA) policy in eval mode."""
-    from hapticwam.train.checkpoint import load_checkpoint
+    from hapticwam.checkpoint import load_checkpoint
     state, config, normalizers, _ = load_checkpoint(ckpt_dir, expected_kind=KIND)
     return DiffusionPolicy.from_checkpoint(state, config, normalizers).eval()

@@ -37,10 +37,6 @@ from hapticwam.models.flow import RectifiedFlow
 # Frame times in latent steps of 1 s (4 video frames at 4 Hz); actions pack 4 steps at 10 Hz.
 ACTION_FRAME_S = L.ACTIONS_PER_FRAME / 10.0
 TIME_RESOLUTION = 10.0   # sin-cos positions are times in units of 0.1 s
-# inference (no autograd) takes the in-place block path (:meth:`DiTBlock._forward_inference`,
-# :func:`gelu_tanh_inference`) and reuses attention biases across Euler steps; False restores the
-# training-path forward under no_grad (the reference ``python -m hapticwam.bench replan`` times)
-FAST_INFERENCE = True
 
 
 @dataclass(frozen=True)
@@ -220,8 +216,9 @@ class Mlp(nn.Module):
         self.act = nn.GELU(approximate="tanh")
         self.fc2 = nn.Linear(hidden, width)
 
-    def forward(self, x):
-        if FAST_INFERENCE and not torch.is_grad_enabled() and not torch.compiler.is_compiling():
+    def forward(self, x, fast: bool = False):
+        """``fast`` (no autograd; :attr:`DiT.fast_inference`): the in-place GELU."""
+        if fast and not torch.compiler.is_compiling():
             return self.fc2(gelu_tanh_inference(self.fc1(x)))              # inference: in-place GELU
         return self.fc2(self.act(self.fc1(x)))
 
@@ -251,13 +248,14 @@ class DiTBlock(nn.Module):
         self.mlp = Mlp(W, int(W * cfg.mlp_ratio))
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(W, 9 * W))
 
-    def forward(self, x, c, text, bias=None, return_attn=False, mod_offset=None):
+    def forward(self, x, c, text, bias=None, return_attn=False, mod_offset=None, fast: bool = False):
         # x (B, F, T, W) tokens; c (B, F, W) per-frame conditioning; text (B, L, text_dim);
-        # mod_offset (B, F, 9 W) | None: added to this block's adaLN output (DiT.forward)
+        # mod_offset (B, F, 9 W) | None: added to this block's adaLN output (DiT.forward);
+        # fast: no autograd, the in-place path (DiT.forward passes DiT.fast_inference under no_grad)
         mod = self.modulation(c, mod_offset)
-        if FAST_INFERENCE and not (torch.is_grad_enabled() or return_attn):
+        if fast and not return_attn:
             return self._forward_inference(x, mod, text, bias), None
-        return self.forward_reference(x, mod, text, bias, return_attn)
+        return self.forward_reference(x, mod, text, bias, return_attn, fast_mlp=fast)
 
     def modulation(self, c, offset=None):  # (B, F, W) -> 9 x (B, F, 1, W): shift, scale, gate of SA, CA, MLP
         m = self.adaLN_modulation(c)
@@ -265,16 +263,17 @@ class DiTBlock(nn.Module):
             m = m + offset.to(m.dtype)
         return m[:, :, None].chunk(9, dim=-1)
 
-    def forward_reference(self, x, mod, text, bias=None, return_attn=False):
+    def forward_reference(self, x, mod, text, bias=None, return_attn=False, fast_mlp: bool = False):
         """The block as written (training path; what :mod:`hapticwam.models.compiled` traces);
-        ``mod``: the nine ``(B, F, 1, W)`` adaLN chunks."""
+        ``mod``: the nine ``(B, F, 1, W)`` adaLN chunks; ``fast_mlp``: the in-place GELU (the
+        attention maps of a fast no-autograd forward, ``return_attn``)."""
         B, F, T, W = x.shape
         sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mod
         h, attn = self.attn(modulate(self.norm1(x), sh1, sc1).reshape(B, F * T, W), bias, return_attn)
         x = x + g1 * h.view(B, F, T, W)
         h = self.cross(modulate(self.norm2(x), sh2, sc2).reshape(B, F * T, W), text)
         x = x + g2 * h.view(B, F, T, W)
-        x = x + g3 * self.mlp(modulate(self.norm3(x), sh3, sc3))
+        x = x + g3 * self.mlp(modulate(self.norm3(x), sh3, sc3), fast=fast_mlp)
         return x, attn                                                            # (B, F, T, W)
 
     def _forward_inference(self, x, mod, text, bias):
@@ -291,7 +290,7 @@ class DiTBlock(nn.Module):
         x.addcmul_(g1, h.view(B, F, T, W))
         h = self.cross(torch.addcmul(sh2, norm(x), 1 + sc2).view(B, F * T, W), text)
         x.addcmul_(g2, h.view(B, F, T, W))
-        x.addcmul_(g3, self.mlp(torch.addcmul(sh3, norm(x), 1 + sc3)))
+        x.addcmul_(g3, self.mlp(torch.addcmul(sh3, norm(x), 1 + sc3), fast=True))
         return x                                                                  # (B, F, T, W)
 
 
@@ -331,6 +330,10 @@ class DiT(nn.Module):
         self.final_layer = FinalLayer(cfg)
         self._time_code_cache: dict = {}                                          # frame-time sin-cos codes
         self._bias_cache: tuple | None = None                                     # see _cached_attn_biases
+        # inference (no autograd) takes the in-place block path (DiTBlock._forward_inference,
+        # gelu_tanh_inference) and reuses attention biases across Euler steps; False: the
+        # training-path forward under no_grad (the reference ``python -m hapticwam.bench replan`` times)
+        self.fast_inference = True
         self.initialize_weights()
 
     def initialize_weights(self):
@@ -376,11 +379,12 @@ class DiT(nn.Module):
         typ = self.type_embed(frame_types)                                        # (F, W)
         return self.pos_spatial[None] + (pos_t + typ)[:, None]                    # (F, T, W)
 
-    def _cached_attn_biases(self, B, N, attn_mask, key_bias, key_bias_scale, dtype, device):
-        """:meth:`_attn_biases`, reused without autograd while the same mask / key-bias tensors come
-        back unchanged (every Euler step of a replan passes the same ones).  The cache holds the
-        tensors themselves, so an identity match cannot be a freed tensor's recycled id."""
-        if torch.is_grad_enabled() or not FAST_INFERENCE:
+    def _cached_attn_biases(self, B, N, attn_mask, key_bias, key_bias_scale, dtype, device, fast: bool):
+        """:meth:`_attn_biases`, reused on the ``fast`` path (no autograd) while the same mask /
+        key-bias tensors come back unchanged (every Euler step of a replan passes the same ones).
+        The cache holds the tensors themselves, so an identity match cannot be a freed tensor's
+        recycled id."""
+        if not fast:
             self._bias_cache = None
             return self._attn_biases(B, N, attn_mask, key_bias, key_bias_scale, dtype, device)
         inputs = (attn_mask, key_bias, key_bias_scale)
@@ -440,10 +444,11 @@ class DiT(nn.Module):
             if got != want:
                 raise ValueError(f"mod_offsets must be {self.depth} x (B, F, 9 W) and one (B, F, 2 W) = {want}, got {got}")
         offs = list(mod_offsets) if mod_offsets is not None else [None] * (self.depth + 1)
-        biases = self._cached_attn_biases(B, N, attn_mask, key_bias, key_bias_scale, x.dtype, x.device)
+        fast = self.fast_inference and not torch.is_grad_enabled()
+        biases = self._cached_attn_biases(B, N, attn_mask, key_bias, key_bias_scale, x.dtype, x.device, fast)
         attns = []
         for block, bias, off in zip(self.blocks, biases, offs):
-            x, attn = block(x, c, text, bias, return_attn, off)                   # (B, F, T, W)
+            x, attn = block(x, c, text, bias, return_attn, off, fast=fast)       # (B, F, T, W)
             attns.append(attn)
         hidden = x                                                                # (B, F, T, W)
         velocity = self.unpatchify(self.final_layer(hidden, c, offs[-1]))         # (B, F, C, h, w)

@@ -11,7 +11,7 @@ so one instance can be shared by the teacher, the student and the backbone pretr
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import torch
 
@@ -92,16 +92,23 @@ class RectifiedFlow:
         return torch.linspace(1.0, 0.0, n_steps + 1, device=device)
 
     def sample(self, velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-               noise: torch.Tensor, n_steps: int) -> torch.Tensor:
+               noise: torch.Tensor, n_steps: int,
+               on_hidden: Callable[[int, Any], None] | None = None) -> torch.Tensor:
         """Integrate from tau = 1 (``noise``, (B, ...)) to tau = 0.
 
         ``velocity_fn(x, tau)`` gets the current state (B, ...) and tau as a (B,) tensor and
-        returns v of the state's shape.
+        returns v of the state's shape.  With ``on_hidden`` it returns ``(v, hidden)`` instead and
+        ``on_hidden(i, hidden)`` receives step ``i``'s hidden state (the WAM's heads and readout
+        read the denoiser's hidden states of the first and last steps).
         """
         taus = self.timesteps(n_steps, device=noise.device).to(noise.dtype)
         x = noise
         for i in range(n_steps):
             tau = taus[i].expand(noise.shape[0])          # (B,)
             tau_next = taus[i + 1].expand(noise.shape[0])  # (B,)
-            x = self.step(x, velocity_fn(x, tau), tau, tau_next)
+            v = velocity_fn(x, tau)
+            if on_hidden is not None:
+                v, hidden = v
+                on_hidden(i, hidden)
+            x = self.step(x, v, tau, tau_next)
         return x

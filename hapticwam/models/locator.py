@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from hapticwam.data import schema
+from hapticwam.data.tasks import model_tasks
 
 OFFSET_SCALE_M = 0.05              # standardisation of (estimate - TCP)
 FEATURE_DIM = 6                    # [standardised estimate (3), (estimate - TCP) / OFFSET_SCALE_M (3)]
@@ -72,16 +72,20 @@ def soft_argmax_keypoints(x: torch.Tensor) -> torch.Tensor:
 
 
 class ObjectLocator(nn.Module):
-    """(B, H, W, 3) uint8 scene image + task id -> (B, 3) estimated object position (m)."""
+    """(B, H, W, 3) uint8 scene image + task id -> (B, 3) estimated object position (m).
 
-    def __init__(self, cfg: LocatorConfig | None = None):
+    ``tasks``: the task names of the one-hot, in order (the task id is a position in it; default
+    every registered task); the checkpoint stores them (``hapticwam.data.tasks.checkpoint_tasks``)."""
+
+    def __init__(self, cfg: LocatorConfig | None = None, tasks=None):
         super().__init__()
         self.cfg = cfg = cfg or LocatorConfig()
+        self.tasks = model_tasks(tasks)
         c = cfg.channels
         self.conv = nn.Sequential(                                   # 64 -> 32 x 32 keypoint maps
             nn.Conv2d(3, c, 5, 2, 2), nn.GELU(), nn.Conv2d(c, c, 3, 1, 1), nn.GELU(),
             nn.Conv2d(c, c, 3, 1, 1), nn.GELU(), nn.Conv2d(c, cfg.keypoints, 3, 1, 1))
-        n_tasks = len(schema.TASKS)
+        n_tasks = len(self.tasks)
         self.head = nn.Sequential(nn.Linear(3 * cfg.keypoints + n_tasks, cfg.hidden), nn.GELU(),
                                   nn.Linear(cfg.hidden, 3))
         self.register_buffer("pos_mean", torch.zeros(3))
@@ -93,7 +97,7 @@ class ObjectLocator(nn.Module):
 
     def standardized(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
         """``(B, 3)`` the estimate in units of the training labels' standard deviation."""
-        onehot = nn.functional.one_hot(task_id.long().reshape(-1), len(schema.TASKS)).float()
+        onehot = nn.functional.one_hot(task_id.long().reshape(-1), len(self.tasks)).float()
         return self.head(torch.cat([self.keypoints(rgb), onehot.to(rgb.device)], 1))
 
     def forward(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:

@@ -37,6 +37,7 @@ import torch
 from torch import nn
 
 from hapticwam.data import schema
+from hapticwam.data.tasks import checkpoint_tasks, model_tasks
 
 CHUNK = 16
 TARGET_FLOORS = (1e-3,) * 3 + (1e-2,) * 3 + (1e-3,)   # m, rad, m per action column
@@ -61,12 +62,13 @@ class ActionReadout(nn.Module):
     the pooled hidden states.  Normalisation and the principal axes are buffers (set by
     :meth:`fit_normalisation`), so a checkpoint carries everything inference needs."""
 
-    def __init__(self, cfg: ReadoutConfig, state_dim: int, hidden_dim: int, touch_dim: int = 0):
+    def __init__(self, cfg: ReadoutConfig, state_dim: int, hidden_dim: int, touch_dim: int = 0, tasks=None):
         super().__init__()
         self.cfg, self.state_dim, self.hidden_dim = cfg, int(state_dim), int(hidden_dim)
+        self.tasks = model_tasks(tasks)     # the task one-hot's names, in order (its WAM's)
         self.touch_dim = int(touch_dim) if cfg.touch else 0
         k = cfg.hidden_pcs
-        self.in_dim = self.state_dim + len(schema.TASKS) + 1 + N_EVENTS + k + self.touch_dim
+        self.in_dim = self.state_dim + len(self.tasks) + 1 + N_EVENTS + k + self.touch_dim
         self.register_buffer("pc_mean", torch.zeros(self.hidden_dim))
         self.register_buffer("pc_axes", torch.zeros(self.hidden_dim, k))
         self.register_buffer("feat_mean", torch.zeros(self.in_dim))
@@ -82,12 +84,12 @@ class ActionReadout(nn.Module):
 
     def config_dict(self) -> dict:
         return {"cfg": dataclasses.asdict(self.cfg), "state_dim": self.state_dim, "hidden_dim": self.hidden_dim,
-                "touch_dim": self.touch_dim}
+                "touch_dim": self.touch_dim, "tasks": list(self.tasks)}
 
     @staticmethod
     def from_config(d: Mapping) -> "ActionReadout":
         return ActionReadout(ReadoutConfig(**d["cfg"]), int(d["state_dim"]), int(d["hidden_dim"]),
-                             int(d.get("touch_dim", 0)))
+                             int(d.get("touch_dim", 0)), checkpoint_tasks(d))
 
     def raw_features(self, state: torch.Tensor, task_id: torch.Tensor, pooled: torch.Tensor,
                      gate: torch.Tensor, p_evt: torch.Tensor, touch: torch.Tensor | None = None) -> torch.Tensor:
@@ -97,7 +99,7 @@ class ActionReadout(nn.Module):
         if state.shape[1] != self.state_dim or pooled.flatten(1).shape[1] != self.hidden_dim:
             raise ValueError(f"ActionReadout: expected state (B, {self.state_dim}) and pooled hidden states of "
                              f"{self.hidden_dim} numbers, got {tuple(state.shape)} and {tuple(pooled.shape)}")
-        task = torch.nn.functional.one_hot(task_id.long().reshape(B), len(schema.TASKS)).to(state)
+        task = torch.nn.functional.one_hot(task_id.long().reshape(B), len(self.tasks)).to(state)
         pcs = (pooled.flatten(1).float() - self.pc_mean) @ self.pc_axes
         parts = [state.float(), task, gate.reshape(B, 1).float(), p_evt.reshape(B, -1).float(), pcs]
         if self.touch_dim:

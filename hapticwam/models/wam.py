@@ -23,16 +23,16 @@ CE and the packed event-band MSE; L_ACC the gate BCE + event CE.  ``has_tactile 
 every contact term (and the contact target frames are the zero package there).  ACC is
 trained in two passes: a gradient-free sample of ``acc_inner_steps`` Euler steps whose ACC
 input is ``noisy_package_summary(target)`` supplies the previous-package summary of the
-second, trained pass.
+second, trained pass (:meth:`HapticWAM.two_pass_summary`, which distillation uses too).
 
 Inference (:meth:`HapticWAM.sample`): K candidates in one batched forward per Euler step, from
 Gaussian noise at τ = 1 to τ = 0; the ACC key bias is computed once per replan (it depends on
 observations and the previous package only).
 
-Backbone directories are those of :mod:`hapticwam.train.pretrain` (:func:`load_backbone`;
-:func:`save_backbone` writes one from modules, e.g. for tests).  Teacher / student checkpoints store the whole
-model state dict with :meth:`HapticWAM.checkpoint_config` and :meth:`HapticWAM.normalizers`;
-:func:`load_wam` rebuilds the model from one.
+Backbone directories are in the format of :mod:`hapticwam.models.backbone` (:func:`load_backbone`;
+:func:`~hapticwam.models.backbone.save_backbone` writes one from modules, e.g. for tests).  Teacher /
+student checkpoints store the whole model state dict with :meth:`HapticWAM.checkpoint_config` and
+:meth:`HapticWAM.normalizers`; :func:`load_wam` rebuilds the model from one.
 """
 from __future__ import annotations
 
@@ -49,9 +49,12 @@ from torch import nn
 
 from hapticwam.configs import ModelConfig
 from hapticwam.data import schema
+from hapticwam.data.tasks import checkpoint_tasks, get_task, model_tasks, task_index
+from hapticwam.models import backbone as backbone_format
 from hapticwam.models import layout as L
 from hapticwam.models.acc import (ACC, ACCOutput, acc_loss, mean_abs_field_change, noisy_package_summary,
                                   package_summary)
+from hapticwam.models.backbone import text_config
 from hapticwam.models.contact_codec import (ACTION_REPRS, GROUPS, PACKAGE_KEYS, SUMMARY_DIM, CodecScales,
                                             ContactCodec, decode_action_rows, encode_action_rows, split_groups)
 from hapticwam.models.dit import DiT, DiTConfig, dit_config
@@ -90,37 +93,21 @@ def _dataclass_from_dict(cls, d: Mapping):
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
-def text_config(text: TextEncoder) -> dict:
-    return {"dim": text.dim, "max_tokens": text.max_tokens, "vocab_size": text.vocab_size, "seed": text.seed}
-
-
 def load_backbone(backbone_dir: str | Path) -> tuple[CausalVideoVAE, DiT, TextEncoder]:
-    """The frozen ``(vae, dit, text_encoder)`` of a backbone directory written by
-    :func:`hapticwam.train.pretrain.pretrain` (its ``out_dir`` or ``out_dir/backbone``)."""
-    from hapticwam.train.pretrain import load_backbone as _load   # the one backbone format
-    vae, dit, text, _ = _load(backbone_dir)
+    """The frozen ``(vae, dit, text_encoder)`` of a backbone directory (its ``out_dir`` or
+    ``out_dir/backbone``; :func:`hapticwam.models.backbone.load_backbone` without the meta)."""
+    vae, dit, text, _ = backbone_format.load_backbone(backbone_dir)
     return vae, dit, text
-
-
-def save_backbone(out_dir: str | Path, vae: CausalVideoVAE, dit: DiT, text: TextEncoder | None = None,
-                  extra: dict | None = None) -> None:
-    """Write ``(vae, dit, text)`` as a kind-"backbone" checkpoint in the format of
-    :mod:`hapticwam.train.pretrain` (e.g. a random tiny backbone for tests)."""
-    from hapticwam.train.checkpoint import save_checkpoint
-    from hapticwam.train.pretrain import BackboneObjective
-    text = text or TextEncoder(dim=dit.cfg.text_dim)
-    config = {"vae": dataclasses.asdict(vae.cfg), "dit": dataclasses.asdict(dit.cfg), "text": text_config(text)}
-    save_checkpoint(out_dir, BackboneObjective(vae, dit, text), kind="backbone", config=config,
-                    normalizers={}, extra=extra)
 
 
 # --- batches ----------------------------------------------------------------------------------
 
-def obs_to_batch(observations: list[dict]) -> dict:
+def obs_to_batch(observations: list[dict], tasks=None) -> dict:
     """Env observation dicts -> a batch for :meth:`HapticWAM.sample`.
 
     Each dict needs ``rgb (H, W, 3)``, ``robot_state (16,)``, ``wrench_hist (k, 6)``,
-    ``prev_chunk (16, 7)`` and ``task`` (name) or ``task_id``; the teacher keys ``gel``,
+    ``prev_chunk (16, 7)`` and ``task`` (name; its id is its position in ``tasks``, the model's
+    ``HapticWAM.tasks``, default every registered task) or ``task_id``; the teacher keys ``gel``,
     ``fields``, ``fields_prev``, ``contact_state`` are kept when every dict has them.
     """
     if not observations:
@@ -134,7 +121,8 @@ def obs_to_batch(observations: list[dict]) -> dict:
                              f"prev_chunk, the last executed 16 x 7 chunk)")
     out = {k: np.stack([np.asarray(o[k]) for o in observations])
            for k in ("rgb", "robot_state", "wrench_hist", "prev_chunk")}
-    out["task_id"] = np.asarray([o["task_id"] if "task_id" in o else schema.TASKS.index(o["task"])
+    tasks = model_tasks(tasks)
+    out["task_id"] = np.asarray([o["task_id"] if "task_id" in o else task_index(tasks, o["task"], "HapticWAM")
                                  for o in observations], np.int64)
     for k in TACTILE_KEYS + ("object_pos", "rgb_start"):
         if all(k in o for o in observations):
@@ -211,8 +199,11 @@ class HapticWAM(nn.Module):
                  hht_norm: HHTNorm | None = None, vae: CausalVideoVAE | None = None,
                  dit: DiT | None = None, text: TextEncoder | None = None, acc_inner_steps: int = 2,
                  flow: RectifiedFlow | None = None, action_residual: bool | None = None,
-                 action_repr: str | None = None):
+                 action_repr: str | None = None, tasks=None):
         super().__init__()
+        # the task names of task_id (text, locator one-hot, readout), in order; the checkpoint stores them
+        self.tasks = model_tasks(tasks)
+        self.task_texts = tuple(get_task(t).text for t in self.tasks)
         if acc_inner_steps < 1:
             raise ValueError(f"HapticWAM: acc_inner_steps must be >= 1, got {acc_inner_steps}")
         dit = copy.deepcopy(dit) if dit is not None else DiT(dit_config(cfg.dit_size, text_dim=cfg.text_dim))
@@ -243,7 +234,7 @@ class HapticWAM(nn.Module):
         T, W = dit.tokens_per_frame, dit.width
         self.patch = int(round((L.LATENT_H * L.LATENT_W / T) ** 0.5))
         # frozen object locator (pretrained apart; its weights come with set_locator or the checkpoint)
-        self.locator = ObjectLocator().requires_grad_(False) if cfg.object_locator else None
+        self.locator = ObjectLocator(tasks=self.tasks).requires_grad_(False) if cfg.object_locator else None
         self.hht = HapticTokenizer(self.hht_norm, tactile=not student, hidden=cfg.hht_width,
                                    wrench_dim=cfg.hht_width, mech_width=cfg.hht_width,
                                    extra_dim=LOCATOR_DIM if (cfg.object_locator or cfg.privileged_object) else 0)
@@ -295,6 +286,9 @@ class HapticWAM(nn.Module):
     def attach_readout(self, readout: ActionReadout | None) -> None:
         """Read every candidate's actions with ``readout`` (frozen; None: back to the flow's own)."""
         if readout is not None:
+            if readout.tasks != self.tasks:
+                raise ValueError(f"HapticWAM.attach_readout: the readout's tasks {readout.tasks} "
+                                 f"!= the model's {self.tasks}")
             readout = readout.to(self.device).eval().requires_grad_(False)
         self.readout = readout
 
@@ -304,6 +298,8 @@ class HapticWAM(nn.Module):
             raise ValueError("HapticWAM.set_locator: this model has no object locator (ModelConfig.object_locator)")
         if locator.cfg != self.locator.cfg:
             raise ValueError(f"HapticWAM.set_locator: locator config {locator.cfg} != expected {self.locator.cfg}")
+        if locator.tasks != self.tasks:
+            raise ValueError(f"HapticWAM.set_locator: the locator's tasks {locator.tasks} != the model's {self.tasks}")
         self.locator.load_state_dict(locator.state_dict(), strict=True)
         self.locator.eval().requires_grad_(False)
 
@@ -325,7 +321,7 @@ class HapticWAM(nn.Module):
                 sum(p.numel() for p in self.parameters()))
 
     def checkpoint_config(self) -> dict:
-        return {"model": dataclasses.asdict(self.cfg), "student": self.student,
+        return {"model": dataclasses.asdict(self.cfg), "student": self.student, "tasks": list(self.tasks),
                 "acc_inner_steps": self.acc_inner_steps, "action_repr": self.action_repr,
                 "action_residual": self.action_repr == "residual", "flow": dataclasses.asdict(self.flow),
                 "backbone": {"vae": dataclasses.asdict(self.vae.cfg), "dit": dataclasses.asdict(self.backbone.cfg),
@@ -349,7 +345,7 @@ class HapticWAM(nn.Module):
         return self.vae.encode_image(_images(img, L.RGB_SIZE))
 
     def text_embedding(self, task_id: torch.Tensor) -> torch.Tensor:  # (B,) -> (B, L, text_dim)
-        texts = [schema.TASK_TEXT[schema.TASKS[int(i)]] for i in task_id.reshape(-1).tolist()]
+        texts = [self.task_texts[int(i)] for i in task_id.reshape(-1).tolist()]
         return self.text.encode(texts)
 
     def encode_observation(self, batch: Mapping, rgb0: torch.Tensor | None = None) -> ObsEncoding:
@@ -424,6 +420,20 @@ class HapticWAM(nn.Module):
         return self.acc(obs.wrench_vec, self.patch_tokens(obs.frames), obs.prev_chunk, prev_summary,
                         obs.tactile_change)
 
+    @torch.no_grad()
+    def two_pass_summary(self, obs: ObsEncoding, x0_contact: torch.Tensor,
+                         generator: torch.Generator | None = None) -> torch.Tensor:
+        """Pass one of ACC's two-pass training (the teacher's :meth:`forward`, the student's HID
+        step and the frozen teacher's HID targets): a gradient-free sample of ``acc_inner_steps``
+        Euler steps, its ACC fed the noisy ground-truth summary of ``x0_contact (B, 3, 16, 8, 8)``;
+        returns the previous-package summary ``c̄ (B, SUMMARY_DIM)`` that pass two's ACC reads."""
+        B, dev = x0_contact.shape[0], x0_contact.device
+        inner = noisy_package_summary(x0_contact, self.codec, generator=generator)
+        acc1 = self.run_acc(obs, inner)
+        first, _ = self.integrate(obs, acc1, _randn((B, N_GEN) + tuple(x0_contact.shape[2:]), generator, dev),
+                                  self.acc_inner_steps)
+        return package_summary(first[:, self.sl_contact], self.codec)
+
     # --- the denoiser ---------------------------------------------------------------------
     def denoise(self, obs: ObsEncoding, x_gen: torch.Tensor, tau: torch.Tensor,
                 acc_out: ACCOutput | None, tau_gen: torch.Tensor | None = None, backbone=None,
@@ -465,24 +475,28 @@ class HapticWAM(nn.Module):
         contact hidden states of the last step (``first_pooled``: also the first pass's hidden
         states of every frame averaged over its tokens, ``(B, F, width)``, the readout's input).
         ``zero_contact`` holds the contact frames at the zero package as clean (τ = 0)
-        conditioning throughout."""
-        taus = self.flow.timesteps(n_steps, device=noise.device)
-        x = noise.clone()
-        keep = torch.ones(N_GEN, dtype=x.dtype, device=x.device)
+        conditioning throughout.  The Euler loop is :meth:`RectifiedFlow.sample`'s."""
+        keep = torch.ones(N_GEN, dtype=noise.dtype, device=noise.device)
         if zero_contact:
             keep[self.sl_contact] = 0.0
-        x = x * keep[None, :, None, None, None]
-        h = pooled = None
+        keep_x = keep[None, :, None, None, None]
         c = self.n_obs + L.N_VIDEO
-        for i in range(n_steps):
-            tau = taus[i].expand(x.shape[0])
+        seen = {}
+
+        def velocity(x, tau):
             v, h = self.denoise(obs, x, tau, acc_out, tau_gen=tau[:, None] * keep[None], backbone=backbone,
                                 full_hidden=first_pooled)
+            return v * keep_x, h
+
+        def on_hidden(i, h):
             if first_pooled:
                 if i == 0:
-                    pooled = h.mean(2)
+                    seen["pooled"] = h.mean(2)
                 h = h[:, c:c + L.N_CONTACT]
-            x = self.flow.step(x, v * keep[None, :, None, None, None], tau, taus[i + 1].expand(x.shape[0]))
+            seen["h"] = h
+
+        x = self.flow.sample(velocity, noise * keep_x, n_steps, on_hidden=on_hidden)
+        h, pooled = seen.get("h"), seen.get("pooled")
         return (x, h, pooled) if first_pooled else (x, h)
 
     @property
@@ -516,12 +530,7 @@ class HapticWAM(nn.Module):
         x_tau = self.flow.add_noise(x0, noise, tau)
 
         # ACC two-pass: a gradient-free sample (ACC fed a noisy target summary) gives c̄
-        with torch.no_grad():
-            inner = noisy_package_summary(x0[:, self.sl_contact], self.codec, generator=generator)
-            acc1 = self.run_acc(obs, inner)
-            first, _ = self.integrate(obs, acc1, _randn(x0.shape, generator, dev), self.acc_inner_steps)
-            prev_summary = package_summary(first[:, self.sl_contact], self.codec)
-        acc_out = self.run_acc(obs, prev_summary)
+        acc_out = self.run_acc(obs, self.two_pass_summary(obs, x0[:, self.sl_contact], generator))
 
         v, h_c = self.denoise(obs, x_tau, tau, acc_out)                        # (B, 10, ...), (B, 3, T, W)
         v_star = self.flow.target(x0, noise)
@@ -659,7 +668,7 @@ def student_from_teacher(teacher: HapticWAM) -> HapticWAM:
     student = HapticWAM(teacher.cfg, student=True, codec_scales=teacher.codec_scales, hht_norm=teacher.hht_norm,
                         vae=CausalVideoVAE(teacher.vae.cfg), dit=DiT(teacher.backbone.cfg),
                         text=TextEncoder(**text_config(teacher.text)), acc_inner_steps=teacher.acc_inner_steps,
-                        flow=teacher.flow, action_repr=teacher.action_repr).to(teacher.device)
+                        flow=teacher.flow, action_repr=teacher.action_repr, tasks=teacher.tasks).to(teacher.device)
     t_state = teacher.state_dict()
     s_state = student.state_dict()
     missing = [k for k in s_state if k not in t_state or t_state[k].shape != s_state[k].shape]
@@ -681,7 +690,8 @@ def wam_from_checkpoint(state_dict: Mapping[str, torch.Tensor], config: Mapping,
                       acc_inner_steps=int(config.get("acc_inner_steps", 2)),
                       # a checkpoint without the key predates relative actions: absolute ones
                       action_repr=config.get("action_repr") or ("residual" if config.get("action_residual") else "delta"),
-                      flow=_dataclass_from_dict(RectifiedFlow, config["flow"]) if "flow" in config else None)
+                      flow=_dataclass_from_dict(RectifiedFlow, config["flow"]) if "flow" in config else None,
+                      tasks=checkpoint_tasks(config))
     if config.get("readout"):
         model.attach_readout(ActionReadout.from_config(config["readout"]))
     model.load_state_dict(dict(state_dict), strict=True)
@@ -690,6 +700,6 @@ def wam_from_checkpoint(state_dict: Mapping[str, torch.Tensor], config: Mapping,
 
 def load_wam(ckpt_dir: str | Path, expected_kind: str | None = None) -> HapticWAM:
     """A teacher ("teacher") or student ("student") checkpoint directory -> the model."""
-    from hapticwam.train.checkpoint import load_checkpoint
+    from hapticwam.checkpoint import load_checkpoint
     state, config, normalizers, _ = load_checkpoint(ckpt_dir, expected_kind=expected_kind)
     return wam_from_checkpoint(state, config, normalizers)

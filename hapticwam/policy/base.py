@@ -151,7 +151,7 @@ LOADERS: dict[str, Callable] = {"teacher": _load_wam, "student": _load_wam, "dp"
 
 def policy_kind(ckpt_dir) -> str:
     """The ``kind`` in a checkpoint directory's ``config.json``."""
-    from hapticwam.train.checkpoint import read_checkpoint_config
+    from hapticwam.checkpoint import read_checkpoint_config
     return read_checkpoint_config(ckpt_dir)["kind"]
 
 

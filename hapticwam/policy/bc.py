@@ -17,9 +17,10 @@ from typing import Mapping
 
 import numpy as np
 
+from hapticwam.data.tasks import checkpoint_tasks
 from hapticwam.models.bc import BCConfig, BCNet, BCNorm, feature_layout, obs_features
 from hapticwam.policy.base import GripContactTrigger, PolicyBase
-from hapticwam.train.checkpoint import load_checkpoint, load_into
+from hapticwam.checkpoint import load_checkpoint, load_into
 
 KINDS = ("bc_state", "bc_image", "bc_locator")
 
@@ -33,7 +34,7 @@ class BCPolicy(PolicyBase):
         self.net, self.kind, self.ckpt, self.n_execute = net.eval(), kind, ckpt, int(n_execute)
         self.needs_privileged = bool(net.cfg.privileged or net.cfg.uses_hidden_forces)
         self._slices, i = [], 0
-        for name, w, _ in feature_layout(net.cfg.privileged, net.cfg.uses_hidden_forces):
+        for name, w, _ in feature_layout(net.cfg.privileged, net.cfg.uses_hidden_forces, net.tasks):
             self._slices.append((name, slice(i, i + w)))
             i += w
         self.reset()
@@ -83,7 +84,7 @@ class BCPolicy(PolicyBase):
                 rgb = self._rgb_start[None]
             else:
                 rgb = np.asarray(obs["rgb"])[None]
-        feats = obs_features(b, self.net.cfg.privileged, self.net.cfg.uses_hidden_forces)
+        feats = obs_features(b, self.net.cfg.privileged, self.net.cfg.uses_hidden_forces, self.net.tasks)
         z = (feats[0] - self.net.feat_mean.numpy()) / self.net.feat_std.numpy()
         self.monitor.check({name: z[s] for name, s in self._slices})
         chunk = self.net.predict(feats, rgb)[0]
@@ -106,6 +107,6 @@ def load_bc_policy(ckpt_dir, n_execute: int | None = None, **_) -> BCPolicy:
     """A ``bc_state`` / ``bc_image`` / ``bc_locator`` checkpoint -> its policy (``n_execute``: default the config's)."""
     state, config, norms, meta = load_checkpoint(ckpt_dir, KINDS)
     cfg = BCConfig(**config["model"])
-    net = BCNet(cfg, BCNorm.from_dict(norms["bc"]))
+    net = BCNet(cfg, BCNorm.from_dict(norms["bc"]), checkpoint_tasks(config))
     load_into(net, state, source=str(Path(ckpt_dir)))
     return BCPolicy(net, meta["kind"], ckpt=str(ckpt_dir), n_execute=n_execute or cfg.n_execute)

@@ -11,7 +11,7 @@ tactile keys of an observation -- they are dropped before batching).  One replan
 batched ``HapticWAM.sample`` call, screens them by predicted contact and descent, selects by
 continuity with the remainder of the previous plan, applies the contact-probability closing veto
 and picks the playback length from the predicted uncertainty (rules and their reasons:
-:mod:`hapticwam.policy.config`).  The chosen candidate's packed contact package becomes the next
+:class:`hapticwam.configs.PolicyConfig`).  The chosen candidate's packed contact package becomes the next
 replan's ``prev_package`` (ACC input); at the first replan it is None and the model self-generates
 one.  Every replan leaves a :class:`ReplanRecord` in ``policy.records``.  ``PolicyConfig.compile``
 runs the K-candidate sample on compiled DiT kernels (:mod:`hapticwam.models.compiled`, built when
@@ -39,7 +39,7 @@ import torch
 
 from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam, obs_to_batch
 from hapticwam.policy.base import GripContactTrigger, PolicyBase
-from hapticwam.policy.config import CHUNK, PolicyConfig
+from hapticwam.configs import CHUNK, PolicyConfig
 from hapticwam.policy.smoothing import smooth_pose_rows
 
 ACTION_DIM = 7
@@ -203,7 +203,7 @@ class HapticWAMPolicy(PolicyBase):
             self._rgb_start = np.asarray(obs["rgb"]).copy()
         obs["rgb_start"] = self._rgb_start
         first = self._prev_package is None
-        out = self.model.sample(obs_to_batch([obs]), n_candidates=K, n_steps=cfg.flow_steps,
+        out = self.model.sample(obs_to_batch([obs], self.model.tasks), n_candidates=K, n_steps=cfg.flow_steps,
                                 prev_package=self._prev_package, zero_contact=cfg.zero_contact,
                                 zero_acc=cfg.zero_acc, generator=self._generator, backbone=self.compiled)
         actions = out.actions[0].float().cpu().numpy().astype(np.float32)      # (K, 16, 7)

@@ -64,13 +64,13 @@ class ReplayPolicy(PolicyBase):
 
 
 def write_replay_checkpoint(out_dir, sim: SimConfig | None = None) -> Path:
-    from hapticwam.train.checkpoint import save_checkpoint
+    from hapticwam.checkpoint import save_checkpoint
     save_checkpoint(out_dir, torch.nn.Module(), KIND, {"sim": dataclasses.asdict(sim or SimConfig())}, {})
     return Path(out_dir)
 
 
 def load_replay_policy(ckpt_dir) -> ReplayPolicy:
-    from hapticwam.train.checkpoint import read_checkpoint_config
+    from hapticwam.checkpoint import read_checkpoint_config
     doc = read_checkpoint_config(ckpt_dir, KIND)
     sim = doc["config"].get("sim", {})
     sim = SimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in sim.items()})

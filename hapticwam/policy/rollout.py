@@ -1,7 +1,7 @@
 """Closed-loop rollouts of a teacher / student policy, recorded as a dataset (DAgger-style data).
 
-    summary = rollout("runs/student", "waffles", range(101, 111), "runs/rollouts", profile="quick")
-    hapticwam rollout --policy runs/student --task waffles --seeds 101-110 --out runs/rollouts
+    summary = rollout("runs/student", "waffles", range(101, 111), "runs/rollouts", config=get_profile("quick"))
+    hapticwam rollout --policy runs/student --task waffles --seeds 101-110 --out runs/rollouts [--set policy.veto=false]
 
 Each seed runs the policy on the shared executor through
 :func:`hapticwam.sim.collect.record_episode` (``kind="nominal"``, ``source="rollout"``) and is
@@ -18,7 +18,6 @@ every rollout in the training split: validation stays with the expert demonstrat
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import warnings
 import sys
@@ -28,11 +27,10 @@ from typing import Iterable
 
 from tqdm.auto import tqdm
 
-from hapticwam.configs import ExperimentConfig, SimConfig, get_profile
+from hapticwam.configs import ExperimentConfig, PolicyConfig, SimConfig, get_profile
 from hapticwam.data import schema
 from hapticwam.data.episode import EpisodeError
 from hapticwam.data.manifest import DatasetWriter
-from hapticwam.policy.config import PolicyConfig
 from hapticwam.policy.replan import HapticWAMPolicy, load_policy
 from hapticwam.fileio import write_json
 
@@ -58,13 +56,14 @@ def _summary_row(name: str, seed: int, outcome: dict, replans: int, skipped: boo
 
 def rollout(policy_dir, task: str, seeds: Iterable[int], out_dir, profile: str = "quick",
             cfg: PolicyConfig | None = None, sim: SimConfig | None = None, progress: bool = True,
-            command=("hapticwam", "rollout")) -> dict:
+            command=("hapticwam", "rollout"), config: ExperimentConfig | None = None) -> dict:
     """Roll the policy out on ``seeds`` of ``task`` into the dataset ``out_dir`` (resumable).
 
     ``policy_dir``: a teacher / student checkpoint directory (or a ready
-    :class:`HapticWAMPolicy`); ``cfg``: its replan settings (default: the model's candidates and
-    flow steps); ``profile``: the experiment profile whose ``SimConfig`` runs the rig (``sim``
-    overrides it, e.g. a shorter episode cap).  Returns ``{"out_dir", "task", "profile",
+    :class:`HapticWAMPolicy`, which keeps its own settings unless ``cfg`` is given); ``config``:
+    the experiment (default: the profile ``profile``) whose ``sim`` runs the rig (``sim`` replaces
+    it, e.g. a shorter episode cap) and whose ``policy`` section replans (``cfg`` replaces it); the
+    dataset's manifest records the resolved experiment.  Returns ``{"out_dir", "task", "profile",
     "policy", "episodes": [per-seed rows], "n", "successes", "success_rate"}``.
     """
     from hapticwam.sim.collect import record_episode
@@ -72,15 +71,17 @@ def rollout(policy_dir, task: str, seeds: Iterable[int], out_dir, profile: str =
     if task not in schema.TASKS:
         raise ValueError(f"rollout: unknown task {task!r}; expected one of {schema.TASKS}")
     seeds = [int(s) for s in seeds]
+    exp: ExperimentConfig = config if config is not None else get_profile(profile)
+    if sim is not None:
+        exp = exp.replace(sim=sim)
+    if cfg is not None:
+        exp = exp.replace(policy=cfg)
     if isinstance(policy_dir, HapticWAMPolicy):
         policy = policy_dir
         if cfg is not None:
             policy.cfg = cfg
     else:
-        policy = load_policy(policy_dir, cfg)
-    exp: ExperimentConfig = get_profile(profile)
-    if sim is not None:
-        exp = exp.replace(sim=sim)
+        policy = load_policy(policy_dir, exp.policy)
     info = policy.describe()
     writer = DatasetWriter(out_dir, {**exp.to_dict(), "policy": info}, command, profile=exp.name)
     env = None
@@ -129,63 +130,52 @@ def rollout(policy_dir, task: str, seeds: Iterable[int], out_dir, profile: str =
 
 # --- command line ------------------------------------------------------------------------------
 
-def parse_seeds(value: str) -> list[int]:
-    """``"101-120"`` or ``"101,105,107"`` -> seeds."""
-    try:
-        if "-" in value:
-            a, b = value.split("-", 1)
-            seeds = list(range(int(a), int(b) + 1))
-        else:
-            seeds = [int(v) for v in value.split(",") if v.strip()]
-    except ValueError:
-        raise ValueError(f"--seeds {value!r}: expected A-B or a comma-separated list of integers") from None
-    if not seeds:
-        raise ValueError(f"--seeds {value!r}: no seeds")
-    return seeds
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hapticwam rollout", description=__doc__.splitlines()[0])
+def add_parser(sub) -> argparse.ArgumentParser:
+    """``hapticwam rollout`` (the registration pattern: :mod:`hapticwam.cliargs`)."""
+    from hapticwam.cliargs import add_config_args, count
+    p = sub.add_parser("rollout", help="run a policy on the rig and record the rollouts as a dataset",
+                       description=__doc__.splitlines()[0])
     p.add_argument("--policy", required=True, help="teacher or student checkpoint directory")
     p.add_argument("--task", required=True, help=f"one of {schema.TASKS}, a comma list, or 'all'")
-    p.add_argument("--seeds", required=True, help="start seeds, A-B or a comma list (e.g. 101-120)")
+    p.add_argument("--seeds", default="101-110", help="start seeds, A-B or a comma list (default 101-110)")
     p.add_argument("--out", required=True, help="output dataset directory (resumed when it exists)")
-    p.add_argument("--profile", default="quick", help="experiment profile for the rig (default quick)")
-    p.add_argument("--candidates", type=int, default=None, help="candidate chunks per replan (default: model's)")
-    p.add_argument("--flow-steps", type=int, default=None, help="Euler steps per replan (default: model's)")
+    add_config_args(p)
+    p.add_argument("--candidates", type=count(1), default=None,
+                   help="candidate chunks per replan (--set policy.n_candidates=N; default: the profile's)")
+    p.add_argument("--flow-steps", type=count(1), default=None,
+                   help="Euler steps per replan (--set policy.flow_steps=N; default: the profile's)")
     p.add_argument("--zero-contact", action="store_true", help="ablation: zero contact package during sampling")
     p.add_argument("--zero-acc", action="store_true", help="ablation: zero ACC previous-package input")
     p.add_argument("--no-veto", action="store_true", help="disable the contact-probability closing veto")
-    p.add_argument("--seed", type=int, default=0, help="sampling-noise seed (default 0)")
-    p.add_argument("--episode-seconds", type=float, default=None, help="override the profile's episode cap")
+    p.add_argument("--seed", type=int, default=None, help="sampling-noise seed (--set policy.seed=S; default 0)")
+    p.add_argument("--episode-seconds", type=float, default=None,
+                   help="override the profile's episode cap (--set sim.episode_seconds=S)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    tasks = list(schema.TASKS) if args.task == "all" else [t.strip() for t in args.task.split(",") if t.strip()]
-    bad = [t for t in tasks if t not in schema.TASKS]
-    if bad:
-        raise SystemExit(f"hapticwam rollout: --task {args.task!r}: unknown task(s) {bad}; expected {schema.TASKS}")
-    try:
-        seeds = parse_seeds(args.seeds)
-    except ValueError as e:
-        raise SystemExit(f"hapticwam rollout: {e}")
-    policy = load_policy(args.policy)
-    base = policy.cfg
-    policy.cfg = base.replace(n_candidates=args.candidates or base.n_candidates,
-                              flow_steps=args.flow_steps or base.flow_steps, zero_contact=args.zero_contact,
-                              zero_acc=args.zero_acc, veto=not args.no_veto, seed=args.seed)
-    sim = None
-    if args.episode_seconds is not None:
-        sim = dataclasses.replace(get_profile(args.profile).sim, episode_seconds=args.episode_seconds)
-    cmd = ["hapticwam", "rollout", *(argv if argv is not None else sys.argv[1:])]
+def run(args) -> int:
+    from hapticwam.cliargs import resolve_config, seed_range, task_list
+    flags = {"n_candidates": args.candidates, "flow_steps": args.flow_steps, "seed": args.seed,
+             "zero_contact": True if args.zero_contact else None, "zero_acc": True if args.zero_acc else None,
+             "veto": False if args.no_veto else None}
+    args.overrides = [*args.overrides, *(f"policy.{k}={json.dumps(v)}" for k, v in flags.items() if v is not None),
+                      *([] if args.episode_seconds is None else [f"sim.episode_seconds={args.episode_seconds}"])]
+    config = resolve_config(args)
+    tasks = task_list(args.task)
+    seeds = seed_range(args.seeds)
+    policy = load_policy(args.policy, config.policy)
+    cmd = ["hapticwam", "rollout", *args.argv] if hasattr(args, "argv") else ["hapticwam", "rollout"]
     for task in tasks:
-        res = rollout(policy, task, seeds, args.out, profile=args.profile, sim=sim, progress=not args.quiet,
-                      command=cmd)
+        res = rollout(policy, task, seeds, args.out, progress=not args.quiet, command=cmd, config=config)
         print(f"{task}: {res['successes']}/{res['n']} placed ({policy.kind}, {args.policy}) -> {args.out}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hapticwam.policy.rollout ARGS`` == ``hapticwam rollout ARGS``."""
+    from hapticwam.cliargs import module_main
+    return module_main("rollout", add_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -18,9 +18,10 @@ from typing import Callable
 import numpy as np
 
 from hapticwam.data import schema
+from hapticwam.data.tasks import get_task
 from hapticwam.sim.controller import MAX_STEP_POS, PAD_HALF_LEN, mat_to_rotvec
 from hapticwam.sim.env import HapticEnv, tool_down_rotation
-from hapticwam.sim.scene import GRIPPER_KP, OBJECTS
+from hapticwam.sim.scene import GRIPPER_KP
 
 
 
@@ -67,8 +68,8 @@ class ScriptedExpert:
     def _plan(self) -> None:
         env, rng = self.env, self.rng
         p = env.privileged()
-        o = OBJECTS[env.task]
-        self.obj_half_width = o["size"][1]
+        o = get_task(env.task).object
+        self.obj_half_width = o.size[1]
         obj = p["object_pos"]
         R = p["object_R"]
         yaw = float(np.arctan2(R[1, 0], R[0, 0]))
@@ -79,7 +80,7 @@ class ScriptedExpert:
         pre = grasp + np.array([0, 0, rng.uniform(0.08, 0.11)])
         lift = grasp + np.array([0, 0, rng.uniform(0.09, 0.12)])
         tc = p["target_center"] + rng.uniform(-0.01, 0.01, size=2)
-        place_z = p["target_floor_z"] + (grasp_z - (obj[2] - o["size"][2])) + 0.012
+        place_z = p["target_floor_z"] + (grasp_z - (obj[2] - o.size[2])) + 0.012
         above = np.array([tc[0], tc[1], max(lift[2], place_z + 0.08)])
         place = np.array([tc[0], tc[1], place_z])
         w = 2 * self.obj_half_width

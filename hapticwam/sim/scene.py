@@ -21,6 +21,7 @@ import numpy as np
 
 from hapticwam.configs import SimConfig
 from hapticwam.data import schema
+from hapticwam.data.tasks import get_task
 from hapticwam.sim import tactile, ur3
 
 BASE_YAW = np.pi           # the base is turned so that the arm works over +x
@@ -29,15 +30,7 @@ GRIPPER_KP = 1000.0        # N per m of aperture error
 FINGER_TRAVEL = schema.GRIPPER_MAX / 2.0
 CAMERA_NAME = "scene"
 
-# object geometry per task (fixed; what varies per seed is hidden physics and pose)
-OBJECTS = {
-    # type, size (MuJoCo half sizes / radii), rgba, grasp height above the table (object centre)
-    "waffles": dict(type="box", size=(0.045, 0.0275, 0.0175), rgba=(0.86, 0.64, 0.30, 1.0), condim=3, rolling=0.0001),
-    "carton": dict(type="box", size=(0.025, 0.025, 0.05), rgba=(0.92, 0.92, 0.88, 1.0), condim=3, rolling=0.0001),
-    # the egg lies on its side; slightly flattened (z) so that it does not roll like a cylinder
-    # rolling resistance (condim 6) so that a released egg comes to rest on the tray
-    "egg": dict(type="ellipsoid", size=(0.028, 0.022, 0.0195), rgba=(0.95, 0.86, 0.72, 1.0), condim=6, rolling=0.003),
-}
+# the object and container geometry of each task: its TaskSpec (hapticwam.data.tasks)
 TARGET_CENTER = np.array([0.30, 0.14])
 START_CENTER = np.array([0.30, -0.14])
 
@@ -109,23 +102,20 @@ def gripper_xml(force_limit: float) -> str:
 
 
 def _object_xml(task: str) -> str:
-    o = OBJECTS[task]
+    o = get_task(task).object
     return f'''
-    <body name="object" pos="{START_CENTER[0]} {START_CENTER[1]} {o["size"][2] + 0.001:.4f}">
+    <body name="object" pos="{START_CENTER[0]} {START_CENTER[1]} {o.size[2] + 0.001:.4f}">
       <freejoint name="object_free"/>
-      <geom name="object_geom" type="{o["type"]}" size="{_fmt(o["size"])}" rgba="{_fmt(o["rgba"])}"
-            mass="0.2" priority="1" condim="{o["condim"]}" friction="0.6 0.005 {o["rolling"]}" solref="0.004 1"/>
+      <geom name="object_geom" type="{o.type}" size="{_fmt(o.size)}" rgba="{_fmt(o.rgba)}"
+            mass="0.2" priority="1" condim="{o.condim}" friction="0.6 0.005 {o.rolling}" solref="0.004 1"/>
     </body>'''
 
 
 def _target_xml(task: str) -> tuple[str, dict]:
     cx, cy = TARGET_CENTER
-    if task == "egg":
-        hx, hy, t, h = 0.06, 0.06, 0.004, 0.012
-        color = "0.35 0.55 0.35 1"
-    else:
-        hx, hy, t, h = 0.085, 0.07, 0.005, 0.05
-        color = "0.62 0.45 0.28 1"
+    c = get_task(task).container
+    (hx, hy), t, h = c.half, c.wall, c.height
+    color = _fmt(c.rgba)
     walls = [
         (0, 0, t / 2, hx, hy, t / 2),  # floor
         (hx + t / 2, 0, h / 2, t / 2, hy + t, h / 2),
@@ -141,8 +131,7 @@ def _target_xml(task: str) -> tuple[str, dict]:
 
 
 def scene_xml(task: str, cfg: SimConfig) -> tuple[str, dict]:
-    if task not in OBJECTS:
-        raise ValueError(f"unknown task {task!r}; expected one of {schema.TASKS}")
+    get_task(task)   # an unknown task fails here, naming the registered ones
     target, info = _target_xml(task)
     rh, rw = cfg.rgb_size
     base_quat = _fmt([np.cos(BASE_YAW / 2), 0, 0, np.sin(BASE_YAW / 2)])

@@ -19,16 +19,11 @@ from dataclasses import asdict, dataclass, field
 import mujoco
 import numpy as np
 
-from hapticwam.data import schema
-from hapticwam.sim.scene import OBJECTS, START_CENTER, Scene
+from hapticwam.data.tasks import HIDDEN_KEYS, get_task
+from hapticwam.sim.scene import START_CENTER, Scene
 from hapticwam.sim.tactile import FACE_COS
 
-# hidden physics ranges per task: uniform in [lo, hi]
-HIDDEN_RANGES = {
-    "waffles": dict(mass=(0.15, 0.40), friction=(0.15, 0.70), softness=(0.004, 0.020), crush_ratio=(2.4, 3.4)),
-    "carton": dict(mass=(0.20, 0.45), friction=(0.15, 0.60), softness=(0.004, 0.012), crush_ratio=(2.4, 3.4)),
-    "egg": dict(mass=(0.05, 0.07), friction=(0.10, 0.35), softness=(0.004, 0.006), crush_ratio=(2.4, 3.4)),
-}
+# hidden physics ranges per task (uniform in [lo, hi]), damage mode and object: its TaskSpec
 START_JITTER = 0.03     # m, uniform in x and y
 START_YAW = 0.35        # rad, uniform in [-START_YAW, START_YAW]
 CONTACT_N = 0.5         # normal force for "a pad touches the object"
@@ -64,10 +59,9 @@ class StartPose:
 
 def sample_task(task: str, seed: int) -> tuple[HiddenPhysics, StartPose]:
     """Hidden physics and start pose for ``seed`` (deterministic)."""
-    if task not in HIDDEN_RANGES:
-        raise ValueError(f"unknown task {task!r}; expected one of {schema.TASKS}")
-    rng = np.random.default_rng([schema.TASKS.index(task), int(seed), 7919])
-    d = {k: float(rng.uniform(*v)) for k, v in HIDDEN_RANGES[task].items()}
+    spec = get_task(task)
+    rng = np.random.default_rng([spec.seed_key, int(seed), 7919])
+    d = {k: float(rng.uniform(*spec.hidden_ranges[k])) for k in HIDDEN_KEYS}
     ratio = d.pop("crush_ratio")
     hp = HiddenPhysics(**d, crush_n=d["mass"] * G / (2.0 * d["friction"]) * ratio)
     xy = START_CENTER + rng.uniform(-START_JITTER, START_JITTER, size=2)
@@ -83,14 +77,14 @@ def apply_hidden_physics(scene: Scene, hp: HiddenPhysics) -> None:
     mass0, inertia0 = scene._nominal
     m.body_mass[b] = hp.mass
     m.body_inertia[b] = inertia0 * (hp.mass / mass0)
-    m.geom_friction[g] = [hp.friction, 0.005, OBJECTS[scene.task]["rolling"]]
+    o = get_task(scene.task).object
+    m.geom_friction[g] = [hp.friction, 0.005, o.rolling]
     m.geom_solref[g] = [hp.softness, 1.0]
-    m.geom_rgba[g] = OBJECTS[scene.task]["rgba"]   # undo a previous episode's damage tint
+    m.geom_rgba[g] = o.rgba   # undo a previous episode's damage tint
 
 
 def place_object(scene: Scene, data: mujoco.MjData, pose: StartPose) -> None:
-    o = OBJECTS[scene.task]
-    z = o["size"][2] + 0.0005
+    z = get_task(scene.task).object.size[2] + 0.0005
     adr = scene.object_qpos
     data.qpos[adr:adr + 3] = [pose.x, pose.y, z]
     data.qpos[adr + 3:adr + 7] = [np.cos(pose.yaw / 2), 0.0, 0.0, np.sin(pose.yaw / 2)]
@@ -199,7 +193,7 @@ class TaskMonitor:
         pinch = (f0 + f1) / 2 if both else 0.0
         if pinch > self.hidden.crush_n and not o.damaged:
             o.damaged, o.damage_time = True, t
-            o.cracked = self.scene.task == "egg"
+            o.cracked = get_task(self.scene.task).damage == "crack"
             # a damaged object shows it: darker (crushed) or with a crack-grey tint
             self.scene.model.geom_rgba[self.scene.object_geom, :3] *= np.array([0.55, 0.45, 0.45])
         z = float(data.xpos[self.scene.object_body][2])
@@ -226,7 +220,7 @@ class TaskMonitor:
         vel = np.linalg.norm(data.qvel[s.object_dof:s.object_dof + 3])
         tgt = s.target
         inside = bool(np.all(np.abs(pos[:2] - tgt["center"]) < tgt["half"] - 0.005))
-        low = bool(pos[2] < tgt["wall_top"] + OBJECTS[s.task]["size"][2] + 0.01)
+        low = bool(pos[2] < tgt["wall_top"] + get_task(s.task).object.size[2] + 0.01)
         free = bool(pad_object_forces(s, data, face_only=False).max() < CONTACT_N)
         o.placed = inside and low and free and vel < 0.05
         held = o.held_s >= HOLD_S or o.lifted

@@ -25,11 +25,12 @@ import torch
 from tqdm.auto import tqdm
 
 from hapticwam.data.episode import load_episode
+from hapticwam.data.tasks import model_tasks
 from hapticwam.fileio import write_json
 from hapticwam.data.manifest import read_manifest
 from hapticwam.data.ticks import tick_samples
 from hapticwam.models.bc import BCConfig, BCNet, BCNorm, chunk_to_target, obs_features
-from hapticwam.train.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
+from hapticwam.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
 from hapticwam.train.schedule import head_schedule
 
 KINDS = ("bc_state", "bc_image", "bc_locator")
@@ -111,7 +112,7 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     kind = bc_kind(mcfg)
     out_dir = Path(out_dir)
     run = {"train": dataclasses.asdict(tcfg), "model": dataclasses.asdict(mcfg), "data": str(data_dir),
-           "data_fingerprint": data_fingerprint(data_dir)}
+           "data_fingerprint": data_fingerprint(data_dir), "tasks": list(model_tasks())}
     if mcfg.locator:
         read_checkpoint_config(locator_dir, "locator")                     # a locator, or a named error
         weights = (Path(locator_dir) / "weights.safetensors").read_bytes()
@@ -133,15 +134,15 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         va = load_samples(data_dir, "val", with_rgb, tcfg.max_episodes, start)
     except ValueError:
         va = None
-    f_tr = obs_features(tr, mcfg.privileged, mcfg.uses_hidden_forces)
+    f_tr = obs_features(tr, mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"])
     if not np.isfinite(f_tr).all():
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack what rung "
                          f"{'1' if mcfg.privileged else '2'} reads (meta.hidden min_grip_n / crush_n or object "
                          f"poses): non-finite features")
     ap_ref = tr["prev_action"][:, 6] if mcfg.relative_aperture else 0.0
     y_tr = chunk_to_target(tr["actions"], ap_ref)
-    norm = BCNorm.fit(f_tr, y_tr, mcfg.privileged, mcfg.uses_hidden_forces)
-    net = BCNet(mcfg, norm)
+    norm = BCNorm.fit(f_tr, y_tr, mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"])
+    net = BCNet(mcfg, norm, run["tasks"])
     if mcfg.locator:
         from hapticwam.train.locator import load_locator
         net.set_locator(load_locator(locator_dir))
@@ -193,7 +194,7 @@ def _augment(im: torch.Tensor, crop: int, rng) -> torch.Tensor:
 
 @torch.no_grad()
 def validate_bc(net: BCNet, va: dict) -> dict:
-    f = obs_features(va, net.cfg.privileged, net.cfg.uses_hidden_forces)
+    f = obs_features(va, net.cfg.privileged, net.cfg.uses_hidden_forces, net.tasks)
     pred = net.predict(f, va.get("rgb") if (net.cfg.image or net.cfg.locator) else None)
     y = va["actions"]
     pos_err = np.linalg.norm(np.cumsum(pred[..., :3], 1) - np.cumsum(y[..., :3], 1), axis=-1)   # (N, 16)

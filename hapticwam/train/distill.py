@@ -47,9 +47,10 @@ Trainer checkpoint is a plain student checkpoint (:func:`hapticwam.models.wam.lo
 ``"student"``, AdamW at the DistillConfig LRs, warm-up + cosine, EMA deployed, resume) on the
 train split of ``data_dir`` plus every episode of the ``rollouts`` datasets (failed ones carry
 ``action_weight`` 0 from the data layer).  Once the student has inherited the teacher's LoRA,
-the teacher's adapters are folded into its base weights (:func:`merge_lora_`, same function,
-fewer matmuls per frozen pass).  ``out_dir/report.json`` holds: ``val_loss`` (initial / final
-of every term of the student's own objective on validation, from
+the teacher's adapters are folded into its base weights
+(:func:`~hapticwam.models.lora.merge_lora_`, same function, fewer matmuls per frozen pass).
+The run itself is :func:`~hapticwam.train.runner.run_training`'s.  ``out_dir/report.json``
+holds: ``val_loss`` (initial / final of every term of the student's own objective on validation, from
 :func:`~hapticwam.train.evaluation.evaluate_teacher`), ``val_hid`` (initial / final HID terms
 on the same fixed batches and noise), ``omega`` (min / max / mean on validation and over the last
 training log interval), ``event`` and ``action`` (readout accuracy / macro-F1 and action errors
@@ -59,10 +60,7 @@ HID settings, parameter counts and timing.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import sys
-import time
 from pathlib import Path
 from typing import Mapping, NamedTuple
 
@@ -71,26 +69,21 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hapticwam.configs import PROFILES, DistillConfig, ExperimentConfig, ModelConfig, get_profile
-from hapticwam.data.episode import EpisodeError
-from hapticwam.data.manifest import DatasetError
+from hapticwam.configs import DistillConfig, ExperimentConfig, ModelConfig, get_profile
 from hapticwam.models import layout as L
-from hapticwam.models.acc import ACCOutput, acc_loss, noisy_package_summary, package_summary
+from hapticwam.models.acc import ACCOutput, acc_loss
 from hapticwam.models.contact_codec import GROUPS, split_groups
 from hapticwam.models.heads import heteroscedastic_contact_loss, hid_step_weights
-from hapticwam.models.lora import LoRALinear
+from hapticwam.models.lora import merge_lora_
 from hapticwam.models.wam import N_GEN, TACTILE_KEYS, HapticWAM, ObsEncoding, load_wam, student_from_teacher
-from hapticwam.train import ddp
-from hapticwam.train.checkpoint import CONFIG, CheckpointError, read_checkpoint_config
+from hapticwam.checkpoint import CheckpointError, read_checkpoint_config
 from hapticwam.train.evaluation import baseline_comparisons, evaluate_teacher, evaluation_batches, window_samplers
-from hapticwam.train.teacher import StepBatches
+from hapticwam.train.runner import INITIAL_EVAL, REPORT, Outcome, is_resuming, run_training  # noqa: F401
+from hapticwam.train.teacher import EVENT_REPORT_KEYS, StepBatches
 from hapticwam.train.trainer import Trainer
-from hapticwam.fileio import write_json
 
 KIND = "student"
 TEACHER_KIND = "teacher"
-REPORT = "report.json"
-INITIAL_EVAL = "eval_initial.json"
 HID_TERMS = ("l_traj", "l_evt_kl", "l_beh", "l_acc", "l_act", "l_vid", "l_w", "l_con_ro")
 OMEGA_KEYS = ("omega_min", "omega_max", "omega_mean")
 TEACHER_COMPARE = ("action_mse_sampled", "action_mse_x0", "action_mse_repeat_last", "event_accuracy",
@@ -151,19 +144,6 @@ def predict_at(model: HapticWAM, obs: ObsEncoding, x_tau: torch.Tensor, tau: tor
     return Prediction(v, x0_c, h_c, ev, log_sigma)
 
 
-@torch.no_grad()
-def acc_previous_summary(model: HapticWAM, obs: ObsEncoding, x0_contact: torch.Tensor,
-                         generator: torch.Generator | None = None) -> torch.Tensor:
-    """Pass one of ACC's two-pass training (as in ``HapticWAM.forward``): a gradient-free sample of
-    ``acc_inner_steps`` Euler steps, its ACC fed the noisy ground-truth summary of ``x0_contact
-    (B, 3, 16, 8, 8)``; returns the previous-package summary ``c̄ (B, SUMMARY_DIM)`` for pass two."""
-    B, dev = x0_contact.shape[0], x0_contact.device
-    inner = noisy_package_summary(x0_contact, model.codec, generator=generator)
-    acc1 = model.run_acc(obs, inner)
-    first, _ = model.integrate(obs, acc1, _randn((B, N_GEN) + _FRAME, generator, dev), model.acc_inner_steps)
-    return package_summary(first[:, model.sl_contact], model.codec)
-
-
 class TeacherTargets(NamedTuple):
     package: torch.Tensor        # (B, 3, 16, 8, 8) pack(ĉ^T): the sample unpacked and re-packed
     frames: torch.Tensor         # (B, 3, 16, 8, 8) the raw sampled contact frames
@@ -178,7 +158,7 @@ def teacher_targets(teacher: HapticWAM, obs: ObsEncoding, x0_contact: torch.Tens
                     generator: torch.Generator | None = None) -> TeacherTargets:
     """One frozen-teacher sample per window (``n_steps`` Euler steps, one candidate)."""
     B, dev = x0_contact.shape[0], x0_contact.device
-    acc = teacher.run_acc(obs, acc_previous_summary(teacher, obs, x0_contact, generator))
+    acc = teacher.run_acc(obs, teacher.two_pass_summary(obs, x0_contact, generator))
     x, h_c = teacher.integrate(obs, acc, _randn((B, N_GEN) + _FRAME, generator, dev), n_steps)
     ev, log_sigma = teacher.heads(h_c)
     frames = x[:, teacher.sl_contact]
@@ -270,7 +250,7 @@ class HIDObjective(nn.Module):
         x_tau = s.flow.add_noise(x_tgt, noise, tau)
         with torch.no_grad():
             v_t, _ = t.denoise(obs_t, x_tau, tau, tt.acc)                      # (B, 10, 16, 8, 8)
-        acc_s = s.run_acc(obs_s, acc_previous_summary(s, obs_s, x0_c, generator))
+        acc_s = s.run_acc(obs_s, s.two_pass_summary(obs_s, x0_c, generator))
         pred = predict_at(s, obs_s, x_tau, tau, acc_s)
 
         # 4. HID terms
@@ -360,26 +340,6 @@ def load_student(ckpt_dir) -> HapticWAM:
     return model
 
 
-@torch.no_grad()
-def merge_lora_(module: nn.Module) -> int:
-    """Fold every LoRA adapter of a FROZEN ``module`` into its base linear (``W += (α/r) B A``) and
-    put the plain ``nn.Linear`` back in its place; returns how many were merged.  The function is
-    unchanged up to float rounding, and each frozen-teacher pass skips the two low-rank matmuls
-    (measured: HID step at batch 8, DiT "tiny", 1 thread, 4.24 s -> 3.52 s)."""
-    n = 0
-    for parent in list(module.modules()):
-        for attr, child in list(parent.named_children()):
-            if isinstance(child, LoRALinear):
-                child.base.weight += child.delta_weight().to(child.base.weight.dtype)
-                setattr(parent, attr, child.base)
-                n += 1
-    return n
-
-
-def _write_json(path: Path, obj) -> None:
-    write_json(path, obj, indent=1, default=float)
-
-
 def _split_eval(flat: dict) -> tuple[dict, dict]:
     """A flat evaluation dict -> (student metrics, HID metrics)."""
     return ({k: v for k, v in flat.items() if not k.startswith("hid/")},
@@ -406,7 +366,7 @@ def distill(teacher_dir, data_dir, out_dir, rollouts=(), profile: str = "quick",
     if out_dir.resolve() == Path(teacher_dir).resolve():
         raise ValueError(f"distill: out_dir {out_dir} is the teacher checkpoint; choose another directory")
     teacher = load_teacher(teacher_dir)
-    resuming = resume and (out_dir / CONFIG).is_file()
+    resuming = is_resuming(out_dir, resume)
     if resuming:
         _check_resumable(out_dir, bool(action_only))
     torch.manual_seed(dc.seed)
@@ -427,78 +387,71 @@ def distill(teacher_dir, data_dir, out_dir, rollouts=(), profile: str = "quick",
 
     val_batches = evaluation_batches(val_s, tc.eval_batches, dc.batch_size)
     evaluate = lambda m: evaluate_student(m, val_batches, tc.eval_batches, seed=dc.seed)   # noqa: E731
-    init_path = out_dir / INITIAL_EVAL
-    if resuming and init_path.is_file():
-        initial_doc = json.loads(init_path.read_text())
-    else:
-        initial_doc = {"student": evaluate(objective),
-                       "teacher": evaluate_teacher(teacher, val_batches, tc.eval_batches, seed=dc.seed)}
-        if ddp.is_main():
-            out_dir.mkdir(parents=True, exist_ok=True)
-            _write_json(init_path, initial_doc)
+    initial_doc = lambda: {"student": evaluate(objective),                                  # noqa: E731
+                           "teacher": evaluate_teacher(teacher, val_batches, tc.eval_batches, seed=dc.seed)}
 
-    t0 = time.perf_counter()
-    result = trainer.fit(StepBatches(train_s, dc.batch_size), eval_fn=evaluate, eval_every=dc.eval_every,
-                         resume=resume)
-    wall = time.perf_counter() - t0
-    # the Trainer evaluated the EMA student at the last step (same fixed batches and noise)
-    final_flat = dict(result["eval"]) if result.get("eval") else evaluate(trainer.ema_model)
-    initial, initial_hid = _split_eval(initial_doc["student"])
-    final, final_hid = _split_eval(final_flat)
-    teacher_val = initial_doc["teacher"]
-    trainable, total = student.report_params()
-    terms = sorted(k for k in initial if k == "loss" or k.startswith("l_"))
-    train_m = result["metrics"]
-    report = {
-        "kind": KIND, "profile": exp.name, "stage": "distill", "action_only": bool(action_only),
-        "steps": result["step"], "batch_size": dc.batch_size, "teacher": str(teacher_dir), "data": data_info,
-        "hid": {"eta": dc.eta, "rho": dc.rho, "lambda_gt": dc.lambda_gt, "lambda_sigma_ro": dc.lambda_sigma_ro,
-                "teacher_flow_steps": dc.teacher_flow_steps,
-                "terms": [k for k in HID_TERMS if not (action_only and k in ("l_traj", "l_evt_kl"))]},
-        "params": {"trainable": trainable, "total": total},
-        "val_loss": {k: {"initial": initial[k], "final": final[k]} for k in terms},
-        "val_hid": {k: {"initial": initial_hid[k], "final": final_hid[k]} for k in ("loss",) + HID_TERMS},
-        "omega": {"val": {k[6:]: final_hid[k] for k in OMEGA_KEYS},
-                  "train": {k[6:]: train_m[k] for k in OMEGA_KEYS if k in train_m}},
-        "event": {k: final.get(k) for k in ("event_accuracy", "event_macro_f1", "event_majority_accuracy",
-                                             "event_majority_macro_f1", "event_majority_class", "event_labels")},
-        "action": {k: final[k] for k in final if k.startswith("action_")},
-        "teacher_val": {k: teacher_val.get(k) for k in TEACHER_COMPARE},
-        "initial": initial, "final": final, "baselines": baseline_comparisons(final),
-        "timing": {"fit_s": wall, "train_steps_per_s": train_m.get("steps_per_s")},
-        "checkpoint": str(out_dir),
-    }
-    report["learning_works"] = report["baselines"]["learning_works"]
-    if ddp.is_main():
-        _write_json(out_dir / REPORT, report)
-    read_checkpoint_config(out_dir, expected_kind=KIND)                 # the run left a student checkpoint
-    return report
+    def report(o: Outcome) -> dict:
+        initial, initial_hid = _split_eval(o.initial["student"])
+        final, final_hid = _split_eval(o.final)
+        teacher_val = o.initial["teacher"]
+        trainable, total = student.report_params()
+        terms = sorted(k for k in initial if k == "loss" or k.startswith("l_"))
+        train_m = o.result["metrics"]
+        doc = {
+            "kind": KIND, "profile": exp.name, "stage": "distill", "action_only": bool(action_only),
+            "steps": o.result["step"], "batch_size": dc.batch_size, "teacher": str(teacher_dir), "data": data_info,
+            "hid": {"eta": dc.eta, "rho": dc.rho, "lambda_gt": dc.lambda_gt, "lambda_sigma_ro": dc.lambda_sigma_ro,
+                    "teacher_flow_steps": dc.teacher_flow_steps,
+                    "terms": [k for k in HID_TERMS if not (action_only and k in ("l_traj", "l_evt_kl"))]},
+            "params": {"trainable": trainable, "total": total},
+            "val_loss": {k: {"initial": initial[k], "final": final[k]} for k in terms},
+            "val_hid": {k: {"initial": initial_hid[k], "final": final_hid[k]} for k in ("loss",) + HID_TERMS},
+            "omega": {"val": {k[6:]: final_hid[k] for k in OMEGA_KEYS},
+                      "train": {k[6:]: train_m[k] for k in OMEGA_KEYS if k in train_m}},
+            "event": {k: final.get(k) for k in EVENT_REPORT_KEYS},
+            "action": {k: final[k] for k in final if k.startswith("action_")},
+            "teacher_val": {k: teacher_val.get(k) for k in TEACHER_COMPARE},
+            "initial": initial, "final": final, "baselines": baseline_comparisons(final),
+            "timing": {"fit_s": o.fit_s, "train_steps_per_s": train_m.get("steps_per_s")},
+            "checkpoint": str(out_dir),
+        }
+        doc["learning_works"] = doc["baselines"]["learning_works"]
+        return doc
+
+    # the Trainer evaluates the EMA student at the last step (same fixed batches and noise)
+    return run_training(trainer, StepBatches(train_s, dc.batch_size), evaluate, dc.eval_every, report,
+                        resume=resume, initial=initial_doc)
+
+
+def add_parser(sub):
+    """``hapticwam distill`` (the registration pattern: :mod:`hapticwam.cliargs`)."""
+    from hapticwam.cliargs import add_config_args
+    ds = sub.add_parser("distill", help="Haptic-Imagination Distillation of a student from a teacher")
+    ds.add_argument("--teacher", required=True, help="teacher checkpoint directory (kind 'teacher')")
+    ds.add_argument("--data", required=True, help="dataset directory (train split for training, val for reports)")
+    ds.add_argument("--rollouts", nargs="*", default=[], metavar="DIR",
+                    help="rollout dataset directories; all their episodes are training data")
+    ds.add_argument("--out", required=True, help="student checkpoint directory")
+    add_config_args(ds)
+    ds.add_argument("--resume", action="store_true", help="continue the run in --out")
+    ds.add_argument("--action-only", action="store_true",
+                    help="ablation: drop the contact (L_traj) and event (KL) distillation terms")
+    return ds
+
+
+def run(args) -> int:
+    import json
+    from hapticwam.cliargs import resolve_config
+    report = distill(args.teacher, args.data, args.out, rollouts=tuple(args.rollouts or ()),
+                     config=resolve_config(args), resume=args.resume, action_only=args.action_only)
+    print(json.dumps(report, indent=1, default=str))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``hapticwam distill --teacher DIR --data DIR [--rollouts DIR ...] --out DIR [--profile P]
-    [--resume] [--action-only]``."""
-    p = argparse.ArgumentParser(prog="hapticwam distill", description="Haptic-Imagination Distillation: "
-                                "distil a tactile teacher checkpoint into a student without tactile inputs")
-    p.add_argument("--teacher", required=True, help="teacher checkpoint directory (kind 'teacher')")
-    p.add_argument("--data", required=True, help="dataset directory (train split for training, val for reports)")
-    p.add_argument("--rollouts", nargs="+", default=[], metavar="DIR",
-                   help="rollout dataset directories; all their episodes are training data")
-    p.add_argument("--out", required=True, help="student checkpoint directory")
-    p.add_argument("--profile", default="quick", choices=sorted(PROFILES))
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--action-only", action="store_true",
-                   help="ablation: drop the contact (L_traj) and event (KL) distillation terms")
-    args = p.parse_args(argv)
-    try:
-        report = distill(args.teacher, args.data, args.out, rollouts=args.rollouts, profile=args.profile,
-                         resume=args.resume, action_only=args.action_only)
-    except (CheckpointError, DatasetError, EpisodeError) as e:
-        print(f"hapticwam distill: error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps({k: report[k] for k in ("kind", "action_only", "steps", "val_hid", "omega", "baselines",
-                                             "learning_works", "checkpoint")}, indent=1, default=str))
-    return 0
+    """``python -m hapticwam.train.distill ARGS`` == ``hapticwam distill ARGS``."""
+    from hapticwam.cliargs import module_main
+    return module_main("distill", add_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Diffusion Policy baseline training (paper, Baselines): same demonstrations, no failures, no rollouts.
 
-    report = train_dp("data/quick", "ckpt/dp", profile="quick")     # also writes out_dir/report.json
+    report = train_dp("data/quick", "ckpt/dp", config=get_profile("quick"))   # also writes out_dir/report.json
 
 1. windows: a :class:`~hapticwam.data.windows.WindowSampler` over the nominal, successful
    episodes of the train split (``episode_paths(dir, split="train", kind="nominal")``, failed
@@ -11,97 +11,39 @@
    fitted on up to ``norm_windows`` evenly spread training windows (reused from the checkpoint
    on resume); it is saved inside the checkpoint (weights buffers and ``normalizers.json``);
 3. the shared :class:`~hapticwam.train.trainer.Trainer` with kind ``"dp"`` (AdamW with Chi et
-   al.'s betas, warm-up + cosine, EMA, atomic checkpoints, ``metrics.jsonl``, resume);
+   al.'s betas, warm-up + cosine, EMA, atomic checkpoints, ``metrics.jsonl``, resume), run by
+   :func:`~hapticwam.train.runner.run_training`;
 4. ``out_dir/report.json``: initial and final validation denoising loss and the action MSE of
    DDIM-sampled chunks against the ground truth of validation windows, next to the
    repeat-last-action baseline (the last row of ``prev_chunk`` repeated 16 times).
 
-The experiment configs (:mod:`hapticwam.configs`) have no DP section yet, so the per-profile
-training settings live here in :data:`DP_TRAIN_PROFILES` (``ci`` / ``quick`` / ``standard`` / ``paper``; the
-paper: 100,000 updates at batch 64, all parameters trained from scratch, 263.0 M there and
-265.0 M for the ``paper`` size here); the window timing comes from the experiment profile of
-the same name.
+The training schedule is the experiment's ``baseline`` section (:class:`hapticwam.configs.DPTrainConfig`,
+its values per profile in :data:`hapticwam.configs.PROFILES`; the paper: 100,000 updates at batch
+64, all parameters trained from scratch, 263.0 M there and 265.0 M for the ``paper`` size here);
+the window timing is the same experiment's ``window`` section.
 """
 from __future__ import annotations
 
 import dataclasses
-import json
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from hapticwam.configs import get_profile
+from hapticwam.configs import DPTrainConfig, ExperimentConfig, get_profile
 from hapticwam.data.episode import read_meta
 from hapticwam.data.events import tick_at
 from hapticwam.data.manifest import episode_paths, manifest_fingerprint
 from hapticwam.data.windows import WindowSampler, action_weight, collate
 from hapticwam.models.diffusion_policy import KIND, DiffusionPolicy, DPConfig, DPNormalizer, dp_config
-from hapticwam.train import ddp
-from hapticwam.train.checkpoint import load_checkpoint, read_checkpoint_config
+from hapticwam.checkpoint import load_checkpoint
 from hapticwam.train.evaluation import evaluation_batches, evaluation_indices
+from hapticwam.train.runner import INITIAL_EVAL, REPORT, Outcome, is_resuming, run_training  # noqa: F401
 from hapticwam.train.teacher import StepBatches
 from hapticwam.train.trainer import Trainer
-from hapticwam.fileio import write_json
 
-REPORT = "report.json"
-INITIAL_EVAL = "eval_initial.json"
 DP_KEYS = ("obs_rgb", "obs_state", "wrench_hist", "task_id", "actions", "prev_chunk", "action_weight",
            "episode", "anchor_t")
-
-
-@dataclass(frozen=True)
-class DPTrainConfig:
-    """Diffusion Policy training schedule (Chi et al.: AdamW 1e-4, wd 1e-6, 500 warm-up, cosine, EMA)."""
-    size: str = "tiny"                # key of hapticwam.models.diffusion_policy.DP_SIZES
-    steps: int = 1500
-    batch_size: int = 16
-    lr: float = 5e-4
-    weight_decay: float = 1e-6
-    warmup: int = 100
-    grad_clip: float = 1.0
-    ema_decay: float = 0.999
-    bf16: bool = True                 # autocast where the device supports it (CUDA)
-    log_every: int = 10
-    eval_every: int = 500
-    ckpt_every: int = 500
-    eval_batches: int = 4
-    eval_batch_size: int = 8
-    norm_windows: int = 256
-    seed: int = 0
-
-    def __post_init__(self):
-        for name in ("steps", "batch_size", "log_every", "eval_every", "ckpt_every", "eval_batches",
-                     "eval_batch_size", "norm_windows"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"DPTrainConfig.{name} must be an integer >= 1, got {v!r}")
-        if not 0 <= self.warmup <= self.steps:
-            raise ValueError(f"DPTrainConfig.warmup must be in [0, steps={self.steps}], got {self.warmup}")
-        if self.lr <= 0:
-            raise ValueError(f"DPTrainConfig.lr must be > 0, got {self.lr}")
-        dp_config(self.size)                              # raises ValueError for an unknown size
-
-
-DP_TRAIN_PROFILES: dict[str, DPTrainConfig] = {
-    "ci": DPTrainConfig(steps=40, batch_size=8, lr=1e-3, warmup=4, ema_decay=0.99, log_every=5, eval_every=20,
-                        ckpt_every=20, eval_batches=2, eval_batch_size=8, norm_windows=64),
-    "quick": DPTrainConfig(),
-    # the standard profile: the same model, 4000 updates (DP trains thousands of epochs; 1500
-    # updates at batch 16 are ~4 passes over the standard dataset's windows)
-    "standard": DPTrainConfig(steps=4000, eval_every=1000, ckpt_every=500),
-    "paper": DPTrainConfig(size="paper", steps=100_000, batch_size=64, lr=1e-4, warmup=500, ema_decay=0.9999,
-                           log_every=50, eval_every=5000, ckpt_every=5000, eval_batches=16, eval_batch_size=16,
-                           norm_windows=4096),
-}
-
-
-def dp_train_config(profile: str) -> DPTrainConfig:
-    if profile not in DP_TRAIN_PROFILES:
-        raise ValueError(f"unknown profile {profile!r}; expected one of {sorted(DP_TRAIN_PROFILES)}")
-    return DP_TRAIN_PROFILES[profile]
 
 
 # --- data ----------------------------------------------------------------------------------
@@ -191,23 +133,24 @@ def evaluate_dp(policy: DiffusionPolicy, batches: list[dict], seed: int = 0) -> 
     return res
 
 
-def _write_json(path: Path, obj) -> None:
-    write_json(path, obj, indent=1, default=float)
-
-
 # --- training ------------------------------------------------------------------------------
 def train_dp(data_dir, out_dir, profile: str = "quick", resume: bool = False, steps: int | None = None,
-             config: DPTrainConfig | None = None, progress: bool = True) -> dict:
+             config: ExperimentConfig | None = None, progress: bool = True,
+             train: DPTrainConfig | None = None) -> dict:
     """Train the Diffusion Policy baseline; returns the report written to ``out_dir/report.json``.
 
-    ``config`` overrides the profile's :class:`DPTrainConfig`; ``steps`` overrides its update
-    count (warm-up, eval and checkpoint intervals are clipped to it).
+    ``config``: the experiment (default: the profile ``profile``) whose ``baseline`` section is
+    the schedule (``train`` replaces it) and ``window`` section the window timing; ``steps``
+    overrides the update count (warm-up, eval and checkpoint intervals are clipped to it).  The
+    checkpoint's config records the resolved experiment (``experiment``).
     """
-    tc = config or dp_train_config(profile)
+    exp = config if config is not None else get_profile(profile)
+    if train is not None:
+        exp = exp.replace(baseline=train)
+    tc = exp.baseline
     if steps is not None:
         tc = dataclasses.replace(tc, steps=int(steps), warmup=min(tc.warmup, int(steps)),
                                  eval_every=min(tc.eval_every, int(steps)), ckpt_every=min(tc.ckpt_every, int(steps)))
-    exp = get_profile(profile)
     out_dir = Path(out_dir)
     torch.manual_seed(tc.seed)
     cfg = dp_config(tc.size, wrench_history=exp.window.wrench_history)
@@ -224,15 +167,15 @@ def train_dp(data_dir, out_dir, profile: str = "quick", resume: bool = False, st
                  "train_episodes": len(train_paths), "val_episodes": len(val_paths),
                  "train_windows": len(train_w), "val_windows": len(val_w), "kind": "nominal, successful"}
 
-    resuming = resume and (out_dir / "config.json").is_file()
+    resuming = is_resuming(out_dir, resume)
     if resuming:
         _, _, norms, _ = load_checkpoint(out_dir, expected_kind=KIND)
         normalizer = DPNormalizer.from_dict(norms)
     else:
         normalizer = fit_normalizer(train_w, tc.norm_windows)
     policy = DiffusionPolicy(cfg, normalizer)
-    run_config = {**policy.checkpoint_config(), "train": dataclasses.asdict(tc), "profile": profile,
-                  "window": dataclasses.asdict(exp.window), "data": data_info}
+    run_config = {**policy.checkpoint_config(), "train": dataclasses.asdict(tc), "profile": exp.name,
+                  "window": dataclasses.asdict(exp.window), "data": data_info, "experiment": exp.to_dict()}
     trainer = Trainer(policy, policy.param_groups(tc.lr, tc.weight_decay), steps=tc.steps, warmup=tc.warmup,
                       ema_decay=tc.ema_decay, out_dir=out_dir, kind=KIND, config=run_config,
                       normalizers=policy.normalizers(), grad_clip=tc.grad_clip, weight_decay=tc.weight_decay,
@@ -241,36 +184,25 @@ def train_dp(data_dir, out_dir, profile: str = "quick", resume: bool = False, st
 
     val_batches = evaluation_batches(val_w, tc.eval_batches, tc.eval_batch_size)
     evaluate = lambda m: evaluate_dp(m, val_batches, seed=tc.seed)   # noqa: E731
-    init_path = out_dir / INITIAL_EVAL
-    if resuming and init_path.is_file():
-        initial = json.loads(init_path.read_text())
-    else:
-        initial = evaluate(policy)
-        if ddp.is_main():
-            out_dir.mkdir(parents=True, exist_ok=True)
-            _write_json(init_path, initial)
 
-    t0 = time.perf_counter()
-    result = trainer.fit(StepBatches(train_w, tc.batch_size), eval_fn=evaluate, eval_every=tc.eval_every,
-                         resume=resume)
-    wall = time.perf_counter() - t0
-    final = dict(result["eval"]) if result.get("eval") else evaluate(trainer.ema_model)
-    trainable, total = policy.report_params()
-    baselines = {"val_loss_decreased": bool(final["loss"] < initial["loss"]),
-                 "action_sampled_beats_repeat_last": bool(final["action_mse_sampled"] < final["action_mse_repeat_last"])}
-    report = {
-        "kind": KIND, "profile": profile, "size": tc.size, "steps": result["step"], "batch_size": tc.batch_size,
-        "data": data_info, "params": {"trainable": trainable, "total": total},
-        "val_loss": {"initial": initial["loss"], "final": final["loss"]},
-        "action": {k: final[k] for k in final if k.startswith("action_")},
-        "initial": initial, "final": final, "baselines": baselines,
-        "learning_works": baselines["val_loss_decreased"] and baselines["action_sampled_beats_repeat_last"],
-        "inference": {"num_inference_steps": cfg.num_inference_steps, "n_action_steps": cfg.n_action_steps,
-                      "obs_horizon": cfg.obs_horizon, "obs_spacing_s": cfg.obs_spacing_s},
-        "timing": {"fit_s": wall, "train_steps_per_s": result["metrics"].get("steps_per_s")},
-        "checkpoint": str(out_dir),
-    }
-    if ddp.is_main():
-        _write_json(out_dir / REPORT, report)
-    read_checkpoint_config(out_dir, expected_kind=KIND)                 # the run left a checkpoint
-    return report
+    def report(o: Outcome) -> dict:
+        initial, final = o.initial, o.final
+        trainable, total = policy.report_params()
+        baselines = {"val_loss_decreased": bool(final["loss"] < initial["loss"]),
+                     "action_sampled_beats_repeat_last": bool(final["action_mse_sampled"]
+                                                              < final["action_mse_repeat_last"])}
+        return {
+            "kind": KIND, "profile": exp.name, "size": tc.size, "steps": o.result["step"], "batch_size": tc.batch_size,
+            "data": data_info, "params": {"trainable": trainable, "total": total},
+            "val_loss": {"initial": initial["loss"], "final": final["loss"]},
+            "action": {k: final[k] for k in final if k.startswith("action_")},
+            "initial": initial, "final": final, "baselines": baselines,
+            "learning_works": baselines["val_loss_decreased"] and baselines["action_sampled_beats_repeat_last"],
+            "inference": {"num_inference_steps": cfg.num_inference_steps, "n_action_steps": cfg.n_action_steps,
+                          "obs_horizon": cfg.obs_horizon, "obs_spacing_s": cfg.obs_spacing_s},
+            "timing": {"fit_s": o.fit_s, "train_steps_per_s": o.result["metrics"].get("steps_per_s")},
+            "checkpoint": str(out_dir),
+        }
+
+    return run_training(trainer, StepBatches(train_w, tc.batch_size), evaluate, tc.eval_every, report,
+                        resume=resume)

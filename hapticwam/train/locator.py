@@ -25,10 +25,11 @@ import torch
 from tqdm.auto import tqdm
 
 from hapticwam.data import schema
+from hapticwam.data.tasks import checkpoint_tasks, model_tasks, task_index
 from hapticwam.fileio import write_json
 from hapticwam.models.locator import LocatorConfig, ObjectLocator
 from hapticwam.train.bc import _augment, data_fingerprint, load_samples
-from hapticwam.train.checkpoint import (CheckpointError, load_checkpoint, read_checkpoint_config,
+from hapticwam.checkpoint import (CheckpointError, load_checkpoint, read_checkpoint_config,
                                         save_checkpoint)
 from hapticwam.train.schedule import head_schedule
 
@@ -81,8 +82,9 @@ def locator_train_config(profile: str) -> LocatorTrainConfig:
     return LocatorTrainConfig(steps=LOCATOR_STEPS[profile])
 
 
-def _task_ids(tasks) -> np.ndarray:
-    return np.asarray([schema.TASKS.index(str(t)) for t in tasks], np.int64)
+def _task_ids(tasks, names) -> np.ndarray:
+    """Task names -> positions in the locator's ``names`` (its one-hot)."""
+    return np.asarray([task_index(names, t, "locator") for t in tasks], np.int64)
 
 
 FRAME_KEYS = ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")
@@ -155,7 +157,7 @@ def at_rest(samples: dict, tol_m: float = 0.005) -> np.ndarray:
 @torch.no_grad()
 def validate_locator(loc: ObjectLocator, va: dict, batch: int = 512) -> dict:
     """Position errors (mm) of ``loc`` on samples ``va`` (keys rgb, task, object_pos, contact_state)."""
-    tid = torch.as_tensor(_task_ids(va["task"]))
+    tid = torch.as_tensor(_task_ids(va["task"], loc.tasks))
     img = torch.as_tensor(va["rgb"])
     pred = np.concatenate([loc(img[i:i + batch], tid[i:i + batch]).numpy() for i in range(0, len(img), batch)])
     err = 1e3 * np.linalg.norm(pred - va["object_pos"], axis=1)
@@ -187,7 +189,7 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
     tcfg, mcfg = tcfg or LocatorTrainConfig(), mcfg or LocatorConfig()
     out_dir = Path(out_dir)
     run = {"train": dataclasses.asdict(tcfg), "model": mcfg.to_dict(), "data": str(data_dir),
-           "data_fingerprint": data_fingerprint(data_dir)}
+           "data_fingerprint": data_fingerprint(data_dir), "tasks": list(model_tasks())}
     if (out_dir / "config.json").is_file():
         doc = read_checkpoint_config(out_dir, KIND)
         same = {k: doc["config"].get(k) for k in ("train", "model", "data_fingerprint")}
@@ -222,12 +224,12 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: no training frames with the object at rest")
     if not np.isfinite(y).all():
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack object poses")
-    loc = ObjectLocator(mcfg)
+    loc = ObjectLocator(mcfg, run["tasks"])
     loc.pos_mean.copy_(torch.as_tensor(y.mean(0)))
     loc.pos_std.copy_(torch.as_tensor(np.maximum(y.std(0), 1e-3)))
     Y = (torch.as_tensor(y) - loc.pos_mean) / loc.pos_std
     img = torch.as_tensor(tr["rgb"])                                           # (N, H, W, 3) uint8
-    tid = torch.as_tensor(_task_ids(tr["task"]))
+    tid = torch.as_tensor(_task_ids(tr["task"], loc.tasks))
     opt = torch.optim.AdamW(loc.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     sched = head_schedule(opt, tcfg.steps)
     losses = []
@@ -259,6 +261,6 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
 def load_locator(ckpt_dir) -> ObjectLocator:
     """A ``locator`` checkpoint directory -> the frozen :class:`ObjectLocator` (eval mode)."""
     state, config, _, _ = load_checkpoint(ckpt_dir, expected_kind=KIND)
-    loc = ObjectLocator(LocatorConfig(**config["model"]))
+    loc = ObjectLocator(LocatorConfig(**config["model"]), checkpoint_tasks(config))
     loc.load_state_dict(state, strict=True)
     return loc.eval().requires_grad_(False)

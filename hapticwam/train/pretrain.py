@@ -24,8 +24,9 @@ checkpoints, ``resume`` per stage).  Outputs::
                         frozen VAE ("vae.*"), the DiT ("dit.*") and the text encoder ("text.*")
     out_dir/report.json {"vae": {...}, "backbone": {...}, "params": {...}, ...}
 
-:func:`load_backbone` rebuilds ``(vae, dit, text_encoder, meta)`` from ``out_dir`` or
-``out_dir/backbone``.  Stage schedule details the profiles do not set: warm-up
+The file format (the ``VAEObjective`` / ``BackboneObjective`` containers, whose state dicts are
+these checkpoints, and the readers ``load_vae`` / ``load_backbone``) lives in
+:mod:`hapticwam.models.backbone`, so models never import training code.  Stage schedule details the profiles do not set: warm-up
 ``min(TrainConfig.warmup, steps // 10)`` updates, EMA decay ``TrainConfig.ema_decay`` (with EMA
 warm-up), logging / checkpoint / eval intervals and bf16 from ``TrainConfig``.
 """
@@ -39,66 +40,22 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from hapticwam.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
 from hapticwam.configs import ExperimentConfig, get_profile
 from hapticwam.data.clips import CLIP_FRAMES, CLIP_HZ, CLIP_SIZE, ClipSource, to_unit_range
 from hapticwam.data.manifest import episode_paths, manifest_fingerprint
-from hapticwam.models.dit import DiT, DiTConfig, dit_config, video_pretrain_loss
+from hapticwam.fileio import write_json
+from hapticwam.models.backbone import (BACKBONE_KIND, VAE_KIND, BackboneObjective, VAEObjective, load_backbone,
+                                       load_vae)
+from hapticwam.models.dit import DiT, DiTConfig, dit_config
 from hapticwam.models.flow import RectifiedFlow
 from hapticwam.models.text import TextEncoder
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig, psnr
 from hapticwam.train import ddp
-from hapticwam.train.checkpoint import (CheckpointError, load_checkpoint, load_into, read_checkpoint_config,
-                                        save_checkpoint)
 from hapticwam.train.trainer import Trainer
-from hapticwam.fileio import write_json
 
-VAE_KIND = "vae"
-BACKBONE_KIND = "backbone"
 REPORT = "report.json"
 EVAL_CHUNK = 8            # clips per no-grad forward in evaluation
-
-
-# --- objectives (Trainer models) ---------------------------------------------------------------
-class VAEObjective(nn.Module):
-    """``forward(batch) -> (loss, metrics)`` for the VAE; batch {"rgb": (B, 13, H, W, 3) uint8,
-    "gel": (G, H, W, 3) uint8 (optional)}."""
-
-    def __init__(self, vae: CausalVideoVAE):
-        super().__init__()
-        self.vae = vae
-
-    def forward(self, batch):
-        loss_rgb, m_rgb = self.vae.loss(to_unit_range(batch["rgb"]))              # (B, 13, 3, H, W)
-        metrics = {"rec_rgb": m_rgb["rec"], "kl_rgb": m_rgb["kl"], "psnr_rgb": m_rgb["psnr"]}
-        loss = loss_rgb
-        if "gel" in batch:
-            loss_gel, m_gel = self.vae.loss(to_unit_range(batch["gel"])[:, None])  # (G, 1, 3, H, W)
-            loss = loss + loss_gel
-            metrics.update(rec_gel=m_gel["rec"], kl_gel=m_gel["kl"], psnr_gel=m_gel["psnr"])
-        return loss, metrics
-
-
-class BackboneObjective(nn.Module):
-    """The frozen VAE + text encoder feeding the trainable DiT; batch {"rgb", "text": [str]}."""
-
-    def __init__(self, vae: CausalVideoVAE, dit: DiT, text: TextEncoder, flow: RectifiedFlow = RectifiedFlow()):
-        super().__init__()
-        self.vae, self.dit, self.text, self.flow = vae, dit, text, flow
-        self.vae.requires_grad_(False)
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        self.vae.eval()                                                            # frozen: always eval
-        return self
-
-    @torch.no_grad()
-    def latents(self, rgb: torch.Tensor) -> torch.Tensor:  # (B, 13, H, W, 3) uint8 -> (B, 4, C, h, w)
-        return self.vae.encode(to_unit_range(rgb))[0]
-
-    def forward(self, batch):
-        z = self.latents(batch["rgb"]) if "latents" not in batch else batch["latents"]
-        ctx = self.text(batch["text"])                                             # (B, L, text_dim)
-        return video_pretrain_loss(self.dit, z, ctx, self.flow, generator=batch.get("generator"))
 
 
 # --- configs ------------------------------------------------------------------------------------
@@ -120,16 +77,6 @@ def text_encoder_config(cfg: ExperimentConfig) -> dict:
 
 def _stage_warmup(cfg: ExperimentConfig, steps: int) -> int:
     return min(cfg.train.warmup, max(1, steps // 10), steps)
-
-
-def _from_dict(cls, d: dict):
-    """A frozen config dataclass from its JSON dict (lists back to tuples where the field is a tuple)."""
-    kw = {}
-    for f in dataclasses.fields(cls):
-        if f.name in d:
-            v = d[f.name]
-            kw[f.name] = tuple(v) if isinstance(v, list) else v
-    return cls(**kw)
 
 
 def _count(m: nn.Module) -> int:
@@ -283,13 +230,14 @@ def _train_backbone(cfg, data_dir, out: Path, vae: CausalVideoVAE, train: ClipSo
     return report
 
 
-def pretrain(data_dir, out_dir, profile: str | ExperimentConfig = "quick", resume: bool = False) -> dict:
+def pretrain(data_dir, out_dir, profile: str | ExperimentConfig = "quick", resume: bool = False,
+             config: ExperimentConfig | None = None) -> dict:
     """Pretrain and freeze the VAE and the video DiT on ``data_dir``; write checkpoints + report.json.
 
     ``profile`` is a profile name or an :class:`ExperimentConfig`; ``resume`` continues each stage
     from its last checkpoint (a finished stage is loaded, not retrained).  Returns the report.
     """
-    cfg = _profile(profile)
+    cfg = _profile(config if config is not None else profile)      # config: the resolved experiment
     out = Path(out_dir)
     t0 = time.time()
     train, val = _sources(data_dir)
@@ -310,41 +258,3 @@ def pretrain(data_dir, out_dir, profile: str | ExperimentConfig = "quick", resum
         write_json(out / REPORT, report, indent=1)
     ddp.barrier()
     return report
-
-
-# --- loading --------------------------------------------------------------------------------------
-def _frozen(*mods: nn.Module) -> None:
-    for m in mods:
-        m.requires_grad_(False)
-        m.eval()
-
-
-def load_vae(ckpt_dir) -> tuple[CausalVideoVAE, dict]:
-    """``(vae, meta)`` from a "vae" checkpoint directory (frozen, eval mode)."""
-    state, config, _, meta = load_checkpoint(ckpt_dir, expected_kind=VAE_KIND)
-    obj = VAEObjective(CausalVideoVAE(_from_dict(VAEConfig, config["vae"])))
-    load_into(obj, state, str(ckpt_dir))
-    _frozen(obj.vae)
-    return obj.vae, {**meta, "config": config}
-
-
-def load_backbone(ckpt_dir) -> tuple[CausalVideoVAE, DiT, TextEncoder, dict]:
-    """``(vae, dit, text_encoder, meta)`` from ``out_dir`` of :func:`pretrain` or its ``backbone/``.
-
-    All three are frozen (``requires_grad=False``) and in eval mode; ``meta`` is the checkpoint
-    meta plus ``"config"`` (the pretraining config) and ``"report"`` (the stage report).
-    """
-    d = Path(ckpt_dir)
-    if (d / BACKBONE_KIND).is_dir() and not (d / "config.json").is_file():
-        d = d / BACKBONE_KIND
-    state, config, _, meta = load_checkpoint(d, expected_kind=BACKBONE_KIND)
-    for k in ("vae", "dit", "text"):
-        if k not in config:
-            raise CheckpointError(f"{d}: backbone checkpoint config lacks {k!r} (expected vae, dit, text)")
-    vae = CausalVideoVAE(_from_dict(VAEConfig, config["vae"]))
-    dit = DiT(_from_dict(DiTConfig, config["dit"]))
-    text = TextEncoder(**config["text"])
-    obj = BackboneObjective(vae, dit, text, _from_dict(RectifiedFlow, config.get("flow", {})))
-    load_into(obj, state, str(d))
-    _frozen(vae, dit, text)
-    return vae, dit, text, {**meta, "config": config, "report": meta["extra"].get("report")}

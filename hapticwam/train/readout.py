@@ -36,7 +36,7 @@ from hapticwam.models.contact_codec import SUMMARY_DIM, decode_action_rows, enco
 from hapticwam.models.readout import ActionReadout, ReadoutConfig, touch_inputs
 from hapticwam.models.wam import N_GEN, HapticWAM, _to_tensors, wam_from_checkpoint
 from hapticwam.train.bc import _episodes, data_fingerprint
-from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
+from hapticwam.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
 from hapticwam.train.schedule import head_schedule
 
 REPORT = "readout.json"      # the readout's report; report.json stays the WAM's
@@ -179,12 +179,13 @@ def chunk_errors(pred: np.ndarray, target: np.ndarray) -> dict:
 
 
 def fit_readout(tr: dict, cfg: ReadoutConfig, tcfg: ReadoutTrainConfig, progress: bool = True,
-                desc: str = "train readout") -> tuple[ActionReadout, list[float]]:
-    """Fit an :class:`ActionReadout` on extracted training features; returns it and the losses."""
+                desc: str = "train readout", tasks=None) -> tuple[ActionReadout, list[float]]:
+    """Fit an :class:`ActionReadout` on extracted training features; returns it and the losses.
+    ``tasks``: the WAM's task names (the features' ``task`` ids are positions in them)."""
     torch.manual_seed(tcfg.seed)
     rng = np.random.default_rng(tcfg.seed)
     state, task, pooled, gate, p_evt, touch = _tensors(tr)
-    ro = ActionReadout(cfg, state.shape[1], pooled.shape[1], touch.shape[1])
+    ro = ActionReadout(cfg, state.shape[1], pooled.shape[1], touch.shape[1], tasks)
     ro.fit_normalisation(pooled, lambda: ro.raw_features(state, task, pooled, gate, p_evt, touch),
                          torch.as_tensor(tr["target"]))
     with torch.no_grad():
@@ -256,7 +257,7 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
     except ValueError:
         va = None
     t_feat = time.perf_counter() - t0
-    ro, losses = fit_readout(tr, cfg, tcfg, progress)
+    ro, losses = fit_readout(tr, cfg, tcfg, progress, tasks=model.tasks)
     w = max(1, min(50, tcfg.steps // 4))
     report = {"kind": kind, "source": str(model_dir), "steps": tcfg.steps, "train_windows": int(len(tr["state"])),
               "train_loss_first": float(np.mean(losses[:w])), "train_loss_last": float(np.mean(losses[-w:])),

@@ -11,7 +11,8 @@
 4. the shared :class:`~hapticwam.train.trainer.Trainer` (AdamW, warm-up + cosine, EMA, atomic
    checkpoints of kind ``"teacher"`` in ``out_dir``, ``metrics.jsonl``, resume, DDP);
    fine-tuning uses ``TrainConfig.finetune_steps``, LRs x ``finetune_lr_scale`` and EMA
-   ``finetune_ema_decay``; masked losses follow from ``has_tactile`` / ``action_weight``;
+   ``finetune_ema_decay``; masked losses follow from ``has_tactile`` / ``action_weight``; the
+   run (initial evaluation, fit, report) is :func:`~hapticwam.train.runner.run_training`'s;
 5. ``out_dir/report.json``: initial and final validation metrics (:func:`evaluate_teacher`)
    and whether the deployed (EMA) teacher beats the majority-event and repeat-last-action
    baselines.
@@ -19,8 +20,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -32,16 +31,17 @@ from hapticwam.models.contact_codec import CodecScales
 from hapticwam.models.hht import HHTNorm
 from hapticwam.models.wam import HapticWAM, load_backbone, wam_from_checkpoint
 from hapticwam.train import ddp
-from hapticwam.train.checkpoint import load_checkpoint, read_checkpoint_config
+from hapticwam.checkpoint import load_checkpoint
 from hapticwam.train.evaluation import (baseline_comparisons, evaluate_teacher, evaluation_batches,
                                         evaluation_indices, window_samplers)
+from hapticwam.train.runner import INITIAL_EVAL, REPORT, Outcome, is_resuming, run_training  # noqa: F401 (re-exported)
 from hapticwam.train.trainer import Trainer
-from hapticwam.fileio import write_json
 
 KIND = "teacher"
 NORM_WINDOWS = 64
-REPORT = "report.json"
-INITIAL_EVAL = "eval_initial.json"
+# the report's "event" entry: the EMA model's event-readout numbers (teacher and student)
+EVENT_REPORT_KEYS = ("event_accuracy", "event_macro_f1", "event_majority_accuracy", "event_majority_macro_f1",
+                     "event_majority_class", "event_labels")
 
 
 class StepBatches:
@@ -89,10 +89,6 @@ def _normalizers_from(ckpt_dir) -> tuple[CodecScales, HHTNorm]:
     return CodecScales.from_dict(norms["codec"]), HHTNorm.from_dict(norms["hht"])
 
 
-def _write_json(path: Path, obj) -> None:
-    write_json(path, obj, indent=1, default=float)
-
-
 # ModelConfig settings a fine-tune takes from its ``config`` rather than from the checkpoint
 FINETUNE_MODEL_FIELDS = ("grip_loss_weight", "locator_frame", "history_noise")
 
@@ -114,7 +110,7 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
     train_s, val_s, data_info = window_samplers(exp, data_dir, tuple(rollouts), seed=exp.train.seed)
 
     finetune = finetune_from is not None
-    resuming = resume and (out_dir / "config.json").is_file()
+    resuming = is_resuming(out_dir, resume)
     if finetune:
         state, cfg, norms, _ = load_checkpoint(finetune_from, expected_kind=KIND)
         model = wam_from_checkpoint(state, cfg, norms)
@@ -156,37 +152,23 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
 
     val_batches = evaluation_batches(val_s, tc.eval_batches, tc.batch_size)
     evaluate = lambda m: evaluate_teacher(m, val_batches, tc.eval_batches, seed=tc.seed)   # noqa: E731
-    init_path = out_dir / INITIAL_EVAL
-    if resuming and init_path.is_file():
-        initial = json.loads(init_path.read_text())
-    else:
-        initial = evaluate(model)
-        if ddp.is_main():
-            out_dir.mkdir(parents=True, exist_ok=True)
-            _write_json(init_path, initial)
 
-    t0 = time.perf_counter()
-    result = trainer.fit(StepBatches(train_s, tc.batch_size), eval_fn=evaluate, eval_every=tc.eval_every,
-                         resume=resume)
-    wall = time.perf_counter() - t0
-    # the Trainer evaluates the EMA model at the last step (with the same fixed batches and noise)
-    final = dict(result["eval"]) if result.get("eval") else evaluate(trainer.ema_model)
-    trainable, total = model.report_params()
-    terms = sorted(k for k in initial if k == "loss" or k.startswith("l_"))
-    report = {
-        "kind": KIND, "profile": exp.name, "stage": run_config["stage"], "steps": result["step"],
-        "batch_size": tc.batch_size, "data": data_info,
-        "params": {"trainable": trainable, "total": total},
-        "val_loss": {k: {"initial": initial[k], "final": final[k]} for k in terms},
-        "event": {k: final.get(k) for k in ("event_accuracy", "event_macro_f1", "event_majority_accuracy",
-                                             "event_majority_macro_f1", "event_majority_class", "event_labels")},
-        "action": {k: final[k] for k in final if k.startswith("action_")},
-        "initial": initial, "final": final, "baselines": baseline_comparisons(final),
-        "timing": {"fit_s": wall, "train_steps_per_s": result["metrics"].get("steps_per_s")},
-        "checkpoint": str(out_dir),
-    }
-    report["learning_works"] = report["baselines"]["learning_works"]
-    if ddp.is_main():
-        _write_json(out_dir / REPORT, report)
-    read_checkpoint_config(out_dir, expected_kind=KIND)                 # the run left a checkpoint
-    return report
+    def report(o: Outcome) -> dict:
+        trainable, total = model.report_params()
+        terms = sorted(k for k in o.initial if k == "loss" or k.startswith("l_"))
+        doc = {
+            "kind": KIND, "profile": exp.name, "stage": run_config["stage"], "steps": o.result["step"],
+            "batch_size": tc.batch_size, "data": data_info,
+            "params": {"trainable": trainable, "total": total},
+            "val_loss": {k: {"initial": o.initial[k], "final": o.final[k]} for k in terms},
+            "event": {k: o.final.get(k) for k in EVENT_REPORT_KEYS},
+            "action": {k: o.final[k] for k in o.final if k.startswith("action_")},
+            "initial": o.initial, "final": o.final, "baselines": baseline_comparisons(o.final),
+            "timing": {"fit_s": o.fit_s, "train_steps_per_s": o.result["metrics"].get("steps_per_s")},
+            "checkpoint": str(out_dir),
+        }
+        doc["learning_works"] = doc["baselines"]["learning_works"]
+        return doc
+
+    return run_training(trainer, StepBatches(train_s, tc.batch_size), evaluate, tc.eval_every, report,
+                        resume=resume)

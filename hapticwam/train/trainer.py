@@ -21,7 +21,7 @@ time = training seconds so far); every ``eval_every`` updates ``eval_fn(ema_mode
 (rank 0, under ``torch.no_grad()``, with the RNG state forked so evaluation never changes the
 training trajectory) and its results enter the same line with ``"eval/"`` prefixes.  Every
 ``ckpt_every`` updates and at the end the EMA weights are saved with
-:func:`hapticwam.train.checkpoint.save_checkpoint` into ``out_dir`` together with the training
+:func:`hapticwam.checkpoint.save_checkpoint` into ``out_dir`` together with the training
 state (raw weights, optimizer, scheduler, EMA, step, every rank's RNG states, log
 accumulators).  ``fit(resume=True)`` continues from that state, and ends with the same
 weights as an uninterrupted run; it refuses (:class:`CheckpointError`) a run whose stored config
@@ -56,7 +56,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from hapticwam.train import ddp
-from hapticwam.train.checkpoint import (STATE_DIR, CheckpointError, cpu_state_dict, has_train_state, load_into,
+from hapticwam.checkpoint import (STATE_DIR, CheckpointError, cpu_state_dict, has_train_state, load_into,
                                         load_train_state, read_checkpoint_config, save_checkpoint, to_jsonable)
 from hapticwam.train.ema import EMA
 from hapticwam.train.schedule import make_scheduler

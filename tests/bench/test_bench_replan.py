@@ -24,5 +24,5 @@ def test_bench_replan_random_tiny_models(tmp_path):
     assert r["student_within_target"] == (r["student_ms_median"] <= r["target_ms"])
     assert r["student_not_slower_than_dp"] == (r["student_ms_median"] <= r["dp_ms_median"])
     assert lora.MERGE_AT_INFERENCE is True            # the reference measurements restore the switches
-    assert dit.FAST_INFERENCE is True
+    assert not hasattr(dit, "FAST_INFERENCE")         # the fast path is per model (DiT.fast_inference)
     assert "student_compiled_ms_median" not in r      # only with --compile

@@ -8,7 +8,7 @@ from hapticwam.configs import ModelConfig
 from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import HapticWAM, student_from_teacher
-from hapticwam.train.checkpoint import save_checkpoint
+from hapticwam.checkpoint import save_checkpoint
 
 
 @pytest.fixture(scope="session")

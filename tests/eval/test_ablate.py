@@ -15,8 +15,7 @@ from hapticwam.data.episode import Episode, load_episode
 from hapticwam.data.manifest import episode_paths
 from hapticwam.eval.ablate import (SAMPLE_DATASET, ablate, anchor_seed, first_close_time, main, probe_anchors,
                                    probe_observation)
-from hapticwam.eval.protocol import eval_config
-from hapticwam.policy.config import PolicyConfig
+from hapticwam.configs import PolicyConfig
 from hapticwam.policy.replan import load_policy
 
 CONDS = {"intact", "zero_contact", "zero_acc", "no_move"}
@@ -54,7 +53,7 @@ def test_probe_json_has_the_conditions_and_no_move_reference(ablation):
     assert set(probe) == CONDS and all(math.isfinite(v) and v > 0 for v in probe.values())
     pr = res["probe"]
     val = episode_paths(SAMPLE_DATASET, split="val")
-    assert pr["n_episodes"] + len(pr["skipped"]) == min(len(val), eval_config("ci").probe_episodes)
+    assert pr["n_episodes"] + len(pr["skipped"]) == min(len(val), get_profile("ci").eval.probe_episodes)
     assert pr["n_anchors"] == sum(len(e["anchors"]) for e in pr["episodes"]) > 0
     details = json.loads((out / "probe_details.json").read_text())
     assert details["means"] == pytest.approx(probe)
@@ -88,8 +87,7 @@ def test_endpoint_error_is_the_deployed_chunk_endpoint(ablation, student_dir):
     out, res = ablation
     e = res["probe"]["episodes"][0]
     ep = load_episode(e["path"])
-    cfg = eval_config("ci")
-    pol = load_policy(student_dir, PolicyConfig(flow_steps=cfg.flow_steps, zero_contact=True))
+    pol = load_policy(student_dir, get_profile("ci").policy.replace(zero_contact=True))
     k = 3
     obs = probe_observation(ep, e["anchors"][k], get_profile("ci").window)
     np.testing.assert_allclose(obs["robot_state"][:3], e["tcp_now"][k], atol=1e-6)

@@ -29,7 +29,7 @@ def test_every_rung_runs_and_the_replay_rung_places(ladder):
     assert set(pooled) == RUNG_NAMES
     assert [pooled[m]["rung"] for m in ("replay", "bc_state", "bc_image", "bc_locator")] == [0, 1, 2, 2]
     assert (out / "locator" / "config.json").is_file()          # trained here when none is given
-    from hapticwam.train.checkpoint import read_checkpoint_config
+    from hapticwam.checkpoint import read_checkpoint_config
     # rung 2's locator reads the episode's first frame (the object at rest, unoccluded)
     assert read_checkpoint_config(out / "bc_locator", "bc_locator")["config"]["model"]["locator_frame"] == "start"
     # rung 0: the expert's rows replayed from its own start place what the expert placed
@@ -54,7 +54,7 @@ def test_report_csv_plot_and_resume(ladder):
 
 
 def test_bc_refuses_a_different_run_in_the_same_directory(ladder):
-    from hapticwam.train.checkpoint import CheckpointError
+    from hapticwam.checkpoint import CheckpointError
     out, _ = ladder
     with pytest.raises(CheckpointError, match="another config or dataset"):
         run_ladder(DATA, out, tasks=["carton"], seeds=[101], bc_train=BCTrainConfig(steps=21), progress=False,
@@ -104,7 +104,7 @@ def test_split_rungs_train_with_and_without_the_hidden_forces(ladder):
     """The optional rungs ``bc_pose`` (rung 1 without the hidden forces) and ``bc_locator_forces``
     (rung 2 with them) train beside the ladder's own, reusing its locator."""
     from hapticwam.eval.ladder import SPLIT_RUNGS, prepare_rungs
-    from hapticwam.train.checkpoint import read_checkpoint_config
+    from hapticwam.checkpoint import read_checkpoint_config
     out, _ = ladder
     ckpts = prepare_rungs(DATA, out, BCTrainConfig(steps=5), progress=False, rungs=SPLIT_RUNGS,
                           locator_dir=out / "locator")

@@ -12,11 +12,12 @@ import torch
 
 from hapticwam.data.episode import load_episode
 from hapticwam.eval import protocol
-from hapticwam.eval.protocol import (TRIAL_COLUMNS, EvalConfig, eval_config, evaluate, launch_order, main,
+from hapticwam.configs import EvalConfig, get_profile
+from hapticwam.eval.protocol import (TRIAL_COLUMNS, evaluate, launch_order, main,
                                      trial_stem)
 from hapticwam.eval.report import render_report
 from hapticwam.models.diffusion_policy import DiffusionPolicy, DPNormalizer, dp_config
-from hapticwam.train.checkpoint import save_checkpoint
+from hapticwam.checkpoint import save_checkpoint
 
 TASK, SEEDS = "egg", [101, 102]
 BRIEF_COLUMNS = ("model", "condition", "task", "seed", "order", "outcome_level", "success", "pinch_peak_n",
@@ -51,16 +52,16 @@ def _csv(path):
 
 
 def test_eval_config_profiles_and_order_rule():
-    paper = eval_config("paper")
+    paper = get_profile("paper").eval
     assert paper.seeds["waffles"] == tuple(range(101, 121)) and paper.seeds["egg"] == tuple(range(101, 111))
     assert paper.ablation_starts == 10 and paper.episode_seconds is None
-    ci = eval_config("ci")
+    ci = get_profile("ci").eval
     assert all(len(v) <= 2 for v in ci.seeds.values()) and ci.episode_seconds <= 4.0
     assert launch_order(["a", "b", "c"], 0) == ["a", "b", "c"] and launch_order(["a", "b", "c"], 3) == ["c", "b", "a"]
     with pytest.raises(ValueError, match="unknown task"):
-        EvalConfig(name="x", seeds={"towel": (1,)})
+        EvalConfig(seeds={"towel": (1,)})
     with pytest.raises(ValueError, match="profile"):
-        eval_config("huge")
+        get_profile("huge")
 
 
 def test_seeds_must_name_their_tasks(ckpts, tmp_path):
@@ -155,10 +156,10 @@ def test_render_report_and_cli_on_the_output(first, ckpts, capsys):
                  "--seeds", "101-102", "--profile", "ci", "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "0 trials run, 4 already done" in text and "report.md" in text
-    with pytest.raises(SystemExit, match="NAME=DIR"):
-        main(["--model", str(ckpts["student"]), "--out", str(out)])
-    with pytest.raises(SystemExit, match="unknown task"):
-        main(["--model", f"s={ckpts['student']}", "--tasks", "towel", "--out", str(out)])
+    assert main(["--model", str(ckpts["student"]), "--out", str(out)]) == 2
+    assert "NAME=DIR" in capsys.readouterr().err
+    assert main(["--model", f"s={ckpts['student']}", "--tasks", "towel", "--out", str(out)]) == 2
+    assert "unknown task" in capsys.readouterr().err
     with pytest.raises(ValueError, match="model name"):
         evaluate({"a__b": ckpts["student"]}, out, tasks=(TASK,), profile="ci", progress=False)
 
@@ -191,14 +192,17 @@ def test_workers_give_the_same_trial_files(first, ckpts, tmp_path):
         evaluate(ckpts, par, tasks=(TASK,), seeds={TASK: SEEDS}, profile="ci", progress=False, workers=0)
 
 
-def test_policy_overrides_reach_the_trial_and_guard_resume(first, ckpts, tmp_path):
-    """EvalConfig.policy (``--policy FIELD=VALUE``) sets the HapticWAM models' replanning settings; a
-    directory recorded with other settings is refused on resume, and bad items fail by name."""
+def test_policy_overrides_reach_the_trial_and_guard_resume(first, ckpts, tmp_path, capsys):
+    """The policy section (``--policy FIELD=VALUE`` / ``--set policy.FIELD=VALUE``) sets the HapticWAM
+    models' replanning settings; a directory recorded with other settings is refused on resume, and bad
+    items fail by name."""
     out, _ = first
-    cfg = eval_config("ci", policy={"n_execute": 4, "min_execute": 2})
+    config = get_profile("ci").override(["policy.n_execute=4", "policy.min_execute=2"])
     d = tmp_path / "n4"
-    res = evaluate({"student": ckpts["student"]}, d, tasks=(TASK,), seeds={TASK: SEEDS[:1]}, profile="ci",
-                   progress=False, cfg=cfg)
+    res = evaluate({"student": ckpts["student"]}, d, tasks=(TASK,), seeds={TASK: SEEDS[:1]}, progress=False,
+                   config=config)
+    plan = json.loads((d / "evaluation.json").read_text())
+    assert plan["config"] == json.loads(json.dumps(config.to_dict()))            # the resolved config it ran
     summary = res["rows"][0]
     assert summary["policy"]["config"]["n_execute"] == 4 and summary["policy"]["config"]["min_execute"] == 2
     base = json.loads((out / "trials" / f"{trial_stem('student', 'intact', TASK, SEEDS[0])}.json").read_text())
@@ -206,18 +210,16 @@ def test_policy_overrides_reach_the_trial_and_guard_resume(first, ckpts, tmp_pat
     with pytest.raises(ValueError, match="policy settings"):
         evaluate({"student": ckpts["student"]}, d, tasks=(TASK,), seeds={TASK: SEEDS[:1]}, profile="ci",
                  progress=False)
-    assert protocol.parse_policy_overrides(["n_execute=4", "veto=false", "sigma_high=1"]) == \
-        {"n_execute": 4, "veto": False, "sigma_high": 1.0}
-    for bad, msg in ((["n_exec=4"], "no field 'n_exec'"), (["n_execute=four"], "expects a int"),
-                     (["n_execute"], "FIELD=VALUE"), (["veto=maybe"], "expects a bool")):
-        with pytest.raises(ValueError, match=msg):
-            protocol.parse_policy_overrides(bad)
-    with pytest.raises(ValueError, match="n_execute"):
-        eval_config("ci", policy={"n_execute": 99})
-    with pytest.raises(ValueError, match="set by EvalConfig"):
-        eval_config("ci", policy={"flow_steps": 2})
-    with pytest.raises(SystemExit, match="no field"):
-        main(["--model", f"student={ckpts['student']}", "--policy", "bogus=1", "--out", str(d)])
+    from hapticwam.errors import UsageError
+    p = get_profile("ci").override(["policy.n_execute=4", "policy.veto=false", "policy.sigma_high=1"]).policy
+    assert (p.n_execute, p.veto, p.sigma_high) == (4, False, 1.0) and isinstance(p.sigma_high, float)
+    for bad, msg in (("policy.n_exec=4", "no field 'n_exec'"), ("policy.n_execute=four", "expects a int"),
+                     ("policy.n_execute", "SECTION.FIELD=VALUE"), ("policy.veto=maybe", "expects a bool"),
+                     ("policy.n_execute=99", "n_execute")):
+        with pytest.raises(UsageError, match=msg):
+            get_profile("ci").override([bad])
+    assert main(["--model", f"student={ckpts['student']}", "--policy", "bogus=1", "--out", str(d)]) == 2
+    assert "no field 'bogus'" in capsys.readouterr().err
 
 
 def test_workers_from_a_script_without_the_main_guard_fail_with_the_fix_named(ckpts, tmp_path):

@@ -14,7 +14,7 @@ from hapticwam.data.synthetic import synthetic_episode
 from hapticwam.data.windows import WindowSampler, collate
 from hapticwam.models.diffusion_policy import (DDPMSchedule, DiffusionPolicy, DPConfig, DPNormalizer, dp_config,
                                                dp_config_from_dict, load_dp)
-from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hapticwam.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 
 

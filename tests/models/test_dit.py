@@ -182,14 +182,13 @@ def test_video_pretrain_loss_trains():
 # --- the inference fast path (no autograd) ------------------------------------------------------
 
 def _reference_forward(model, *args, **kw):
-    """The training-path forward, evaluated without autograd (FAST_INFERENCE off)."""
-    from hapticwam.models import dit as D
-    D.FAST_INFERENCE = False
+    """The training-path forward, evaluated without autograd (``fast_inference`` off)."""
+    model.fast_inference = False
     try:
         with torch.no_grad():
             return model(*args, **kw)
     finally:
-        D.FAST_INFERENCE = True
+        model.fast_inference = True
 
 
 def test_gelu_tanh_inference_is_torchs_tanh_gelu():

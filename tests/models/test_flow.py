@@ -29,6 +29,16 @@ def test_linear_path_is_integrated_exactly_by_its_own_velocity():
     torch.testing.assert_close(out, x0, rtol=0, atol=1e-6)
 
 
+def test_hidden_hook_sees_every_step_and_leaves_the_integral_unchanged():
+    g = torch.Generator().manual_seed(4)
+    x0, eps = torch.randn(2, 7, generator=g), torch.randn(2, 7, generator=g)
+    seen = []
+    out = RectifiedFlow().sample(lambda x, tau: (eps - x0, float(tau[0])), eps, 4,
+                                 on_hidden=lambda i, h: seen.append((i, h)))
+    assert torch.equal(out, RectifiedFlow().sample(lambda x, tau: eps - x0, eps, 4))
+    assert seen == [(0, 1.0), (1, 0.75), (2, 0.5), (3, 0.25)]
+
+
 def test_add_noise_x0_estimate_round_trip_per_frame_tau():
     g = torch.Generator().manual_seed(2)
     x0 = torch.randn(4, 6, 16, 8, 8, generator=g)

@@ -55,7 +55,7 @@ def test_bad_input_and_config_are_named():
 
 def test_wam_with_locator_reads_it_and_checkpoints_it(tmp_path):
     from hapticwam.models.wam import HapticWAM, load_wam, obs_to_batch, student_from_teacher
-    from hapticwam.train.checkpoint import save_checkpoint
+    from hapticwam.checkpoint import save_checkpoint
     from tests.models.test_wam import CFG, tiny_backbone
     vae, dit = tiny_backbone()
     torch.manual_seed(0)

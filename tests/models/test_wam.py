@@ -17,9 +17,10 @@ from hapticwam.models.contact_codec import SUMMARY_DIM
 from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.lora import LoRALinear
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
-from hapticwam.models.wam import (LOSS_TERMS, HapticWAM, load_wam, obs_to_batch, save_backbone,
+from hapticwam.models.backbone import save_backbone
+from hapticwam.models.wam import (LOSS_TERMS, HapticWAM, load_wam, obs_to_batch,
                                   load_backbone, student_from_teacher)
-from hapticwam.train.checkpoint import save_checkpoint
+from hapticwam.checkpoint import save_checkpoint
 
 CFG = ModelConfig(text_dim=32, hht_width=16, acc_hidden=16, lora_rank=4, lora_alpha=4.0)
 GRID = (12, 9)     # small tactile grid (W, H): resized to 36 x 48 inside the model

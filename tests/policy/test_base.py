@@ -9,7 +9,7 @@ from hapticwam.models.bc import BCConfig, BCNet, BCNorm, feature_layout
 from hapticwam.policy.base import InputMonitor, load_any_policy, policy_kind
 from hapticwam.policy.bc import BCPolicy
 from hapticwam.policy.replay import ReplayPolicy, write_replay_checkpoint
-from hapticwam.train.checkpoint import save_checkpoint
+from hapticwam.checkpoint import save_checkpoint
 
 
 def test_input_monitor_counts_replans_beyond_threshold():
@@ -176,7 +176,7 @@ def _assert_images_asked_exactly_at_replans(pol, obs_fn, steps, want):
 
 
 def test_image_keys_name_the_images_of_the_next_call(tmp_path, teacher, student, env_obs):
-    from hapticwam.policy.config import PolicyConfig
+    from hapticwam.configs import PolicyConfig
     from hapticwam.policy.replan import HapticWAMPolicy
     rng = np.random.default_rng(0)
     img = load_any_policy(_bc_dir(tmp_path, privileged=False))

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from hapticwam.models.compiled import CompiledBackbone, merged_copy
+from hapticwam.models.compiled import CompiledBackbone
 from hapticwam.models.lora import LoRALinear
-from hapticwam.policy.config import PolicyConfig
+from hapticwam.configs import PolicyConfig
 from hapticwam.policy.replan import HapticWAMPolicy
 
 
@@ -19,8 +19,9 @@ def compiled_pair(student):
     return HapticWAMPolicy(student, cfg), HapticWAMPolicy(student, cfg.replace(compile=True))
 
 
-def test_merged_copy_is_plain_linear_and_the_same_function(student):
-    frozen = merged_copy(student.backbone)
+def test_frozen_snapshot_is_plain_linear_and_the_same_function(student):
+    frozen = CompiledBackbone(student, 2, warmup=False).frozen.dit         # LoRA folded by merge_lora_
+    assert any(isinstance(m, LoRALinear) for m in student.backbone.modules())   # the model keeps its LoRA
     assert not any(isinstance(m, LoRALinear) for m in frozen.modules())
     assert not any(p.requires_grad for p in frozen.parameters())
     B, F = 2, student.layout.n_frames

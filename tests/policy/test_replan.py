@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from hapticwam.policy.config import PolicyConfig
+from hapticwam.configs import PolicyConfig
 from hapticwam.policy.replan import HapticWAMPolicy, ReplanRecord
 
 K = 4

@@ -12,8 +12,8 @@ from hapticwam.data.episode import load_episode
 from hapticwam.data.validate import validate_dataset
 from hapticwam.data.windows import action_weight
 from hapticwam.policy import rollout as rollout_mod
-from hapticwam.policy.config import PolicyConfig
-from hapticwam.train.checkpoint import save_checkpoint
+from hapticwam.configs import PolicyConfig
+from hapticwam.checkpoint import save_checkpoint
 
 SEED = 101
 NAME = f"egg_rollout_student_{SEED:05d}"
@@ -78,11 +78,10 @@ def test_rollout_resumes_without_rewriting(first, ckpt):
 
 def test_main_parses_seeds_and_refuses_bad_input(first, ckpt, capsys):
     out, _ = first
-    assert rollout_mod.parse_seeds("101-103") == [101, 102, 103] and rollout_mod.parse_seeds("7,9") == [7, 9]
-    with pytest.raises(ValueError, match="--seeds"):
-        rollout_mod.parse_seeds("a-b")
-    with pytest.raises(SystemExit, match="unknown task"):
-        rollout_mod.main(["--policy", str(ckpt), "--task", "pancake", "--seeds", "1", "--out", str(out)])
+    assert rollout_mod.main(["--policy", str(ckpt), "--task", "pancake", "--seeds", "1", "--out", str(out)]) == 2
+    assert "unknown task" in capsys.readouterr().err
+    assert rollout_mod.main(["--policy", str(ckpt), "--task", "egg", "--seeds", "a-b", "--out", str(out)]) == 2
+    assert "--seeds 'a-b'" in capsys.readouterr().err
     # an already finished episode: main resumes it (no simulation) and reports the outcome
     assert rollout_mod.main(["--policy", str(ckpt), "--task", "egg", "--seeds", str(SEED), "--out", str(out),
                              "--profile", "ci", "--flow-steps", "2", "--episode-seconds", "3", "--quiet"]) == 0

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from hapticwam.policy.config import PolicyConfig
+from hapticwam.configs import PolicyConfig
 from hapticwam.policy.replan import HapticWAMPolicy
 from hapticwam.policy.smoothing import smooth_pose_rows, whittaker_matrix
 

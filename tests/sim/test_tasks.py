@@ -12,7 +12,8 @@ from hapticwam.data import schema
 from hapticwam.sim import tasks
 from hapticwam.sim.env import make_env
 from hapticwam.sim.expert import ScriptedExpert
-from hapticwam.sim.scene import OBJECTS, START_CENTER
+from hapticwam.data.tasks import get_task
+from hapticwam.sim.scene import START_CENTER
 
 SEEDS = range(200)
 
@@ -23,7 +24,7 @@ def test_hidden_physics_is_deterministic_per_seed_and_within_ranges(task):
     again = [tasks.sample_task(task, s) for s in SEEDS]
     assert draws == again
     hp = np.array([[h.mass, h.friction, h.softness, h.crush_n / h.min_grip_n] for h, _ in draws])  # (200, 4)
-    ranges = tasks.HIDDEN_RANGES[task]
+    ranges = get_task(task).hidden_ranges
     for j, key in enumerate(("mass", "friction", "softness", "crush_ratio")):
         lo, hi = ranges[key]
         assert hp[:, j].min() >= lo and hp[:, j].max() <= hi, key
@@ -38,8 +39,8 @@ def test_hidden_physics_is_deterministic_per_seed_and_within_ranges(task):
 def test_tasks_draw_independent_physics_for_the_same_seed():
     a, _ = tasks.sample_task("waffles", 5)
     b, _ = tasks.sample_task("carton", 5)
-    lo_a = tasks.HIDDEN_RANGES["waffles"]["friction"]
-    lo_b = tasks.HIDDEN_RANGES["carton"]["friction"]
+    lo_a = get_task("waffles").hidden_ranges["friction"]
+    lo_b = get_task("carton").hidden_ranges["friction"]
     assert (a.friction - lo_a[0]) / (lo_a[1] - lo_a[0]) != pytest.approx((b.friction - lo_b[0]) / (lo_b[1] - lo_b[0]))
 
 
@@ -50,7 +51,7 @@ def test_min_grip_is_the_two_pad_friction_hold():
     # every seed is feasible: the window [min grip, crush] is open, with a margin
     for task in schema.TASKS:
         ratio = [h.crush_n / h.min_grip_n for h, _ in (tasks.sample_task(task, s) for s in range(1000))]
-        assert min(ratio) >= tasks.HIDDEN_RANGES[task]["crush_ratio"][0] > 1.4, (task, min(ratio))
+        assert min(ratio) >= get_task(task).hidden_ranges["crush_ratio"][0] > 1.4, (task, min(ratio))
         # ... but where the window lies varies several-fold between seeds (touch matters)
         lo = [h.min_grip_n for h, _ in (tasks.sample_task(task, s) for s in range(1000))]
         assert max(lo) / min(lo) > 3.0, task
@@ -84,7 +85,7 @@ def test_reset_writes_the_seed_physics_into_the_model(waffles_env):
         assert ipk == pytest.approx(inertia_per_kg)                       # inertia scales with mass
         pos = env.data.xpos[b]
         assert pos[:2] == pytest.approx([start.x, start.y], abs=1e-6)
-        assert pos[2] == pytest.approx(OBJECTS["waffles"]["size"][2] + 0.0005, abs=1e-6)
+        assert pos[2] == pytest.approx(get_task("waffles").object.size[2] + 0.0005, abs=1e-6)
         R = env.data.xmat[b].reshape(3, 3)
         assert np.arctan2(R[1, 0], R[0, 0]) == pytest.approx(start.yaw, abs=1e-6)
 
@@ -153,9 +154,9 @@ def test_a_damaged_object_never_counts_as_placed(waffles_env):
     assert (o.level, o.success, o.grasp_label) == (2, False, "over_grasp")
     assert 0.0 < o.damage_time < 14.0 and o.pinch_peak_n > 3.0
     tinted = env.model.geom_rgba[env.scene.object_geom].copy()
-    assert not np.allclose(tinted, OBJECTS["waffles"]["rgba"])
+    assert not np.allclose(tinted, get_task("waffles").object.rgba)
     env.reset(seed=101)
-    assert np.allclose(env.model.geom_rgba[env.scene.object_geom], OBJECTS["waffles"]["rgba"])
+    assert np.allclose(env.model.geom_rgba[env.scene.object_geom], get_task("waffles").object.rgba)
 
 
 def test_pinch_peak_counts_only_two_finger_squeezes(waffles_env):
@@ -266,7 +267,7 @@ def test_the_scene_image_does_not_reveal_the_hidden_physics(task):
     from hapticwam.sim.env import HOME_APERTURE
     env = make_env(task, SimConfig(render=True))
     hold = np.array([0, 0, 0, 0, 0, 0, HOME_APERTURE], np.float32)
-    r = tasks.HIDDEN_RANGES[task]
+    r = get_task(task).hidden_ranges
     images = []
     try:
         for end in (0, 1):

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from hapticwam.train import ddp
-from hapticwam.train.checkpoint import load_checkpoint, load_train_state
+from hapticwam.checkpoint import load_checkpoint, load_train_state
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -88,9 +88,9 @@ def _torchrun(script: str, *args) -> subprocess.CompletedProcess:
 def tiny_teacher_inputs(tmp_path_factory):
     """A tiny synthetic dataset and a tiny random backbone (as in test_teacher.py)."""
     from hapticwam.data.synthetic import write_synthetic_dataset
+    from hapticwam.models.backbone import save_backbone
     from hapticwam.models.dit import DiT, DiTConfig
     from hapticwam.models.vae import CausalVideoVAE, VAEConfig
-    from hapticwam.models.wam import save_backbone
     root = tmp_path_factory.mktemp("ddp_teacher")
     write_synthetic_dataset(root / "data", tactile_grid=(12, 9))
     torch.manual_seed(0)

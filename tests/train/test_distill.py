@@ -19,7 +19,7 @@ from hapticwam.models.contact_codec import SUMMARY_DIM
 from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam, student_from_teacher
-from hapticwam.train.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
+from hapticwam.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
 from hapticwam.train.distill import (HID_TERMS, REPORT, HIDObjective, distill, load_student, load_teacher,
                                      predict_at, step_weights, student_view)
 from hapticwam.train.teacher import fit_normalizers
@@ -229,7 +229,7 @@ def test_action_only_removes_exactly_the_traj_and_event_terms(teacher, batch):
 
 def test_merged_teacher_gives_the_same_targets(teacher, batch):
     import copy
-    from hapticwam.train.distill import merge_lora_
+    from hapticwam.models.lora import merge_lora_
     merged = copy.deepcopy(teacher)
     assert merge_lora_(merged.backbone) > 0
     student = student_from_teacher(teacher)

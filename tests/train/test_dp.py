@@ -1,5 +1,6 @@
 """Diffusion Policy training on a tiny synthetic dataset (``ci`` settings): demonstrations only,
 the observation history of DPWindows, checkpoint + normalisers, metrics.jsonl and report.json."""
+import dataclasses
 import json
 
 import numpy as np
@@ -11,9 +12,10 @@ from hapticwam.data.manifest import episode_paths
 from hapticwam.data.synthetic import write_synthetic_dataset
 from hapticwam.data.windows import WindowSampler
 from hapticwam.models.diffusion_policy import DiffusionPolicy, dp_config, load_dp
-from hapticwam.train.checkpoint import load_checkpoint
-from hapticwam.train.dp import (DP_TRAIN_PROFILES, REPORT, DPTrainConfig, DPWindows, demonstration_paths,
-                                dp_train_config, train_dp)
+from hapticwam.checkpoint import load_checkpoint
+from hapticwam.configs import DP_SIZE_NAMES, PROFILES, DPTrainConfig, get_profile
+from hapticwam.models.diffusion_policy import DP_SIZES
+from hapticwam.train.dp import REPORT, DPWindows, demonstration_paths, train_dp
 
 
 
@@ -32,11 +34,11 @@ def trained(dataset, tmp_path_factory):
 
 
 def test_profiles_and_config_checks():
-    assert set(DP_TRAIN_PROFILES) == {"ci", "quick", "standard", "paper"}
-    paper = dp_train_config("paper")
+    assert set(PROFILES) == {"ci", "quick", "standard", "paper"} and set(DP_SIZE_NAMES) == set(DP_SIZES)
+    paper = get_profile("paper").baseline
     assert (paper.steps, paper.batch_size, paper.size) == (100_000, 64, "paper")
     with pytest.raises(ValueError, match="unknown profile"):
-        dp_train_config("huge")
+        get_profile("huge")
     with pytest.raises(ValueError, match="warmup"):
         DPTrainConfig(steps=10, warmup=20)
     with pytest.raises(ValueError, match="unknown Diffusion Policy size"):
@@ -75,7 +77,9 @@ def test_train_dp_writes_checkpoint_and_report(trained):
     for f in ("weights.safetensors", "config.json", "normalizers.json", "metrics.jsonl", REPORT, "state"):
         assert (out / f).exists(), f
     assert json.loads((out / REPORT).read_text()) == json.loads(json.dumps(report, default=float))
-    ci = DP_TRAIN_PROFILES["ci"]
+    ci = get_profile("ci").baseline
+    assert json.loads((out / "config.json").read_text())["config"]["experiment"]["baseline"] == \
+        json.loads(json.dumps(dataclasses.asdict(ci)))                       # the resolved config it ran
     assert report["kind"] == "dp" and report["steps"] == ci.steps and report["batch_size"] == ci.batch_size
     assert report["data"]["train_episodes"] == 3 and report["data"]["val_episodes"] == 3
     assert report["params"]["total"] == DiffusionPolicy(dp_config("tiny")).report_params()[1]

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from hapticwam.models.locator import LocatorConfig
-from hapticwam.train.checkpoint import CheckpointError
+from hapticwam.checkpoint import CheckpointError
 from hapticwam.train.locator import (LocatorTrainConfig, load_locator, locator_train_config, train_locator,
                                      validate_locator)
 
@@ -34,6 +34,7 @@ def test_train_reuse_refuse_and_load(tmp_path):
 
 def test_validation_error_is_measured_in_mm():
     class Fixed(torch.nn.Module):                  # predicts the labels + 1 cm in x
+        tasks = ("waffles", "carton", "egg")     # its task one-hot's names (ObjectLocator.tasks)
         def __call__(self, rgb, tid):
             return torch.as_tensor(lab[: len(rgb)]) + torch.tensor([0.01, 0.0, 0.0])
     lab = np.random.default_rng(0).normal(size=(10, 3)).astype(np.float32)

@@ -11,8 +11,9 @@ from hapticwam.data.manifest import DatasetWriter, episode_paths
 from hapticwam.data.synthetic import synthetic_episode
 from hapticwam.models.dit import DiT
 from hapticwam.models.vae import CausalVideoVAE
-from hapticwam.train.checkpoint import CheckpointError, load_checkpoint
-from hapticwam.train.pretrain import load_backbone, load_vae, pretrain
+from hapticwam.checkpoint import CheckpointError, load_checkpoint
+from hapticwam.models.backbone import load_backbone, load_vae
+from hapticwam.train.pretrain import pretrain
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.readout import ActionReadout, ReadoutConfig
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import HapticWAM, load_wam
-from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hapticwam.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hapticwam.train.readout import ReadoutTrainConfig, chunk_errors, extract_features, train_readout
 
 GRID = (12, 9)
@@ -161,7 +161,7 @@ def test_chunk_errors_by_hand():
 
 
 def test_the_policy_monitors_the_readout_inputs(fitted, dataset):
-    from hapticwam.policy.config import PolicyConfig
+    from hapticwam.configs import PolicyConfig
     from hapticwam.policy.replan import HapticWAMPolicy
     b = _obs_batch(dataset)
     obs = {"rgb": b["rgb"][0], "robot_state": b["robot_state"][0], "wrench_hist": b["wrench_hist"][0],
@@ -180,7 +180,7 @@ def test_the_policy_monitors_the_readout_inputs(fitted, dataset):
 
 def test_a_fine_tune_leaves_the_readout_behind(fitted, dataset, tmp_path):
     from hapticwam.configs import get_profile
-    from hapticwam.train.checkpoint import read_checkpoint_config
+    from hapticwam.checkpoint import read_checkpoint_config
     from hapticwam.train.teacher import train_teacher
     train_teacher(dataset, None, tmp_path / "ft", config=get_profile("ci"), finetune_from=fitted[0], progress=False)
     assert "readout" not in read_checkpoint_config(tmp_path / "ft", "teacher")["config"]

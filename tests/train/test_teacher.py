@@ -11,8 +11,9 @@ from hapticwam.data.windows import WindowSampler
 from hapticwam.data.manifest import episode_paths
 from hapticwam.models.dit import DiT, DiTConfig
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
-from hapticwam.models.wam import LOSS_TERMS, load_wam, save_backbone
-from hapticwam.train.checkpoint import read_checkpoint_config
+from hapticwam.models.backbone import save_backbone
+from hapticwam.models.wam import LOSS_TERMS, load_wam
+from hapticwam.checkpoint import read_checkpoint_config
 from hapticwam.train.evaluation import evaluation_batches, macro_f1
 from hapticwam.configs import get_profile
 from hapticwam.train.teacher import REPORT, StepBatches, train_teacher

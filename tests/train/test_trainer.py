@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from hapticwam.train.checkpoint import CheckpointError, load_checkpoint, load_train_state
+from hapticwam.checkpoint import CheckpointError, load_checkpoint, load_train_state
 from hapticwam.train.trainer import Trainer, autocast_dtype
 
 from tests.train.toy import TinyRegressor, make_batch

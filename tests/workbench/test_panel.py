@@ -8,7 +8,7 @@ from hapticwam.configs import ModelConfig
 from hapticwam.models.dit import DiT, DiTConfig
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import HapticWAM, student_from_teacher
-from hapticwam.policy.config import PolicyConfig
+from hapticwam.configs import PolicyConfig
 from hapticwam.policy.replan import HapticWAMPolicy
 from workbench.notebook import show_viewer
 from workbench.panel import available_models, panel

@@ -16,12 +16,12 @@ from hapticwam.data import schema  # noqa: E402
 from hapticwam.data.episode import Episode  # noqa: E402
 from hapticwam.data.synthetic import synthetic_episode  # noqa: E402
 from hapticwam.data.windows import WindowSampler, make_window  # noqa: E402
-from hapticwam.models import inspect as mi  # noqa: E402
+from hapticwam.eval import inspect as mi  # noqa: E402
 from hapticwam.models.contact_codec import CodecScales, ContactCodec  # noqa: E402
 from hapticwam.models.dit import DiT, DiTConfig  # noqa: E402
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig  # noqa: E402
 from hapticwam.models.wam import HapticWAM, student_from_teacher  # noqa: E402
-from hapticwam.policy.config import PolicyConfig  # noqa: E402
+from hapticwam.configs import PolicyConfig  # noqa: E402
 from hapticwam.policy.replan import HapticWAMPolicy  # noqa: E402
 
 GRID = (12, 9)      # (W, H) small tactile grid

@@ -7,8 +7,8 @@ import pytest
 import torch
 from torch import nn
 
-from hapticwam.train import checkpoint as ck
-from hapticwam.train.checkpoint import (CheckpointError, has_train_state, load_checkpoint, load_into,
+from hapticwam import checkpoint as ck
+from hapticwam.checkpoint import (CheckpointError, has_train_state, load_checkpoint, load_into,
                                         load_train_state, save_checkpoint)
 
 

@@ -1,0 +1,92 @@
+"""The task registry: one TaskSpec per task; a fourth task is one entry plus its scene asset."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hapticwam.data import schema
+from hapticwam.data import tasks as reg
+from hapticwam.data.tasks import BOX, ObjectGeom, TaskSpec
+
+ROOT = Path(__file__).resolve().parents[2]
+SHIPPED_LOCATOR = ROOT / "data_samples" / "checkpoints" / "locator"
+
+# the toy fourth task: a 44 x 44 x 40 mm wooden block into the box (its scene asset: the object
+# geometry and the container); everything else every module needs is in the entry too
+BLOCK = TaskSpec(
+    "block", "pick the block and place it into the box", seed_key=3,
+    object=ObjectGeom("box", (0.022, 0.022, 0.02), (0.55, 0.35, 0.75, 1.0)),
+    container=BOX,
+    hidden_ranges=dict(mass=(0.15, 0.30), friction=(0.30, 0.60), softness=(0.004, 0.010), crush_ratio=(2.4, 3.4)),
+    eval_seeds=dict(ci=(101,), paper=(101, 102)))
+
+
+def test_the_registry_is_schema_s_task_list_in_order():
+    assert schema.TASKS == reg.task_names() == reg.ORIGINAL_TASKS
+    assert schema.TASK_TEXT == {t: reg.get_task(t).text for t in schema.TASKS}
+    assert [reg.get_task(t).seed_key for t in schema.TASKS] == [0, 1, 2]      # the draws' seeds, fixed
+    assert reg.force_reference_tasks() == ("waffles", "carton")
+    assert [t for t in schema.TASKS if reg.get_task(t).damage == "crack"] == ["egg"]
+    assert reg.eval_seeds("paper")["egg"] == tuple(range(101, 111))
+    with pytest.raises(ValueError, match=r"unknown task 'plate'; expected one of \('waffles', 'carton', 'egg'\)"):
+        reg.get_task("plate")
+
+
+def test_bad_specs_and_clashes_are_refused():
+    with pytest.raises(ValueError, match="hidden_ranges"):
+        dataclasses.replace(BLOCK, hidden_ranges={"mass": (0.1, 0.2)})
+    with pytest.raises(ValueError, match="damage"):
+        dataclasses.replace(BLOCK, damage="melt")
+    with pytest.raises(ValueError, match="already registered"):
+        reg.register_task(reg.get_task("egg"))
+    with pytest.raises(ValueError, match="seed_key 2 is already task 'egg'"):
+        reg.register_task(dataclasses.replace(BLOCK, seed_key=2))
+    assert schema.TASKS == reg.ORIGINAL_TASKS
+
+
+def test_a_registered_task_runs_collect_validate_evaluate(tmp_path):
+    """One entry: the block is collected, validates, and the replayed expert places it closed loop;
+    the shipped checkpoints keep their three-task width and name the block when asked for it."""
+    from hapticwam.configs import get_profile
+    from hapticwam.data.synthetic import synthetic_episode
+    from hapticwam.data.episode import validate_episode
+    from hapticwam.data.validate import validate_dataset
+    from hapticwam.eval.protocol import evaluate
+    from hapticwam.policy.replay import write_replay_checkpoint
+    from hapticwam.sim.collect import collect
+
+    with reg.registered(BLOCK):
+        assert schema.TASKS[-1] == "block" and schema.TASK_TEXT["block"] == BLOCK.text
+        a, m = synthetic_episode("block", 0, duration=3.0)                      # derived synthetic object
+        validate_episode(a, m)
+
+        cfg = get_profile("ci")
+        man = collect(tmp_path / "ds", ["block"], 1, 0, cfg=cfg, progress=False)
+        assert [(e["task"], e["kind"]) for e in man["episodes"]] == [("block", "nominal")]
+        assert man["episodes"][0]["outcome"]["success"], man["episodes"][0]["outcome"]
+        assert validate_dataset(tmp_path / "ds") == []
+
+        ckpt = write_replay_checkpoint(tmp_path / "replay", cfg.sim)
+        ev = dataclasses.replace(cfg.eval, episode_seconds=cfg.sim.episode_seconds)   # the whole pick-and-place
+        res = evaluate({"replay": ckpt}, tmp_path / "ev", tasks=["block"], seeds={"block": BLOCK.seeds("ci")},
+                       profile="ci", cfg=ev, progress=False)
+        (row,) = res["rows"]
+        assert (row["task"], int(row["seed"])) == ("block", 101)
+        trial = json.loads(next((tmp_path / "ev" / "trials").glob("replay__*__block__101.json")).read_text())
+        assert trial["task"] == "block" and trial["phase"] == "placed" and row["success"] in (True, "True", 1)
+
+        # a checkpoint without a task list means the three original tasks: its width does not change
+        if SHIPPED_LOCATOR.is_dir():
+            from hapticwam.train.locator import load_locator
+            loc = load_locator(SHIPPED_LOCATOR)
+            assert loc.tasks == reg.ORIGINAL_TASKS and loc.head[0].in_features == 3 * loc.cfg.keypoints + 3
+        from hapticwam.models.locator import ObjectLocator
+        assert ObjectLocator().tasks == (*reg.ORIGINAL_TASKS, "block")          # a new model: every task
+        with pytest.raises(ValueError, match=r"task 'block' is not one of the tasks it was trained with \('waffles', "):
+            reg.task_index(reg.checkpoint_tasks({}), "block", "locator")
+    assert "block" not in schema.TASKS and reg.task_names() == reg.ORIGINAL_TASKS
+    assert np.isfinite(a["robot/q"]).all()
