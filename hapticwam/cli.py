@@ -45,7 +45,7 @@ import time
 from pathlib import Path
 
 from hapticwam.cliargs import (add_config_args, count, guarded, profile_name, resolve_config, seed_range,
-                               task_list)
+                               task_list, training_parser)
 from hapticwam.errors import UsageError
 
 
@@ -118,11 +118,16 @@ def cmd_study(args) -> int:
     return 0
 
 
+def _out_parser(sub, name: str, help: str, out: str) -> argparse.ArgumentParser:
+    """A command with only ``--out`` (default ``out``) and ``--profile`` / ``--set``."""
+    p = sub.add_parser(name, help=help)
+    p.add_argument("--out", default=out, help=f"output directory (default {out})")
+    add_config_args(p)
+    return p
+
+
 def add_tour(sub):
-    t = sub.add_parser("tour", help="pictures of the rig and its tactile modalities")
-    t.add_argument("--out", default="runs/tour")
-    add_config_args(t)
-    return t
+    return _out_parser(sub, "tour", "pictures of the rig and its tactile modalities", "runs/tour")
 
 
 def cmd_tour(args) -> int:
@@ -132,29 +137,25 @@ def cmd_tour(args) -> int:
     return 0
 
 
+def _print_report(report: dict) -> int:
+    """A training command's end: its report as JSON on stdout, exit status 0."""
+    print(json.dumps(report, indent=1, default=str))
+    return 0
+
+
 def add_pretrain(sub):
-    pr = sub.add_parser("pretrain", help="pretrain the frozen VAE and video backbone")
-    pr.add_argument("--data", required=True)
-    pr.add_argument("--out", required=True)
-    add_config_args(pr)
-    pr.add_argument("--resume", action="store_true")
-    return pr
+    return training_parser(sub, "pretrain", "pretrain the frozen VAE and video backbone", out="backbone directory")
 
 
 def cmd_pretrain(args) -> int:
     from hapticwam.train.pretrain import pretrain
     report = pretrain(args.data, args.out, config=resolve_config(args), resume=args.resume)
-    print(json.dumps(report, indent=1))
-    return 0
+    return _print_report(report)
 
 
 def add_train_teacher(sub):
-    tt = sub.add_parser("train-teacher", help="train the tactile teacher")
-    tt.add_argument("--data", required=True)
-    tt.add_argument("--backbone", required=True)
-    tt.add_argument("--out", required=True)
-    add_config_args(tt)
-    tt.add_argument("--resume", action="store_true")
+    tt = training_parser(sub, "train-teacher", "train the tactile teacher", out="teacher checkpoint directory",
+                         inputs=(("--data", "dataset directory"), ("--backbone", "pretrained backbone (pretrain)")))
     tt.add_argument("--finetune-from", default=None, help="teacher checkpoint to fine-tune (sim/rollout stage)")
     tt.add_argument("--locator", default=None,
                     help="trained object locator (train-locator) for a profile whose model has object_locator")
@@ -165,35 +166,28 @@ def cmd_train_teacher(args) -> int:
     from hapticwam.train.teacher import train_teacher
     report = train_teacher(args.data, args.backbone, args.out, config=resolve_config(args),
                            resume=args.resume, finetune_from=args.finetune_from, locator_dir=args.locator)
-    print(json.dumps(report, indent=1, default=str))
-    return 0
+    return _print_report(report)
 
 
 def add_train_locator(sub):
-    lc = sub.add_parser("train-locator", help="train the object locator (scene image -> object position)")
-    lc.add_argument("--data", required=True)
-    lc.add_argument("--out", required=True)
-    add_config_args(lc)
-    return lc
+    return training_parser(sub, "train-locator", "train the object locator (scene image -> object position)",
+                           out="locator checkpoint directory", resume=False)
 
 
 def cmd_train_locator(args) -> int:
-    from hapticwam.train.locator import locator_train_config, train_locator
-    report = train_locator(args.data, args.out, locator_train_config(resolve_config(args).name))
-    print(json.dumps(report, indent=1, default=str))
-    return 0
+    from hapticwam.train.locator import train_locator
+    report = train_locator(args.data, args.out, resolve_config(args).locator)
+    return _print_report(report)
 
 
 def add_train_readout(sub):
-    rd = sub.add_parser("train-readout", help="fit a frozen teacher's or student's action readout (beyond the paper)")
-    rd.add_argument("--model", required=True, help="teacher or student checkpoint")
-    rd.add_argument("--data", required=True)
-    rd.add_argument("--out", required=True, help="the WAM with its readout (a checkpoint of the same kind)")
-    add_config_args(rd)
+    rd = training_parser(sub, "train-readout", "fit a frozen teacher's or student's action readout (beyond the paper)",
+                         inputs=(("--model", "teacher or student checkpoint"), ("--data", "dataset directory")),
+                         out="the WAM with its readout (a checkpoint of the same kind)", resume=False)
     rd.add_argument("--hidden-pcs", type=count(0), default=8,
                     help="principal components of the pooled DiT hidden states it reads (0: the state alone)")
-    rd.add_argument("--close-windows", type=count(0), default=0,
-                    help="extra windows per demonstration around its closing (default 0)")
+    rd.add_argument("--close-windows", type=count(0), default=None,
+                    help="extra windows per demonstration around its closing (default: readout.close_windows, 0)")
     rd.add_argument("--touch", action="store_true",
                     help="it also reads touch: ACC's contact-package summary and, for a teacher, the measured contact state")
     return rd
@@ -201,35 +195,28 @@ def add_train_readout(sub):
 
 def cmd_train_readout(args) -> int:
     from hapticwam.models.readout import ReadoutConfig
-    from hapticwam.train.readout import readout_train_config, train_readout
-    report = train_readout(args.model, args.data, args.out,
-                           readout_train_config(resolve_config(args).name, close_windows=args.close_windows),
-                           ReadoutConfig(hidden_pcs=args.hidden_pcs, touch=args.touch))
-    print(json.dumps(report, indent=1))
-    return 0
+    from hapticwam.train.readout import train_readout
+    config = resolve_config(args)
+    if args.close_windows is not None:
+        config = config.replace("readout", close_windows=args.close_windows)
+    report = train_readout(args.model, args.data, args.out, config=config,
+                           cfg=ReadoutConfig(hidden_pcs=args.hidden_pcs, touch=args.touch))
+    return _print_report(report)
 
 
 def add_train_dp(sub):
-    dp = sub.add_parser("train-dp", help="train the Diffusion Policy baseline (nominal demonstrations only)")
-    dp.add_argument("--data", required=True)
-    dp.add_argument("--out", required=True)
-    add_config_args(dp)
-    dp.add_argument("--resume", action="store_true")
-    return dp
+    return training_parser(sub, "train-dp", "train the Diffusion Policy baseline (nominal demonstrations only)",
+                           out="Diffusion Policy checkpoint directory")
 
 
 def cmd_train_dp(args) -> int:
     from hapticwam.train.dp import train_dp
     report = train_dp(args.data, args.out, config=resolve_config(args), resume=args.resume)
-    print(json.dumps(report, indent=1, default=str))
-    return 0
+    return _print_report(report)
 
 
 def add_quickstart(sub):
-    q = sub.add_parser("quickstart", help="the main job on the quick profile")
-    q.add_argument("--out", default="runs/quickstart")
-    add_config_args(q)
-    return q
+    return _out_parser(sub, "quickstart", "the main job on the quick profile", "runs/quickstart")
 
 
 def cmd_quickstart(args) -> int:

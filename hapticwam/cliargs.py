@@ -28,6 +28,20 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
                         "(value as JSON, else a string; repeat)")
 
 
+def training_parser(sub, name: str, help: str, inputs=(("--data", "dataset directory"),),
+                    out: str = "output directory", resume: bool = True) -> argparse.ArgumentParser:
+    """A training command's parser: the required ``inputs`` (``(flag, help)``) and ``--out``, then
+    ``--profile`` / ``--set`` and (``resume``) ``--resume``; the command adds its own flags after."""
+    p = sub.add_parser(name, help=help)
+    for flag, what in inputs:
+        p.add_argument(flag, required=True, help=what)
+    p.add_argument("--out", required=True, help=out)
+    add_config_args(p)
+    if resume:
+        p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    return p
+
+
 def profile_name(name: str | None) -> str:
     """``--profile`` (or ``$HAPTICWAM_PROFILE``, or ``quick``), checked against the profile table."""
     from hapticwam.configs import PROFILES

@@ -94,8 +94,8 @@ def _stage_locator(out: Path, cfg) -> dict:
     """The object locator, for a profile whose model reads one (``ModelConfig.object_locator``)."""
     if not cfg.model.object_locator:
         return {"skipped": f"profile {cfg.name!r} has no object locator"}
-    from hapticwam.train.locator import locator_train_config, train_locator
-    return train_locator(out / "dataset", out / "locator", locator_train_config(cfg.name))
+    from hapticwam.train.locator import train_locator
+    return train_locator(out / "dataset", out / "locator", cfg.locator)
 
 
 def _stage_teacher(out: Path, cfg) -> dict:
@@ -110,9 +110,8 @@ READOUT_SUFFIX = "_ro"
 
 
 def _readout(out: Path, cfg, wam: str) -> dict:
-    from hapticwam.train.readout import readout_train_config, train_readout
-    return train_readout(out / wam, out / "dataset", out / (wam + READOUT_SUFFIX),
-                         readout_train_config(cfg.name))
+    from hapticwam.train.readout import train_readout
+    return train_readout(out / wam, out / "dataset", out / (wam + READOUT_SUFFIX), config=cfg)
 
 
 def _stage_teacher_readout(out: Path, cfg) -> dict:
@@ -194,9 +193,8 @@ def ladder_rungs(cfg) -> tuple[str, ...]:
 def _stage_ladder_rungs(out: Path, cfg) -> dict:
     """The learning ladder's own rungs (:func:`ladder_rungs`), trained on the dataset."""
     from hapticwam.eval.ladder import prepare_rungs
-    from hapticwam.train.bc import bc_train_config
-    return prepare_rungs(out / "dataset", out / "ladder", bc_train=bc_train_config(cfg.name), rungs=ladder_rungs(cfg),
-                         locator_dir=out / "locator" if cfg.model.object_locator else None)
+    return prepare_rungs(out / "dataset", out / "ladder", bc_train=cfg.bc, rungs=ladder_rungs(cfg),
+                         locator_dir=out / "locator" if cfg.model.object_locator else None, locator_train=cfg.locator)
 
 
 def _eval_models(out: Path, cfg) -> dict[str, str]:

@@ -155,7 +155,7 @@ def test_library_errors_for_profiles_and_unevaluable_kinds_are_workbench_errors(
     import pytest
     from hapticwam.configs import get_profile
     from hapticwam.errors import WorkbenchError
-    from hapticwam.eval.protocol import load_eval_policies
+    from hapticwam.eval.trials import load_eval_policies
     from hapticwam.checkpoint import CheckpointError
     with pytest.raises(WorkbenchError, match="unknown profile 'nope'"):
         get_profile("nope")

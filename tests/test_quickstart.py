@@ -58,14 +58,15 @@ def test_ladder_stages_train_profile_sized_rungs_and_evaluate_them_with_the_mode
 def test_the_evaluated_wams_are_the_frozen_ones_with_their_readouts(tmp_path, monkeypatch):
     import hapticwam.train.readout as tr
     seen = []
-    monkeypatch.setattr(tr, "train_readout", lambda model, data, out, tcfg: seen.append(
-        (model.name, data.name, out.name, tcfg.windows_per_episode)) or {})
+    monkeypatch.setattr(tr, "train_readout", lambda model, data, out, config: seen.append(
+        (model.name, data.name, out.name, config.readout.windows_per_episode, config.readout.steps)) or {})
     names = [n for n, _ in qs.STAGES]
+    cfg = qs.get_profile("ci").override(["readout.steps=3"])          # --set reaches the readout stages
     for wam in ("teacher", "student", "action_only"):
         assert names.index(wam) < names.index(wam + "_readout") < names.index("evaluate")
-        dict(qs.STAGES)[wam + "_readout"](tmp_path, qs.get_profile("ci"))
+        dict(qs.STAGES)[wam + "_readout"](tmp_path, cfg)
     assert names.index("teacher_readout") < names.index("rollouts")        # the teacher rolls out with it
-    assert seen == [(w, "dataset", w + "_ro", 4) for w in ("teacher", "student", "action_only")]
+    assert seen == [(w, "dataset", w + "_ro", 4, 3) for w in ("teacher", "student", "action_only")]
     models = qs._eval_models(tmp_path, qs.get_profile("ci"))
     assert all(models[w] == str(tmp_path / (w + "_ro")) for w in ("teacher", "student", "action_only"))
     assert [n for n, _ in qs.STAGES].index("ladder_rungs") < [n for n, _ in qs.STAGES].index("evaluate") \
@@ -84,7 +85,7 @@ def test_locator_stage_runs_only_for_profiles_whose_model_reads_one(tmp_path, mo
     std = dataclasses.replace(std, model=dataclasses.replace(std.model, object_locator=True))
     qs._stage_locator(tmp_path, std)
     assert seen == {"data": tmp_path / "dataset", "out": tmp_path / "locator",
-                    "steps": tl.locator_train_config("standard").steps}
+                    "steps": std.locator.steps}
     names = [n for n, _ in qs.STAGES]
     assert names.index("validate") < names.index("locator") < names.index("teacher")
 

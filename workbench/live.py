@@ -1,38 +1,12 @@
-"""A live trial in the Viser view: the rig stepped under a policy, with measured and predicted contact.
+"""A live trial in the Viser view: the rig stepped under a policy, redrawn with measured and predicted contact.
 
-    server = viser.ViserServer(host="127.0.0.1")     # or workbench.view.start_server(): this machine only
-    session = LiveSession(server, "waffles", seed=101, policy="expert")   # or a HapticWAMPolicy, ...
-    session.step()          # one 10 Hz action step (50 physics steps), then the view is redrawn
-    session.run(40)         # 40 steps (stops early when the trial ends)
+    session = LiveSession(server, "waffles", seed=101, policy="expert")   # server: workbench.view.start_server()
+    session.step()          # one 10 Hz action step, then the view is redrawn; session.run(40): 40 steps
     session.reset(102)      # a new seed (optionally a new task)
     session.series.arrays() # {"t" (N,), "pinch" (N, 2), "event_probs" (N, 5)} for plots
 
-Scene tree (names like paths)::
-
-    /world/<body>/<geom>                     the MuJoCo scene (MujocoViserScene)
-    /overlays/measured/forces/{shaft,head}   measured fingertip force at each pad's CoP (magenta)
-    /overlays/measured/cop<i>, pad<i>        measured CoP markers, force_z heatmaps on the pad faces
-    /overlays/measured/slip                  slip indicators beside the pads (green -> red)
-    /overlays/wrench/{shaft,head}            arm-side wrench estimate at the TCP: force orange (FORCE_SCALE),
-                                             torque blue (WRENCH_TORQUE_SCALE = 0.02 m per N m)
-    /overlays/predicted/h<j>/{shaft,head}    predicted fingertip force at +j s (j = 1, 2, 3)
-    /overlays/predicted/cop                  predicted CoPs, one sphere per (horizon, finger)
-    /overlays/chunks/{candidates,chosen,vetoed}   the last replan's candidate end-effector paths
-
-The grasped object is drawn see-through (``OBJECT_OPACITY``): the measured and predicted force
-arrows point from the pad faces into it.
-
-GUI: the scene camera image, both gels and a status line.
-
-Predicted contact (from the policy's last :class:`~hapticwam.policy.replan.ReplanRecord`, the
-chosen candidate's unpacked package): for each horizon j and finger f the arrow starts at the
-predicted CoP ``c_cop[j, f]`` (pad frame, m; the pad centre when NaN) carried to world by the
-finger's *current* pad pose, and draws the predicted resultant force ``c_wrench[j, f, :3]`` (pad
-frame, N) rotated to world, at the measured arrows' scale (``FORCE_SCALE`` m/N).  Its colour is
-the predicted event of step j (``EVENT_COLORS``) mixed with white by ``HORIZON_FADE[j]`` and it
-is drawn with opacity ``HORIZON_OPACITY[j]``: later horizons are paler, thinner and more
-transparent.  A policy without records (the scripted expert, a Diffusion Policy, a plain
-callable) leaves the predicted overlays and the chunks hidden.
+Scene nodes are named like paths (``/world/<body>/<geom>``, ``/overlays/...``: :class:`LiveSession`);
+the predicted contact is drawn by :mod:`workbench.predicted`.
 """
 from __future__ import annotations
 
@@ -44,91 +18,25 @@ import numpy as np
 import viser
 
 from hapticwam.configs import get_profile
-from hapticwam.data.schema import COP_COLUMNS, EVENTS, N_EVENTS
+from hapticwam.data.schema import COP_COLUMNS, N_EVENTS
 from hapticwam.sim.env import HapticEnv, make_env
 from hapticwam.sim.expert import ScriptedExpert
-from workbench.overlay_geometry import frame_points, pad_point_to_world, sphere_mesh, to_uint8_colors
-from workbench.overlays import (
-    FORCE_SCALE,
-    ChunkPolylines,
-    ForceArrows,
-    ImagePanel,
-    TactileOverlay,
-    WrenchArrow,
-)
+from workbench.overlay_geometry import frame_points
+from workbench.overlays import FORCE_SCALE, ChunkPolylines, ImagePanel, TactileOverlay, WrenchArrow
+from workbench.predicted import PredictedContact
 from workbench.viser_scene import MujocoViserScene
 
-EVENT_COLORS = np.array([      # uint8 RGB per event class, in hapticwam.data.schema.EVENTS order
-    (140, 140, 150),           # none
-    (255, 190, 0),             # onset
-    (0, 190, 90),              # hold
-    (230, 30, 30),             # slip
-    (30, 120, 255),            # release
-], np.uint8)
-HORIZON_FADE = (0.0, 0.4, 0.65)      # share of white mixed into the event colour at +1, +2, +3 s
-HORIZON_OPACITY = (1.0, 0.6, 0.35)   # opacity of the predicted arrows at +1, +2, +3 s
-HORIZON_SHAFT = (0.0015, 0.0011, 0.0008)   # m, shaft radius per horizon
 FIELD_VMAX_FLOOR = 0.002             # N per taxel: lowest top of the heatmap colour scale
 APERTURE = 6                         # action column of the gripper aperture
 WRENCH_TORQUE_SCALE = 0.02          # m per N m: the arm's torques reach a few N m, overlays.TORQUE_SCALE would draw 0.4 m
-OBJECT_OPACITY = 0.4                # the grasped object is drawn see-through so the contact overlays inside show
+OBJECT_OPACITY = 0.4                # the grasped object is drawn see-through: the force arrows point into it
 CAMERA = dict(position=(0.78, -0.50, 0.46), look_at=(0.28, -0.02, 0.06))
 FRAME_DIRECTION = (0.30, -0.26, 0.14)   # camera - look_at of a view framed on the overlays (front right, above)
 FRAME_FOV = 0.6                         # rad, vertical field of view of a framed view (Viser's default: 1.31)
 FRAME_MIN_DISTANCE = 0.15               # m, a framed camera stays this far from what it looks at
-assert len(EVENT_COLORS) == N_EVENTS
 
 
 # --- viewer-free geometry ---------------------------------------------------------------------
-
-@dataclass
-class PredictedContactGeometry:
-    """What :class:`PredictedContact` draws for one package (J horizons x F fingers)."""
-    cop_world: np.ndarray     # (J, F, 3) predicted CoP in world, NaN where the package has none
-    origins: np.ndarray       # (J, F, 3) arrow origins: the CoP, else the pad centre
-    forces: np.ndarray        # (J, F, 3) predicted resultant force in world (N)
-    events: np.ndarray        # (J,) predicted event index per horizon
-    colors: np.ndarray        # (J, 3) uint8: event colour faded with the horizon
-    opacity: np.ndarray       # (J,) per-horizon opacity
-
-
-def faded_color(event: int, horizon: int) -> np.ndarray:
-    """``(3,)`` uint8: the event's colour mixed with white by ``HORIZON_FADE[horizon]``."""
-    w = HORIZON_FADE[min(horizon, len(HORIZON_FADE) - 1)]
-    c = (1.0 - w) * EVENT_COLORS[int(event)].astype(np.float64) + w * 255.0
-    return np.round(c).astype(np.uint8)
-
-
-def package_events(package: Mapping[str, np.ndarray]) -> np.ndarray:
-    """``(J,)`` predicted event per horizon: ``c_event``, else the argmax of ``c_event_scores``."""
-    if "c_event" in package:
-        return np.asarray(package["c_event"], np.int64).reshape(-1)
-    return np.asarray(package["c_event_scores"]).argmax(-1).reshape(-1)
-
-
-def predicted_contact_geometry(package: Mapping[str, np.ndarray],
-                               pad_poses: Sequence[tuple[np.ndarray, np.ndarray]]) -> PredictedContactGeometry:
-    """Package (``c_cop (J, F, 2)`` m and ``c_wrench (J, F, 6)`` N / N m, pad frame; ``c_event (J,)``)
-    and the current ``(pos (3,), rot (3, 3))`` of each pad -> world geometry (module docstring)."""
-    cop = np.asarray(package["c_cop"], np.float64)                  # (J, F, 2)
-    wrench = np.asarray(package["c_wrench"], np.float64)            # (J, F, 6)
-    J, F = cop.shape[:2]
-    if wrench.shape[:2] != (J, F) or len(pad_poses) < F:
-        raise ValueError(f"package c_cop {cop.shape} / c_wrench {wrench.shape} and {len(pad_poses)} pad poses "
-                         "do not agree")
-    cop_world, origins, forces = (np.zeros((J, F, 3)) for _ in range(3))
-    for f in range(F):
-        pos, rot = (np.asarray(a, np.float64) for a in pad_poses[f])
-        rot = rot.reshape(3, 3)
-        for j in range(J):
-            cop_world[j, f] = pad_point_to_world(pos, rot, cop[j, f])
-            origins[j, f] = cop_world[j, f] if np.isfinite(cop[j, f]).all() else pos
-            forces[j, f] = rot @ np.nan_to_num(wrench[j, f, :3])
-    events = package_events(package)[:J]
-    colors = np.stack([faded_color(e, j) for j, e in enumerate(events)])
-    opacity = np.array([HORIZON_OPACITY[min(j, len(HORIZON_OPACITY) - 1)] for j in range(J)])
-    return PredictedContactGeometry(cop_world, origins, forces, events, colors, opacity)
-
 
 def close_steps(actions: np.ndarray) -> np.ndarray:
     """``(K,)`` row of each candidate ``(K, 16, 7)`` where its aperture is smallest (where it closes)."""
@@ -193,59 +101,6 @@ def frame_overlays(session, window: tuple[int, int] = (960, 420), panel_px: int 
     cam.fov = float(fov)
     cam.look_at, cam.position = tuple(look), tuple(pos)
     return pos, look
-
-
-# --- drawing ----------------------------------------------------------------------------------
-
-class PredictedContact:
-    """The predicted fingertip forces and CoPs of one contact package, faded with the horizon."""
-
-    def __init__(self, server: viser.ViserServer, name: str = "/overlays/predicted", n_horizons: int = 3,
-                 cop_radius: float = 0.002):
-        self.server = server
-        self.arrows: list[ForceArrows] = []
-        for j in range(n_horizons):
-            a = ForceArrows(server, f"{name}/h{j + 1}", scale=FORCE_SCALE,
-                            shaft_radius=HORIZON_SHAFT[j], head_radius=0.0032 - 0.0006 * j)
-            if HORIZON_OPACITY[j] < 1:
-                a.shaft.opacity = a.head.opacity = HORIZON_OPACITY[j]
-            self.arrows.append(a)
-        v, f = sphere_mesh(1.0, 12, 6)
-        self.cops = server.scene.add_batched_meshes_simple(
-            f"{name}/cop", v, f, np.zeros((0, 4)), np.zeros((0, 3)), visible=False, lod="off", cast_shadow=False)
-        self.cop_radius = cop_radius
-        self.geometry: PredictedContactGeometry | None = None
-
-    def set(self, package: Mapping[str, np.ndarray], poses: Sequence[tuple[np.ndarray, np.ndarray]]
-            ) -> PredictedContactGeometry:
-        g = predicted_contact_geometry(package, poses)
-        self.geometry = g
-        with self.server.atomic():
-            for j, arrows in enumerate(self.arrows):
-                if j < len(g.events):
-                    arrows.set(g.origins[j], g.forces[j], colors=g.colors[j])
-                else:
-                    arrows.clear()
-            ok = np.isfinite(g.cop_world).all(-1)                   # (J, F)
-            pts = g.cop_world[ok]
-            if len(pts) == 0:
-                self.cops.visible = False
-            else:
-                jj = np.nonzero(ok)[0]
-                self.cops.batched_positions = pts.astype(np.float32)
-                self.cops.batched_wxyzs = np.tile(np.array([1.0, 0, 0, 0], np.float32), (len(pts), 1))
-                self.cops.batched_scales = np.full(len(pts), self.cop_radius, np.float32)
-                self.cops.batched_colors = to_uint8_colors(g.colors[jj], len(pts))
-                self.cops.batched_opacities = g.opacity[jj].astype(np.float32)
-                self.cops.visible = True
-        return g
-
-    def clear(self) -> None:
-        self.geometry = None
-        with self.server.atomic():
-            for a in self.arrows:
-                a.clear()
-            self.cops.visible = False
 
 
 # --- the trial --------------------------------------------------------------------------------
@@ -344,13 +199,18 @@ class LiveSession:
         self.task = None
         self.expert: ScriptedExpert | None = None
         self._drawn_record = None
-        self._world = server.scene.add_frame("/world", show_axes=False)
+        self._world = server.scene.add_frame("/world", show_axes=False)        # /world/<body>/<geom>
         self._overlay_root = server.scene.add_frame("/overlays", show_axes=False)
+        # measured force arrows at each pad's CoP (forces/{shaft,head}, magenta), CoP markers cop<i>,
+        # force_z heatmaps on the pad faces pad<i>, slip indicators beside the pads (green -> red)
         self.measured = TactileOverlay(server, "/overlays/measured")
+        # arm-side wrench estimate at the TCP: force orange (FORCE_SCALE), torque blue (WRENCH_TORQUE_SCALE)
         self.wrench = WrenchArrow(server, "/overlays/wrench", torque_scale=WRENCH_TORQUE_SCALE)
+        # predicted force at +j s (h<j>/{shaft,head}, j = 1, 2, 3), predicted CoPs (cop); hidden for a
+        # policy without replan records (the scripted expert, a Diffusion Policy, a plain callable)
         self.predicted = PredictedContact(server, "/overlays/predicted")
-        self.chunks = ChunkPolylines(server, "/overlays/chunks")
-        self.status = server.gui.add_markdown("")
+        self.chunks = ChunkPolylines(server, "/overlays/chunks")     # the last replan's {candidates,chosen,vetoed}
+        self.status = server.gui.add_markdown("")       # GUI: the status line, the scene camera image, both gels
         self.rgb_panel = self.gel_panel = None
         if images:
             h, w = self.sim_cfg.rgb_size
@@ -517,7 +377,5 @@ class LiveSession:
             self.env.close()
 
 
-__all__ = ["EVENTS", "EVENT_COLORS", "HORIZON_FADE", "HORIZON_OPACITY", "LiveSession", "PredictedContact",
-           "PredictedContactGeometry", "TrialSeries", "close_steps", "draw_record_chunks", "faded_color",
-           "frame_overlays", "overlay_points", "pad_poses",
-           "predicted_contact_geometry", "resolve_policy"]
+__all__ = ["LiveSession", "TrialSeries", "close_steps", "draw_record_chunks", "frame_overlays", "overlay_points",
+           "pad_poses", "resolve_policy"]

@@ -7,20 +7,8 @@
     v                              # the cell's value: the live link and the snapshot
     v.shutdown()                   # (last cell) remove the session, stop the server
 
-As a cell's value a viewer writes two outputs: an HTML line with the caption and the live link
-(the live view only exists while the kernel runs its server), and a PNG of the current scene, which
-stays visible wherever the executed notebook is read (a code host strips ``<iframe>`` and scripts,
-never images).  The PNG is rendered by headless Chromium (``.ci/install_chromium``; SwiftShader
-WebGL) from Viser's standalone HTML of the scene (``server.scene.as_html()``), so it is the same
-picture the live view shows, without its control panel; a viewer framed on the overlays is drawn twice,
-from the live view's camera (arm, object and bin) with its close-up on the pads as an inset in the lower
-left corner (:func:`snapshot_documents`, as the README's screenshots).  Without Chromium, or with
-``HAPTICWAM_SNAPSHOTS=0``, or when rendering fails, the PNG is replaced by a one-line note.
-
-:func:`live_viewer` and :func:`replay_viewer` start their own server
-(:func:`workbench.view.start_server`: port 8080, else the next free one; stopped at interpreter
-exit at the latest; Viser's banner is not printed) and frame the initial camera on the overlays
-around the gripper (:func:`workbench.live.frame_overlays`; ``frame=False``: the workspace view).
+The live view only exists while the kernel runs its server; the PNG stays visible wherever the
+executed notebook is read (a code host strips ``<iframe>`` and scripts, never images).
 """
 from __future__ import annotations
 
@@ -94,7 +82,13 @@ def _drawn(browser, timeout_s: float) -> np.ndarray:
 def snapshot_png(obj: Any, window: tuple[int, int] = SNAPSHOT_WINDOW,
                  timeout_s: float = SNAPSHOT_TIMEOUT_S) -> bytes:
     """PNG bytes of the scene of ``obj`` (a session, panel or ViserServer) as headless Chromium
-    draws it at ``window`` px; raises :class:`SnapshotUnavailable` saying why when it cannot."""
+    draws it at ``window`` px; raises :class:`SnapshotUnavailable` saying why when it cannot.
+
+    Chromium (``.ci/install_chromium``; SwiftShader WebGL) draws Viser's standalone HTML of the
+    scene (``server.scene.as_html()``): the picture the live view shows, without its control panel;
+    a viewer framed on the overlays is drawn twice, from the live view's camera (arm, object and
+    bin) with its close-up on the pads as an inset in the lower left corner
+    (:func:`snapshot_documents`, as the README's screenshots)."""
     from workbench import browser as chromium
     if os.environ.get(SNAPSHOTS_ENV, "1").strip() == "0":
         raise SnapshotUnavailable(f"{SNAPSHOTS_ENV}=0")
@@ -196,7 +190,8 @@ def viewer_html(obj: Any, caption: str = "") -> str:
 
 class ViewerOutput:
     """The Viser view of ``server`` as a cell's value: the caption and the live link (HTML, with
-    a plain-text copy), then the PNG snapshot or a one-line note saying why there is none."""
+    a plain-text copy), then the PNG snapshot or a one-line note saying why there is none (no
+    Chromium, ``HAPTICWAM_SNAPSHOTS=0``, or the rendering failed)."""
 
     def __init__(self, server, caption: str = "", window: tuple[int, int] = SNAPSHOT_WINDOW):
         self.server, self.caption, self.window = _server(server), caption, tuple(window)
@@ -291,7 +286,12 @@ def live_viewer(task: str = "waffles", seed: int = 101, policy: Any = "expert", 
                 server=None) -> NotebookViewer:
     """A live trial (:class:`~workbench.live.LiveSession`) stepped until both fingers press with
     more than ``until_pinch`` N (None: straight to ``max_steps``) or ``max_steps`` 10 Hz steps,
-    with the measured (and, for a replanning policy, predicted) overlays drawn."""
+    with the measured (and, for a replanning policy, predicted) overlays drawn.
+
+    :func:`live_viewer` and :func:`replay_viewer` start their own server when ``server`` is None
+    (:func:`workbench.view.start_server`: port 8080, else the next free one; stopped at interpreter
+    exit at the latest; Viser's banner is not printed) and frame the initial camera on the overlays
+    around the gripper (:func:`workbench.live.frame_overlays`; ``frame=False``: the workspace view)."""
     from workbench.live import LiveSession, frame_overlays
     with _owned_server(server) as (server, own):
         session = LiveSession(server, task, seed, policy, profile=profile)

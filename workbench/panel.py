@@ -5,21 +5,8 @@
     p.zero_contact.value = True                            # the "zero contact package" toggle
     p.session.series.arrays()                              # the plotted data
 
-Rows: task / seed / model dropdowns (models: "expert" plus "teacher", "student" and "dp" when
-``checkpoints/<name>/config.json`` exists, or "custom" for a policy object passed as ``model``);
-ablation toggles (zero contact package, zero ACC input) and the sampler's candidates / flow-steps
-sliders, which set the HapticWAM policy's ``PolicyConfig`` (``zero_contact``, ``zero_acc``,
-``n_candidates``, ``flow_steps``; disabled for the expert and DP); run / step / reset buttons with a
-steps-per-run box and a progress bar over the episode's 10 Hz steps; a matplotlib plot of the
-event probabilities of the last replan (+1 s, chosen candidate) and the measured pinch force of
-each finger over time, re-rendered in place (an ``ipywidgets.Image`` holding the figure's PNG)
-as the trial runs.  The panel drives the Viser view on ``server`` (one is started when None).
-
-Code presses the widgets as a user does, through ipywidgets' public API: ``button.click()`` runs a
-button's click handlers (``run_button``, ``step_button``, ``reset_button``) and assigning ``.value``
-fires a widget's observers (``task``, ``seed``, ``model``, ``zero_contact``, ``zero_acc``,
-``candidates``, ``flow_steps``; ``run_steps`` is read when run is pressed).  The callbacks behind
-them are the ``_on_*`` methods.
+Code presses the widgets as a user does: ``button.click()`` runs a button's click handlers and
+assigning ``.value`` fires a widget's observers (the ``_on_*`` methods).
 """
 from __future__ import annotations
 
@@ -31,8 +18,9 @@ import ipywidgets as widgets
 import numpy as np
 from matplotlib.figure import Figure
 
-from hapticwam.data.schema import EVENTS, TASKS
-from workbench.live import EVENT_COLORS, LiveSession
+from hapticwam.data import schema
+from workbench.live import LiveSession
+from workbench.predicted import EVENT_COLORS
 
 MODEL_NAMES = ("teacher", "student", "dp")
 PLOT_SIZE = (7.0, 4.2)     # inches
@@ -50,7 +38,10 @@ def available_models(checkpoints: str | Path) -> dict[str, str]:
 
 
 class WorkbenchPanel(widgets.VBox):
-    """The panel (module docstring); ``session`` is the LiveSession it drives."""
+    """The panel (module docstring); ``session`` is the LiveSession it drives on ``server`` (one is
+    started when None), ``plot`` the matplotlib plot of the last replan's event probabilities (+1 s,
+    chosen candidate) and each finger's measured pinch force over time, re-rendered in place (an
+    ``ipywidgets.Image`` holding the figure's PNG) as the trial runs."""
 
     def __init__(self, task: str = "waffles", seed: int = 101, model: Any = "expert",
                  checkpoints: str | Path = "data_samples/checkpoints", server=None, profile: str = "ci",
@@ -69,15 +60,21 @@ class WorkbenchPanel(widgets.VBox):
         self.plot_every = max(1, int(plot_every))
         seeds = sorted({int(s) for s in seeds} | {int(seed)})
 
-        self.task = widgets.Dropdown(options=list(TASKS), value=task, description="task")
+        # task / seed / model dropdowns (models: "expert" plus teacher / student / dp where
+        # checkpoints/<name>/config.json exists, or "custom" for a policy object passed as model)
+        self.task = widgets.Dropdown(options=list(schema.TASKS), value=task, description="task")
         self.seed = widgets.Dropdown(options=seeds, value=int(seed), description="seed")
         self.model = widgets.Dropdown(options=list(self.models), value=model, description="model")
+        # ablation toggles and sampler sliders: the HapticWAM policy's PolicyConfig (zero_contact,
+        # zero_acc, n_candidates, flow_steps); disabled for the expert and DP
         self.zero_contact = widgets.ToggleButton(value=False, description="zero contact package",
                                                  tooltip="ablation: sample with the contact package zeroed")
         self.zero_acc = widgets.ToggleButton(value=False, description="zero ACC input",
                                              tooltip="ablation: zero the ACC previous-package input")
         self.candidates = widgets.IntSlider(value=4, min=1, max=16, description="candidates")
         self.flow_steps = widgets.IntSlider(value=10, min=1, max=32, description="flow steps")
+        # run / step / reset, a steps-per-run box (read when run is pressed) and a progress bar over
+        # the episode's 10 Hz steps
         self.run_steps = widgets.BoundedIntText(value=run_steps, min=1, max=1000, description="steps/run")
         self.run_button = widgets.Button(description="run", icon="play", button_style="success")
         self.step_button = widgets.Button(description="step", icon="step-forward")
@@ -164,7 +161,7 @@ class WorkbenchPanel(widgets.VBox):
         fig = Figure(figsize=PLOT_SIZE, dpi=PLOT_DPI, layout="constrained")
         ax_p, ax_f = fig.subplots(2, 1, sharex=True)
         self.prob_lines = [ax_p.plot([], [], color=np.asarray(c) / 255.0, label=name)[0]
-                           for name, c in zip(EVENTS, EVENT_COLORS)]
+                           for name, c in zip(schema.EVENTS, EVENT_COLORS)]
         ax_p.set_ylim(0.0, 1.0)
         ax_p.set_ylabel("p(event) at +1 s")
         ax_p.legend(loc="upper left", ncols=5, fontsize="small")

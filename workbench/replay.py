@@ -5,21 +5,7 @@
     replay.export_html("snap.html")  # standalone HTML snapshot of the current scene
     ReplaySession(server, "runs/eval/trials/student__intact__waffles__101.npz")   # + its replan records
 
-The task's scene is built once (``build_scene`` with the episode's tactile grid); a frame at time
-``t`` uses the latest sample of each stream at or before ``t``: the arm joints from ``robot/q``,
-each finger slide at half the measured aperture ``robot/gripper``, the object's free joint from
-``object/pos`` + ``object/quat`` (then ``mj_kinematics``), the measured contact overlays from
-``tactile/state`` and the ``force_z`` channel of ``tactile/fields`` (node names as in
-:mod:`workbench.live`), the arm-side wrench ``wrench/est`` at the TCP, and the RGB / gel images.
-
-Predicted contact comes from replan records: an evaluation trial ``<stem>.npz`` has its policy's
-records in ``<stem>.records.json`` beside it (:mod:`hapticwam.eval.protocol`), which the replay
-loads when present (``records=None``, the default; ``True``: it must be there; a path: another
-file; a list of ``ReplanRecord`` s or their dicts; ``False``: none).  At time ``t`` the latest
-record with ``record.t <= t`` is drawn as a live trial draws its last replan
-(:mod:`workbench.live`): the chosen candidate's predicted package on the pads' recorded poses
-(``/overlays/predicted``) and the candidate end-effector paths (``/overlays/chunks``); before the
-first replan, and for a dataset episode, they are hidden.
+The overlays and node names are a live trial's (:mod:`workbench.live`), drawn from the recorded streams.
 """
 from __future__ import annotations
 
@@ -42,11 +28,11 @@ from workbench.live import (
     FIELD_VMAX_FLOOR,
     OBJECT_OPACITY,
     WRENCH_TORQUE_SCALE,
-    PredictedContact,
     draw_record_chunks,
     see_through_object,
 )
 from workbench.overlays import ChunkPolylines, ImagePanel, TactileOverlay, WrenchArrow
+from workbench.predicted import PredictedContact
 from workbench.viser_scene import MujocoViserScene
 
 
@@ -85,6 +71,12 @@ class ReplaySession:
     :class:`~hapticwam.sim.scene.Scene`), ``data`` (the posed MjData), ``time`` (the shown time),
     ``records`` (replan records, by time), ``record`` (the one drawn, or None), ``slider``,
     ``play_toggle`` and the overlays ``measured``, ``wrench``, ``predicted``, ``chunks``.
+
+    The task's scene is built once (``build_scene`` with the episode's tactile grid).  Predicted
+    contact comes from replan records: an evaluation trial ``<stem>.npz`` has its policy's records in
+    ``<stem>.records.json`` beside it (:mod:`hapticwam.eval.trials`), loaded when present
+    (``records=None``, the default; ``True``: it must be there; a path: another file; a list of
+    ``ReplanRecord`` s or their dicts; ``False``: none).
     """
 
     def __init__(self, server: viser.ViserServer, episode: str | Path | Episode, *, images: bool = True,
@@ -167,7 +159,16 @@ class ReplaySession:
         return self.records[i] if i >= 0 else None
 
     def seek(self, t: float) -> float:
-        """Show the recorded frame at ``t`` (s, clipped to the episode); returns the time shown."""
+        """Show the recorded frame at ``t`` (s, clipped to the episode); returns the time shown.
+
+        Each stream's latest sample at or before ``t``: the arm joints from ``robot/q``, each finger
+        slide at half the measured aperture ``robot/gripper``, the object's free joint from
+        ``object/pos`` + ``object/quat`` (then ``mj_kinematics``), the measured contact overlays from
+        ``tactile/state`` and the ``force_z`` channel of ``tactile/fields``, the arm-side wrench
+        ``wrench/est`` at the TCP, and the RGB / gel images.  The latest record with ``record.t <= t``
+        is drawn as a live trial draws its last replan: the chosen candidate's predicted package on
+        the pads' recorded poses and the candidate end-effector paths; before the first replan, and
+        for a dataset episode, they are hidden."""
         t = float(np.clip(t, 0.0, self.duration))
         with self._lock:
             idx = self._pose(t)

@@ -7,26 +7,7 @@ The pictures in docs/ (from the repository root; Chromium from ``.ci/install_chr
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python -m workbench.screenshot docs/viewer_student.png data_samples/checkpoints/student 30
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python -m workbench.screenshot docs/viewer_live.png expert
 
-POLICY: "expert" or a checkpoint dir (default: the shipped student, else the expert).  The trial
-(waffles, seed 101, ci profile) runs until both fingers press with > 3 N or MAX_STEPS steps, then
-three more.  MAX_STEPS defaults to 140 for the expert (it presses at ~5 s) and to
-``REPLAN_MAX_STEPS`` (30) for a replanning policy (by step 30 it has made a few replans with the
-gripper low over the object); ``docs/viewer_student.png`` is the shipped student at that default (since
-session 12 it grasps by about 4.5 s, where its candidate paths are too short to see in the close-up).
-
-Camera: the picture is framed as the live view (``hapticwam view``, :data:`workbench.live.CAMERA` at
-Viser's default field of view): the UR3, the object and the bin, with a close-up inset of the pads in
-its lower left corner (:func:`with_inset`, outlined), where the overlays are drawn large enough to read.
-The close-up is the expert's fingers, or, for a policy with replan records, what its overlays draw --
-the TCP, the pads, the predicted force arrows of its last replan and the candidate end-effector paths --
-left of Viser's control panel (:func:`workbench.live.frame_overlays`).  ``close``: the close-up alone.
-
-Checks (the script exits 1 when one fails, after writing the picture): the session drew the
-policy's last replan record (predicted arrows and chunks set on the server), and the overlays are
-visible in the close-up: each overlay group is hidden in turn and the pixels that change counted
-(measured force arrows when the fingers press; predicted package and candidate chunks for a
-replanning policy), together with pixels of the overlays' own colours (magenta measured arrows,
-green chosen chunk, the predicted event colours).
+The script exits 1 when a check of :func:`main` fails (after writing the picture).
 """
 from __future__ import annotations
 
@@ -42,6 +23,10 @@ import cv2
 import numpy as np
 
 TASK, SEED, PROFILE = "waffles", 101, "ci"
+# default MAX_STEPS: the expert presses at ~5 s; by step 30 a replanning policy has made a few replans
+# with the gripper low over the object (docs/viewer_student.png is the shipped student at that
+# default: since session 12 it grasps by about 4.5 s, where its candidate paths are too short to see
+# in the close-up)
 EXPERT_MAX_STEPS, REPLAN_MAX_STEPS = 140, 30
 WIDE_OFFSET = np.array([0.30, -0.26, 0.14])        # camera - look_at of a framed close-up (m) (live.FRAME_DIRECTION)
 CLOSE_OFFSET = np.array([0.15, -0.10, 0.09])       # camera - TCP of the expert's close-up on the fingers (m)
@@ -170,9 +155,28 @@ def hidden_mask(server, browser, handles: Iterable, image: np.ndarray) -> np.nda
 
 
 def main(argv: list[str]) -> int:
+    """POLICY: "expert" or a checkpoint dir (default: the shipped student, else the expert); the trial
+    (waffles, seed 101, ci profile) runs until both fingers press with > 3 N or MAX_STEPS steps, then
+    three more (:func:`run_trial`).
+
+    Camera: framed as the live view (``hapticwam view``, :data:`workbench.live.CAMERA` at Viser's
+    default field of view): the UR3, the object and the bin, with a close-up inset of the pads in its
+    lower left corner (:func:`with_inset`, outlined), where the overlays are drawn large enough to
+    read.  The close-up is the expert's fingers, or, for a policy with replan records, what its
+    overlays draw -- the TCP, the pads, the predicted force arrows of its last replan and the
+    candidate end-effector paths -- left of Viser's control panel
+    (:func:`workbench.live.frame_overlays`).  ``close``: the close-up alone.
+
+    Checks: the session drew the policy's last replan record (predicted arrows and chunks set on the
+    server), and the overlays are visible in the close-up: each overlay group is hidden in turn and
+    the pixels that change counted (measured force arrows when the fingers press; predicted package
+    and candidate chunks for a replanning policy), together with pixels of the overlays' own colours
+    (magenta measured arrows, green chosen chunk, the predicted event colours).  Returns 1 when one
+    fails."""
     from hapticwam.data.schema import EVENTS
     from workbench.browser import WINDOW, HeadlessChromium
-    from workbench.live import CAMERA, faded_color, frame_overlays
+    from workbench.live import CAMERA, frame_overlays
+    from workbench.predicted import faded_color
     from workbench.view import CHECKPOINTS, default_policy, start_server, stop_server
 
     out = Path(argv[0] if argv else "docs/viewer_student.png")

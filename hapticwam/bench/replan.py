@@ -19,7 +19,8 @@ two-path LoRA forward (``student_unmerged_lora_ms_median``, ``student_merge_spee
 ``--compile`` both models are timed again with compiled DiT kernels
 (:mod:`hapticwam.models.compiled`: ``*_compiled_ms_median``, ``*_compile_s``).
 
-``--flow-steps`` defaults to the models' configured ``flow_steps`` (what deployment uses).
+``--flow-steps`` defaults to the student checkpoint's recorded ``policy.flow_steps`` (what deployment
+uses; :func:`hapticwam.policy.replan.checkpoint_policy`), for random models to :class:`PolicyConfig`'s.
 Targets (reported, never asserted): student <= 100 ms median on 2 CPU cores at tiny size with 4
 candidates (``student_within_target``) and not slower than DP (``student_not_slower_than_dp``);
 the same two for the compiled student.
@@ -94,7 +95,7 @@ def add_parser(sub, parents) -> argparse.ArgumentParser:
                        description=__doc__.splitlines()[0])
     p.add_argument("--candidates", type=int, default=4, help="candidate chunks per replan (default 4)")
     p.add_argument("--flow-steps", type=int, default=None,
-                   help="Euler steps per replan (default: the models' configured flow_steps)")
+                   help="Euler steps per replan (default: the checkpoints' policy.flow_steps)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--n", type=int, default=12, help="timed replans per model (default 12, at least 10)")
     p.add_argument("--warmup", type=int, default=2, help="untimed replans after the first (default 2)")
@@ -118,7 +119,7 @@ def _timed(result: dict, name: str, policy, obs, args) -> None:
 def run(args) -> dict:
     from hapticwam.models import lora
     from hapticwam.configs import PolicyConfig
-    from hapticwam.policy.replan import HapticWAMPolicy
+    from hapticwam.policy.replan import HapticWAMPolicy, checkpoint_policy
     if args.n < 10:
         raise SystemExit(f"bench replan: --n must be >= 10 (medians over at least 10 replans), got {args.n}")
     if args.flow_steps is not None and args.flow_steps < 1:
@@ -126,7 +127,9 @@ def run(args) -> dict:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     teacher, student, source = build_models(args.size, args.checkpoints)
-    steps = args.flow_steps or student.cfg.flow_steps
+    ckpt = source.startswith("checkpoints:")
+    deployed = checkpoint_policy(Path(args.checkpoints) / "student") if ckpt else PolicyConfig()
+    steps = args.flow_steps or deployed.flow_steps
     cfg = PolicyConfig(n_candidates=args.candidates, flow_steps=steps)
     obs = example_obs()
     result = {"candidates": args.candidates, "flow_steps": steps, "threads": torch.get_num_threads(),
@@ -141,11 +144,11 @@ def run(args) -> dict:
     student.backbone.fast_inference = False
     try:
         _timed(result, "student_plain", HapticWAMPolicy(student, cfg), obs, args)
-        lora.MERGE_AT_INFERENCE = False
+        lora.set_merge_at_inference(student, False)
         try:
             _timed(result, "student_unmerged_lora", HapticWAMPolicy(student, cfg), obs, args)
         finally:
-            lora.MERGE_AT_INFERENCE = True
+            lora.set_merge_at_inference(student, True)
     finally:
         student.backbone.fast_inference = True
     result["student_fast_path_speedup"] = result["student_plain_ms_median"] / result["student_ms_median"]

@@ -112,11 +112,11 @@ def best_rate(fn, n: int, repeats: int) -> tuple[float, float]:
 def step_rates(env, state, spec, loops: dict, grid_env=None) -> dict:
     """Steps/s of physics only, native tactile, full tactile evaluation, 8 Hz evaluation."""
     import mujoco
-    from hapticwam.sim.tactile import TactileClock, evaluate_sensors
+    from hapticwam.sim.fingertip import TactileClock, evaluate_sensors
 
     m, d, sensor = env.model, env.data, env.tactile
     if not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_SENSOR):
-        raise RuntimeError("bench sim: the env must run with mjDSBL_SENSOR set (tactile.disable_sensors)")
+        raise RuntimeError("bench sim: the env must run with mjDSBL_SENSOR set (fingertip.disable_sensors)")
     reps = loops["repeats"]
 
     def physics(n):

@@ -3,36 +3,14 @@
     res = ablate("runs/student", "runs/ablation", data_dir="runs/quickstart/dataset", profile="quick")
     hapticwam ablate --student runs/student --out runs/ablation
 
-Two parts, both on the same student checkpoint:
-
-1. **Closed loop**: the intact student, the student with a zero contact package during sampling
-   (``zero_contact``) and with only its ACC previous-package input zeroed (``zero_acc``), on the
-   first ``EvalConfig.ablation_starts`` starts per task (paper: ten), through
-   :func:`hapticwam.eval.protocol.evaluate` (shared starts, alternated launch order, the shared
-   executor; trials land in ``out_dir/trials.csv`` as model ``"student"`` with a ``condition``).
-2. **Offline terminal-endpoint-error probe** on the validation episodes of ``data_dir``
-   (:func:`endpoint_probe`): for each episode the demonstrator's first close is the first
-   action row whose aperture command lies more than ``close_step_mm`` (3 mm) below the previous
-   row's (the scripted expert's pre-grasp opening adjustments move well under 1 mm per row, its
-   close 4 mm or more); anchors every ``probe_spacing_s`` (0.1 s) in the ``probe_window_s``
-   (1.5 s) before it, ``t_close - 1.5, ..., t_close - 0.1`` (anchors before the episode start
-   are dropped; an episode without a close is skipped and listed).  At each anchor the policy
-   observation is built from the episode (:func:`hapticwam.data.windows.make_window`: current RGB
-   frame, robot state, wrench history, the demonstrator's previous 16 executed rows as
-   ``prev_chunk``; the teacher keys too, which a student drops) and the policy is sampled as at
-   deployment (:meth:`HapticWAMPolicy.predict_action_chunk`: the candidates, screening,
-   continuity selection and closing veto).  Each anchor is an independent replan: the policy is
-   reset first (so, as at a deployment's first replan, ACC gets the self-generated package and
-   continuity compares with the candidates' median), with sampling noise seeded per (episode,
-   anchor) and shared by the three conditions.  Endpoint = current TCP position + the summed
-   ``dpos`` of the 16 rows; demonstrator endpoint = the recorded TCP position 1.6 s after the
-   anchor (the last sample if the recording ends earlier).  Reported: the mean distance (mm) over
-   all anchors for ``intact`` / ``zero_contact`` / ``zero_acc``, and the *no-move* reference
-   (distance from the current to the future demonstrator position).
-
-Files: ``out_dir/probe.json`` (``{condition: mm, "no_move": mm}``, what the report reads),
-``out_dir/probe_details.json`` (per episode and anchor: close time, anchors, errors), then
-:func:`hapticwam.eval.report.render_report` renders ``out_dir/report.md`` and the tables.
+One student checkpoint under three conditions: ``intact``, ``zero_contact`` (a zero contact
+package during sampling) and ``zero_acc`` (only ACC's previous-package input zeroed).  Closed
+loop, on the first ``EvalConfig.ablation_starts`` starts per task (paper: ten) through
+:func:`hapticwam.eval.protocol.evaluate`: does imagined contact change what the policy does?
+Offline (:func:`endpoint_probe`), on validation episodes: does it still aim where the
+demonstrator went just before closing?  Writes ``out_dir/trials.csv``, ``out_dir/probe.json``
+(``{condition: mm, "no_move": mm}``, what the report reads), ``out_dir/probe_details.json``
+(per episode and anchor) and the report (:func:`hapticwam.eval.report.render_report`).
 """
 from __future__ import annotations
 
@@ -47,7 +25,8 @@ import numpy as np
 from hapticwam.data import schema
 from hapticwam.data.tasks import get_task
 from hapticwam.configs import EvalConfig, ExperimentConfig, PolicyConfig
-from hapticwam.eval.protocol import CONDITIONS, evaluate, write_json_atomic
+from hapticwam.eval.protocol import evaluate
+from hapticwam.eval.trials import CONDITIONS, write_json_atomic
 
 PROBE_JSON = "probe.json"
 PROBE_DETAILS_JSON = "probe_details.json"
@@ -60,7 +39,8 @@ QUICK_DATASET = Path("runs") / "quickstart" / "dataset"
 
 def first_close_time(ep, close_step_mm: float = 3.0) -> float | None:
     """Time (s) of the first action row whose aperture command is more than ``close_step_mm``
-    below the previous row's; None if the demonstrator never closes."""
+    below the previous row's; None if the demonstrator never closes.  (The scripted expert's
+    pre-grasp opening adjustments move well under 1 mm per row, its close 4 mm or more.)"""
     t = ep.arrays["action/t"]
     ap = ep.arrays["action/value"][:, schema.ACTION_DIM - 1].astype(np.float64)
     steps = np.flatnonzero(np.diff(ap) < -close_step_mm / 1000.0)
@@ -93,8 +73,9 @@ def chunk_seconds(window_cfg) -> float:
 
 
 def probe_observation(ep, anchor: float, window_cfg) -> dict:
-    """The policy observation of episode ``ep`` at ``anchor`` (what the env would give, plus
-    the demonstrator's previous chunk)."""
+    """The policy observation of episode ``ep`` at ``anchor`` (what the env would give: current RGB
+    frame, robot state, wrench history, the teacher keys, which a student drops; plus the
+    demonstrator's previous 16 executed rows as ``prev_chunk``)."""
     from hapticwam.data.windows import make_window
     w = make_window(ep, float(anchor), window_cfg)
     obs = {"rgb": w["rgb"][0], "robot_state": w["robot_state"], "wrench_hist": w["wrench_hist"],
@@ -123,7 +104,7 @@ def default_data_dir(profile: str = "quick") -> Path:
 
 
 def _policies(student, conditions, policy: PolicyConfig):
-    from hapticwam.eval.protocol import load_eval_policies
+    from hapticwam.eval.trials import load_eval_policies
     if not isinstance(student, (str, Path)):
         from hapticwam.policy.replan import HapticWAMPolicy
         if not isinstance(student, HapticWAMPolicy):
@@ -140,7 +121,16 @@ def _policies(student, conditions, policy: PolicyConfig):
 def endpoint_probe(student, data_dir, profile: str = "quick", conditions: Sequence[str] = CONDITIONS,
                    cfg: EvalConfig | None = None, episodes: Sequence[str] | None = None,
                    progress: bool = True, config: ExperimentConfig | None = None) -> dict:
-    """The offline terminal-endpoint-error probe (module docstring) on ``data_dir``'s validation split.
+    """The offline terminal-endpoint-error probe on ``data_dir``'s validation split.
+
+    Per episode, anchors every ``probe_spacing_s`` (0.1 s) in the ``probe_window_s`` (1.5 s)
+    before the demonstrator's first close (:func:`first_close_time`; an episode without one is
+    skipped and listed).  At each anchor the observation is built from the episode
+    (:func:`probe_observation`) and each condition's policy is sampled as at deployment
+    (:meth:`HapticWAMPolicy.predict_action_chunk`: candidates, screening, continuity selection,
+    closing veto).  Error = distance of the chunk's endpoint from the demonstrator's; reported:
+    its mean (mm) over all anchors per condition, and the *no-move* reference (the distance from
+    the current to the future demonstrator position).
 
     ``student``: a checkpoint directory (or a ready :class:`HapticWAMPolicy`, whose config is kept
     apart from the condition switches); ``episodes``: explicit episode files instead of the
@@ -185,8 +175,13 @@ def endpoint_probe(student, data_dir, profile: str = "quick", conditions: Sequen
             obs = probe_observation(ep, a, window_cfg)
             for c in conditions:
                 pol = policies[c]
+                # each anchor an independent replan, as a deployment's first (ACC gets the
+                # self-generated package, continuity compares with the candidates' median), its
+                # sampling noise seeded per (episode, anchor) and shared by the conditions
                 pol.reset(seed=anchor_seed(pol.cfg.seed, j, k))
                 chunk = pol.predict_action_chunk(obs)
+                # endpoint = current TCP + the summed dpos of the 16 rows; the demonstrator's: its
+                # recorded TCP 1.6 s after the anchor (the last sample if the recording ends earlier)
                 end = np.asarray(obs["robot_state"], np.float64)[:3] + chunk[:, :3].astype(np.float64).sum(0)
                 ep_err[c].append(1000.0 * float(np.linalg.norm(end - fut[k])))
         for c in conditions:

@@ -271,7 +271,8 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     list for every task or ``{task: seeds}``; ``eval_dir`` (default ``out_dir/eval``): where the
     trials go -- the main job passes its evaluation directory, so rungs 3-5 are not run twice;
     ``workers``: evaluation processes (:func:`hapticwam.eval.protocol.evaluate`); ``config``: the
-    experiment (default: the profile ``profile``; ``episode_seconds`` replaces its ``eval`` cap).
+    experiment (default: the profile ``profile``; ``episode_seconds`` replaces its ``eval`` cap; its
+    ``bc`` section trains the BC rungs unless ``bc_train`` is given).
     """
     from hapticwam.configs import get_profile
     from hapticwam.eval.protocol import evaluate
@@ -279,7 +280,7 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     if episode_seconds is not None:
         exp = exp.replace("eval", episode_seconds=episode_seconds)
     out_dir = Path(out_dir)
-    ckpts = (prepare_rungs(data_dir, out_dir, bc_train, progress, rungs, locator_dir, locator_train)
+    ckpts = (prepare_rungs(data_dir, out_dir, bc_train or exp.bc, progress, rungs, locator_dir, locator_train)
              if data_dir is not None else {})
     ckpts.update(models or {})
     if not ckpts:
@@ -318,7 +319,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--seeds", default="101-120", help="shared starts per task (default 101-120)")
     add_config_args(p)
     p.add_argument("--episode-seconds", type=float, default=14.0, help="episode cap (default 14 s)")
-    p.add_argument("--bc-steps", type=count(1), default=None, help="updates per BC rung (default 4000)")
+    p.add_argument("--bc-steps", type=count(1), default=None,
+                   help="updates per BC rung (default: the profile's bc.steps, quick 4000)")
     p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS), choices=list(DEFAULT_RUNGS + SPLIT_RUNGS),
                    help=f"the ladder's own rungs to train and evaluate (default {' '.join(DEFAULT_RUNGS)}; "
                         f"{' and '.join(SPLIT_RUNGS)} split rung 1 -> 2 into the object pose and the hidden forces)")
@@ -341,8 +343,7 @@ def run(args) -> int:
     check_models(models)
     tasks = task_list(args.tasks, "--tasks")
     seeds = seed_range(args.seeds)
-    from hapticwam.train.bc import BCTrainConfig
-    bc = BCTrainConfig() if args.bc_steps is None else BCTrainConfig(steps=args.bc_steps)
+    bc = config.bc if args.bc_steps is None else dataclasses.replace(config.bc, steps=args.bc_steps)
     res = run_ladder(args.data, args.out, models, tasks, seeds, episode_seconds=args.episode_seconds, bc_train=bc,
                      rungs=args.rungs, progress=not args.quiet, locator_dir=args.locator, workers=args.workers,
                      config=config)

@@ -3,70 +3,18 @@
     res = evaluate({"teacher": "runs/teacher", "student": "runs/student", "dp": "runs/dp"}, "runs/eval")
     hapticwam evaluate --model teacher=runs/teacher --model student=runs/student --out runs/eval
 
-Every model runs on the same starts per task (default seeds 101-120 for waffles and carton,
-101-110 for eggs; a profile scales them: its ``eval`` section, :data:`hapticwam.configs.PROFILES`).  A start's launch order over
-the evaluated *arms* (``(model, condition)`` pairs, in the order given) is reversed on every
-second start (start index 1, 3, ...; seeds 102, 104, ... by default), so no arm always runs
-first; each trial records its position (``order``, 0 = launched first at that start).
-
-Every trial goes through the shared executor, :func:`hapticwam.sim.collect.record_episode`
-with ``source="eval"`` and the arm's ``policy_fn``: the same rig, safety guard (tactile force
-cutoff), gripper timing and episode cap for every model; what differs per model is its own
-policy config.  The loader dispatches on the checkpoint kind: ``"teacher"`` / ``"student"`` ->
-:class:`hapticwam.policy.replan.HapticWAMPolicy` with a :class:`PolicyConfig` whose
-``zero_contact`` / ``zero_acc`` switches carry the condition; every other
-kind (``dp``, the ladder's ``bc_state`` / ``bc_image`` / ``replay``) ->
-:func:`hapticwam.policy.base.load_any_policy` (no contact package: only the ``"intact"``
-condition applies; other conditions are skipped for it).
-
-Diagnostics (:mod:`hapticwam.eval.diagnostics`) in every trial: the phase reached, the TCP's
-distance from the scripted expert's path from the same start (its trace cached in
-``out_dir/expert/``), and the policy's input monitor (inputs beyond 5 sigma of training).
-
-Shared starts are never replaced: a start whose simulation diverges (MuJoCo's instability
-warning; collection would swap such a start) stays a trial of that arm, scored as the rig left
-it and flagged ``sim_unstable`` (the summary's ``episode_error`` says which physical bound its
-recording breaks, if any; the file is kept so it can still be inspected).
-
-Sampling noise is seeded per start (``policy.reset(seed)`` with the start seed), so the arms of
-one start share their noise draws where their samplers agree in shape.
-
-Parallel (``workers=N``, ``--workers N``): the starts are shared out over N spawned processes,
-each start's arms run in their launch order on one of them (its rig, policies and expert cache
-kept per process).  Every trial runs its model on one torch thread (:data:`TRIAL_THREADS`), in
-process or not: torch's CPU kernels may round differently at another thread count (Diffusion
-Policy's do).  A trial then depends only on its start: every file but the wall times
-(``wall_s``, replan milliseconds) is identical whatever N is (tested); for speed, use N = cores.
-
-Images: the scene camera and the gel images are drawn only for the observations a policy reads
-them from (its ``image_keys``: a replan), not at the dataset's 15 Hz / 8 Hz, so a trial costs
-the physics and the controller plus one render per replan; what the policy reads is exactly the
-full-rate image of that instant (tested).  The trial files then have no scene video and blank gel
-images; ``video=True`` (``--video``) records both at their full rates.
-
-Per trial, in ``out_dir/trials/`` (``<stem> = <model>__<condition>__<task>__<seed>``):
-
-    <stem>.npz            the recorded episode (hapticwam.data.episode.save_episode; the viewer
-                          replays it), meta extended with "policy" and "eval"
-    <stem>.records.json   {"trial", "policy", "outcome", "n_replans", "records": [ReplanRecord.to_dict()]}
-                          (Diffusion Policy: no replan records, only its replan latencies)
-    <stem>.json           the trial summary (the trials.csv row plus provenance); written last, so
-                          a trial counts as finished only when all three files exist
-
-and ``out_dir/trials.csv`` (:data:`TRIAL_COLUMNS`), rewritten atomically from every trial summary
-in ``out_dir/trials`` after each trial, and ``out_dir/evaluation.json`` (the plan, incl. the
-launch order of every start).  Resumable: a finished trial is never re-run (its summary is read
-back), so an interrupted evaluation continues where it stopped.  A finished trial recorded with
-another checkpoint or episode cap under the same name is an error, not silently mixed in.
+Every model runs on the same starts per task (the task registry's, paper: seeds 101-120 for
+waffles and carton, 101-110 for eggs), so models are compared start by start; the launch order
+alternates so no model always runs first.  This module plans the starts, runs them in one or N
+processes and resumes an interrupted evaluation; one trial (the arm, the shared executor, the
+trial files) is :mod:`hapticwam.eval.trials`.  Writes ``out_dir/trials.csv``
+(:data:`TRIAL_COLUMNS`) and ``out_dir/evaluation.json`` (the plan, incl. every start's launch order).
 """
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
-import io
 import json
-import math
 import os
 import re
 import sys
@@ -80,17 +28,13 @@ import numpy as np
 from hapticwam.configs import EvalConfig, ExperimentConfig, PolicyConfig
 from hapticwam.data import schema
 from hapticwam.data.tasks import ORIGINAL_TASKS, eval_seeds, get_task
-from hapticwam.fileio import write_json, write_text
+# TRIAL_COLUMNS: re-exported (the trials.csv columns; callers import them from here)
+from hapticwam.eval.trials import (CONDITIONS, HAPTICWAM_KINDS, TRIAL_COLUMNS, TRIALS_DIR,  # noqa: F401
+                                   checkpoint_kind, load_eval_policies, read_summaries, run_trial, trial_finished,
+                                   trial_stem, write_json_atomic, write_trials_csv)
 
-CONDITIONS = ("intact", "zero_contact", "zero_acc")
-HAPTICWAM_KINDS = ("teacher", "student")
-TRIALS_DIR = "trials"
-TRIALS_CSV = "trials.csv"
 PLAN_JSON = "evaluation.json"
 EXPERT_DIR = "expert"          # the scripted expert's trace per start (diagnostics: distance from its path)
-TRIAL_COLUMNS = ("model", "condition", "task", "seed", "order", "outcome_level", "success", "pinch_peak_n",
-                 "grasp_label", "cracked", "touched", "replan_ms_median", "replans", "duration", "kind", "wall_s",
-                 "sim_unstable", "phase", "input_flags", "expert_dist_mm", "grasp_err_mm", "protective_stop")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 PAPER_SEEDS = eval_seeds("paper")   # the paper's starts per task, from the task registry (TaskSpec.eval_seeds)
@@ -107,12 +51,10 @@ EVAL_SET_POLICY_FIELDS = ("zero_contact", "zero_acc", "seed", "compile")
 
 # --- small helpers ----------------------------------------------------------------------------
 
-def trial_stem(model: str, condition: str, task: str, seed: int) -> str:
-    return f"{model}__{condition}__{task}__{int(seed)}"
-
-
 def launch_order(arms: Sequence, start_index: int) -> list:
-    """The arms in launch order at start ``start_index``: as given on even, reversed on odd starts."""
+    """The arms in launch order at start ``start_index``: as given on even, reversed on odd starts
+    (seeds 102, 104, ... by default), so no arm always runs first; each trial records its position
+    (``order``, 0 = launched first at that start)."""
     arms = list(arms)
     return arms[::-1] if start_index % 2 else arms
 
@@ -122,215 +64,9 @@ def _check_model_name(name: str) -> None:
         raise ValueError(f"model name {name!r} must match {_NAME.pattern} without '__' (it names the trial files)")
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    write_json(path, _jsonable(obj), indent=1, allow_nan=False)
-
-
-def checkpoint_kind(ckpt_dir) -> str:
-    """The ``kind`` of a checkpoint directory (reads only its config.json)."""
-    from hapticwam.checkpoint import read_checkpoint_config
-    return read_checkpoint_config(ckpt_dir)["kind"]
-
-
-def _median(xs) -> float:
-    xs = [float(x) for x in xs if x is not None and math.isfinite(float(x))]
-    return float(np.median(xs)) if xs else float("nan")
-
-
-# --- policies ---------------------------------------------------------------------------------
-
-class EvalPolicy:
-    """One evaluated arm: a policy of :mod:`hapticwam.policy.base`'s interface plus its name and
-    condition; the harness never branches on the policy's kind."""
-
-    def __init__(self, name: str, condition: str, ckpt: str, kind: str, policy, describe: dict):
-        self.name, self.condition, self.ckpt, self.kind = name, condition, ckpt, kind
-        self.policy, self.describe = policy, describe
-
-    def reset(self, seed: int) -> None:
-        """Reset for start ``seed``; a HapticWAM policy seeds its sampling noise from its config
-        seed and the start (``PolicyConfig.seed * 1_000_003 + seed``), every other one gets the start."""
-        cfg_seed = getattr(getattr(self.policy, "cfg", None), "seed", None)
-        self.policy.reset(seed=int(seed) if cfg_seed is None else cfg_seed * 1_000_003 + int(seed))
-
-    def act(self, obs) -> np.ndarray:
-        return np.asarray(self.policy.select_action(obs), np.float32)
-
-    def image_keys(self) -> tuple[str, ...]:
-        fn = getattr(self.policy, "image_keys", None)      # a policy without it reads both, always
-        return ("rgb", "gel") if fn is None else tuple(fn())
-
-    def records(self) -> list[dict]:
-        return self.policy.record_dicts()
-
-    def replan_ms(self) -> list[float]:
-        return [float(x) for x in self.policy.replan_ms]
-
-    @property
-    def needs_privileged(self) -> bool:
-        return bool(getattr(self.policy, "needs_privileged", False))
-
-    def monitor_summary(self) -> dict:
-        return self.policy.monitor.summary()
-
-
-def load_eval_policies(name: str, ckpt_dir, conditions: Sequence[str], policy: PolicyConfig,
-                       device: str = "cpu") -> dict[str, EvalPolicy]:
-    """``{condition: EvalPolicy}`` for one checkpoint, whatever its kind
-    (:func:`hapticwam.policy.base.load_any_policy`).
-
-    The HapticWAM model is loaded once and shared by the conditions (each runs ``policy``, the
-    experiment's policy section, with the condition's ``zero_contact`` / ``zero_acc``); every
-    other kind has no contact package and gets only ``"intact"``.
-    """
-    kind = checkpoint_kind(ckpt_dir)
-    ckpt = str(ckpt_dir)
-    if kind not in HAPTICWAM_KINDS:
-        from hapticwam.policy.base import LOADERS, load_any_policy
-        if kind not in LOADERS:
-            from hapticwam.checkpoint import CheckpointError
-            raise CheckpointError(f"{ckpt_dir}: a {kind!r} checkpoint cannot be evaluated; expected one of "
-                                  f"{tuple(LOADERS)}")
-        if "intact" not in conditions:
-            return {}
-        pol = load_any_policy(ckpt_dir)
-        return {"intact": EvalPolicy(name, "intact", ckpt, kind, pol, pol.describe())}
-    from hapticwam.models.wam import load_wam
-    from hapticwam.policy.replan import HapticWAMPolicy
-    model = load_wam(ckpt_dir, expected_kind=kind).to(device)
-    out = {}
-    for c in conditions:
-        pcfg = policy.replace(zero_contact=c == "zero_contact", zero_acc=c == "zero_acc")
-        pol = HapticWAMPolicy(model, pcfg, ckpt=ckpt)
-        out[c] = EvalPolicy(name, c, ckpt, kind, pol, pol.describe())
-    return out
-
-
-# --- trials -----------------------------------------------------------------------------------
-
-def _row(summary: dict) -> dict:
-    return {k: summary.get(k) for k in TRIAL_COLUMNS}
-
-
-def read_summaries(out_dir) -> list[dict]:
-    """Every finished trial summary in ``out_dir/trials`` (sorted by model, condition, task, seed)."""
-    d = Path(out_dir) / TRIALS_DIR
-    rows = []
-    for p in sorted(d.glob("*.json")) if d.is_dir() else []:
-        if p.name.endswith(".records.json") or p.name.startswith("."):
-            continue
-        stem = p.name[:-len(".json")]
-        if not ((d / f"{stem}.npz").is_file() and (d / f"{stem}.records.json").is_file()):
-            continue
-        rows.append(json.loads(p.read_text()))
-    task_rank = {t: i for i, t in enumerate(schema.TASKS)}
-    cond_rank = {c: i for i, c in enumerate(CONDITIONS)}
-    rows.sort(key=lambda r: (r["model"], cond_rank.get(r["condition"], 99), r["condition"],
-                             task_rank.get(r["task"], 99), int(r["seed"])))
-    return rows
-
-
-def _csv_value(v):
-    if v is None:
-        return ""
-    if isinstance(v, float):
-        return "" if not math.isfinite(v) else repr(round(v, 6))
-    return v
-
-
-def write_trials_csv(out_dir) -> Path:
-    """Rewrite ``out_dir/trials.csv`` atomically from the trial summaries; returns its path."""
-    rows = read_summaries(out_dir)
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(TRIAL_COLUMNS), lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: _csv_value(v) for k, v in _row(r).items()})
-    path = Path(out_dir) / TRIALS_CSV
-    write_text(path, buf.getvalue())
-    return path
-
-
-def trial_finished(out_dir, stem: str) -> bool:
-    d = Path(out_dir) / TRIALS_DIR
-    return all((d / f"{stem}{ext}").is_file() for ext in (".npz", ".records.json", ".json"))
-
-
-def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir, experts=None,
-              video: bool = False) -> dict:
-    """Run one start with one arm on ``env`` (a ``record=True`` rig of ``task``); write its files.
-
-    ``video``: record the scene camera at 15 Hz and the gel images at 8 Hz; without it images are
-    drawn only for the observations the policy reads them from (the same images) and the
-    episode file has no scene video."""
-    from hapticwam.data.episode import EpisodeError, save_episode, validate_episode
-    from hapticwam.sim.collect import record_episode
-    stem = trial_stem(arm.name, arm.condition, task, seed)
-    d = Path(out_dir) / TRIALS_DIR
-    t0 = time.perf_counter()
-    arm.reset(seed)
-    env.privileged_obs = arm.needs_privileged
-    try:
-        arrays, meta = record_episode(env, seed, kind="nominal", source="eval", policy_fn=arm.act,
-                                      image_fn=None if video else arm.image_keys)
-    finally:
-        env.privileged_obs = False
-    wall = time.perf_counter() - t0
-    from hapticwam.eval.diagnostics import expert_path_distance, grasp_attempt, phase_reached
-    diag = {"phase": phase_reached(arrays, meta["outcome"]), "inputs": arm.monitor_summary(),
-            "grasp": grasp_attempt(arrays)}
-    if experts is not None:
-        diag["expert_path"] = expert_path_distance(arrays, experts.get(task, seed))
-    meta["policy"] = arm.describe
-    meta["eval"] = {"model": arm.name, "condition": arm.condition, "order": int(order), "trial": stem}
-    # shared starts are never replaced: a start whose simulation diverged stays a trial of the
-    # arm (flagged sim_unstable); its episode file is kept even if it breaks the physical bounds
-    try:
-        validate_episode(arrays, meta, source=str(d / f"{stem}.npz"))
-        episode_error = None
-    except EpisodeError as e:
-        episode_error = str(e)
-    save_episode(d / f"{stem}.npz", arrays, meta)
-    records = arm.records()
-    ms = arm.replan_ms()
-    n_replans = len(ms)
-    write_json_atomic(d / f"{stem}.records.json",
-                      {"trial": stem, "policy": arm.describe, "outcome": meta["outcome"], "n_replans": n_replans,
-                       "replan_ms": ms, "diagnostics": diag, "records": records})
-    o = meta["outcome"]
-    summary = {"model": arm.name, "condition": arm.condition, "task": task, "seed": int(seed), "order": int(order),
-               "outcome_level": int(o["level"]), "success": bool(o["success"]),
-               "pinch_peak_n": float(o["pinch_peak_n"]), "grasp_label": o["grasp_label"],
-               "cracked": bool(o["cracked"]), "touched": bool(o.get("touched", False)),
-               "replan_ms_median": _median(ms), "replans": n_replans, "duration": float(meta["duration"]),
-               "kind": arm.kind, "wall_s": round(wall, 3), "sim_unstable": bool(meta.get("sim_unstable", False)),
-               "phase": diag["phase"]["phase"], "input_flags": diag["inputs"]["n_flags"],
-               "expert_dist_mm": diag.get("expert_path", {}).get("mean_mm"),
-               "grasp_err_mm": (diag["grasp"] or {}).get("err_xy_mm"), "grasp": diag["grasp"],
-               "protective_stop": bool(o.get("protective_stop", False)),
-               "episode_error": episode_error, "ckpt": arm.ckpt,
-               "episode_seconds": float(env.cfg.episode_seconds), "outcome": o, "policy": arm.describe}
-    write_json_atomic(d / f"{stem}.json", summary)
-    return summary
-
-
 def _resolve_seeds(tasks, seeds, cfg: EvalConfig) -> dict[str, list[int]]:
+    """``{task: start seeds}``: ``seeds[task]`` if given, else the ``eval`` section's, else the
+    task registry's paper starts."""
     if seeds is not None and not isinstance(seeds, Mapping):
         raise ValueError(f"evaluate: seeds must map each task to its start seeds ({{'carton': [101, 102]}}), "
                          f"got {type(seeds).__name__} {seeds!r:.60}")
@@ -361,10 +97,12 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
     profile's starts per task;
     ``conditions``: ablation conditions of :data:`CONDITIONS` applied to every HapticWAM model;
     ``workers``: processes running starts side by side (each start's arms, in their launch order,
-    on one worker; the trial files do not depend on it: every trial resets its rig and its policy
-    from the start's seed); ``video``: record the scene camera and gel images at their full rates
-    in every trial file (default: images drawn only for the observations a policy reads, the same
-    images, and no scene video in the trial files).
+    on one worker; the trial files but their wall times do not depend on it: every trial resets its
+    rig and its policy from the start's seed; for speed, use N = cores); ``video``: record the scene
+    camera and gel images at their full rates in every trial file (default: images drawn only for
+    the observations a policy reads, the same images, and no scene video in the trial files).
+    Resumable: a finished trial is never re-run (its summary is read back); one recorded with
+    another checkpoint, cap or replanning settings under the same name is an error.
     Returns ``{"out_dir", "trials_csv", "rows", "ran", "skipped", "orders", "seconds_per_trial",
     "workers", "wall_s"}`` (``orders[task][seed]`` the launch order, as ``"model/condition"`` strings).
     """
@@ -429,7 +167,7 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
     wall, t0 = [], time.perf_counter()
 
     def _done(summaries: list[dict]) -> None:
-        write_trials_csv(out_dir)
+        write_trials_csv(out_dir)          # rewritten from every summary after each start: readable mid-run
         rows.extend(summaries)
         wall.extend(s["wall_s"] for s in summaries)
         bar.update(len(summaries))
@@ -494,7 +232,7 @@ class _EvalJob:
     video: bool = False
 
 
-# torch threads of every trial, whatever the worker count: torch's CPU kernels may round
+# torch threads of every trial, in process or in a worker: torch's CPU kernels may round
 # differently at another thread count (Diffusion Policy's convolutions do, by ~1e-7 m in the TCP path)
 TRIAL_THREADS = 1
 _WORKER: dict = {}     # per process: {"policies": {(out_dir, name): arms}, "envs": {task: env}, "experts": ...}

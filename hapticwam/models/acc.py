@@ -1,29 +1,6 @@
-"""Anticipatory Contact Coupling (paper Eqs. acc-e .. acc-loss).
-
-A fusion MLP φ maps ``[E_w(w) pooled, z̄_vis, MLP(a_prev), MLP(c̄_{t+1|t-1})]`` to ``u_t``;
-
-* ``g_ant = sigmoid(W_g u)``, ``p_evt = softmax(W_e u)``, ``α = sigmoid(W_α u)``;
-* teacher (``tactile=True``): ``g_react = sigmoid(MLP(mean |ΔX|))`` over the 2 x 8 per-finger,
-  per-channel mean absolute tactile-field changes (:func:`mean_abs_field_change`), and
-  ``g = α g_ant + (1 - α) g_react``; student (``tactile=False``): ``α ≡ 1``, ``g = g_ant``;
-* ``b(p) = Σ_e p_e softplus(ζ_e)`` (ζ learned, zero-initialised);
-* ``key_bias[b, n] = b(p_b) g_b`` on the tokens of the layout's haptic frames
-  (``Layout.haptic``: teacher gel, mech, contact; student proprio, contact), 0 elsewhere;
-* ``key_bias_scale = μ`` (one per backbone block, zero-initialised).
-
-The backbone adds ``key_bias_scale[ℓ] * key_bias[:, None, None, :]`` to the pre-softmax
-self-attention scores of block ℓ (Eq. acc-bias).
-
-``z̄_vis`` pools the backbone's input tokens ``(B, N, vis_dim)`` over the rgb0 frame (student)
-or rgb0 + gel + mech frames (teacher).  The previous-package summary ``c̄`` is
-``ContactCodec.summarize`` of one packed step of the package imagined at the previous replan
-(:func:`package_summary`, default step 0, the nearest future step): event band means, channel
-means of the ΔD/ΔF^z/mask channels, CoP bump peaks, slip and the three wrenches, all in
-packed units (``SUMMARY_DIM`` = 35).  Zeros are the "no package" input.
-
-Two-pass training: pass 1 runs without gradients with ``c̄ = noisy_package_summary(target)``
-(a noised ground-truth package ends the recursion); pass 2 uses
-``package_summary(pass-1 sample)``.  At deployment ``c̄`` is the previous replan's package.
+"""Anticipatory Contact Coupling, paper Eqs. (14, acc-e)-(20, acc-loss): from leading signals and the
+package imagined at the previous replan, a gate and an event distribution that bias the backbone's
+self-attention to haptic keys.  The formulas are :class:`ACC`'s; :func:`acc_loss` is Eq. (20).
 """
 from __future__ import annotations
 
@@ -50,6 +27,11 @@ class ACCOutput(NamedTuple):
     event_logits: torch.Tensor      # (B, 5)
     key_bias: torch.Tensor          # (B, N) b(p) g on haptic tokens, 0 elsewhere
     key_bias_scale: torch.Tensor    # (depth,) μ_ℓ
+
+    def rows(self, rows: torch.Tensor) -> "ACCOutput":
+        """The per-sample fields indexed by ``rows`` (bool mask or indices); μ is shared."""
+        return self._replace(**{k: getattr(self, k)[rows] for k in self._fields
+                                if k != "key_bias_scale" and getattr(self, k) is not None})
 
 
 def mean_abs_field_change(fields: torch.Tensor, fields_prev: torch.Tensor,
@@ -90,6 +72,31 @@ class ACC(nn.Module):
     ``tokens_per_frame`` T and ``depth`` (backbone blocks) size the key bias and μ;
     ``vis_dim`` is the width of the tokens pooled for ``z̄_vis``; ``wrench_dim`` the width of
     the pooled wrench encoding.
+
+    A fusion MLP φ maps ``[E_w(w) pooled, z̄_vis, MLP(a_prev), MLP(c̄_{t+1|t-1})]`` to ``u_t``;
+
+    * ``g_ant = sigmoid(W_g u)``, ``p_evt = softmax(W_e u)``, ``α = sigmoid(W_α u)``;
+    * teacher (``tactile=True``): ``g_react = sigmoid(MLP(mean |ΔX|))`` over the 2 x 8 per-finger,
+      per-channel mean absolute tactile-field changes (:func:`mean_abs_field_change`), and
+      ``g = α g_ant + (1 - α) g_react``; student (``tactile=False``): ``α ≡ 1``, ``g = g_ant``;
+    * ``b(p) = Σ_e p_e softplus(ζ_e)`` (ζ learned, zero-initialised);
+    * ``key_bias[b, n] = b(p_b) g_b`` on the tokens of the layout's haptic frames
+      (``Layout.haptic``: teacher gel, mech, contact; student proprio, contact), 0 elsewhere;
+    * ``key_bias_scale = μ`` (one per backbone block, zero-initialised).
+
+    The backbone adds ``key_bias_scale[ℓ] * key_bias[:, None, None, :]`` to the pre-softmax
+    self-attention scores of block ℓ (Eq. (18, acc-bias)).
+
+    ``z̄_vis`` pools the backbone's input tokens ``(B, N, vis_dim)`` over the rgb0 frame (student)
+    or rgb0 + gel + mech frames (teacher).  The previous-package summary ``c̄`` is
+    ``ContactCodec.summarize`` of one packed step of the package imagined at the previous replan
+    (:func:`package_summary`, default step 0, the nearest future step): event band means, channel
+    means of the ΔD/ΔF^z/mask channels, CoP bump peaks, slip and the three wrenches, all in
+    packed units (``SUMMARY_DIM`` = 35).  Zeros are the "no package" input.
+
+    Two-pass training: pass 1 runs without gradients with ``c̄ = noisy_package_summary(target)``
+    (a noised ground-truth package ends the recursion); pass 2 uses
+    ``package_summary(pass-1 sample)``.  At deployment ``c̄`` is the previous replan's package.
     """
 
     def __init__(self, tokens_per_frame: int, depth: int, vis_dim: int, wrench_dim: int = 64,

@@ -12,13 +12,8 @@ the hidden physics' holding and crushing forces (privileged).  Rung 2 (``privile
 object pose by a small CNN over the 64 x 64 scene image: the same head, so a drop from rung 1
 to rung 2 is what perception costs.
 
-Action representation (UMI-like, not relative to the last action): the chunk's TCP positions
-and summed rotation vectors *relative to the current commanded target* (the cumulative sums of
-the env's delta rows) and the aperture relative to the current commanded aperture (closing on
-force is then "a little more" or "stop", not an absolute width to regress to a tenth of a
-millimetre).  :func:`chunk_to_target` / :func:`target_to_chunk` convert exactly.  Every input and output dimension is standardised with
-a *floored* standard deviation (:class:`BCNorm`): a dimension that is constant in the
-demonstrations stays near zero instead of turning a 1e-4 deviation into 100 sigma.
+Actions are targets relative to the current command (:func:`chunk_to_target`), every input
+and output standardised with a floored standard deviation (:class:`BCNorm`).
 """
 from __future__ import annotations
 
@@ -96,6 +91,14 @@ def obs_features(b: Mapping, privileged: bool, hidden_forces: bool | None = None
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
+# Action representation (UMI-like, not relative to the last action): the chunk's TCP positions and
+# summed rotation vectors *relative to the current commanded target* (the cumulative sums of the
+# env's delta rows) and the aperture relative to the current commanded aperture (closing on force is
+# then "a little more" or "stop", not an absolute width to regress to a tenth of a millimetre).
+# :func:`chunk_to_target` / :func:`target_to_chunk` convert exactly.  Every input and output
+# dimension is standardised with a *floored* standard deviation (:class:`BCNorm`): a dimension that
+# is constant in the demonstrations stays near zero instead of turning a 1e-4 deviation into 100
+# sigma.
 def target_to_chunk(target: np.ndarray, aperture_cmd: np.ndarray | float = 0.0) -> np.ndarray:
     """(B, 16, 7) targets -> env delta rows (first differences of columns 0..5; the aperture
     plus the current commanded aperture ``aperture_cmd`` (B,))."""

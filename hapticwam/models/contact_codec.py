@@ -1,50 +1,9 @@
 """Deterministic codec between contact packages / action chunks and latent frames.
 
-The contact package (paper Eq. cpk) of each future step j = 1..3 is packed into one latent
+The contact package, paper Eq. (8, cpk), of each future step j = 1..3 is packed into one latent
 frame ``(16, 8, 8)``; a package of three steps becomes ``(B, 3, 16, 8, 8)``.  Values are
 divided by the physical scales of :class:`CodecScales` so that packed values are roughly in
-``[-1, 1]``.
-
-Contact-frame channel map (rows ``r`` = pad y, 27 mm; columns ``c`` = pad x, 36 mm)
--------------------------------------------------------------------------------------
-=========  =====================================================================  =========
-channel    content                                                                group
-=========  =====================================================================  =========
-0, 1       finger 0 ΔD (deform_x, deform_y), area-resized 36x48 -> 8x8, / deform   displacement
-2, 3       finger 1 ΔD (deform_x, deform_y)                                        displacement
-4, 5       finger 0, 1 ΔF^z, area-resized, / force_z                               normal_force
-6, 7       finger 0, 1 contact mask, area-resized (fraction of taxels in [0, 1])   mask
-8, 9       finger 0, 1 CoP: Gaussian bump exp(-d^2 / 2 s^2), s = cop_sigma_cells,  cop
-           centred at the CoP's grid coordinate; all zero when the CoP is NaN
-10, 11     finger 0, 1 slip score, tiled (constant over the 8x8 grid)              slip
-12         event: one-hot bands over the row-major cells; class e (none, onset,    (band)
-           hold, slip, release) owns cells 12e .. 12e+11 (1 on the true class's
-           band, 0 elsewhere); cells 60..63 are always 0
-13, 14     finger 0, 1 resultant wrench [fx fy fz tx ty tz]: component i fills    tip_wrench
-           the 2x4 block rows 2(i//2)..+1, cols 4(i%2)..+3; rows 6, 7 are 0;
-           forces / tip_force, torques / tip_torque
-15         arm-side wrench, same blocks, / arm_force and / arm_torque             arm_wrench
-=========  =====================================================================  =========
-
-The seven loss groups of paper Eq. contact-loss plus the event band partition the frame
-exactly (``group_masks()`` and ``event_band_mask()``); unused cells belong to their
-channel's group with target 0, so every packed value is supervised.
-
-CoP grid coordinates: column ``u = (x / 0.036 + 0.5) * 8 - 0.5`` and row
-``v = (y / 0.027 + 0.5) * 8 - 0.5`` (cell centres at integers, pad centre at 3.5); CoPs are
-clamped to the pad before packing.  Unpacking fits a Gaussian of the known width to the
-3x3 neighbourhood of the peak (weighted least squares on log values, exact for a clean
-bump) and returns NaN when the peak is below ``cop_threshold``.
-
-Action frames: ``(B, 16, 7)`` -> ``(B, 4, 16, 8, 8)``, four time steps per frame.  Time step
-k of a frame fills quadrant k (0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right, 4x4
-cells) of channels d and 8 + d for action dimension d (0..6); channels 7 and 15 are 0.
-Actions are divided by power-of-two scales, so the action round trip is bit-exact.
-
-Unpack reads block values as ``v0 + mean(v - v0)``: the mean for noisy predictions and
-bit-exact for a constant block.  Grid fields come back at 8x8 (compare them with the
-area-downsampled truth, :meth:`ContactCodec.to_grid`); :meth:`ContactCodec.upsample`
-returns them at 36x48.  NaN in non-CoP inputs (missing tactile streams) is packed as 0.
+``[-1, 1]``.  The channel map and the action frames are :class:`ContactCodec`'s.
 """
 from __future__ import annotations
 
@@ -296,7 +255,49 @@ def split_groups(frames: torch.Tensor) -> list[torch.Tensor]:
 
 
 class ContactCodec:
-    """Packs contact packages and action chunks into latent frames and back (no parameters)."""
+    """Packs contact packages and action chunks into latent frames and back (no parameters).
+
+    Contact-frame channel map (rows ``r`` = pad y, 27 mm; columns ``c`` = pad x, 36 mm)
+    -------------------------------------------------------------------------------------
+    =========  =====================================================================  =========
+    channel    content                                                                group
+    =========  =====================================================================  =========
+    0, 1       finger 0 ΔD (deform_x, deform_y), area-resized 36x48 -> 8x8, / deform   displacement
+    2, 3       finger 1 ΔD (deform_x, deform_y)                                        displacement
+    4, 5       finger 0, 1 ΔF^z, area-resized, / force_z                               normal_force
+    6, 7       finger 0, 1 contact mask, area-resized (fraction of taxels in [0, 1])   mask
+    8, 9       finger 0, 1 CoP: Gaussian bump exp(-d^2 / 2 s^2), s = cop_sigma_cells,  cop
+               centred at the CoP's grid coordinate; all zero when the CoP is NaN
+    10, 11     finger 0, 1 slip score, tiled (constant over the 8x8 grid)              slip
+    12         event: one-hot bands over the row-major cells; class e (none, onset,    (band)
+               hold, slip, release) owns cells 12e .. 12e+11 (1 on the true class's
+               band, 0 elsewhere); cells 60..63 are always 0
+    13, 14     finger 0, 1 resultant wrench [fx fy fz tx ty tz]: component i fills    tip_wrench
+               the 2x4 block rows 2(i//2)..+1, cols 4(i%2)..+3; rows 6, 7 are 0;
+               forces / tip_force, torques / tip_torque
+    15         arm-side wrench, same blocks, / arm_force and / arm_torque             arm_wrench
+    =========  =====================================================================  =========
+
+    The seven loss groups of paper Eq. (12, contact-loss) plus the event band partition the frame
+    exactly (``group_masks()`` and ``event_band_mask()``); unused cells belong to their
+    channel's group with target 0, so every packed value is supervised.
+
+    CoP grid coordinates: column ``u = (x / 0.036 + 0.5) * 8 - 0.5`` and row
+    ``v = (y / 0.027 + 0.5) * 8 - 0.5`` (cell centres at integers, pad centre at 3.5); CoPs are
+    clamped to the pad before packing.  Unpacking fits a Gaussian of the known width to the
+    3x3 neighbourhood of the peak (weighted least squares on log values, exact for a clean
+    bump) and returns NaN when the peak is below ``cop_threshold``.
+
+    Action frames: ``(B, 16, 7)`` -> ``(B, 4, 16, 8, 8)``, four time steps per frame.  Time step
+    k of a frame fills quadrant k (0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right, 4x4
+    cells) of channels d and 8 + d for action dimension d (0..6); channels 7 and 15 are 0.
+    Actions are divided by power-of-two scales, so the action round trip is bit-exact.
+
+    Unpack reads block values as ``v0 + mean(v - v0)``: the mean for noisy predictions and
+    bit-exact for a constant block.  Grid fields come back at 8x8 (compare them with the
+    area-downsampled truth, :meth:`ContactCodec.to_grid`); :meth:`ContactCodec.upsample`
+    returns them at 36x48.  NaN in non-CoP inputs (missing tactile streams) is packed as 0.
+    """
 
     def __init__(self, scales: CodecScales | None = None):
         self.scales = scales or CodecScales()

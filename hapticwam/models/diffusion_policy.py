@@ -1,60 +1,12 @@
-"""Diffusion Policy baseline (Chi et al. 2023, paper: Baselines): a visuomotor DDPM over action chunks.
+"""Diffusion Policy baseline (Chi et al. 2023; paper, Baselines): a visuomotor DDPM over 16 x 7 action chunks.
 
     policy = DiffusionPolicy(dp_config("tiny"), normalizer=DPNormalizer.fit(actions, states, wrenches))
     loss, metrics = policy(batch)                      # training (Trainer contract)
     chunk = policy.predict_action_chunk(obs_batch)     # (B, 16, 7) physical units, DDIM sampling
     policy.reset(seed=0); a = policy.select_action(env_obs)   # (7,) per 10 Hz step, replans every 8
 
-Observation -> conditioning vector (B, cond_dim), one per replan:
-
-* images: the last ``obs_horizon`` (= 2) scene frames, oldest first, ``obs_rgb`` (B, To, 64, 64, 3)
-  uint8, each through a small ResNet (BasicBlocks with GroupNorm) and a spatial softmax (K
-  keypoints -> 2K coordinates -> Linear + ReLU) -> (B, To * F_img);
-* low-dimensional: robot state at the same To times ``obs_state`` (B, To, 16) and the current
-  arm-wrench history ``wrench_hist`` (B, 32, 6), min-max normalised, through an MLP -> (B, F_low);
-* task: a learned embedding of ``task_id`` (one policy for the three tasks; Chi et al. train one
-  per task, the teacher gets the task text) -> (B, E).
-
-The noise model is a ConditionalUnet1D over the normalised chunk (B, 16, 7): Conv1d residual
-blocks with GroupNorm + Mish, FiLM (per-channel scale and bias) from [timestep embedding,
-observation features] in every block, down dims e.g. (32, 64, 128) -> 16, 8, 4 steps.
-Training: DDPM epsilon prediction, 100 train steps, squaredcos_cap_v2 betas, MSE weighted by
-``action_weight``.  Inference: DDIM (eta = 0) with ``num_inference_steps`` (default 10) evenly
-spaced ("leading") steps, x0 clipped to [-1, 1], final alpha = 1.
-
-Observation history.  Training windows (:mod:`hapticwam.data.windows`) hold the current frame
-(``rgb[:, 0]``) and future frames only, so :mod:`hapticwam.train.dp` adds the earlier frame and
-robot state from the episode at ``anchor - k * obs_spacing_s`` (``obs_rgb`` / ``obs_state``).
-A plain window batch (no ``obs_*`` keys) is accepted too: frame 0 and ``robot_state`` are then
-repeated To times, as Chi et al. / LeRobot pad the first step of an episode.  At deployment
-:meth:`DiffusionPolicy.select_action` keeps its own history and uses the frames nearest to
-``now - k * history_spacing_s`` (default: the training spacing, 0.1 s; the paper's real-robot
-DP ran with frames 0.486 s apart because of its replan latency; set ``history_spacing_s`` to
-reproduce that mismatch).
-
-Followed from Chi et al. (real-stanford/diffusion_policy) and its LeRobot port:
-
-* ``diffusion_policy/model/diffusion/conditional_unet1d.py``: ConditionalResidualBlock1D (two
-  Conv1d-GroupNorm-Mish blocks, FiLM between them with ``cond_predict_scale=True``, 1x1 residual
-  conv), ConditionalUnet1D (sinusoidal step embedding -> Linear(4x) -> Mish -> Linear, global
-  cond = [step embedding, obs features], two res blocks per level, Downsample1d conv k3 s2,
-  Upsample1d ConvTranspose k4 s2, two mid blocks, final Conv1dBlock + 1x1 conv);
-* ``config/train_diffusion_unet_real_image_workspace.yaml``: horizon 16, n_obs_steps 2,
-  n_action_steps 8, obs as global conditioning, DDIM with num_train_timesteps 100,
-  squaredcos_cap_v2, clip_sample, set_alpha_to_one, steps_offset 0, epsilon prediction, kernel
-  5, n_groups 8, step embed 128 and down dims (512, 1024, 2048) for the paper size, AdamW lr
-  1e-4, betas (0.95, 0.999), weight decay 1e-6, cosine schedule with 500 warm-up steps, EMA;
-  ResNet image encoder with GroupNorm replacing BatchNorm (EMA breaks BatchNorm), random crop;
-* ``diffusion_policy/model/common/normalizer.py``: per-dimension min-max to [-1, 1] with a
-  range epsilon of 1e-4 (here constant dimensions map to 0 and back to their constant);
-* LeRobot ``policies/diffusion``: SpatialSoftmax keypoints (+ Linear + ReLU) after the backbone,
-  GroupNorm groups = channels // 16, the policy contract (``forward``, ``predict_action_chunk``,
-  ``select_action`` with observation / action queues, ``reset``), config ``__post_init__`` checks.
-
-Differences, all forced by this project's data: 64 x 64 images (a small ResNet, random shift
-by ``shift_pad`` pixels instead of a random crop), the chunk starts at the current step (the
-windows' ``actions`` are issued at anchor + 0.0 .. 1.5 s, so execution starts at index 0, not
-``n_obs_steps - 1``), and the wrench history and task id as extra conditioning.
+It conditions on the last two scene frames, robot state, the arm-wrench history and the task;
+the networks are :mod:`~hapticwam.models.dp_nets`'s, the rest follows ``real-stanford/diffusion_policy``.
 """
 from __future__ import annotations
 
@@ -67,11 +19,11 @@ from typing import Mapping
 
 import numpy as np
 import torch
-import torch.nn.functional as Fn
 from torch import nn
 
 from hapticwam.data import schema
 from hapticwam.data.tasks import checkpoint_tasks, model_tasks, task_index
+from hapticwam.models.dp_nets import ConditionalUnet1D, ImageEncoder, image_to_unit, random_shift
 
 KIND = "dp"
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
@@ -83,11 +35,17 @@ NORM_FIELDS = {"action": schema.ACTION_DIM, "robot_state": schema.ROBOT_STATE_DI
 # --- configuration -------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DPConfig:
-    """Diffusion Policy sizes, horizons, noise schedule and deployment history."""
+    """Diffusion Policy sizes, horizons, noise schedule and deployment history.
+
+    Defaults follow Chi et al.'s ``config/train_diffusion_unet_real_image_workspace.yaml``
+    (horizons, DDIM over 100 squaredcos_cap_v2 steps with clipping and final alpha 1, epsilon
+    prediction, kernel 5, 8 groups); its U-Net widths are ``DP_SIZES["paper"]``."""
     # horizons (Chi et al.: To = 2, Tp = 16, Ta = 8)
     obs_horizon: int = 2
     obs_spacing_s: float = 0.1            # training: seconds between history frames
-    history_spacing_s: float | None = None  # deployment (select_action); None = obs_spacing_s
+    # deployment (select_action); None = obs_spacing_s.  The paper's real-robot DP ran with frames
+    # 0.486 s apart (its replan latency): set this to reproduce that mismatch
+    history_spacing_s: float | None = None
     horizon: int = 16                     # predicted chunk rows (10 Hz actions)
     n_action_steps: int = 8               # rows executed per chunk before replanning
     control_dt: float = 1.0 / schema.RATES["action"]   # select_action clock when obs has no "t"
@@ -259,11 +217,6 @@ class DPNormalizer(nn.Module):
         return y * getattr(self, f"{name}_inv_scale") + getattr(self, f"{name}_inv_offset")
 
 
-def image_to_unit(rgb: torch.Tensor) -> torch.Tensor:
-    """uint8 (..., H, W, 3) -> float (..., 3, H, W) in [-1, 1]."""
-    return rgb.float().movedim(-1, -3) / 127.5 - 1.0
-
-
 # --- noise schedule (stateless) ------------------------------------------------------------
 class DDPMSchedule:
     """DDPM forward process and DDIM (eta = 0) reverse steps, as diffusers' DDPM/DDIMScheduler.
@@ -306,162 +259,6 @@ class DDPMSchedule:
         return math.sqrt(ab_prev) * x0 + math.sqrt(1 - ab_prev) * eps
 
 
-# --- image and low-dimensional encoders ----------------------------------------------------
-def _gn(c: int) -> nn.GroupNorm:
-    return nn.GroupNorm(max(1, c // 16), c)
-
-
-class BasicBlock(nn.Module):
-    """ResNet BasicBlock with GroupNorm: conv3x3-GN-ReLU-conv3x3-GN + shortcut, ReLU."""
-
-    def __init__(self, c_in: int, c_out: int, stride: int):
-        super().__init__()
-        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
-        self.norm1 = _gn(c_out)
-        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
-        self.norm2 = _gn(c_out)
-        self.short = (nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), _gn(c_out))
-                      if stride != 1 or c_in != c_out else nn.Identity())
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = Fn.relu(self.norm1(self.conv1(x)))
-        return Fn.relu(self.norm2(self.conv2(h)) + self.short(x))
-
-
-class SpatialSoftmax(nn.Module):
-    """Keypoints (Finn et al.; robomimic / LeRobot): 1x1 conv to K maps, softmax over H*W, expected (x, y)."""
-
-    def __init__(self, c_in: int, hw: tuple[int, int], n_keypoints: int):
-        super().__init__()
-        h, w = hw
-        self.proj = nn.Conv2d(c_in, n_keypoints, 1)
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
-        self.register_buffer("grid", torch.stack([xs.reshape(-1), ys.reshape(-1)], -1), persistent=False)  # (HW, 2)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        f = self.proj(x).flatten(2)                            # (N, K, HW)
-        return (f.softmax(-1) @ self.grid).flatten(1)          # (N, 2K)
-
-
-class ImageEncoder(nn.Module):
-    """Small ResNet for 64 x 64 RGB: stem conv s2, stages of BasicBlocks (s2 from the second), pooling."""
-
-    def __init__(self, cfg: DPConfig):
-        super().__init__()
-        c0 = cfg.enc_channels[0]
-        self.stem = nn.Sequential(nn.Conv2d(3, c0, 3, 2, 1, bias=False), _gn(c0), nn.ReLU())
-        blocks, c_in = [], c0
-        for i, c in enumerate(cfg.enc_channels):
-            for j in range(cfg.enc_blocks):
-                blocks.append(BasicBlock(c_in, c, stride=2 if (i > 0 and j == 0) else 1))
-                c_in = c
-        self.blocks = nn.Sequential(*blocks)
-        down = 2 ** len(cfg.enc_channels)
-        hw = (math.ceil(cfg.image_size[0] / down), math.ceil(cfg.image_size[1] / down))
-        if cfg.pool == "spatial_softmax":
-            self.pool = SpatialSoftmax(c_in, hw, cfg.n_keypoints)
-            pooled = 2 * cfg.n_keypoints
-        else:
-            self.pool = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten())
-            pooled = c_in
-        self.out = nn.Linear(pooled, cfg.image_feature_dim)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, 3, H, W) in [-1, 1] -> (N, image_feature_dim)."""
-        return Fn.relu(self.out(self.pool(self.blocks(self.stem(x)))))
-
-
-def random_shift(x: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
-    """DrQ-style augmentation: replicate-pad by ``pad`` and crop back at a random offset per image.
-
-    ``x`` (N, C, H, W); the same offset for every frame of one sample is the caller's choice
-    (pass the frames of a sample as channels).
-    """
-    if pad == 0:
-        return x
-    n, _, h, w = x.shape
-    xp = Fn.pad(x, (pad, pad, pad, pad), mode="replicate")
-    off = torch.randint(0, 2 * pad + 1, (n, 2), generator=generator, device="cpu").tolist()
-    return torch.stack([xp[i, :, dy:dy + h, dx:dx + w] for i, (dy, dx) in enumerate(off)])
-
-
-# --- the noise model: ConditionalUnet1D ----------------------------------------------------
-class SinusoidalPosEmb(nn.Module):
-    def __init__(self, dim: int):
-        super().__init__()
-        self.dim = dim
-
-    def forward(self, t: torch.Tensor) -> torch.Tensor:
-        half = self.dim // 2
-        freq = torch.exp(torch.arange(half, device=t.device) * (-math.log(10000.0) / (half - 1)))
-        arg = t.float()[:, None] * freq[None]                  # (B, half)
-        return torch.cat([arg.sin(), arg.cos()], -1)           # (B, dim)
-
-
-class Conv1dBlock(nn.Sequential):
-    """Conv1d -> GroupNorm -> Mish."""
-
-    def __init__(self, c_in: int, c_out: int, k: int, n_groups: int):
-        super().__init__(nn.Conv1d(c_in, c_out, k, padding=k // 2), nn.GroupNorm(n_groups, c_out), nn.Mish())
-
-
-class CondResBlock1D(nn.Module):
-    """Two Conv1dBlocks with FiLM (scale, bias) from ``cond`` between them, plus a residual."""
-
-    def __init__(self, c_in: int, c_out: int, cond_dim: int, k: int, n_groups: int):
-        super().__init__()
-        self.block1 = Conv1dBlock(c_in, c_out, k, n_groups)
-        self.block2 = Conv1dBlock(c_out, c_out, k, n_groups)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
-        self.res = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
-
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """x (B, C_in, T), cond (B, cond_dim) -> (B, C_out, T)."""
-        scale, bias = self.film(cond)[..., None].chunk(2, dim=1)   # (B, C_out, 1) each
-        h = self.block1(x) * scale + bias
-        return self.block2(h) + self.res(x)
-
-
-class ConditionalUnet1D(nn.Module):
-    """Chi et al.'s temporal U-Net: (B, T, A) noisy chunk, (B,) step, (B, C) obs -> (B, T, A) epsilon."""
-
-    def __init__(self, action_dim: int, global_cond_dim: int, down_dims: tuple[int, ...],
-                 kernel_size: int, n_groups: int, step_embed_dim: int):
-        super().__init__()
-        d = step_embed_dim
-        self.step_encoder = nn.Sequential(SinusoidalPosEmb(d), nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d))
-        cond = d + global_cond_dim
-        dims = [action_dim, *down_dims]
-        in_out = list(zip(dims[:-1], dims[1:]))
-        blk = lambda a, b: CondResBlock1D(a, b, cond, kernel_size, n_groups)   # noqa: E731
-        self.down = nn.ModuleList()
-        for i, (a, b) in enumerate(in_out):
-            last = i == len(in_out) - 1
-            self.down.append(nn.ModuleList([blk(a, b), blk(b, b),
-                                            nn.Identity() if last else nn.Conv1d(b, b, 3, 2, 1)]))
-        self.mid = nn.ModuleList([blk(dims[-1], dims[-1]), blk(dims[-1], dims[-1])])
-        self.up = nn.ModuleList()
-        for a, b in reversed(in_out[1:]):
-            self.up.append(nn.ModuleList([blk(2 * b, a), blk(a, a), nn.ConvTranspose1d(a, a, 4, 2, 1)]))
-        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
-                                   nn.Conv1d(down_dims[0], action_dim, 1))
-
-    def forward(self, x: torch.Tensor, t: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
-        c = torch.cat([self.step_encoder(t), global_cond], -1)  # (B, d + C)
-        h = x.transpose(1, 2)                                   # (B, A, T)
-        skips = []
-        for res1, res2, down in self.down:
-            h = res2(res1(h, c), c)                             # (B, D_i, T / 2^i)
-            skips.append(h)
-            h = down(h)
-        for m in self.mid:
-            h = m(h, c)                                         # (B, D_last, T / 2^(L-1))
-        for res1, res2, up in self.up:
-            h = torch.cat([h, skips.pop()], 1)                  # (B, 2 D_i, .)
-            h = up(res2(res1(h, c), c))                         # (B, D_{i-1}, 2 .)
-        return self.final(h).transpose(1, 2)                    # (B, T, A)
-
-
 # --- the policy ----------------------------------------------------------------------------
 def _as_tensor(x, dtype=None) -> torch.Tensor:
     t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
@@ -469,10 +266,16 @@ def _as_tensor(x, dtype=None) -> torch.Tensor:
 
 
 class DiffusionPolicy(nn.Module):
-    """Image + state + wrench conditioned DDPM over 16 x 7 action chunks (see the module docstring).
+    """Image + state + wrench conditioned DDPM over 16 x 7 action chunks, with LeRobot's policy
+    contract (``forward``, ``predict_action_chunk``, ``select_action`` with queues, ``reset``).
 
-    ``tasks``: the task names of the task embedding, in order (``task_id`` is a position in it;
-    default every registered task; the checkpoint stores them); ``cfg.n_tasks`` follows them."""
+    Differences from Chi et al., all forced by this project's data: 64 x 64 images (a small
+    ResNet, a random shift instead of a random crop), the chunk starts at the current step (the
+    windows' actions are issued at anchor + 0.0 .. 1.5 s, so execution starts at row 0, not
+    ``n_obs_steps - 1``), and the wrench history and a task embedding as extra conditioning (one
+    policy for every task; Chi et al. train one per task).  ``tasks``: the task names of the
+    task embedding, in order (``task_id`` is a position in it; default every registered task;
+    the checkpoint stores them); ``cfg.n_tasks`` follows them."""
 
     def __init__(self, cfg: DPConfig | None = None, normalizer: DPNormalizer | None = None, tasks=None):
         super().__init__()
@@ -525,9 +328,10 @@ class DiffusionPolicy(nn.Module):
     def _obs_tensors(self, batch: Mapping) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(rgb (B, To, H, W, 3) uint8, state (B, To, 16), wrench (B, K, 6), task (B,)) from a batch.
 
-        With ``obs_rgb`` / ``obs_state`` the history is used as given; otherwise a window batch's
+        With ``obs_rgb`` / ``obs_state`` (the earlier frames :mod:`hapticwam.train.dp` adds at
+        ``anchor - k * obs_spacing_s``) the history is used as given; otherwise a window batch's
         current frame ``rgb[:, 0]`` (or an image batch ``rgb`` (B, H, W, 3)) and ``robot_state``
-        are repeated To times.
+        are repeated To times, as Chi et al. / LeRobot pad the first step of an episode.
         """
         To, dev = self.cfg.obs_horizon, self.device
         if "obs_rgb" in batch:

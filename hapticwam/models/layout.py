@@ -24,6 +24,7 @@ N_VIDEO = 3                  # 12 future frames at 4 Hz -> 3 latents (4x tempora
 N_CONTACT = 3                # contact package at +1, +2, +3 s
 N_ACTION = 4                 # 16 actions, four time steps per frame
 ACTIONS_PER_FRAME = 4
+N_GEN = N_VIDEO + N_CONTACT + N_ACTION   # generated frames (10)
 
 # frame type ids (used for type embeddings, masks and the ACC key bias)
 OBS_RGB, OBS_GEL, OBS_MECH, OBS_PROPRIO, VIDEO, CONTACT, ACTION = range(7)

@@ -6,10 +6,10 @@
     y = W x + b + (alpha / r) * B (A x),    A (r, in) Kaiming-uniform, B (out, r) zeros
 
 so the adapted module computes exactly the same function right after wrapping; only A and B
-train.  Without autograd (inference, ``torch.no_grad``) the forward is one matmul with the merged
-weight ``W + (alpha / r) B A``, cached until A, B or W change (the replan-latency path).  The default targets are the linear layers of :mod:`hapticwam.models.dit`:
-self-attention ``qkv``/``proj``, cross-attention ``q``/``kv``/``proj`` and MLP ``fc1``/``fc2``
-(adaLN modulation, embeddings and the final layer stay frozen).
+train.  Without autograd (inference) the forward is one matmul with the merged weight
+(:attr:`LoRALinear.merge_at_inference`, the replan-latency path).  The default targets are the
+linear layers of :mod:`hapticwam.models.dit`: self-attention ``qkv``/``proj``, cross-attention
+``q``/``kv``/``proj`` and MLP ``fc1``/``fc2`` (adaLN modulation, embeddings and the final layer stay frozen).
 """
 from __future__ import annotations
 
@@ -21,9 +21,6 @@ import torch.nn.functional as F
 from torch import nn
 
 DIT_TARGETS = ("qkv", "proj", "q", "kv", "fc1", "fc2")
-# inference (no autograd) uses the merged weight; False restores the two-path forward (the
-# latency reference that ``python -m hapticwam.bench replan`` measures in the same run)
-MERGE_AT_INFERENCE = True
 
 
 class LoRALinear(nn.Module):
@@ -40,6 +37,9 @@ class LoRALinear(nn.Module):
         self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank, dtype=p.dtype, device=p.device))
         nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
         self._merged: tuple | None = None          # (tensors, versions, merged weight), see merged_weight()
+        # inference (no autograd) uses the merged weight ``W + (alpha / r) B A``; False: the
+        # two-path forward (the reference ``python -m hapticwam.bench replan`` times)
+        self.merge_at_inference = True
 
     @property
     def in_features(self) -> int:
@@ -71,7 +71,7 @@ class LoRALinear(nn.Module):
         return hit[2]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (..., in) -> (..., out)
-        if MERGE_AT_INFERENCE and not torch.is_grad_enabled():     # inference: one merged matmul
+        if self.merge_at_inference and not torch.is_grad_enabled():     # inference: one merged matmul
             return F.linear(x, self.merged_weight(), self.base.bias)
         return self.base(x) + self.scaling * ((x @ self.lora_A.t()) @ self.lora_B.t())
 
@@ -125,6 +125,14 @@ def merge_lora_(module: nn.Module) -> int:
                 setattr(parent, attr, child.base)
                 n += 1
     return n
+
+
+def set_merge_at_inference(module: nn.Module, merge: bool) -> int:
+    """Set :attr:`LoRALinear.merge_at_inference` on every adapter of ``module``; returns how many."""
+    adapters = [m for m in module.modules() if isinstance(m, LoRALinear)]
+    for m in adapters:
+        m.merge_at_inference = bool(merge)
+    return len(adapters)
 
 
 def lora_parameters(module: nn.Module) -> list[nn.Parameter]:

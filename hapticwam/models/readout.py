@@ -4,28 +4,11 @@
     model.attach_readout(ro)             # HapticWAM.sample then reads every candidate's actions here
     rows = ro(state, task_id, pooled, gate, p_evt, touch)   # (B, 16, 7) "target" rows (touch: optional)
 
-Why it exists.  On the workbench's two CPU cores a WAM sees about 30 k training windows (4,000
-updates at batch 8) where a behaviour-cloning head sees 250 k-1 M, and its chunk, decoded from
-the frozen DiT's output layer, stays coarse: on 792 validation windows of 100 demonstrations per
-task the first-frame teacher's own estimate (x0 at tau = 1) is 17.5 mm from the expert's rows, while
-an MLP on the *same model's* state encoding (robot state, previous chunk, locator estimate) and
-task reads them to 5.3 mm.  The readout is that MLP, trained after the WAM on its frozen features
-(``hapticwam.train.readout``), the way the paper's contact readout heads read the contact frames:
-
-* inputs: the WAM's standardised state vector (the input of its state FiLM), the task, ACC's gate
-  and event distribution, and ``hidden_pcs`` principal components of the DiT's last hidden states
-  pooled per frame at the first Euler pass (tau = 1) -- observation, video, contact and action
-  frames, so what the teacher feels and what the model imagines can enter the chunk;
-* with ``ReadoutConfig.touch`` also touch, as numbers: the summary of the contact package ACC reads
-  (:func:`~hapticwam.models.acc.package_summary`, 35 numbers: imagined event bands, forces, CoP, slip,
-  wrenches) for every WAM, and for a teacher the measured contact state of both pads (2 x 11) -- the
-  imagined touch of the paper's student and the felt touch of its teacher in the action path; the
-  ``zero_contact`` / ``zero_acc`` ablations reach the imagined part;
-* output: the chunk in the ``"target"`` representation (:func:`~hapticwam.models.contact_codec.encode_action_rows`),
-  standardised with floored scales (1 mm, 0.01 rad, 1 mm), trained by L1 as the BC rungs are.
-
-Video and contact are still sampled by rectified flow; each candidate's readout sees its own
-first-pass hidden states, and zeroing the imagined contact (``zero_contact``) changes them.
+Why: on two CPU cores a WAM sees about 30 k training windows where a BC head sees 250 k-1 M, and
+its chunk, decoded from the frozen DiT's output layer, stays coarse (the first-frame teacher's x0
+at tau = 1 is 17.5 mm from the expert's rows on 792 validation windows; an MLP on the same model's
+state encoding and task reads them to 5.3 mm).  The readout is that MLP, trained after the WAM on
+its frozen features (:mod:`hapticwam.train.readout`), as the paper's contact heads read the contact frames.
 """
 from __future__ import annotations
 
@@ -60,7 +43,23 @@ class ReadoutConfig:
 class ActionReadout(nn.Module):
     """The head; ``state_dim``: the WAM's state vector width, ``hidden_dim``: frames x width of
     the pooled hidden states.  Normalisation and the principal axes are buffers (set by
-    :meth:`fit_normalisation`), so a checkpoint carries everything inference needs."""
+    :meth:`fit_normalisation`), so a checkpoint carries everything inference needs.
+
+    * inputs: the WAM's standardised state vector (the input of its state FiLM), the task, ACC's gate
+      and event distribution, and ``hidden_pcs`` principal components of the DiT's last hidden states
+      pooled per frame at the first Euler pass (tau = 1) -- observation, video, contact and action
+      frames, so what the teacher feels and what the model imagines can enter the chunk;
+    * with ``ReadoutConfig.touch`` also touch, as numbers: the summary of the contact package ACC reads
+      (:func:`~hapticwam.models.acc.package_summary`, 35 numbers: imagined event bands, forces, CoP, slip,
+      wrenches) for every WAM, and for a teacher the measured contact state of both pads (2 x 11) -- the
+      imagined touch of the paper's student and the felt touch of its teacher in the action path; the
+      ``zero_contact`` / ``zero_acc`` ablations reach the imagined part;
+    * output: the chunk in the ``"target"`` representation (:func:`~hapticwam.models.contact_codec.encode_action_rows`),
+      standardised with floored scales (1 mm, 0.01 rad, 1 mm), trained by L1 as the BC rungs are.
+
+    Video and contact are still sampled by rectified flow; each candidate's readout sees its own
+    first-pass hidden states, and zeroing the imagined contact (``zero_contact``) changes them.
+    """
 
     def __init__(self, cfg: ReadoutConfig, state_dim: int, hidden_dim: int, touch_dim: int = 0, tasks=None):
         super().__init__()

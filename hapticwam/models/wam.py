@@ -1,85 +1,50 @@
-"""HapticWAM: the world-action model that composes every model module (teacher and student).
+"""HapticWAM: the world-action model of the paper's Method, one class for the teacher and the student.
 
-One class for both policies (paper, Method):
-
-* frozen VAE + frozen video DiT (``load_backbone``), adapted by rank-r LoRA (``apply_lora``);
-* frozen task-text encoder; HHT (teacher: gel + mechanics + proprio frames, student: proprio
-  only -- the student owns no tactile parameters at all); ACC; contact readout heads;
-* the deterministic contact codec packs targets into latent frames and unpacks samples.
-
-Sequence (``layout.py``): ``[obs | video x3 | contact x3 | action x4]``, 14 frames for the
-teacher, 12 for the student.  Observation frames are clean (τ = 0); the ten generated frames
-share one noise level τ per sample (rectified flow, ``flow.py``).
-
-Training (:meth:`HapticWAM.forward`) implements the teacher objective (Eq. teacher-loss)
-
-    L = λ_a L_act + λ_v L_vid + λ_c L_con + λ_w L_w + λ_e (L_evt + L_band) + L_ACC + λ_σ ||log σ||²
-
-L_act / L_vid are velocity MSEs on the action / video frames (per-sample weights
-``action_weight`` / ``has_rgb``); L_con is the heteroscedastic loss (Eq. contact-loss, with
-the squared residual averaged over each group's values) on x̂0 = x_τ − τ v of the contact
-frames; L_w the mean squared x̂0 error of the arm-wrench group; L_evt / L_band the event head
-CE and the packed event-band MSE; L_ACC the gate BCE + event CE.  ``has_tactile = 0`` masks
-every contact term (and the contact target frames are the zero package there).  ACC is
-trained in two passes: a gradient-free sample of ``acc_inner_steps`` Euler steps whose ACC
-input is ``noisy_package_summary(target)`` supplies the previous-package summary of the
-second, trained pass (:meth:`HapticWAM.two_pass_summary`, which distillation uses too).
-
-Inference (:meth:`HapticWAM.sample`): K candidates in one batched forward per Euler step, from
-Gaussian noise at τ = 1 to τ = 0; the ACC key bias is computed once per replan (it depends on
-observations and the previous package only).
-
-Backbone directories are in the format of :mod:`hapticwam.models.backbone` (:func:`load_backbone`;
-:func:`~hapticwam.models.backbone.save_backbone` writes one from modules, e.g. for tests).  Teacher /
-student checkpoints store the whole model state dict with :meth:`HapticWAM.checkpoint_config` and
-:meth:`HapticWAM.normalizers`; :func:`load_wam` rebuilds the model from one.
+A frozen VAE and video DiT, adapted by LoRA, denoise the sequence of Eq. (3, layout) by rectified
+flow, Eqs. (4)-(6); HHT, Eq. (7), ACC, Eqs. (14)-(20), and the contact heads, Eqs. (9)-(10), are
+the trainable parts, and the student (12 frames instead of 14) owns no tactile parameters at all.
+The objective, Eq. (13), is :mod:`~hapticwam.models.wam_loss`'s, sampling
+:mod:`~hapticwam.models.wam_sample`'s, the observation batch :mod:`~hapticwam.models.wam_obs`'s.
 """
 from __future__ import annotations
 
 import copy
 import dataclasses
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, NamedTuple
+from typing import Mapping
 
-import numpy as np
 import torch
-import torch.nn.functional as Fn
 from torch import nn
 
-from hapticwam.configs import ModelConfig
+from hapticwam.configs import LEGACY_MODEL_KEYS, ModelConfig
 from hapticwam.data import schema
-from hapticwam.data.tasks import checkpoint_tasks, get_task, model_tasks, task_index
+from hapticwam.data.tasks import checkpoint_tasks, get_task, model_tasks
 from hapticwam.models import backbone as backbone_format
 from hapticwam.models import layout as L
-from hapticwam.models.acc import (ACC, ACCOutput, acc_loss, mean_abs_field_change, noisy_package_summary,
-                                  package_summary)
+from hapticwam.models.acc import ACC, ACCOutput, mean_abs_field_change, noisy_package_summary, package_summary
 from hapticwam.models.backbone import text_config
-from hapticwam.models.contact_codec import (ACTION_REPRS, GROUPS, PACKAGE_KEYS, SUMMARY_DIM, CodecScales,
-                                            ContactCodec, decode_action_rows, encode_action_rows, split_groups)
+from hapticwam.models.contact_codec import ACTION_REPRS, PACKAGE_KEYS, CodecScales, ContactCodec, encode_action_rows
 from hapticwam.models.dit import DiT, DiTConfig, dit_config
 from hapticwam.models.flow import RectifiedFlow
-from hapticwam.models.heads import (ContactHeads, band_loss, event_loss, heteroscedastic_contact_loss,
-                                    uncertainty_reg)
+from hapticwam.models.heads import ContactHeads
 from hapticwam.models.hht import HHTNorm, HapticTokenizer
+from hapticwam.models.layout import N_GEN
 from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
 from hapticwam.models.locator import OFFSET_SCALE_M as LOCATOR_OFFSET_M
 from hapticwam.models.locator import ObjectLocator
 from hapticwam.models.lora import apply_lora, lora_parameters
-from hapticwam.models.readout import ActionReadout, touch_inputs
+from hapticwam.models.readout import ActionReadout
 from hapticwam.models.text import TextEncoder
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
+from hapticwam.models.wam_loss import teacher_loss
+from hapticwam.models.wam_obs import TACTILE_KEYS, ObsEncoding, images_to_unit, randn, resize_fields
+from hapticwam.models.wam_sample import SampleOutput, sample_candidates
 
-MECH_GRID = (36, 48)              # (H, W) the mechanics encoder E_X expects
-GEL_SIZE = L.RGB_SIZE             # gel images are resized to the VAE's 64 x 64 input
-N_GEN = L.N_VIDEO + L.N_CONTACT + L.N_ACTION   # generated frames (10)
-TACTILE_KEYS = ("gel", "fields", "fields_prev", "contact_state")
 PREV_ROWS = 16                    # rows of the previous executed chunk in every observation
 # standardisation of the privileged object position (ModelConfig.privileged_object): the start
 # region's centre and about its spread (sim.scene.START_CENTER, sim.tasks.START_JITTER)
 PRIV_OBJ_MEAN = torch.tensor([0.30, -0.14, 0.03])
 PRIV_OBJ_STD = torch.tensor([0.03, 0.03, 0.02])
-LOSS_TERMS = ("l_act", "l_vid", "l_con", "l_w", "l_evt", "l_band", "l_acc", "l_sigma")
 
 
 # --- backbone directories -------------------------------------------------------------------
@@ -98,89 +63,6 @@ def load_backbone(backbone_dir: str | Path) -> tuple[CausalVideoVAE, DiT, TextEn
     ``out_dir/backbone``; :func:`hapticwam.models.backbone.load_backbone` without the meta)."""
     vae, dit, text, _ = backbone_format.load_backbone(backbone_dir)
     return vae, dit, text
-
-
-# --- batches ----------------------------------------------------------------------------------
-
-def obs_to_batch(observations: list[dict], tasks=None) -> dict:
-    """Env observation dicts -> a batch for :meth:`HapticWAM.sample`.
-
-    Each dict needs ``rgb (H, W, 3)``, ``robot_state (16,)``, ``wrench_hist (k, 6)``,
-    ``prev_chunk (16, 7)`` and ``task`` (name; its id is its position in ``tasks``, the model's
-    ``HapticWAM.tasks``, default every registered task) or ``task_id``; the teacher keys ``gel``,
-    ``fields``, ``fields_prev``, ``contact_state`` are kept when every dict has them.
-    """
-    if not observations:
-        raise ValueError("obs_to_batch: empty list of observations")
-    for i, o in enumerate(observations):
-        missing = [k for k in ("rgb", "robot_state", "wrench_hist", "prev_chunk") if k not in o]
-        if "task" not in o and "task_id" not in o:
-            missing.append("task")
-        if missing:
-            raise ValueError(f"obs_to_batch: observation {i} lacks {missing} (the policy keeps "
-                             f"prev_chunk, the last executed 16 x 7 chunk)")
-    out = {k: np.stack([np.asarray(o[k]) for o in observations])
-           for k in ("rgb", "robot_state", "wrench_hist", "prev_chunk")}
-    tasks = model_tasks(tasks)
-    out["task_id"] = np.asarray([o["task_id"] if "task_id" in o else task_index(tasks, o["task"], "HapticWAM")
-                                 for o in observations], np.int64)
-    for k in TACTILE_KEYS + ("object_pos", "rgb_start"):
-        if all(k in o for o in observations):
-            out[k] = np.stack([np.asarray(o[k]) for o in observations])
-    return out
-
-
-def _to_tensors(batch: Mapping, device) -> dict:
-    out = {}
-    for k, v in batch.items():
-        if isinstance(v, torch.Tensor):
-            out[k] = v.to(device)
-        elif isinstance(v, np.ndarray) and v.dtype.kind in "biuf":
-            out[k] = torch.from_numpy(np.ascontiguousarray(v)).to(device)
-        else:
-            out[k] = v
-    return out
-
-
-def _images(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """uint8 ``(M, H, W, 3)`` -> float ``(M, 3, h, w)`` in [-1, 1] at ``size``."""
-    y = x.float().permute(0, 3, 1, 2) / 127.5 - 1.0
-    if tuple(y.shape[-2:]) != tuple(size):
-        y = Fn.interpolate(y, size=size, mode="bilinear", align_corners=False, antialias=True)
-    return y
-
-
-def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
-    gdev = generator.device if generator is not None else device
-    return torch.randn(shape, generator=generator, device=gdev).to(device)
-
-
-class ObsEncoding(NamedTuple):
-    frames: torch.Tensor                 # (B, n_obs, 16, 8, 8) observation group in layout order
-    wrench_vec: torch.Tensor             # (B, wrench_dim) pooled E_w
-    tactile_change: torch.Tensor | None  # (B, 16) teacher only
-    prev_chunk: torch.Tensor             # (B, 16, 7)
-    text: torch.Tensor                   # (B, L, text_dim)
-    film: torch.Tensor | None = None     # (B, 2 hht_width) state FiLM embedding (state_film)
-    state: torch.Tensor | None = None    # (B, S) standardised state vector (FiLM's input; the readout's)
-
-    def repeat(self, k: int) -> "ObsEncoding":
-        """Each sample repeated ``k`` times (candidate-major within a sample): B -> B k."""
-        return ObsEncoding(*(None if t is None else t.repeat_interleave(k, 0) for t in self))
-
-
-@dataclass
-class SampleOutput:
-    actions: torch.Tensor          # (B, K, 16, 7) physical actions
-    package: dict                  # codec.unpack per candidate, every entry (B, K, ...)
-    event_probs: torch.Tensor      # (B, K, 3, 5) softmax of ψ_e
-    log_sigma: torch.Tensor        # (B, K, 3, 7) ψ_σ per output group
-    contact_frames: torch.Tensor   # (B, K, 3, 16, 8, 8) packed (pass one candidate's as prev_package)
-    video: torch.Tensor            # (B, K, 3, 16, 8, 8) generated video latents
-    gate: torch.Tensor             # (B,) ACC gate g
-    p_evt: torch.Tensor            # (B, 5) ACC event distribution
-    prev_package: torch.Tensor     # (B, 3, 16, 8, 8) the previous-package input ACC used
-    readout_inputs: torch.Tensor | None = None   # (B, K, D) the action readout's standardised inputs
 
 
 # --- the model --------------------------------------------------------------------------------
@@ -336,13 +218,13 @@ class HapticWAM(nn.Module):
     def encode_video(self, rgb: torch.Tensor) -> torch.Tensor:
         """uint8 clip ``(B, 13, H, W, 3)`` -> frozen VAE latents ``(B, 4, 16, 8, 8)`` (cond + 3 future)."""
         B, T = rgb.shape[:2]
-        x = _images(rgb.flatten(0, 1), L.RGB_SIZE).unflatten(0, (B, T))        # (B, 13, 3, 64, 64)
+        x = images_to_unit(rgb.flatten(0, 1), L.RGB_SIZE).unflatten(0, (B, T))        # (B, 13, 3, 64, 64)
         return self.vae.encode(x)[0]
 
     @torch.no_grad()
     def encode_image(self, img: torch.Tensor) -> torch.Tensor:
         """uint8 ``(M, H, W, 3)`` -> ``(M, 16, 8, 8)`` (the first causal latent)."""
-        return self.vae.encode_image(_images(img, L.RGB_SIZE))
+        return self.vae.encode_image(images_to_unit(img, L.RGB_SIZE))
 
     def text_embedding(self, task_id: torch.Tensor) -> torch.Tensor:  # (B,) -> (B, L, text_dim)
         texts = [self.task_texts[int(i)] for i in task_id.reshape(-1).tolist()]
@@ -362,7 +244,7 @@ class HapticWAM(nn.Module):
             gel = batch["gel"]                                                 # (B, 2, Hg, Wg, 3)
             B = gel.shape[0]
             gel_lat = self.encode_image(gel.flatten(0, 1)).unflatten(0, (B, 2))   # (B, 2, 16, 8, 8)
-            fields = _resize_fields(batch["fields"])                           # (B, 2, 8, 36, 48)
+            fields = resize_fields(batch["fields"])                           # (B, 2, 8, 36, 48)
             state = batch["contact_state"].float()                             # (B, 2, 11)
             change = mean_abs_field_change(batch["fields"], batch["fields_prev"], self.mech_scale)
         prev_chunk = batch["prev_chunk"].float()
@@ -430,7 +312,7 @@ class HapticWAM(nn.Module):
         B, dev = x0_contact.shape[0], x0_contact.device
         inner = noisy_package_summary(x0_contact, self.codec, generator=generator)
         acc1 = self.run_acc(obs, inner)
-        first, _ = self.integrate(obs, acc1, _randn((B, N_GEN) + tuple(x0_contact.shape[2:]), generator, dev),
+        first, _ = self.integrate(obs, acc1, randn((B, N_GEN) + tuple(x0_contact.shape[2:]), generator, dev),
                                   self.acc_inner_steps)
         return package_summary(first[:, self.sl_contact], self.codec)
 
@@ -450,7 +332,7 @@ class HapticWAM(nn.Module):
         B = x_gen.shape[0]
         frames = torch.cat([obs.frames, x_gen], 1)                             # (B, F, 16, 8, 8)
         tg = tau[:, None].expand(B, N_GEN) if tau_gen is None else tau_gen
-        tau_f = torch.cat([tg.new_zeros(B, self.n_obs), tg], 1)                # (B, F)
+        tau_f = torch.cat([tg.new_zeros(B, self.n_obs), tg], 1)                # (B, F), observations clean
         kb = ks = None
         if acc_out is not None:
             kb, ks = acc_out.key_bias, acc_out.key_bias_scale
@@ -517,145 +399,18 @@ class HapticWAM(nn.Module):
         return torch.cat([lat[:, 1:], contact, actions], 1), lat[:, 0]
 
     def forward(self, batch: Mapping, generator: torch.Generator | None = None):
-        """Teacher objective on a window batch -> ``(loss, metrics)`` (floats)."""
-        cfg = self.cfg
-        b = _to_tensors(batch, self.device)
-        x0, rgb0 = self.targets(b)                                             # (B, 10, ...), (B, 16, 8, 8)
-        B, dev = x0.shape[0], x0.device
-        obs = self.encode_observation(b, rgb0=rgb0)
-        has_t = b["has_tactile"].float().reshape(B)
-        noise = _randn(x0.shape, generator, dev)
-        tau = self.flow.sample_tau(B, generator=generator,
-                                   device=generator.device if generator is not None else dev).to(dev)
-        x_tau = self.flow.add_noise(x0, noise, tau)
-
-        # ACC two-pass: a gradient-free sample (ACC fed a noisy target summary) gives c̄
-        acc_out = self.run_acc(obs, self.two_pass_summary(obs, x0[:, self.sl_contact], generator))
-
-        v, h_c = self.denoise(obs, x_tau, tau, acc_out)                        # (B, 10, ...), (B, 3, T, W)
-        v_star = self.flow.target(x0, noise)
-        sq = (v - v_star) ** 2
-        w_act = b["action_weight"].float().reshape(B)
-        w_vid = b["has_rgb"].float().reshape(B) if "has_rgb" in b else torch.ones(B, device=dev)
-        l_act = _weighted_mean(self.action_loss(sq[:, self.sl_action]), w_act)
-        l_vid = _weighted_mean(sq[:, self.sl_video].flatten(1).mean(1), w_vid)
-
-        x0_hat_c = self.flow.x0_estimate(x_tau[:, self.sl_contact], tau, v[:, self.sl_contact])
-        x0_c = x0[:, self.sl_contact]
-        ev_logits, log_sigma = self.heads(h_c)                                 # (B, 3, 5), (B, 3, 7)
-        l_con = heteroscedastic_contact_loss(x0_hat_c, x0_c, log_sigma, nu=cfg.nu, valid_mask=has_t,
-                                             normalize=True)
-        arm = GROUPS.index("arm_wrench")
-        d_arm = ((split_groups(x0_hat_c)[arm] - split_groups(x0_c)[arm]) ** 2).mean(-1)   # (B, 3)
-        l_w = _weighted_mean(d_arm.mean(1), has_t)
-        event = b["c_event"].long()
-        l_evt = event_loss(ev_logits, event, valid_mask=has_t)
-        l_band = band_loss(x0_hat_c, event, valid_mask=has_t)
-        l_sigma = uncertainty_reg(log_sigma, valid_mask=has_t)
-        keep = has_t > 0
-        if bool(keep.any()):                                                   # ACC labels need tactile
-            l_acc = acc_loss(_acc_rows(acc_out, keep), b["c_contact"].float().reshape(B)[keep],
-                             event[keep, 0], lambda_g=cfg.lambda_g, lambda_e=cfg.lambda_e)
-        else:
-            l_acc = x0.new_zeros(())
-        loss = (cfg.lambda_a * l_act + cfg.lambda_v * l_vid + cfg.lambda_c * l_con + cfg.lambda_w * l_w
-                + cfg.lambda_e * (l_evt + l_band) + l_acc + cfg.lambda_sigma * l_sigma)
-        with torch.no_grad():
-            evt_acc = _weighted_mean((ev_logits.argmax(-1) == event).float().mean(1), has_t)
-        terms = dict(l_act=l_act, l_vid=l_vid, l_con=l_con, l_w=l_w, l_evt=l_evt, l_band=l_band,
-                     l_acc=l_acc, l_sigma=l_sigma)
-        metrics = {"loss": float(loss.detach())}
-        metrics.update({k: float(t.detach()) for k, t in terms.items()})
-        metrics.update(tau=float(tau.mean()), acc_gate=float(acc_out.gate.detach().mean()),
-                       evt_acc=float(evt_acc), mu_abs=float(self.acc.mu.detach().abs().mean()))
-        return loss, metrics
+        """Teacher objective, Eq. (13, teacher-loss), on a window batch -> ``(loss, metrics)``
+        (:func:`~hapticwam.models.wam_loss.teacher_loss`)."""
+        return teacher_loss(self, batch, generator)
 
     # --- inference ------------------------------------------------------------------------
-    @torch.no_grad()
     def sample(self, obs_batch: Mapping, n_candidates: int = 4, n_steps: int = 10,
                prev_package: torch.Tensor | None = None, zero_contact: bool = False,
                zero_acc: bool = False, generator: torch.Generator | None = None, backbone=None) -> SampleOutput:
-        """K candidate chunks per observation, all in one batched forward per Euler step.
-
-        ``prev_package (B, 3, 16, 8, 8)``: the package imagined at the previous replan (None at
-        the first replan: self-generated by one quick sample of ``max(1, n_steps // 2)`` steps
-        with a zero previous-package input).  ``zero_acc`` zeros only that ACC input;
-        ``zero_contact`` clamps the generated contact frames to the zero package.  ``backbone``:
-        see :meth:`denoise` (used for every DiT call of the sample).
-        """
-        b = _to_tensors(obs_batch, self.device)
-        obs = self.encode_observation(b)
-        B, K, dev = obs.frames.shape[0], n_candidates, obs.frames.device
-        shape = (N_GEN, L.LATENT_C, L.LATENT_H, L.LATENT_W)
-        zeros = torch.zeros(B, SUMMARY_DIM, device=dev)
-        if zero_acc:
-            summary = zeros
-            prev = torch.zeros(B, L.N_CONTACT, *shape[1:], device=dev)
-        else:
-            if prev_package is None:
-                quick, _ = self.integrate(obs, self.run_acc(obs, zeros), _randn((B,) + shape, generator, dev),
-                                          max(1, n_steps // 2), zero_contact, backbone)
-                prev = quick[:, self.sl_contact]
-            else:
-                prev = torch.as_tensor(prev_package, dtype=torch.float32, device=dev)
-                if tuple(prev.shape) != (B, L.N_CONTACT) + shape[1:]:
-                    raise ValueError(f"prev_package must be ({B}, {L.N_CONTACT}, 16, 8, 8), got {tuple(prev.shape)}")
-            summary = package_summary(prev, self.codec)
-        acc_out = self.run_acc(obs, summary)
-        acc_k = _acc_rows(acc_out, torch.arange(B, device=dev).repeat_interleave(K))
-        obs_k = obs.repeat(K)
-        noise = _randn((B * K,) + shape, generator, dev)
-        if self.readout is None:
-            x, h_c = self.integrate(obs_k, acc_k, noise, n_steps, zero_contact, backbone)
-        else:
-            x, h_c, pooled = self.integrate(obs_k, acc_k, noise, n_steps, zero_contact, backbone, first_pooled=True)
-        ev_logits, log_sigma = self.heads(h_c)                                 # (BK, 3, 5), (BK, 3, 7)
-        contact = x[:, self.sl_contact]
-        split = lambda t: t.unflatten(0, (B, K))                               # noqa: E731
-        package = {k: split(v) for k, v in self.codec.unpack(contact).items()}
-        prev_rows = obs.prev_chunk.float().repeat_interleave(K, 0)             # (BK, 16, 7)
-        readout_inputs = None
-        if self.readout is None:
-            actions = decode_action_rows(self.codec.unpack_actions(x[:, self.sl_action]), prev_rows, self.action_repr)
-        else:                                  # the action readout (models.readout) on each candidate
-            ro = self.readout
-            touch = None
-            if ro.touch_dim:                   # the summary ACC read; a teacher's measured contact state
-                touch = touch_inputs(summary, None if self.student else b["contact_state"]).repeat_interleave(K, 0)
-            z = ro.standardised(ro.raw_features(obs_k.state, b["task_id"].reshape(B).repeat_interleave(K), pooled,
-                                                acc_k.gate, acc_k.p_evt, touch))
-            actions = decode_action_rows(ro.rows(z), prev_rows, "target")
-            readout_inputs = split(z)
-        return SampleOutput(actions=split(actions), package=package,
-                            event_probs=split(ev_logits.softmax(-1)), log_sigma=split(log_sigma),
-                            contact_frames=split(contact), video=split(x[:, self.sl_video]),
-                            gate=acc_out.gate, p_evt=acc_out.p_evt, prev_package=prev, readout_inputs=readout_inputs)
-
-
-def _acc_rows(out: ACCOutput, rows: torch.Tensor) -> ACCOutput:
-    """The per-sample fields of ``out`` indexed by ``rows`` (bool mask or indices); μ is shared."""
-    return out._replace(**{k: getattr(out, k)[rows] for k in out._fields
-                           if k != "key_bias_scale" and getattr(out, k) is not None})
-
-
-def _weighted_mean(per_sample: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Σ w_b x_b / max(Σ w_b, 1); samples with w = 0 contribute neither value nor gradient."""
-    x = torch.where(w > 0, per_sample, torch.zeros_like(per_sample))
-    return (x * w).sum() / w.sum().clamp(min=1.0)
-
-
-def _resize_fields(fields: torch.Tensor) -> torch.Tensor:
-    """``(B, 2, 8, H, W)`` -> ``(B, 2, 8, 36, 48)`` (area when shrinking, bilinear otherwise), NaN -> 0."""
-    x = torch.nan_to_num(fields.float())
-    if tuple(x.shape[-2:]) == MECH_GRID:
-        return x
-    B, nf, C = x.shape[:3]
-    y = x.flatten(0, 1)
-    if x.shape[-2] >= MECH_GRID[0] and x.shape[-1] >= MECH_GRID[1]:
-        y = Fn.interpolate(y, size=MECH_GRID, mode="area")
-    else:
-        y = Fn.interpolate(y, size=MECH_GRID, mode="bilinear", align_corners=False)
-    return y.reshape(B, nf, C, *MECH_GRID)
+        """K candidate chunks per observation, one batched forward per Euler step, no gradient
+        (:func:`~hapticwam.models.wam_sample.sample_candidates`, which documents the arguments)."""
+        return sample_candidates(self, obs_batch, n_candidates, n_steps, prev_package, zero_contact, zero_acc,
+                                 generator, backbone)
 
 
 # --- student initialisation and checkpoints -----------------------------------------------------
@@ -681,7 +436,11 @@ def student_from_teacher(teacher: HapticWAM) -> HapticWAM:
 def wam_from_checkpoint(state_dict: Mapping[str, torch.Tensor], config: Mapping, normalizers: Mapping) -> HapticWAM:
     """Rebuild a teacher/student from ``save_checkpoint`` contents."""
     bb = config["backbone"]
-    model = HapticWAM(_dataclass_from_dict(ModelConfig, config["model"]), student=bool(config["student"]),
+    # a checkpoint saved before the policy section (the shipped teacher / student) records the
+    # replan's n_candidates / flow_steps in its model config: dropped here, exactly these keys
+    # (PolicyConfig.from_checkpoint reads them); any other unknown key is still refused
+    mcfg = {k: v for k, v in config["model"].items() if k not in LEGACY_MODEL_KEYS}
+    model = HapticWAM(_dataclass_from_dict(ModelConfig, mcfg), student=bool(config["student"]),
                       codec_scales=CodecScales.from_dict(normalizers["codec"]),
                       hht_norm=HHTNorm.from_dict(normalizers["hht"]),
                       vae=CausalVideoVAE(_dataclass_from_dict(VAEConfig, bb["vae"])),

@@ -37,7 +37,8 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam, obs_to_batch
+from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam
+from hapticwam.models.wam_obs import obs_to_batch
 from hapticwam.policy.base import GripContactTrigger, PolicyBase
 from hapticwam.configs import CHUNK, PolicyConfig
 from hapticwam.policy.smoothing import smooth_pose_rows
@@ -141,7 +142,7 @@ class HapticWAMPolicy(PolicyBase):
 
     def __init__(self, model: HapticWAM, cfg: PolicyConfig | None = None, ckpt: str | None = None):
         self.model = model.eval()
-        self.cfg = cfg or PolicyConfig(n_candidates=model.cfg.n_candidates, flow_steps=model.cfg.flow_steps)
+        self.cfg = cfg or PolicyConfig()
         self.kind = "student" if model.student else "teacher"
         # the ladder's WAM-on-state variant reads the simulator's object position (env.privileged_obs)
         self.needs_privileged = bool(getattr(model.cfg, "privileged_object", False))
@@ -319,7 +320,14 @@ class HapticWAMPolicy(PolicyBase):
 def load_policy(ckpt_dir: str | Path, cfg: PolicyConfig | None = None, expected_kind: str | None = None,
                 device: str | torch.device = "cpu") -> HapticWAMPolicy:
     """A teacher or student checkpoint directory -> its :class:`HapticWAMPolicy` (``cfg`` default:
-    the model config's ``n_candidates`` / ``flow_steps``, the rest of :class:`PolicyConfig`)."""
+    the replan settings the checkpoint records, :meth:`PolicyConfig.from_checkpoint`)."""
     kinds = expected_kind if expected_kind is not None else ("teacher", "student")
     model = load_wam(ckpt_dir, expected_kind=kinds).to(device)
-    return HapticWAMPolicy(model, cfg, ckpt=str(ckpt_dir))
+    return HapticWAMPolicy(model, cfg or checkpoint_policy(ckpt_dir), ckpt=str(ckpt_dir))
+
+
+def checkpoint_policy(ckpt_dir: str | Path) -> PolicyConfig:
+    """The replan settings a teacher / student checkpoint records (its experiment's ``policy``
+    section; :meth:`PolicyConfig.from_checkpoint`): what it was trained to be deployed with."""
+    from hapticwam.checkpoint import read_checkpoint_config
+    return PolicyConfig.from_checkpoint(read_checkpoint_config(ckpt_dir, ("teacher", "student"))["config"])

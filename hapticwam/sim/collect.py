@@ -1,27 +1,8 @@
 """Demonstration collection: the scripted expert on the rig, written as a dataset.
 
-``collect(out_dir, tasks, nominal, failures, seed, workers, cfg)`` plans the episodes,
-runs them on worker processes (spawn; each keeps one environment per task) and writes
-them through :class:`hapticwam.data.manifest.DatasetWriter`: every episode file is written
-atomically by its worker, the manifest by the parent, which lists episodes in a fixed order
-(:func:`hapticwam.data.manifest.entry_order`), so ``--workers 1`` and ``--workers 2`` write the
-same manifest.  Ctrl-C cancels the queued episodes and registers every finished one; an
-interrupted collection resumes: episodes already in the manifest (with their files) are
-skipped, never rewritten.
-
-Seeds: nominal demonstration ``i`` of a run with base seed ``S`` uses start seed
-``1000 + S + i``, deliberate failure ``j`` uses ``5000 + S + j`` (alternating over- and
-under-grasp), so demonstrations never share starts with the evaluation seeds 101-120.
-A start whose simulation diverges (MuJoCo's bad-acceleration warning; rare contact
-blow-ups), or where the executor's protective stop fired, is replaced by ``seed + 20000 k``; the
-episode's meta records ``replaces_seed``.
-
-Named outcomes of :func:`record_episode`'s meta (the same for expert, rollout and evaluation
-episodes): ``sim_unstable`` (always there; when true, ``sim_unstable_time`` says when the physics
-diverged: the env stopped the episode there, at the last finite state), and, only when the
-protective stop fired, ``outcome["protective_stop"] = True`` with ``outcome["stop_time"]`` (s) and
-``outcome["stop_reason"]`` (e.g. ``"force 212.3 N > 150 N"``).  An episode where neither happened
-carries none of the optional keys, so its meta is what it was before the stop existed.
+:func:`collect` plans the episodes (:func:`plan_episodes`), runs them on spawned worker processes
+and writes them through :class:`hapticwam.data.manifest.DatasetWriter`: resumable, and the same
+manifest for any number of workers.  :func:`record_episode` records one episode of any source.
 """
 from __future__ import annotations
 
@@ -38,6 +19,8 @@ from hapticwam.configs import ExperimentConfig, SimConfig
 from hapticwam.data import schema
 from hapticwam.data.manifest import DatasetWriter, write_episode
 
+# nominal demonstration i of a run with base seed S starts from seed 1000 + S + i, deliberate failure
+# j from 5000 + S + j: never the evaluation starts 101-120
 NOMINAL_SEED0 = 1000
 FAILURE_SEED0 = 5000
 REPLACE_SEED_STEP = 20000   # a start whose simulation diverges is replaced by seed + k * this
@@ -54,6 +37,7 @@ class EpisodeJob:
 
 
 def plan_episodes(tasks, nominal: int, failures: int, seed: int = 0) -> list[EpisodeJob]:
+    """The episodes of a collection: per task ``nominal`` demonstrations and ``failures`` failures."""
     jobs = []
     for task in tasks:
         if task not in schema.TASKS:
@@ -63,7 +47,7 @@ def plan_episodes(tasks, nominal: int, failures: int, seed: int = 0) -> list[Epi
             jobs.append(EpisodeJob(f"{task}_nominal_{s:05d}", task, s, "nominal", None))
         for j in range(failures):
             s = FAILURE_SEED0 + seed + j
-            fm = schema.FAILURE_MODES[j % 2]
+            fm = schema.FAILURE_MODES[j % 2]                     # alternating over- and under-grasp
             jobs.append(EpisodeJob(f"{task}_failure_{s:05d}", task, s, "failure", fm))
     return jobs
 
@@ -76,6 +60,13 @@ def record_episode(env, seed: int, kind: str = "nominal", failure_mode: str | No
     instead of the scripted expert (rollouts, DAgger-style aggregation).  ``image_fn`` (the
     policy's ``image_keys``): images are drawn only for the observations it asks them for
     (:attr:`HapticEnv.image_demand`); the recording then has no scene video and blank gel images.
+
+    Named outcomes in the meta (the same for expert, rollout and evaluation episodes):
+    ``sim_unstable`` (always; when true ``sim_unstable_time`` says when the physics diverged: the
+    env stopped there, at the last finite state) and, only when the protective stop fired,
+    ``outcome["protective_stop"] = True`` with ``outcome["stop_time"]`` (s) and
+    ``outcome["stop_reason"]`` (e.g. ``"force 212.3 N > 150 N"``); an episode where neither happened
+    carries none of the optional keys, so its meta is what it was before the stop existed.
     """
     from hapticwam.sim.expert import run_expert_episode
     extra = {}
@@ -132,7 +123,9 @@ def _run_job(args) -> dict:
     if env is None:
         env = _ENVS[job.task] = make_env(job.task, SimConfig(**sim_cfg), record=True)
     # a start whose simulation diverges (rare: contact blow-ups) or where the protective stop fired
-    # is no demonstration: it is replaced, deterministically
+    # is no demonstration: it is replaced, deterministically, by seed + k * REPLACE_SEED_STEP (the
+    # meta records replaces_seed); each worker keeps one environment per task and writes its
+    # episode file atomically
     for k in range(MAX_REPLACEMENTS + 1):
         seed = job.seed + k * REPLACE_SEED_STEP
         arrays, meta = record_episode(env, seed, job.kind, job.failure_mode)
@@ -149,7 +142,11 @@ def _run_job(args) -> dict:
 def collect(out_dir, tasks, nominal: int, failures: int, seed: int = 0, workers: int = 1,
             cfg: ExperimentConfig | None = None, command=("hapticwam", "collect"),
             progress: bool = True) -> dict:
-    """Collect (or resume) a dataset in ``out_dir``; returns the final manifest."""
+    """Collect (or resume) a dataset in ``out_dir``; returns the final manifest.
+
+    Episodes already in the manifest (with their files) are skipped, never rewritten; Ctrl-C
+    cancels the queued episodes and registers every finished one.  The parent writes the manifest
+    in a fixed order (:func:`hapticwam.data.manifest.entry_order`), so ``workers`` changes nothing."""
     from hapticwam.configs import get_profile
     cfg = cfg or get_profile("quick")
     sim_cfg = asdict(cfg.sim)

@@ -1,42 +1,7 @@
-"""Gymnasium-style environment of the simulated rig: ``make_env(task)``.
-
-``reset(seed=...)`` draws the seed's hidden physics and start pose; ``step(action)``
-applies one 10 Hz action row ``[dpos(3), drotvec(3), aperture]`` through the shared
-executor and advances 100 physics steps of 1 ms (0.1 s).  Inside a step the streams run at their
-native rates on the physics clock: controller/wrench/object at 125 Hz, tactile at 8 Hz,
-scene RGB at 15 Hz.
-
-Observations (dict):
-
-* student keys: ``rgb`` uint8 (H, W, 3), ``robot_state`` float32 (16,), ``wrench_hist``
-  float32 (k, 6), ``prev_action`` float32 (7,), ``ee_target`` float32 (3,) (the commanded TCP
-  position the next action's delta is added to), ``t`` float64 () (seconds; a ``float``),
-  ``task`` str
-* teacher extras: ``gel`` uint8 (2, Hg, Wg, 3), ``fields`` float32 (2, 8, Hg, Wg),
-  ``fields_prev`` (the previous tactile tick), ``contact_state`` float32 (2, 11) whose centre of
-  pressure (``schema.COP_COLUMNS``) is 0 where it is undefined (no contact), and ``cop_defined``
-  int8 (2,): 1 where it is defined (the recorded ``tactile/state`` keeps NaN there instead)
-* privileged extras (only with ``env.privileged_obs = True``: the ladder's state-based rung):
-  ``object_pos`` float32 (3,), ``object_quat`` float32 (4,), the hidden physics' ``min_grip_n`` and
-  ``crush_n`` (N)
-
-Safety (the same for every policy): the executor's tactile pinch guard, and its protective stop
-(:class:`hapticwam.sim.controller.ProtectiveStop`, passed as ``protective_stop``): when the wrench
-estimate at the TCP exceeds its limits the arm holds where it is, later actions are ignored, and
-``step`` returns ``terminated=True`` (``info["protective_stop"]``; the outcome's keys in
-:meth:`HapticEnv.safety_outcome`).  A simulation instability (MuJoCo's "Nan, Inf or huge value"
-warnings, a non-finite ``qpos`` / ``qvel``, or the object moving faster than
-``OBJECT_SPEED_LIMIT``, which no grasp, drop or throw on this table reaches) stops the physics clock at once: the rig is put back
-to the state of the last controller tick (never the reset state MuJoCo jumps to, never a NaN),
-``step`` returns ``terminated=True`` with ``info["sim_unstable"]`` and every later ``step`` is a no-op.
-
-With ``record=True`` every stream is kept and :meth:`HapticEnv.episode_arrays` returns
-them in the dataset format of :mod:`hapticwam.data.schema`.
-
-``HapticEnv`` is a ``gymnasium.Env`` whose ``observation_space`` describes every key above; the
-tasks are registered as ``HapticWAM/Waffles-v0``, ``HapticWAM/Carton-v0`` and ``HapticWAM/Egg-v0``
-(``gymnasium.make("HapticWAM/Egg-v0")`` once :mod:`hapticwam.sim` is imported, or
-``gymnasium.make("hapticwam.sim:HapticWAM/Egg-v0")``).
+"""The simulated rig for one task as a ``gymnasium.Env``: ``make_env(task)``, then
+``reset(seed=...)`` (the seed's hidden physics and start pose) and ``step(action)`` (one 10 Hz
+action row through the shared executor, the streams sampled at their native rates on the physics
+clock).  Its spaces are :mod:`hapticwam.sim.spaces`; its Gymnasium ids :func:`hapticwam.sim.gym_id`.
 """
 from __future__ import annotations
 
@@ -49,17 +14,21 @@ import numpy as np
 
 from hapticwam.configs import SimConfig
 from hapticwam.data import schema
-from hapticwam.sim import tactile as tactile_mod
 from hapticwam.sim import tasks as tasks_mod
 from hapticwam.sim import ur3
 from hapticwam.sim.controller import Executor, ProtectiveStop, mat_to_quat
+from hapticwam.sim.fingertip import disable_sensors, evaluate_sensors
 from hapticwam.sim.scene import CAMERA_NAME, build_scene
+from hapticwam.sim.spaces import WRENCH_HISTORY, env_spaces
+from hapticwam.sim.tactile import TactileSensor
 from hapticwam.sim.wrench import ArmWrenchEstimator
 
 # an object faster than this (m/s) was shot out by a diverging contact, not moved by the gripper: the
 # rig's objects never pass about 2 m/s in a grasp, a drop or a push, while a diverging contact throws
 # them at tens to thousands of m/s for several ticks before MuJoCo's own warning fires
 OBJECT_SPEED_LIMIT = 20.0
+# on the 1 ms physics clock: controller / wrench / object at 125 Hz, actions at 10 Hz (the tactile
+# stream samples at 8 Hz and the scene camera at 15 Hz, on their own next-sample times)
 STEPS_PER_TICK = int(round(1.0 / schema.RATES["robot"] / schema.PHYSICS_DT))       # 8
 STEPS_PER_ACTION = int(round(1.0 / schema.RATES["action"] / schema.PHYSICS_DT))    # 100
 HOME_TCP = np.array([0.30, -0.02, 0.22])     # start pose of the TCP (m), tool pointing down
@@ -100,7 +69,12 @@ class _Streams:
 
 
 class HapticEnv(gymnasium.Env):
-    """The simulated UR3 tactile rig for one task."""
+    """The simulated UR3 tactile rig for one task (observation keys: :func:`~hapticwam.sim.spaces.env_spaces`).
+
+    Safety, the same for every policy: the executor's tactile pinch guard and its protective stop
+    (``protective_stop``, :class:`~hapticwam.sim.controller.ProtectiveStop`), and the instability
+    stop (:meth:`_diverged`); either ends the episode (``terminated=True``).
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": schema.RATES["rgb"]}
 
@@ -119,9 +93,9 @@ class HapticEnv(gymnasium.Env):
         self._object_lin_vel = self.data.qvel[od:od + 3]          # a live view (the free joint's velocity)
         self.executor = Executor(self.scene, self.cfg, protective_stop)
         self.wrench = ArmWrenchEstimator(self.scene, self.cfg.wrench_noise_std, self.cfg.wrench_filter_hz)
-        self.tactile = tactile_mod.TactileSensor(self.model, ("left", "right"), tuple(self.cfg.tactile_grid),
-                                                 noise_std=self.cfg.tactile_noise_std, bias=self.cfg.tactile_bias)
-        tactile_mod.disable_sensors(self.model)
+        self.tactile = TactileSensor(self.model, ("left", "right"), tuple(self.cfg.tactile_grid),
+                                     noise_std=self.cfg.tactile_noise_std, bias=self.cfg.tactile_bias)
+        disable_sensors(self.model)
         self.renderer = None
         if self.cfg.render:
             h, w = self.cfg.rgb_size
@@ -139,7 +113,7 @@ class HapticEnv(gymnasium.Env):
         # only for an observation that needs it, gel images likewise, so what a policy reads is
         # exactly the full-rate image; images not asked for are blank, and not recorded.
         self.image_demand = None
-        self.action_space, _ = _spaces(self.cfg)
+        self.action_space, _ = env_spaces(self.cfg)
 
     @property
     def privileged_obs(self) -> bool:
@@ -149,7 +123,7 @@ class HapticEnv(gymnasium.Env):
     def privileged_obs(self, value: bool) -> None:
         """True: observations also carry the privileged keys, and the space describes them."""
         self._privileged = bool(value)
-        self.observation_space = _spaces(self.cfg, privileged=self._privileged)[1]
+        self.observation_space = env_spaces(self.cfg, privileged=self._privileged)[1]
 
     # --- gym API --------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -183,7 +157,7 @@ class HapticEnv(gymnasium.Env):
         self.next_tactile = 0.0
         self.next_rgb = 0.0
         self.prev_action = np.array([0, 0, 0, 0, 0, 0, HOME_APERTURE], dtype=np.float32)
-        k = 32
+        k = WRENCH_HISTORY
         self.wrench_hist = deque([np.zeros(6, np.float32)] * k, maxlen=k)
         self.tactile_last = None
         self.tactile_prev = None
@@ -199,6 +173,10 @@ class HapticEnv(gymnasium.Env):
         return self._obs(), self._info()
 
     def step(self, action):
+        """One action row ``[dpos(3), drotvec(3), aperture]`` -> 100 physics steps (0.1 s).  After a
+        protective stop (the wrench estimate at the TCP past its limits: the arm holds, later actions
+        are ignored; ``info["protective_stop"]``, :meth:`safety_outcome`) or an instability
+        (``info["sim_unstable"]``: every later step is a no-op) ``terminated`` is True."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         t = self.time
         if self.unstable_time is not None:       # the physics clock stopped at the instability
@@ -265,8 +243,10 @@ class HapticEnv(gymnasium.Env):
             self.step_count += 1
 
     def _diverged(self, t: float) -> None:
-        """The physics diverged at time ``t``: MuJoCo has reset the data (or left NaN); put the rig
-        back to the last controller tick's state and stop the clock there."""
+        """The physics diverged at time ``t`` (MuJoCo's "Nan, Inf or huge value" warnings, a non-finite
+        ``qpos`` / ``qvel``, or the object faster than ``OBJECT_SPEED_LIMIT``): MuJoCo has reset the
+        data (or left NaN); put the rig back to the last controller tick's state (never the reset
+        state, never a NaN) and stop the clock there."""
         m, d = self.model, self.data
         self.unstable_time = float(t)
         qpos, qvel, act, ctrl, t_good = self._good
@@ -304,7 +284,7 @@ class HapticEnv(gymnasium.Env):
             self.streams.add("object", t, pos=d.xpos[s.object_body].copy(), quat=d.xquat[s.object_body].copy())
 
     def _tactile_tick(self, t: float) -> None:
-        tactile_mod.evaluate_sensors(self.model, self.data)
+        evaluate_sensors(self.model, self.data)
         r = self.tactile.read(self.model, self.data, render_gel=self.cfg.render and self.image_demand is None)
         self.tactile_prev = self.tactile_last if self.tactile_last is not None else r
         self.tactile_last = r
@@ -447,6 +427,7 @@ class HapticEnv(gymnasium.Env):
         return self._obs()
 
     def episode_arrays(self) -> dict[str, np.ndarray]:
+        """Every stream kept by a ``record=True`` rig, in the dataset format of :mod:`hapticwam.data.schema`."""
         if self.streams is None:
             raise RuntimeError("episode_arrays() needs make_env(..., record=True)")
         return self.streams.arrays(self._spec)
@@ -456,35 +437,6 @@ class HapticEnv(gymnasium.Env):
             self.rgb_last = self.renderer.render().copy()
             self._rgb_stale = False
         return self.rgb_last
-
-
-def _spaces(cfg: SimConfig, privileged: bool = False):
-    """Gymnasium spaces of the action row and the observation dict (every key ``_obs`` returns)."""
-    from gymnasium import spaces
-    inf = np.inf
-    gw, gh = cfg.tactile_grid
-    h, w = cfg.rgb_size
-    act = spaces.Box(low=np.array([-0.05] * 3 + [-0.5] * 3 + [0.0], np.float32),
-                     high=np.array([0.05] * 3 + [0.5] * 3 + [schema.GRIPPER_MAX], np.float32), dtype=np.float32)
-    obs = spaces.Dict({
-        "rgb": spaces.Box(0, 255, (h, w, 3), np.uint8),
-        "robot_state": spaces.Box(-inf, inf, (schema.ROBOT_STATE_DIM,), np.float32),
-        "wrench_hist": spaces.Box(-inf, inf, (32, 6), np.float32),
-        "prev_action": spaces.Box(-inf, inf, (schema.ACTION_DIM,), np.float32),
-        "ee_target": spaces.Box(-inf, inf, (3,), np.float32),
-        "gel": spaces.Box(0, 255, (2, gh, gw, 3), np.uint8),
-        "fields": spaces.Box(-inf, inf, (2, schema.N_MECH, gh, gw), np.float32),
-        "fields_prev": spaces.Box(-inf, inf, (2, schema.N_MECH, gh, gw), np.float32),
-        "contact_state": spaces.Box(-inf, inf, (2, schema.N_CONTACT_STATE), np.float32),
-        "cop_defined": spaces.MultiBinary(2),
-        "t": spaces.Box(0.0, inf, (), np.float64),
-        "task": spaces.Text(max_length=max(map(len, schema.TASKS)), min_length=1),
-        **({"object_pos": spaces.Box(-inf, inf, (3,), np.float32),
-            "object_quat": spaces.Box(-1.0, 1.0, (4,), np.float32),
-            "min_grip_n": spaces.Box(0.0, inf, (), np.float32),
-            "crush_n": spaces.Box(0.0, inf, (), np.float32)} if privileged else {}),
-    })
-    return act, obs
 
 
 _BAD_STATE_WARNINGS = tuple(int(k) for k in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -508,7 +460,7 @@ def _accepts_seed(fn) -> bool:
 
 def make_env(task: str, cfg: SimConfig | None = None, record: bool = False,
              protective_stop: ProtectiveStop | None = None) -> HapticEnv:
-    """The rig for ``task`` ("waffles", "carton" or "egg"), a ``gymnasium.Env``; ``protective_stop``:
-    the executor's wrist-wrench limits (default :class:`ProtectiveStop`'s)."""
+    """The rig for a registered ``task`` ("waffles", "carton", "egg", ...), a ``gymnasium.Env``;
+    ``protective_stop``: the executor's wrist-wrench limits (default :class:`ProtectiveStop`'s)."""
     return HapticEnv(task, cfg, record=record, protective_stop=protective_stop)
 

@@ -22,7 +22,7 @@ import numpy as np
 from hapticwam.configs import SimConfig
 from hapticwam.data import schema
 from hapticwam.data.tasks import get_task
-from hapticwam.sim import tactile, ur3
+from hapticwam.sim import fingertip, ur3
 
 BASE_YAW = np.pi           # the base is turned so that the arm works over +x
 TCP_OFFSET = 0.13          # flange -> point between the pad centres, along the tool z axis (m)
@@ -184,8 +184,8 @@ def build_scene(task: str, cfg: SimConfig | None = None) -> Scene:
     xml, info = scene_xml(task, cfg)
     spec = mujoco.MjSpec.from_string(xml)
     for side in ("left", "right"):
-        tactile.add_tactile_pad(spec, spec.body(f"{side}_pad_mount"), side, pos=(0.0, 0.0, 0.0),
-                                quat=(1.0, 0.0, 0.0, 0.0), grid=tuple(cfg.tactile_grid))
+        fingertip.add_tactile_pad(spec, spec.body(f"{side}_pad_mount"), side, pos=(0.0, 0.0, 0.0),
+                                  quat=(1.0, 0.0, 0.0, 0.0), grid=tuple(cfg.tactile_grid))
     model = spec.compile()
     return _wrap(task, model, info)
 

@@ -2,7 +2,7 @@
 
 World z up, gravity on.  Two fingers on slide joints along world y face each other across a
 free object centred at ``(0, 0, RIG_HEIGHT)``; each carries a tactile pad (``left``,
-``right``) built by :func:`hapticwam.sim.tactile.add_tactile_pad`.  Each finger is driven by
+``right``) built by :func:`hapticwam.sim.fingertip.add_tactile_pad`.  Each finger is driven by
 a position actuator whose target lies past the object and whose ``forcerange`` is
 ``+-force``: once the pads touch, the actuator saturates and squeezes with exactly
 ``force`` N.  Physics: 2 ms step, elliptic cones, ``impratio`` 10, condim 4,
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from hapticwam.sim.tactile import add_tactile_pad, disable_sensors
+from hapticwam.sim.fingertip import add_tactile_pad, disable_sensors
 
 RIG_HEIGHT = 0.2            # m, object centre height
 OBJECT_HALF_WIDTH = 0.01    # m, half extent of every object along the squeeze axis (world y)
@@ -66,7 +66,7 @@ def make_squeeze_rig(grid: tuple[int, int] = (48, 36), object: str = "box", forc
     ``support=True`` adds a static table under the object.  ``driven=True`` replaces the
     object's free joint by a slide joint along the pads' x (world z) with a velocity
     actuator ``object_drive`` (ctrl in m/s, up to 100 N): a controlled tangential slide.  ``sensors_disabled`` sets
-    ``mjDSBL_SENSOR`` (evaluate with :func:`hapticwam.sim.tactile.evaluate_sensors`).
+    ``mjDSBL_SENSOR`` (evaluate with :func:`hapticwam.sim.fingertip.evaluate_sensors`).
     """
     if object not in ("box", "ellipsoid", "cylinder"):
         raise ValueError(f"make_squeeze_rig: object must be box, ellipsoid or cylinder, got {object!r}")

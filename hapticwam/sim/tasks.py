@@ -21,7 +21,7 @@ import numpy as np
 
 from hapticwam.data.tasks import HIDDEN_KEYS, get_task
 from hapticwam.sim.scene import START_CENTER, Scene
-from hapticwam.sim.tactile import FACE_COS
+from hapticwam.sim.fingertip import FACE_COS
 
 # hidden physics ranges per task (uniform in [lo, hi]), damage mode and object: its TaskSpec
 START_JITTER = 0.03     # m, uniform in x and y
@@ -95,7 +95,7 @@ def pad_object_forces(scene: Scene, data: mujoco.MjData, face_only: bool = True)
     """Normal force (N) between each pad and the object, (2,), from ``mj_contactForce``.
 
     ``face_only`` (default): only contacts on a pad's sensing face count
-    (:func:`hapticwam.sim.tactile.on_sensing_face`, the rule of the tactile sensor).  A fingertip
+    (:func:`hapticwam.sim.fingertip.on_sensing_face`, the rule of the tactile sensor).  A fingertip
     end or the back of a pad pushed into the object is not a grip: counted, two fingertips
     pressed into a box read 130-320 N and scored it "held".  ``face_only=False`` counts every
     pad-object contact (is the object touched / free at all).
@@ -114,7 +114,7 @@ def _pad_object_forces(scene: Scene, data: mujoco.MjData) -> tuple[float, float,
     """:func:`pad_object_contact_forces` as four floats (face left, face right, every left, every
     right), on plain Python numbers: the task monitor calls it on every 125 Hz tick, for a handful of
     contacts, where each NumPy call costs more than the arithmetic.  The sensing-face rule is
-    :func:`hapticwam.sim.tactile.on_sensing_face`'s: the contact normal, oriented out of the pad,
+    :func:`hapticwam.sim.fingertip.on_sensing_face`'s: the contact normal, oriented out of the pad,
     within ``FACE_CONE_DEG`` of the pad's face normal."""
     n = data.ncon
     if n == 0:

@@ -17,13 +17,13 @@ import dataclasses
 import hashlib
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from hapticwam.configs import BCTrainConfig
 from hapticwam.data.episode import load_episode
 from hapticwam.data.tasks import model_tasks
 from hapticwam.fileio import write_json
@@ -38,31 +38,6 @@ KINDS = ("bc_state", "bc_image", "bc_locator")
 
 def bc_kind(cfg: BCConfig) -> str:
     return "bc_locator" if cfg.locator else "bc_image" if cfg.image else "bc_state"
-
-
-@dataclass(frozen=True)
-class BCTrainConfig:
-    steps: int = 4000
-    batch_size: int | None = None   # None: 256 for the state rung, 64 for the image rung
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    feature_noise: float = 0.05     # Gaussian noise on standardised features (robustness to drift)
-    seed: int = 0
-    max_episodes: int | None = None  # cap on training episodes (tests)
-
-    def __post_init__(self):
-        if self.steps < 1 or (self.batch_size is not None and self.batch_size < 1) or not self.lr > 0:
-            raise ValueError(f"BCTrainConfig: steps, batch_size >= 1 and lr > 0 required, got {self}")
-
-
-# updates per profile (one code path: the ci profile only shrinks the count)
-BC_STEPS = {"ci": 50, "quick": 4000, "standard": 4000, "paper": 20000}
-
-
-def bc_train_config(profile: str) -> BCTrainConfig:
-    if profile not in BC_STEPS:
-        raise ValueError(f"unknown profile {profile!r}; expected one of {sorted(BC_STEPS)}")
-    return BCTrainConfig(steps=BC_STEPS[profile])
 
 
 def _episodes(data_dir, split: str, limit: int | None) -> list[dict]:

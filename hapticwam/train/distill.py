@@ -1,62 +1,16 @@
-"""Haptic-Imagination Distillation (paper Algorithm 1, Eqs. hid-w .. student-loss): tactile teacher -> student.
+"""Haptic-Imagination Distillation (paper Algorithm 1, Eqs. (21, hid-w)-(25, student-loss)): tactile teacher -> student.
 
     report = distill("ckpt/teacher", "data/quick", "ckpt/student", rollouts=["data/rollouts"], profile="quick")
 
-Per minibatch (:class:`HIDObjective`):
-
-1. paired observations of one window: the teacher reads every key, the student's view drops
-   the tactile observations (``TACTILE_KEYS``; it has no tactile path anyway);
-2. the frozen teacher samples without gradients (:func:`teacher_targets`): its ACC input by the
-   same two-pass recipe it was trained with, then ``teacher_flow_steps`` Euler steps of one
-   candidate; ``pack(ĉ^T)`` is the sampled contact frames unpacked and re-packed (a valid
-   package: one-hot event band, Gaussian CoP bumps, constant wrench blocks); ``p̂^T`` and
-   ``log σ^T`` come from its heads at the last Euler step, as in ``HapticWAM.sample``;
-3. shared noise ``ε`` and one noise level ``τ`` per sample; the noisy chunk
-   ``x_τ = (1 - τ) x_0 + τ ε`` is built from the ground-truth video latents and actions and from
-   the teacher's package on the contact frames (the contact targets are the teacher's), and
-   both models' velocities are evaluated at that same ``x_τ``, ``τ``;
-4. the student objective (Eq. student-loss)::
-
-       L^S = L_traj + L_evt^S + L_beh + L_ACC + λ_gt (L_act + L_vid + L_w) + λ'_σ L_con^ro
-
-   * ``L_traj = Σ_j ω_j ||x̂^S_0,j - pack(ĉ^T_j)||²`` (squared error averaged over the frame's
-     values, summed over the three steps), ``ω_j = (1 + η (1 - p̂^T_j[none])) exp(-σ̄^T_j / ρ)``
-     (:func:`step_weights`, i.e. ``heads.hid_step_weights``), no gradient through ω;
-   * ``L_evt^S = KL(p̂^T || p̂^S)`` per step, unweighted;
-   * ``L_beh = ||v^S_act - v^T_act||²`` on the action frames of every window -- failed
-     rollouts (``action_weight`` 0) included, the DAgger-style expert query;
-   * ``L_act`` (masked by ``action_weight``), ``L_vid`` (by ``has_rgb``), ``L_w`` (arm-wrench
-     group of ``x̂^S_0`` vs the recorded arm wrench) against ground truth, as in the teacher;
-   * ``L_ACC`` = gate BCE + event CE of the student's ACC (α ≡ 1: its ACC has no reactive branch);
-   * ``L_con^ro``: the heteroscedastic contact loss of ψ_σ on DETACHED contact hidden states and
-     a detached ``x̂^S_0`` against the recorded package, so it trains the uncertainty readout only.
-
-   ``L_traj`` and ``L_evt^S`` use windows with tactile recordings only (``has_tactile``; the
-   teacher's contact readout was never supervised without them); ``L_beh`` uses every window.
-   ``action_only=True`` drops exactly ``L_traj`` and ``L_evt^S`` from the loss (they are still
-   reported, as diagnostics): the action-only distillation ablation the paper left open.  All
-   else -- the teacher sample, the same ``x_τ``, every other term -- is unchanged, so the two
-   objectives differ by those two terms alone.
-
-Only the student's trainable parameters (LoRA, HHT proprio encoder, ACC, heads) are optimised;
-the teacher is frozen (eval mode, ``requires_grad`` False) and held outside the module tree, so
-the objective's parameters, ``state_dict`` and EMA copy are the student's alone and every
-Trainer checkpoint is a plain student checkpoint (:func:`hapticwam.models.wam.load_wam`).
-
-:func:`distill` trains with the shared :class:`~hapticwam.train.trainer.Trainer` (kind
-``"student"``, AdamW at the DistillConfig LRs, warm-up + cosine, EMA deployed, resume) on the
-train split of ``data_dir`` plus every episode of the ``rollouts`` datasets (failed ones carry
-``action_weight`` 0 from the data layer).  Once the student has inherited the teacher's LoRA,
-the teacher's adapters are folded into its base weights
-(:func:`~hapticwam.models.lora.merge_lora_`, same function, fewer matmuls per frozen pass).
-The run itself is :func:`~hapticwam.train.runner.run_training`'s.  ``out_dir/report.json``
-holds: ``val_loss`` (initial / final of every term of the student's own objective on validation, from
-:func:`~hapticwam.train.evaluation.evaluate_teacher`), ``val_hid`` (initial / final HID terms
-on the same fixed batches and noise), ``omega`` (min / max / mean on validation and over the last
-training log interval), ``event`` and ``action`` (readout accuracy / macro-F1 and action errors
-of the EMA student), ``baselines`` (vs the majority event and repeat-last-action),
-``teacher_val`` (the teacher's numbers on the same windows), ``action_only``, data counts,
-HID settings, parameter counts and timing.
+Per minibatch (:class:`HIDObjective`): 1. the student's view of the window drops the tactile keys;
+2. the frozen teacher samples one candidate without gradients (its ACC input by the two-pass
+recipe it was trained with) and its contact frames are re-packed into a valid package pack(ĉ^T);
+3. both models' velocities are taken at one shared x_τ, Eq. (4, flow), built from the recorded
+video and actions and the teacher's package; 4. the loss is Eq. (25) with ω_j of Eq. (21) and
+the weights of Eq. (28, student-weights).  L_traj and L_evt^S use tactile windows only, L_beh
+every window (failed rollouts too: the expert query), L_con^ro detached hidden states;
+``action_only=True`` drops L_traj and L_evt^S alone.  The teacher sits outside the module tree,
+so every Trainer checkpoint is a plain student checkpoint (:func:`~hapticwam.models.wam.load_wam`).
 """
 from __future__ import annotations
 
@@ -75,6 +29,8 @@ from hapticwam.models.acc import ACCOutput, acc_loss
 from hapticwam.models.contact_codec import GROUPS, split_groups
 from hapticwam.models.heads import heteroscedastic_contact_loss, hid_step_weights
 from hapticwam.models.lora import merge_lora_
+from hapticwam.models.wam_loss import weighted_mean
+from hapticwam.models.wam_obs import randn, to_tensors
 from hapticwam.models.wam import N_GEN, TACTILE_KEYS, HapticWAM, ObsEncoding, load_wam, student_from_teacher
 from hapticwam.checkpoint import CheckpointError, read_checkpoint_config
 from hapticwam.train.evaluation import baseline_comparisons, evaluate_teacher, evaluation_batches, window_samplers
@@ -89,29 +45,6 @@ OMEGA_KEYS = ("omega_min", "omega_max", "omega_mean")
 TEACHER_COMPARE = ("action_mse_sampled", "action_mse_x0", "action_mse_repeat_last", "event_accuracy",
                    "event_macro_f1")
 _FRAME = (L.LATENT_C, L.LATENT_H, L.LATENT_W)
-
-
-# --- small helpers -----------------------------------------------------------------------------
-
-def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
-    gdev = generator.device if generator is not None else device
-    return torch.randn(shape, generator=generator, device=gdev).to(device)
-
-
-def _as_tensors(batch: Mapping, device) -> dict:
-    """Numeric numpy arrays / tensors of a window batch on ``device``; strings etc. unchanged."""
-    out = {}
-    for k, v in batch.items():
-        if isinstance(v, np.ndarray) and v.dtype.kind in "biuf":
-            v = torch.from_numpy(np.ascontiguousarray(v))
-        out[k] = v.to(device) if isinstance(v, torch.Tensor) else v
-    return out
-
-
-def _weighted_mean(per_sample: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Σ w_b x_b / max(Σ w_b, 1); samples with w = 0 contribute neither value nor gradient."""
-    x = torch.where(w > 0, per_sample, torch.zeros_like(per_sample))
-    return (x * w).sum() / w.sum().clamp(min=1.0)
 
 
 def student_view(batch: Mapping) -> dict:
@@ -159,7 +92,7 @@ def teacher_targets(teacher: HapticWAM, obs: ObsEncoding, x0_contact: torch.Tens
     """One frozen-teacher sample per window (``n_steps`` Euler steps, one candidate)."""
     B, dev = x0_contact.shape[0], x0_contact.device
     acc = teacher.run_acc(obs, teacher.two_pass_summary(obs, x0_contact, generator))
-    x, h_c = teacher.integrate(obs, acc, _randn((B, N_GEN) + _FRAME, generator, dev), n_steps)
+    x, h_c = teacher.integrate(obs, acc, randn((B, N_GEN) + _FRAME, generator, dev), n_steps)
     ev, log_sigma = teacher.heads(h_c)
     frames = x[:, teacher.sl_contact]
     package = teacher.codec.pack(teacher.codec.unpack(frames))
@@ -227,7 +160,7 @@ class HIDObjective(nn.Module):
         if t.device != s.device:
             t.to(s.device)
         t.eval()
-        b = _as_tensors(batch, s.device)
+        b = to_tensors(batch, s.device)
         x0, rgb0 = s.targets(b)                                                # (B, 10, 16, 8, 8), (B, 16, 8, 8)
         B, dev = x0.shape[0], x0.device
         gdev = generator.device if generator is not None else dev
@@ -245,7 +178,7 @@ class HIDObjective(nn.Module):
 
         # 3. shared noise and noise level; both velocities at the same x_τ
         x_tgt = torch.cat([x0[:, s.sl_video], c_tgt, x0[:, s.sl_action]], 1)   # (B, 10, 16, 8, 8)
-        noise = _randn(x0.shape, generator, dev)
+        noise = randn(x0.shape, generator, dev)
         tau = s.flow.sample_tau(B, generator=generator, device=gdev).to(dev)   # (B,)
         x_tau = s.flow.add_noise(x_tgt, noise, tau)
         with torch.no_grad():
@@ -255,20 +188,20 @@ class HIDObjective(nn.Module):
 
         # 4. HID terms
         err_c = ((pred.x0_contact - c_tgt) ** 2).flatten(2).mean(-1)           # (B, 3)
-        l_traj = _weighted_mean((omega * err_c).sum(1), has_t)
+        l_traj = weighted_mean((omega * err_c).sum(1), has_t)
         kl = F.kl_div(pred.event_logits.log_softmax(-1), tt.event_probs, reduction="none").sum(-1)   # (B, 3)
-        l_evt_kl = _weighted_mean(kl.mean(1), has_t)
+        l_evt_kl = weighted_mean(kl.mean(1), has_t)
         act = s.sl_action
         l_beh = s.action_loss((pred.v[:, act] - v_t[:, act]) ** 2).mean()
 
         # ground-truth terms (failed episodes: action_weight 0)
         sq = (pred.v - s.flow.target(x_tgt, noise)) ** 2
         w_vid = b["has_rgb"].float().reshape(B) if "has_rgb" in b else torch.ones(B, device=dev)
-        l_act = _weighted_mean(s.action_loss(sq[:, act]), b["action_weight"].float().reshape(B))
-        l_vid = _weighted_mean(sq[:, s.sl_video].flatten(1).mean(1), w_vid)
+        l_act = weighted_mean(s.action_loss(sq[:, act]), b["action_weight"].float().reshape(B))
+        l_vid = weighted_mean(sq[:, s.sl_video].flatten(1).mean(1), w_vid)
         arm = GROUPS.index("arm_wrench")
         d_arm = ((split_groups(pred.x0_contact)[arm] - split_groups(x0_c)[arm]) ** 2).mean(-1)   # (B, 3)
-        l_w = _weighted_mean(d_arm.mean(1), has_t)
+        l_w = weighted_mean(d_arm.mean(1), has_t)
 
         # ACC auxiliaries (α ≡ 1) and the uncertainty readout on detached hidden states
         if bool(tact.any()):
@@ -314,9 +247,10 @@ def hid_validation(objective: HIDObjective, batches: list, seed: int = 0) -> dic
     return out
 
 
-def evaluate_student(objective: HIDObjective, batches: list, n_batches: int, seed: int = 0) -> dict[str, float]:
+def evaluate_student(objective: HIDObjective, batches: list, n_batches: int, seed: int = 0,
+                     n_steps: int | None = None) -> dict[str, float]:
     """The shared offline evaluation of the student plus the HID terms (``"hid/"`` keys)."""
-    out = evaluate_teacher(objective.student, batches, n_batches, seed=seed)
+    out = evaluate_teacher(objective.student, batches, n_batches, n_steps=n_steps, seed=seed)
     out.update({f"hid/{k}": v for k, v in hid_validation(objective, batches, seed).items()})
     return out
 
@@ -386,9 +320,11 @@ def distill(teacher_dir, data_dir, out_dir, rollouts=(), profile: str = "quick",
                       desc="distill-action-only" if action_only else "distill", progress=progress)
 
     val_batches = evaluation_batches(val_s, tc.eval_batches, dc.batch_size)
-    evaluate = lambda m: evaluate_student(m, val_batches, tc.eval_batches, seed=dc.seed)   # noqa: E731
+    evaluate = lambda m: evaluate_student(m, val_batches, tc.eval_batches, seed=dc.seed,   # noqa: E731
+                                          n_steps=tc.offline_flow_steps)
     initial_doc = lambda: {"student": evaluate(objective),                                  # noqa: E731
-                           "teacher": evaluate_teacher(teacher, val_batches, tc.eval_batches, seed=dc.seed)}
+                           "teacher": evaluate_teacher(teacher, val_batches, tc.eval_batches, seed=dc.seed,
+                                                       n_steps=tc.offline_flow_steps)}
 
     def report(o: Outcome) -> dict:
         initial, initial_hid = _split_eval(o.initial["student"])
@@ -425,15 +361,13 @@ def distill(teacher_dir, data_dir, out_dir, rollouts=(), profile: str = "quick",
 
 def add_parser(sub):
     """``hapticwam distill`` (the registration pattern: :mod:`hapticwam.cliargs`)."""
-    from hapticwam.cliargs import add_config_args
-    ds = sub.add_parser("distill", help="Haptic-Imagination Distillation of a student from a teacher")
-    ds.add_argument("--teacher", required=True, help="teacher checkpoint directory (kind 'teacher')")
-    ds.add_argument("--data", required=True, help="dataset directory (train split for training, val for reports)")
+    from hapticwam.cliargs import training_parser
+    ds = training_parser(sub, "distill", "Haptic-Imagination Distillation of a student from a teacher",
+                         inputs=(("--teacher", "teacher checkpoint directory (kind 'teacher')"),
+                                 ("--data", "dataset directory (train split for training, val for reports)")),
+                         out="student checkpoint directory")
     ds.add_argument("--rollouts", nargs="*", default=[], metavar="DIR",
                     help="rollout dataset directories; all their episodes are training data")
-    ds.add_argument("--out", required=True, help="student checkpoint directory")
-    add_config_args(ds)
-    ds.add_argument("--resume", action="store_true", help="continue the run in --out")
     ds.add_argument("--action-only", action="store_true",
                     help="ablation: drop the contact (L_traj) and event (KL) distillation terms")
     return ds

@@ -4,10 +4,10 @@
 
 * every loss term of ``model.forward`` on validation windows (fixed noise per batch, so two
   evaluations of the same weights agree exactly);
-* event readout: accuracy and macro-F1 of ψ_e's argmax on a sampled package (``flow_steps``
-  Euler steps, one candidate) against the true events ``c_event`` of windows with tactile
-  data, and the same two numbers for the majority-class baseline (the most frequent event
-  among the evaluated labels, so the baseline is as strong as it can be);
+* event readout: accuracy and macro-F1 of ψ_e's argmax on a sampled package (``n_steps`` Euler
+  steps, the profile's ``TrainConfig.offline_flow_steps``; one candidate) against the true events
+  ``c_event`` of windows with tactile data, and the same two numbers for the majority-class
+  baseline (the most frequent event among the evaluated labels, so the baseline is as strong as it can be);
 * action error in physical units: MSE of the sampled chunk and of the one-step x̂0 estimate
   (one Euler step from τ = 1, the network's conditional-mean prediction) against the
   ground-truth chunk, over windows with ``action_weight > 0``, against the repeat-last-action
@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hapticwam.configs import TrainConfig
 from hapticwam.data import schema
 from hapticwam.data.windows import collate
 
@@ -74,7 +75,7 @@ def evaluate_teacher(model, sampler, n_batches: int, batch_size: int = 8, n_step
     batches (from :func:`evaluation_batches`).  Returns a flat ``{name: float}``.
     """
     batches = sampler if isinstance(sampler, list) else evaluation_batches(sampler, n_batches, batch_size)
-    n_steps = n_steps or model.cfg.flow_steps
+    n_steps = n_steps or TrainConfig().offline_flow_steps
     was_training = model.training
     model.eval()
     sums: dict[str, float] = {}

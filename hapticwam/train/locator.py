@@ -17,13 +17,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from hapticwam.configs import LocatorTrainConfig
 from hapticwam.data import schema
 from hapticwam.data.tasks import checkpoint_tasks, model_tasks, task_index
 from hapticwam.fileio import write_json
@@ -35,51 +35,6 @@ from hapticwam.train.schedule import head_schedule
 
 KIND = "locator"
 START_SEED_BASE = 300_000               # start frames' seeds: never a demonstration's or evaluation's
-LOCATOR_STEPS = {"ci": 30, "quick": 1500, "standard": 3000, "paper": 10000}   # quick: the main job's budget
-
-
-@dataclass(frozen=True)
-class LocatorTrainConfig:
-    steps: int = 3000
-    batch_size: int = 64
-    lr: float = 2e-3
-    weight_decay: float = 1e-4
-    crop: int = 2                      # px of random shift
-    # train only on frames with the object at rest where it started, before any pad touches it
-    # (the gripper's own position predicts the object's once it hovers at or holds it).  Measured
-    # (session 5, 40 demonstrations per task): from afar (TCP > 10 cm away) 13.6 mm against 14.5 mm
-    # for all frames and 25.4 mm for the mean start position, but useless near and in the grasp
-    # (80 mm before-grasp mean), so off by default
-    at_rest_only: bool = False
-    # rendered start frames per task (the arm at home, the object where a fresh start puts it,
-    # seeds from START_SEED_BASE on): the only frames where the arm's pose says nothing about the
-    # object.  Session 5: a locator trained on the demonstrations' frames answered the mean start
-    # position whatever the object's (its error came from reading where the arm was heading);
-    # trained on 1,500 start frames per task it follows a 3 cm shift within a few millimetres
-    start_frames: int = 1500
-    dataset_frames: bool = False       # train on the dataset's frames too (they teach the shortcut)
-    # rendered frames per task with the arm near the object at a pose drawn independently of the
-    # object's position (:func:`near_frames`): the gripper beside, above and around the object the
-    # way an approach and a grasp show it, but with no pose that tells where the object is.  The
-    # start-frame locator never saw the gripper near the object (86.6 mm mean error before the
-    # first touch).  Measured (session 9, 1,500 start + 1,500 near frames per task, 3,000 updates,
-    # the shipped LocatorConfig): training loss 0.52 against 0.04, from afar 18.9 mm against 8.3 mm,
-    # before the first touch 90.9 mm against 86.6 mm -- worse at this size; 0: off (the shipped locator)
-    near_frames: int = 0
-    seed: int = 0
-    max_episodes: int | None = None    # per split (tests)
-
-    def __post_init__(self):
-        if not (isinstance(self.steps, int) and self.steps >= 1):
-            raise ValueError(f"LocatorTrainConfig.steps must be an integer >= 1, got {self.steps!r}")
-        if not (isinstance(self.batch_size, int) and self.batch_size >= 1):
-            raise ValueError(f"LocatorTrainConfig.batch_size must be an integer >= 1, got {self.batch_size!r}")
-
-
-def locator_train_config(profile: str) -> LocatorTrainConfig:
-    if profile not in LOCATOR_STEPS:
-        raise ValueError(f"unknown profile {profile!r}; expected one of {sorted(LOCATOR_STEPS)}")
-    return LocatorTrainConfig(steps=LOCATOR_STEPS[profile])
 
 
 def _task_ids(tasks, names) -> np.ndarray:

@@ -148,7 +148,8 @@ def _common_config(cfg: ExperimentConfig, data_dir) -> dict:
     return {"profile": cfg.name, "data_dir": str(data_dir), "data_manifest": manifest_fingerprint(data_dir),
             "pretrain": dataclasses.asdict(cfg.pretrain),
             "vae": dataclasses.asdict(vae_config(cfg)),
-            "clip": {"n_frames": CLIP_FRAMES, "frame_hz": CLIP_HZ, "size": list(CLIP_SIZE)}}
+            "clip": {"n_frames": CLIP_FRAMES, "frame_hz": CLIP_HZ, "size": list(CLIP_SIZE)},
+            "experiment": cfg.to_dict()}         # the resolved config the run used (profile + --set)
 
 
 def _trainer(objective, groups, steps, cfg: ExperimentConfig, out, kind, config, desc) -> Trainer:

@@ -1,7 +1,8 @@
 """Train a frozen WAM's action readout (:mod:`hapticwam.models.readout`) on a dataset.
 
-    report = train_readout("data_samples/checkpoints/teacher", "runs/dataset", "runs/teacher_ro")
-    hapticwam train-readout --model DIR --data DIR --out DIR
+    report = train_readout("data_samples/checkpoints/teacher", "runs/dataset", "runs/teacher_ro",
+                           config=get_profile("quick"))      # its readout section, offline flow steps
+    hapticwam train-readout --model DIR --data DIR --out DIR [--set readout.steps=2000]
 
 Two stages.  *Features*: on ``windows_per_episode`` windows at seeded uniform anchors of every
 successful nominal episode, the WAM encodes the observation, self-generates the previous package
@@ -19,14 +20,13 @@ import dataclasses
 import hashlib
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from hapticwam.configs import WindowConfig
+from hapticwam.configs import ExperimentConfig, ReadoutTrainConfig, TrainConfig, WindowConfig
 from hapticwam.data.episode import load_episode
 from hapticwam.data.windows import collate, make_window
 from hapticwam.fileio import write_json
@@ -34,7 +34,8 @@ from hapticwam.models import layout as L
 from hapticwam.models.acc import package_summary
 from hapticwam.models.contact_codec import SUMMARY_DIM, decode_action_rows, encode_action_rows
 from hapticwam.models.readout import ActionReadout, ReadoutConfig, touch_inputs
-from hapticwam.models.wam import N_GEN, HapticWAM, _to_tensors, wam_from_checkpoint
+from hapticwam.models.wam import N_GEN, HapticWAM, wam_from_checkpoint
+from hapticwam.models.wam_obs import to_tensors
 from hapticwam.train.bc import _episodes, data_fingerprint
 from hapticwam.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
 from hapticwam.train.schedule import head_schedule
@@ -43,51 +44,20 @@ REPORT = "readout.json"      # the readout's report; report.json stays the WAM's
 KEYS = ("state", "task", "gate", "p_evt", "pooled", "target", "summary", "measured")
 
 
-@dataclass(frozen=True)
-class ReadoutTrainConfig:
-    steps: int = 4000
-    batch_size: int = 256
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    feature_noise: float = 0.05          # Gaussian noise on the standardised inputs
-    windows_per_episode: int = 40
-    # extra windows per episode anchored around its closing (:func:`closing_span`, from 1 s before
-    # to its end): the phase that decides the grip is ~1 s of a ~12 s demonstration, so uniform
-    # anchors put about 3 of 40 windows there
-    close_windows: int = 0
-    batch_windows: int = 20              # windows per forward pass while extracting
-    seed: int = 0
-    max_episodes: int | None = None      # cap per split (tests)
-
-    def __post_init__(self):
-        if (min(self.steps, self.batch_size, self.windows_per_episode, self.batch_windows) < 1 or not self.lr > 0
-                or self.close_windows < 0):
-            raise ValueError(f"ReadoutTrainConfig: steps, batch sizes, windows_per_episode >= 1, close_windows >= 0 "
-                             f"and lr > 0 required, got {self}")
-
-
-READOUT_STEPS = {"ci": 40, "quick": 4000, "standard": 4000, "paper": 4000}
-
-
-def readout_train_config(profile: str, **overrides) -> ReadoutTrainConfig:
-    if profile not in READOUT_STEPS:
-        raise ValueError(f"unknown profile {profile!r}; expected one of {sorted(READOUT_STEPS)}")
-    extra = ({"windows_per_episode": 4, "max_episodes": 4} if profile == "ci" else
-             {"windows_per_episode": 32} if profile == "quick" else {})        # quick: the main job's budget
-    return ReadoutTrainConfig(**{"steps": READOUT_STEPS[profile], **extra, **overrides})
-
-
 @torch.no_grad()
-def window_features(model: HapticWAM, batch: dict, generator: torch.Generator) -> dict[str, np.ndarray]:
+def window_features(model: HapticWAM, batch: dict, generator: torch.Generator,
+                    flow_steps: int | None = None) -> dict[str, np.ndarray]:
     """The readout's inputs on a collated window batch (module docstring) and the expert's
-    chunk in the ``"target"`` representation."""
-    b = _to_tensors(batch, model.device)
+    chunk in the ``"target"`` representation; the previous package is self-generated in
+    ``max(1, flow_steps // 2)`` Euler steps (default: ``TrainConfig.offline_flow_steps``)."""
+    flow_steps = flow_steps or TrainConfig().offline_flow_steps
+    b = to_tensors(batch, model.device)
     obs = model.encode_observation(b)
     B = obs.frames.shape[0]
     shape = (B, N_GEN, L.LATENT_C, L.LATENT_H, L.LATENT_W)
     zeros = torch.zeros(B, SUMMARY_DIM, device=model.device)
     quick, _ = model.integrate(obs, model.run_acc(obs, zeros), torch.randn(shape, generator=generator),
-                               max(1, model.cfg.flow_steps // 2))
+                               max(1, flow_steps // 2))
     summary = package_summary(quick[:, model.sl_contact], model.codec)
     acc = model.run_acc(obs, summary)
     x1 = torch.randn(shape, generator=generator)
@@ -106,7 +76,7 @@ def window_features(model: HapticWAM, batch: dict, generator: torch.Generator) -
 
 
 def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainConfig,
-                     progress: bool = True) -> dict[str, np.ndarray]:
+                     progress: bool = True, flow_steps: int | None = None) -> dict[str, np.ndarray]:
     """Features of every successful nominal ``split`` episode (module docstring)."""
     wcfg = WindowConfig()
     root = Path(data_dir).resolve()
@@ -130,7 +100,7 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
         for s in range(0, len(anchors), cfg.batch_windows):
             b = collate([make_window(ep, float(a), wcfg) for a in anchors[s:s + cfg.batch_windows]])
             b["rgb"] = b["rgb"][:, 0]
-            for k, v in window_features(model, b, g).items():
+            for k, v in window_features(model, b, g, flow_steps).items():
                 parts[k].append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}
 
@@ -222,11 +192,15 @@ def _sha(path: Path) -> str:
 
 
 def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None = None,
-                  cfg: ReadoutConfig | None = None, progress: bool = True) -> dict:
+                  cfg: ReadoutConfig | None = None, progress: bool = True,
+                  config: ExperimentConfig | None = None) -> dict:
     """Fit the readout of the WAM checkpoint ``model_dir`` on ``data_dir``; write the WAM with
     it to ``out_dir``; return the report (also ``out_dir/readout.json``; ``report.json`` and
-    ``metrics.jsonl`` are the WAM's, copied)."""
-    tcfg, cfg = tcfg or ReadoutTrainConfig(), cfg or ReadoutConfig()
+    ``metrics.jsonl`` are the WAM's, copied).  ``config``: the experiment, whose ``readout``
+    section is the default ``tcfg`` and whose ``train.offline_flow_steps`` the features use."""
+    tcfg = tcfg or (config.readout if config is not None else ReadoutTrainConfig())
+    cfg = cfg or ReadoutConfig()
+    flow_steps = config.train.offline_flow_steps if config is not None else None
     model_dir, out_dir = Path(model_dir), Path(out_dir)
     doc = read_checkpoint_config(model_dir, ("teacher", "student"))
     if doc["config"].get("readout"):
@@ -250,10 +224,10 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
                                                     "max_episodes")}},
                                     sort_keys=True).encode()).hexdigest()[:16]
     tr = _cached(out_dir / "state" / "features_train.npz", key,
-                 lambda: extract_features(model, data_dir, "train", tcfg, progress))
+                 lambda: extract_features(model, data_dir, "train", tcfg, progress, flow_steps))
     try:
         va = _cached(out_dir / "state" / "features_val.npz", key,
-                     lambda: extract_features(model, data_dir, "val", tcfg, progress))
+                     lambda: extract_features(model, data_dir, "val", tcfg, progress, flow_steps))
     except ValueError:
         va = None
     t_feat = time.perf_counter() - t0

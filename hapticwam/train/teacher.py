@@ -151,7 +151,8 @@ def train_teacher(data_dir, backbone_dir, out_dir, profile: str = "quick", resum
                       desc="finetune-teacher" if finetune else "teacher", progress=progress)
 
     val_batches = evaluation_batches(val_s, tc.eval_batches, tc.batch_size)
-    evaluate = lambda m: evaluate_teacher(m, val_batches, tc.eval_batches, seed=tc.seed)   # noqa: E731
+    evaluate = lambda m: evaluate_teacher(m, val_batches, tc.eval_batches, n_steps=tc.offline_flow_steps,   # noqa: E731
+                                          seed=tc.seed)
 
     def report(o: Outcome) -> dict:
         trainable, total = model.report_params()

@@ -23,6 +23,6 @@ def test_bench_replan_random_tiny_models(tmp_path):
     assert len(r["student_ms"]) == 10
     assert r["student_within_target"] == (r["student_ms_median"] <= r["target_ms"])
     assert r["student_not_slower_than_dp"] == (r["student_ms_median"] <= r["dp_ms_median"])
-    assert lora.MERGE_AT_INFERENCE is True            # the reference measurements restore the switches
+    assert not hasattr(lora, "MERGE_AT_INFERENCE")    # the merge is per layer (LoRALinear.merge_at_inference)
     assert not hasattr(dit, "FAST_INFERENCE")         # the fast path is per model (DiT.fast_inference)
     assert "student_compiled_ms_median" not in r      # only with --compile

@@ -116,3 +116,17 @@ def test_split_rungs_train_with_and_without_the_hidden_forces(ladder):
     rows = [{"model": m, "task": "carton", "success": True, "phase": "placed"} for m in SPLIT_RUNGS]
     assert {r["model"]: r["rung"] for r in ladder_table(rows) if r["task"] == "pooled"} == {"bc_pose": 1,
                                                                                            "bc_locator_forces": 2}
+
+
+def test_cli_bc_rungs_train_the_profile_bc_section_with_set_overrides(monkeypatch, tmp_path):
+    """``hapticwam ladder --set bc.steps=7`` trains the BC rungs for 7 updates (the profile's ``bc``
+    section); ``--bc-steps`` replaces only the count."""
+    import hapticwam.eval.ladder as lad
+    seen = []
+    monkeypatch.setattr(lad, "run_ladder", lambda *a, bc_train, **kw: seen.append(bc_train) or {"table": [],
+                                                                                                  "report": "r"})
+    from hapticwam.cli import main
+    base = ["ladder", "--data", str(DATA), "--out", str(tmp_path), "--profile", "ci"]
+    assert main(base + ["--set", "bc.steps=7", "--set", "bc.lr=0.002"]) == 0
+    assert main(base + ["--set", "bc.lr=0.002", "--bc-steps", "9"]) == 0
+    assert [(b.steps, b.lr) for b in seen] == [(7, 0.002), (9, 0.002)]

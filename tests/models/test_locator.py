@@ -54,7 +54,8 @@ def test_bad_input_and_config_are_named():
 
 
 def test_wam_with_locator_reads_it_and_checkpoints_it(tmp_path):
-    from hapticwam.models.wam import HapticWAM, load_wam, obs_to_batch, student_from_teacher
+    from hapticwam.models.wam import HapticWAM, load_wam, student_from_teacher
+    from hapticwam.models.wam_obs import obs_to_batch
     from hapticwam.checkpoint import save_checkpoint
     from tests.models.test_wam import CFG, tiny_backbone
     vae, dit = tiny_backbone()
@@ -121,7 +122,8 @@ def _state_changes_the_chunk_without_the_proprio_frame(s, b, b2) -> bool:
 
 
 def test_state_tokens_extend_the_text_context_and_reach_the_actions():
-    from hapticwam.models.wam import HapticWAM, obs_to_batch, student_from_teacher
+    from hapticwam.models.wam import HapticWAM, student_from_teacher
+    from hapticwam.models.wam_obs import obs_to_batch
     from tests.models.test_wam import CFG, tiny_backbone
     vae, dit = tiny_backbone()
     torch.manual_seed(0)
@@ -144,7 +146,8 @@ def test_state_tokens_extend_the_text_context_and_reach_the_actions():
 
 
 def test_state_film_starts_as_the_plain_model_and_then_carries_the_state():
-    from hapticwam.models.wam import HapticWAM, obs_to_batch, student_from_teacher
+    from hapticwam.models.wam import HapticWAM, student_from_teacher
+    from hapticwam.models.wam_obs import obs_to_batch
     from tests.models.test_wam import CFG, tiny_backbone
     vae, dit = tiny_backbone()
     torch.manual_seed(0)
@@ -174,7 +177,8 @@ def test_state_film_starts_as_the_plain_model_and_then_carries_the_state():
 
 
 def test_privileged_object_variant_reads_the_object_position():
-    from hapticwam.models.wam import HapticWAM, obs_to_batch
+    from hapticwam.models.wam import HapticWAM
+    from hapticwam.models.wam_obs import obs_to_batch
     from hapticwam.policy.replan import HapticWAMPolicy
     from tests.models.test_wam import CFG, tiny_backbone
     vae, dit = tiny_backbone()
@@ -202,7 +206,8 @@ def test_privileged_object_variant_reads_the_object_position():
 def test_locator_frame_start_reads_the_first_frame_not_the_current_one():
     """ModelConfig.locator_frame="start": the locator reads batch["rgb_start"] (the episode's first
     frame), the rest of the model the current frame; a batch without it is a named error."""
-    from hapticwam.models.wam import HapticWAM, obs_to_batch
+    from hapticwam.models.wam import HapticWAM
+    from hapticwam.models.wam_obs import obs_to_batch
     from tests.models.test_wam import CFG, tiny_backbone
     vae, dit = tiny_backbone()
     torch.manual_seed(0)

@@ -4,7 +4,7 @@ from torch import nn
 
 from hapticwam.models import layout as L
 from hapticwam.models.dit import DiT, DiTConfig
-from hapticwam.models.lora import DIT_TARGETS, LoRALinear, apply_lora, lora_parameters
+from hapticwam.models.lora import DIT_TARGETS, LoRALinear, apply_lora, lora_parameters, set_merge_at_inference
 
 
 
@@ -119,3 +119,21 @@ def test_inference_uses_the_merged_weight_and_follows_updates():
         _ = other(x)
         other.load_state_dict(lin.state_dict())
         assert torch.allclose(other(x), lin(x), atol=1e-6)
+
+
+def test_merge_at_inference_is_per_layer():
+    torch.manual_seed(0)
+    model = nn.Sequential(LoRALinear(nn.Linear(12, 8), rank=4), LoRALinear(nn.Linear(8, 4), rank=4))
+    with torch.no_grad():
+        for m in model:
+            m.lora_B.normal_()
+    x = torch.randn(5, 12)
+    train_out = model(x)
+    assert set_merge_at_inference(model, False) == 2
+    with torch.no_grad():
+        two_path = model(x)
+        assert all(m._merged is None for m in model)       # the merged weight was never built
+        set_merge_at_inference(model[1], True)             # one layer only
+        mixed = model(x)
+        assert model[0]._merged is None and model[1]._merged is not None
+    assert torch.allclose(two_path, train_out, atol=1e-6) and torch.allclose(mixed, train_out, atol=1e-5)

@@ -18,8 +18,9 @@ from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.lora import LoRALinear
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.backbone import save_backbone
-from hapticwam.models.wam import (LOSS_TERMS, HapticWAM, load_wam, obs_to_batch,
-                                  load_backbone, student_from_teacher)
+from hapticwam.models.wam import HapticWAM, load_wam, load_backbone, student_from_teacher
+from hapticwam.models.wam_loss import LOSS_TERMS
+from hapticwam.models.wam_obs import obs_to_batch
 from hapticwam.checkpoint import save_checkpoint
 
 CFG = ModelConfig(text_dim=32, hht_width=16, acc_hidden=16, lora_rank=4, lora_alpha=4.0)

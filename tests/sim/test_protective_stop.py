@@ -234,7 +234,7 @@ class _PushDown:
 def test_an_evaluation_trial_carries_the_stop_into_trials_csv(carton, tmp_path):
     import csv
 
-    from hapticwam.eval.protocol import EvalPolicy, run_trial, write_trials_csv
+    from hapticwam.eval.trials import EvalPolicy, run_trial, write_trials_csv
     (tmp_path / "trials").mkdir()
     arm = EvalPolicy("pusher", "intact", "none", "test", _PushDown(), {"kind": "test"})
     summary = run_trial(carton, arm, "carton", 101, 0, tmp_path)

@@ -8,7 +8,7 @@ import pytest
 from hapticwam.configs import SimConfig
 from hapticwam.data import schema
 from hapticwam.sim import scene as scene_mod
-from hapticwam.sim import tactile, tasks
+from hapticwam.sim import fingertip, tasks
 from hapticwam.sim.env import make_env
 from hapticwam.sim.expert import ScriptedExpert
 
@@ -128,7 +128,7 @@ def test_pads_are_36_by_27_mm_and_face_each_other(lifted_env):
     for name in ("left", "right"):
         assert m.sensor_dim[m.sensor(f"{name}_tactile").id] == 3 * 48 * 36
         skin = m.geom(f"{name}_skin").id
-        assert m.geom_group[skin] == tactile.SKIN_GROUP and m.geom_contype[skin] == 0
+        assert m.geom_group[skin] == fingertip.SKIN_GROUP and m.geom_contype[skin] == 0
     n_left, n_right = (d.site_xmat[i].reshape(3, 3)[:, 2] for i in s.pad_sites)
     assert n_left @ n_right == pytest.approx(-1.0, abs=1e-6)
     # each face normal points at the other pad

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from hapticwam.data import schema
+from hapticwam.sim.fingertip import SKIN_GROUP, TactileClock, add_tactile_pad, evaluate_sensors, pad_contact_wrench
 from hapticwam.sim.gel import GelRenderer
-from hapticwam.sim.tactile import (SKIN_GROUP, TactileClock, TactileSensor, add_tactile_pad,
-                                   disable_sensors, evaluate_sensors, pad_contact_wrench)
+from hapticwam.sim.tactile import TactileSensor
 from hapticwam.sim.tactile_testrig import make_squeeze_rig
 
 GRID = (48, 36)

@@ -217,10 +217,10 @@ def test_fingertips_pushed_into_the_box_read_no_pad_force(waffles_env):
 def test_the_monitors_plain_python_pad_forces_follow_the_tactile_sensing_face_rule(waffles_env):
     """The 125 Hz task monitor sums pad-object forces on plain floats (``_pad_object_forces``); along
     an expert grasp and a push of the fingertips into the box, every tick agrees exactly with the
-    NumPy rule of :func:`hapticwam.sim.tactile.on_sensing_face` and ``mj_contactForce``."""
+    NumPy rule of :func:`hapticwam.sim.fingertip.on_sensing_face` and ``mj_contactForce``."""
     import mujoco
 
-    from hapticwam.sim.tactile import on_sensing_face
+    from hapticwam.sim.fingertip import on_sensing_face
     env = waffles_env
     s = env.scene
 

@@ -8,8 +8,8 @@ import torch
 
 from hapticwam.models.locator import LocatorConfig
 from hapticwam.checkpoint import CheckpointError
-from hapticwam.train.locator import (LocatorTrainConfig, load_locator, locator_train_config, train_locator,
-                                     validate_locator)
+from hapticwam.configs import get_profile
+from hapticwam.train.locator import LocatorTrainConfig, load_locator, train_locator, validate_locator
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "dataset"
 TINY = LocatorConfig(keypoints=4, channels=4, hidden=8)
@@ -46,9 +46,8 @@ def test_validation_error_is_measured_in_mm():
 
 
 def test_profiles():
-    assert locator_train_config("ci").steps < locator_train_config("standard").steps
-    with pytest.raises(ValueError, match="unknown profile"):
-        locator_train_config("nope")
+    assert get_profile("ci").locator.steps < get_profile("quick").locator.steps < get_profile("standard").locator.steps
+    assert get_profile("standard").override(["locator.steps=7"]).locator.steps == 7
     with pytest.raises(ValueError, match="steps"):
         LocatorTrainConfig(steps=0)
 

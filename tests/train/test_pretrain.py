@@ -55,6 +55,10 @@ def test_pretrain_ci_writes_checkpoints_and_report(dataset, tmp_path):
     assert on_disk["backbone"]["final_val_loss"] < on_disk["backbone"]["initial_val_loss"]
     assert on_disk["params"]["dit"] > 0 and on_disk["params"]["text_encoder"] == 0
 
+    from hapticwam.configs import get_profile
+    for stage in ("vae", "backbone"):                               # the resolved config it ran with
+        stored = json.loads((out / stage / "config.json").read_text())["config"]
+        assert stored["experiment"] == json.loads(json.dumps(get_profile("ci").to_dict()))
     vae, dit, text, meta = load_backbone(out)
     assert isinstance(vae, CausalVideoVAE) and isinstance(dit, DiT) and meta["kind"] == "backbone"
     assert not any(p.requires_grad for m in (vae, dit) for p in m.parameters())

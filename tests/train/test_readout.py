@@ -265,3 +265,16 @@ def test_close_windows_add_anchors_around_the_closing(dataset, wam_dir):
     assert len(more["state"]) == len(plain["state"]) + 2 * len(plain["state"]) // TCFG.windows_per_episode
     with pytest.raises(ValueError, match="ReadoutTrainConfig"):
         ReadoutTrainConfig(close_windows=-1)
+
+
+def test_cli_set_reaches_the_readout_fit(dataset, wam_dir, tmp_path, capsys):
+    """``hapticwam train-readout --set readout.steps=3``: the fit runs the overridden steps on the
+    profile's readout section (ci: 4 windows per episode)."""
+    from hapticwam.cli import main
+    out = tmp_path / "cli_ro"
+    assert main(["train-readout", "--model", str(wam_dir), "--data", str(dataset), "--out", str(out),
+                 "--profile", "ci", "--hidden-pcs", "2", "--set", "readout.steps=3"]) == 0
+    report = json.loads((out / "readout.json").read_text())
+    assert report["steps"] == 3 and json.loads(capsys.readouterr().out)["steps"] == 3
+    run = json.loads((out / "config.json").read_text())["config"]["readout_run"]["readout_train"]
+    assert (run["steps"], run["windows_per_episode"], run["max_episodes"]) == (3, 4, 4)

@@ -4,6 +4,7 @@ event baseline and the repeat-last-action baseline on their dataset's validation
 each carries an action readout that reads the expert's chunks far closer than not moving."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -63,3 +64,22 @@ def test_shipped_locator_follows_the_object():
         env.close()
     assert 0.045 < est[1][0] - est[0][0] < 0.075                    # a 6 cm move, seen as 4.5-7.5 cm
     assert abs(est[1][1] - est[0][1]) < 0.01
+
+
+def test_legacy_replan_keys_are_dropped_on_load_and_read_as_the_policy():
+    """The shipped WAMs' model configs predate the policy section: their ``n_candidates`` /
+    ``flow_steps`` are dropped by the loader and become the default replan settings; any other
+    unknown model key is still refused in one line."""
+    from hapticwam.checkpoint import load_checkpoint
+    from hapticwam.configs import LEGACY_MODEL_KEYS, ModelConfig
+    from hapticwam.models.wam import wam_from_checkpoint
+    from hapticwam.policy.replan import checkpoint_policy, load_policy
+    state, config, normalizers, _ = load_checkpoint(CKPTS / "student", "student")
+    assert set(LEGACY_MODEL_KEYS) <= set(config["model"])
+    assert not set(LEGACY_MODEL_KEYS) & {f.name for f in dataclasses.fields(ModelConfig)}
+    assert "n_candidates" not in wam_from_checkpoint(state, config, normalizers).checkpoint_config()["model"]
+    assert (checkpoint_policy(CKPTS / "student").n_candidates, checkpoint_policy(CKPTS / "student").flow_steps) == (4, 4)
+    assert load_policy(CKPTS / "student").cfg == checkpoint_policy(CKPTS / "student")
+    bad = {**config, "model": {**config["model"], "bogus": 1}}
+    with pytest.raises(ValueError, match=r"^ModelConfig: unknown config keys \['bogus'\]$"):
+        wam_from_checkpoint(state, bad, normalizers)

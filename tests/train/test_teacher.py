@@ -12,7 +12,8 @@ from hapticwam.data.manifest import episode_paths
 from hapticwam.models.dit import DiT, DiTConfig
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.backbone import save_backbone
-from hapticwam.models.wam import LOSS_TERMS, load_wam
+from hapticwam.models.wam import load_wam
+from hapticwam.models.wam_loss import LOSS_TERMS
 from hapticwam.checkpoint import read_checkpoint_config
 from hapticwam.train.evaluation import evaluation_batches, macro_f1
 from hapticwam.configs import get_profile

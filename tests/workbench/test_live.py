@@ -7,17 +7,8 @@ import pytest
 
 from hapticwam.data.schema import CONTACT_STATE, N_EVENTS
 from workbench import overlay_geometry as og
-from workbench.live import (
-    EVENT_COLORS,
-    HORIZON_FADE,
-    HORIZON_OPACITY,
-    OBJECT_OPACITY,
-    WRENCH_TORQUE_SCALE,
-    LiveSession,
-    faded_color,
-    pad_poses,
-    predicted_contact_geometry,
-)
+from workbench.live import OBJECT_OPACITY, WRENCH_TORQUE_SCALE, LiveSession, pad_poses
+from workbench.predicted import EVENT_COLORS, HORIZON_FADE, HORIZON_OPACITY, faded_color, predicted_contact_geometry
 from workbench.overlays import FORCE_SCALE
 
 FX, FZ, COP_X = CONTACT_STATE.index("fx"), CONTACT_STATE.index("fz"), CONTACT_STATE.index("cop_x")

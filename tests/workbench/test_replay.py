@@ -7,8 +7,8 @@ import pytest
 
 from hapticwam.data.schema import CONTACT_STATE
 from workbench import overlay_geometry as og
-from workbench.live import predicted_contact_geometry
 from workbench.overlays import FORCE_SCALE
+from workbench.predicted import predicted_contact_geometry
 from workbench.replay import ReplaySession, load_records, records_path, sample_index
 
 ROOT = Path(__file__).resolve().parents[2]
