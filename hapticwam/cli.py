@@ -25,7 +25,7 @@ paper; default ``$HAPTICWAM_PROFILE`` or quick) and ``--set SECTION.FIELD=VALUE`
 ``--set model.lora_rank=8``, ``--set policy.veto=false``): the experiment config is resolved once
 (:func:`hapticwam.cliargs.resolve_config`) and passed to the stage as ``config=``; the stage's run
 directory records it.  Each sub-command registers its parser and a ``run(args)``
-(:data:`COMMANDS`), so ``python -m hapticwam.eval.protocol ARGS`` is ``hapticwam evaluate ARGS``.
+(:data:`COMMANDS`); ``hapticwam`` is the one way to run them.
 
 Every long command shows a progress bar; output directories are written atomically and
 can be resumed.

@@ -143,18 +143,3 @@ def guarded(command: str | None, fn) -> int:
     except KeyboardInterrupt:
         print(f"hapticwam{' ' + command if command else ''}: interrupted", file=sys.stderr)
         return 130
-
-
-def module_main(command: str, add_parser, run, argv=None) -> int:
-    """``python -m <module> ARGS`` == ``hapticwam <command> ARGS``: the module's own
-    ``add_parser`` / ``run`` under the same parser prefix and error contract."""
-    argv = [command, *(sys.argv[1:] if argv is None else list(argv))]
-
-    def go() -> int:
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        p = argparse.ArgumentParser(prog="hapticwam")
-        add_parser(p.add_subparsers(dest="command", required=True)).set_defaults(run=run)
-        args = p.parse_args(argv)
-        args.argv = argv
-        return int(args.run(args) or 0)
-    return guarded(command, go)

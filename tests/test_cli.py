@@ -114,14 +114,17 @@ def test_seed_ranges():
             seed_range(bad)
 
 
-def test_every_module_main_is_the_hapticwam_command(capsys):
-    """``python -m hapticwam.<module>`` parses as ``hapticwam <command>``: one parser per command."""
+def test_every_command_registers_a_parser_and_run_and_has_one_entry_point(capsys):
+    """Each sub-command's module registers ``add_parser`` and ``run`` (the bench pattern) and
+    ``hapticwam`` is the one way to run it: no module keeps a ``main()`` of its own."""
     import importlib
     for name, module in cli.COMMANDS.items():
         if isinstance(module, str):
-            with pytest.raises(SystemExit) as e:
-                importlib.import_module(module).main(["--help"])
-            assert e.value.code == 0 and f"usage: hapticwam {name}" in capsys.readouterr().out
+            mod = importlib.import_module(module)
+            assert callable(mod.add_parser) and callable(mod.run) and not hasattr(mod, "main"), module
+        with pytest.raises(SystemExit) as e:
+            cli.main([name, "--help"])
+        assert e.value.code == 0 and f"usage: hapticwam {name}" in capsys.readouterr().out
 
 
 def test_set_reaches_the_stage_and_the_run_records_the_resolved_config(tmp_path, monkeypatch):

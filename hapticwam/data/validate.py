@@ -1,6 +1,6 @@
 """Check a whole dataset directory: manifest, every episode, checksums, meta vs manifest.
 
-``python -m hapticwam.data.validate DIR`` (or ``hapticwam validate DIR``) prints every
+``hapticwam validate DIR`` prints every
 problem, each naming the file and the field, and exits 1 when there is any: every episode is
 read, so one run reports every damaged or invalid file (an unreadable archive is an
 :class:`~hapticwam.data.episode.EpisodeError` like any other).
@@ -104,13 +104,3 @@ def run(args) -> int:
     n_val = sum(e["split"] == "val" for e in eps)
     print(f"{args.dir}: OK, {len(eps)} episodes ({len(eps) - n_val} train, {n_val} val)")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m hapticwam.data.validate DIR`` == ``hapticwam validate DIR``."""
-    from hapticwam.cliargs import module_main
-    return module_main("validate", add_parser, run, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -15,7 +15,6 @@ demonstrator went just before closing?  Writes ``out_dir/trials.csv``, ``out_dir
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -279,13 +278,3 @@ def run(args) -> int:
     if res["report"] is not None:
         print(f"report -> {res['report']['report']}")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m hapticwam.eval.ablate ARGS`` == ``hapticwam ablate ARGS``."""
-    from hapticwam.cliargs import module_main
-    return module_main("ablate", add_parser, run, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -38,7 +38,6 @@ import argparse
 import csv
 import dataclasses
 import io
-import sys
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -333,14 +332,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args) -> int:
     from hapticwam.cliargs import resolve_config, seed_range, task_list
-    from hapticwam.errors import UsageError
-    from hapticwam.eval.protocol import _parse_models, check_models
+    from hapticwam.eval.protocol import models_arg
     config = resolve_config(args)
-    try:
-        models = _parse_models(args.model)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    check_models(models)
+    models = models_arg(args.model)
     tasks = task_list(args.tasks, "--tasks")
     seeds = seed_range(args.seeds)
     bc = config.bc if args.bc_steps is None else dataclasses.replace(config.bc, steps=args.bc_steps)
@@ -353,13 +347,3 @@ def run(args) -> int:
                   f"({100 * r['success_rate']:.0f} %)")
     print(f"report -> {res['report']}")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m hapticwam.eval.ladder ARGS`` == ``hapticwam ladder ARGS``."""
-    from hapticwam.cliargs import module_main
-    return module_main("ladder", add_parser, run, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

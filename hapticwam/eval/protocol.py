@@ -17,7 +17,6 @@ import dataclasses
 import json
 import os
 import re
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -326,6 +325,17 @@ def check_models(models: Mapping[str, str]) -> None:
         read_checkpoint_config(path, expected_kind=tuple(LOADERS))
 
 
+def models_arg(values: Sequence[str]) -> dict[str, str]:
+    """``--model NAME=DIR ...`` -> ``{name: dir}``, every one checked (a one-line error otherwise)."""
+    from hapticwam.errors import UsageError
+    try:
+        models = _parse_models(values)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    check_models(models)
+    return models
+
+
 def add_parser(sub) -> argparse.ArgumentParser:
     """``hapticwam evaluate`` (see :mod:`hapticwam.cliargs` for the registration pattern)."""
     from hapticwam.cliargs import add_config_args, count
@@ -356,15 +366,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args) -> int:
     from hapticwam.cliargs import resolve_config, seed_range, task_list
-    from hapticwam.errors import UsageError
     args.overrides = [*args.overrides, *(f"policy.{v}" for v in args.policy),
                       *([] if args.episode_seconds is None else [f"eval.episode_seconds={args.episode_seconds}"])]
     config = resolve_config(args)
-    try:
-        models = _parse_models(args.model)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    check_models(models)
+    models = models_arg(args.model)
     tasks = task_list(args.tasks, "--tasks")
     seeds = None if args.seeds is None else {t: seed_range(args.seeds) for t in tasks}
     res = evaluate(models, args.out, tasks=tasks, seeds=seeds, conditions=args.conditions,
@@ -381,13 +386,3 @@ def run(args) -> int:
         from hapticwam.eval.report import render_report
         print(f"report -> {render_report(args.out)['report']}")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m hapticwam.eval.protocol ARGS`` == ``hapticwam evaluate ARGS``."""
-    from hapticwam.cliargs import module_main
-    return module_main("evaluate", add_parser, run, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -475,13 +475,3 @@ def run(args) -> int:
     fref = f"F_ref {res['f_ref']:.1f} N" if math.isfinite(res["f_ref"]) else "F_ref undefined"
     print(f"report: {res['report']} ({fref} over {res['f_ref_samples']} placements; {len(res['files'])} files)")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m hapticwam.eval.report ARGS`` == ``hapticwam report ARGS``."""
-    from hapticwam.cliargs import module_main
-    return module_main("report", add_parser, run, argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

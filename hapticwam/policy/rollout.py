@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import warnings
-import sys
 import time
 from pathlib import Path
 from typing import Iterable
@@ -170,13 +169,3 @@ def run(args) -> int:
         res = rollout(policy, task, seeds, args.out, progress=not args.quiet, command=cmd, config=config)
         print(f"{task}: {res['successes']}/{res['n']} placed ({policy.kind}, {args.policy}) -> {args.out}")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m hapticwam.policy.rollout ARGS`` == ``hapticwam rollout ARGS``."""
-    from hapticwam.cliargs import module_main
-    return module_main("rollout", add_parser, run, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

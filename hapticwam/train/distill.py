@@ -14,7 +14,6 @@ so every Trainer checkpoint is a plain student checkpoint (:func:`~hapticwam.mod
 """
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Mapping, NamedTuple
 
@@ -380,13 +379,3 @@ def run(args) -> int:
                      config=resolve_config(args), resume=args.resume, action_only=args.action_only)
     print(json.dumps(report, indent=1, default=str))
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m hapticwam.train.distill ARGS`` == ``hapticwam distill ARGS``."""
-    from hapticwam.cliargs import module_main
-    return module_main("distill", add_parser, run, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -4,9 +4,10 @@ import shutil
 import numpy as np
 import pytest
 
+from hapticwam.cli import main as cli_main
 from hapticwam.data.episode import save_episode
 from hapticwam.data.manifest import MANIFEST
-from hapticwam.data.validate import main, validate_dataset
+from hapticwam.data.validate import validate_dataset
 
 
 @pytest.fixture
@@ -24,7 +25,7 @@ def _edit_manifest(root, fn):
 
 def test_sound_dataset(dataset_dir, capsys):
     assert validate_dataset(dataset_dir) == []
-    assert main([str(dataset_dir)]) == 0
+    assert cli_main(["validate", str(dataset_dir)]) == 0
     assert "OK, 12 episodes" in capsys.readouterr().out
 
 
@@ -33,7 +34,7 @@ def test_checksum_mismatch(sound, capsys):
     problems = validate_dataset(sound)
     name = json.loads((sound / MANIFEST).read_text())["episodes"][0]["name"]
     assert len(problems) == 1 and f"{name}.npz: checksum" in problems[0]
-    assert main([str(sound)]) == 1
+    assert cli_main(["validate", str(sound)]) == 1
     assert "checksum" in capsys.readouterr().out
 
 
@@ -51,7 +52,7 @@ def test_corrupt_episode_names_file_and_field(sound, make_episode):
     problems = validate_dataset(sound)
     assert len(problems) == 1
     assert f"{name}.npz" in problems[0] and "wrench/est" in problems[0] and "dtype" in problems[0]
-    assert main([str(sound)]) == 1
+    assert cli_main(["validate", str(sound)]) == 1
 
 
 def test_missing_and_unlisted_files(sound):
@@ -72,7 +73,7 @@ def test_manifest_problems(sound, tmp_path):
     problems = validate_dataset(sound)
     assert any("created_by: missing" in p for p in problems)
     assert any("split" in p and "not finalized" in p for p in problems)
-    assert main([str(tmp_path / "nothing")]) == 1
+    assert cli_main(["validate", str(tmp_path / "nothing")]) == 1
 
 
 def test_failure_in_validation_is_flagged(sound):
@@ -95,7 +96,7 @@ def test_every_damaged_file_is_reported_in_one_run(sound, flip, capsys):
     with open(paths[2], "wb") as f:
         np.save(f, q)
     paths[3].write_bytes(paths[3].read_bytes()[:1000])
-    assert main([str(sound)]) == 1
+    assert cli_main(["validate", str(sound)]) == 1
     out = sorted(capsys.readouterr().out.splitlines())
     assert len(out) == 4, out
     for path, member in sorted(zip(paths, ("tactile/fields", "robot/q", "file", "file"))):

@@ -10,10 +10,11 @@ import math
 import numpy as np
 import pytest
 
+from hapticwam.cli import main as cli_main
 from hapticwam.configs import get_profile
 from hapticwam.data.episode import Episode, load_episode
 from hapticwam.data.manifest import episode_paths
-from hapticwam.eval.ablate import (SAMPLE_DATASET, ablate, anchor_seed, first_close_time, main, probe_anchors,
+from hapticwam.eval.ablate import (SAMPLE_DATASET, ablate, anchor_seed, first_close_time, probe_anchors,
                                    probe_observation)
 from hapticwam.configs import PolicyConfig
 from hapticwam.policy.replan import load_policy
@@ -115,7 +116,7 @@ def test_closed_loop_conditions_and_report(ablation, student_dir, capsys):
     assert {r["condition"] for r in res["report"]["ablation"]} == {"intact", "zero_contact", "zero_acc"}
     # the CLI resumes: no trial re-runs, the probe is recomputed identically
     before = json.loads((out / "probe.json").read_text())
-    assert main(["--student", str(student_dir), "--out", str(out), "--data", str(SAMPLE_DATASET), "--profile", "ci",
+    assert cli_main(["ablate", "--student", str(student_dir), "--out", str(out), "--data", str(SAMPLE_DATASET), "--profile", "ci",
                  "--tasks", "egg", "--starts", "1", "--quiet"]) == 0
     assert "endpoint error" in capsys.readouterr().out
     assert json.loads((out / "probe.json").read_text()) == pytest.approx(before)

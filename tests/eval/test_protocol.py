@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import torch
 
+from hapticwam.cli import main as cli_main
 from hapticwam.data.episode import load_episode
 from hapticwam.eval import protocol
 from hapticwam.configs import EvalConfig, get_profile
-from hapticwam.eval.protocol import (TRIAL_COLUMNS, evaluate, launch_order, main,
+from hapticwam.eval.protocol import (TRIAL_COLUMNS, evaluate, launch_order,
                                      trial_stem)
 from hapticwam.eval.report import render_report
 from hapticwam.models.diffusion_policy import DiffusionPolicy, DPNormalizer, dp_config
@@ -152,13 +153,13 @@ def test_render_report_and_cli_on_the_output(first, ckpts, capsys):
     assert "Student (Ours)" in md and "Diffusion Policy" in md
     succ = {(r["model"], r["task"]): r for r in rep["success"]}
     assert succ[("student", TASK)]["trials"] == 2 and succ[("dp", TASK)]["trials"] == 2
-    assert main(["--model", f"student={ckpts['student']}", "--model", f"dp={ckpts['dp']}", "--tasks", TASK,
+    assert cli_main(["evaluate", "--model", f"student={ckpts['student']}", "--model", f"dp={ckpts['dp']}", "--tasks", TASK,
                  "--seeds", "101-102", "--profile", "ci", "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "0 trials run, 4 already done" in text and "report.md" in text
-    assert main(["--model", str(ckpts["student"]), "--out", str(out)]) == 2
+    assert cli_main(["evaluate", "--model", str(ckpts["student"]), "--out", str(out)]) == 2
     assert "NAME=DIR" in capsys.readouterr().err
-    assert main(["--model", f"s={ckpts['student']}", "--tasks", "towel", "--out", str(out)]) == 2
+    assert cli_main(["evaluate", "--model", f"s={ckpts['student']}", "--tasks", "towel", "--out", str(out)]) == 2
     assert "unknown task" in capsys.readouterr().err
     with pytest.raises(ValueError, match="model name"):
         evaluate({"a__b": ckpts["student"]}, out, tasks=(TASK,), profile="ci", progress=False)
@@ -218,7 +219,7 @@ def test_policy_overrides_reach_the_trial_and_guard_resume(first, ckpts, tmp_pat
                      ("policy.n_execute=99", "n_execute")):
         with pytest.raises(UsageError, match=msg):
             get_profile("ci").override([bad])
-    assert main(["--model", f"student={ckpts['student']}", "--policy", "bogus=1", "--out", str(d)]) == 2
+    assert cli_main(["evaluate", "--model", f"student={ckpts['student']}", "--policy", "bogus=1", "--out", str(d)]) == 2
     assert "no field 'bogus'" in capsys.readouterr().err
 
 

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from hapticwam.cli import main as cli_main
 from hapticwam.eval.fixtures import MODELS, PAPER_PROBE, fixture_force_reference, paper_trials, write_fixture
-from hapticwam.eval.report import REQUIRED_COLUMNS, TrialsError, main, read_trials, render_report
+from hapticwam.eval.report import REQUIRED_COLUMNS, TrialsError, read_trials, render_report
 
 
 def _csv(path: Path) -> list[dict]:
@@ -133,7 +134,7 @@ def test_missing_column_names_file_and_column(tmp_path, capsys):
                                             for l in lines) + "\n")
     with pytest.raises(TrialsError, match=r"trials\.csv.*missing required column 'pinch_peak_n'"):
         render_report(d)
-    assert main([str(d)]) == 2
+    assert cli_main(["report", str(d)]) == 2
     err = capsys.readouterr().err
     assert str(d / "trials.csv") in err and "pinch_peak_n" in err
 
@@ -164,7 +165,7 @@ def test_evaluation_without_placements_leaves_f_ref_undefined(tmp_path, capsys):
     g = {r["task"]: r for r in res["grasp"]}
     assert (g["waffles"]["over_grasp"], g["egg"]["under_grasp"]) == (0, 1)
     assert "F_ref: not defined" in (tmp_path / "report.md").read_text()
-    assert main([str(tmp_path)]) == 0 and "F_ref undefined" in capsys.readouterr().out
+    assert cli_main(["report", str(tmp_path)]) == 0 and "F_ref undefined" in capsys.readouterr().out
 
 
 def test_diagnostics_section_from_trial_columns(tmp_path):

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from hapticwam.cli import main as cli_main
 from hapticwam.configs import SimConfig
 from hapticwam.data.episode import load_episode
 from hapticwam.data.validate import validate_dataset
@@ -78,11 +79,11 @@ def test_rollout_resumes_without_rewriting(first, ckpt):
 
 def test_main_parses_seeds_and_refuses_bad_input(first, ckpt, capsys):
     out, _ = first
-    assert rollout_mod.main(["--policy", str(ckpt), "--task", "pancake", "--seeds", "1", "--out", str(out)]) == 2
+    assert cli_main(["rollout", "--policy", str(ckpt), "--task", "pancake", "--seeds", "1", "--out", str(out)]) == 2
     assert "unknown task" in capsys.readouterr().err
-    assert rollout_mod.main(["--policy", str(ckpt), "--task", "egg", "--seeds", "a-b", "--out", str(out)]) == 2
+    assert cli_main(["rollout", "--policy", str(ckpt), "--task", "egg", "--seeds", "a-b", "--out", str(out)]) == 2
     assert "--seeds 'a-b'" in capsys.readouterr().err
     # an already finished episode: main resumes it (no simulation) and reports the outcome
-    assert rollout_mod.main(["--policy", str(ckpt), "--task", "egg", "--seeds", str(SEED), "--out", str(out),
+    assert cli_main(["rollout", "--policy", str(ckpt), "--task", "egg", "--seeds", str(SEED), "--out", str(out),
                              "--profile", "ci", "--flow-steps", "2", "--episode-seconds", "3", "--quiet"]) == 0
     assert "egg: " in capsys.readouterr().out
