@@ -1,28 +1,13 @@
 """``bench eval``: closed-loop evaluation throughput -- trials per minute, the rig's real-time factor,
 render and replan times -- at one and at several worker processes, from one run.
 
-Each arm is evaluated alone by :func:`hapticwam.eval.protocol.evaluate` (its own directory, the
-same starts), in the order student, dp at ``--workers`` 1 and then at each further count
-(alternated, so a slow phase of a shared machine does not fall on one setting only).
-
-* ``trials_per_min``: ``{arm: {workers: trials / wall minute}}`` -- the wall time of the whole
-  ``evaluate`` call (process start-up and model loading included);
-* ``speedup``: ``{arm: trials_per_min at the largest worker count / at 1}``;
-* ``identical_across_workers``: every trials.csv row, less its wall times, equal for every count;
-* ``sim_realtime_factor``: simulated / wall seconds of the rig alone in an evaluation episode
-  without recording -- the expert's rows of each start (computed before the clock starts) replayed
-  on a ``record=False`` rig that draws no image: physics, controller, wrench, tactile at 8 Hz,
-  task monitor; ``sim_realtime_factor_recorded``: the same on a recording rig (streams in memory,
-  no scene video), what an evaluation trial costs before any model runs;
-* ``eval_realtime_factor``: ``{arm: simulated / wall seconds of its trials}`` (workers 1);
-* ``render_ms``: one 64 x 64 scene-camera render (median of 50);
-* ``replan_ms_median``: ``{arm: median over its trials of the per-trial median replan}``;
-* ``workers``, ``seeds``, ``task``, ``episode_seconds``, ``threads``, ``cpu_count``, ``targets`` /
-  ``meets_targets`` (the throughput issue's goals, reported, never asserted).
-
-``--student`` defaults to the shipped student; ``--dp`` to an untrained Diffusion Policy of the
-``tiny`` size (its replans cost what a trained one's do; its outcomes mean nothing).  ``--quick``:
-two starts, 3 s episodes (a smoke run for CI).
+Each arm (student, dp) is evaluated alone by :func:`hapticwam.eval.protocol.evaluate` (its own
+directory, the same starts), at ``--workers`` 1 and then at each further count, the arms
+alternated so a slow phase of a shared machine does not fall on one setting only.  ``--student``
+defaults to the shipped student; ``--dp`` to an untrained Diffusion Policy of the ``tiny`` size
+(its replans cost what a trained one's do; its outcomes mean nothing).  ``targets`` are the
+throughput issue's goals, reported, never asserted.  ``--quick``: two starts, 3 s episodes (a
+smoke run for CI).
 """
 from __future__ import annotations
 
@@ -67,6 +52,7 @@ def _untrained_dp(out_dir: Path) -> Path:
 
 
 def render_ms(task: str, n: int = 50) -> float:
+    """Median milliseconds of one 64 x 64 scene-camera render over ``n`` (after 3 untimed)."""
     from hapticwam.sim.env import CAMERA_NAME, make_env
     env = make_env(task)
     try:
@@ -83,7 +69,12 @@ def render_ms(task: str, n: int = 50) -> float:
 
 
 def rig_realtime_factor(task: str, seeds, episode_s: float, record: bool) -> float:
-    """Simulated / wall seconds of the expert's rows replayed on the rig, drawing no image."""
+    """Simulated / wall seconds of the expert's rows replayed on the rig, drawing no image.
+
+    The rows of each start are computed before the clock starts; the rig runs physics,
+    controller, wrench, tactile at 8 Hz and the task monitor.  ``record=True``: streams kept in
+    memory, no scene video -- what an evaluation trial costs before any model runs.
+    """
     import dataclasses
 
     from hapticwam.configs import SimConfig
@@ -125,6 +116,16 @@ def _untimed_rows(csv_path) -> list[dict]:
 
 
 def run(args) -> dict:
+    """The bench's result dict.
+
+    ``trials_per_min``: ``{arm: {workers: trials / wall minute}}``, the wall time of the whole
+    ``evaluate`` call (process start-up and model loading included); ``speedup``: ``{arm:
+    trials_per_min at the largest worker count / at 1}``; ``identical_across_workers``: every
+    trials.csv row, less its wall times, equal for every count; ``sim_realtime_factor`` /
+    ``sim_realtime_factor_recorded``: :func:`rig_realtime_factor`; ``eval_realtime_factor``:
+    ``{arm: simulated / wall seconds of its trials}`` (workers 1); ``replan_ms_median``: ``{arm:
+    median over its trials of the per-trial median replan}``; ``render_ms``; the run's settings.
+    """
     import torch
 
     from hapticwam.cliargs import seed_range

@@ -2,28 +2,11 @@
 
 Times :meth:`hapticwam.policy.replan.HapticWAMPolicy.predict_action_chunk` -- the whole replan:
 observation encoding, the batched sample of ``--candidates`` chunks with ``--flow-steps`` Euler
-steps, screening, selection, veto and playback -- on one observation with the shapes of the rig
-(64 x 64 RGB, 48 x 36 tactile grid, 32 x 6 wrench history; from a synthetic episode).  The
-first replan (which also self-generates the previous package) is reported apart
-(``*_first_ms``); the medians are over ``--n`` steady-state replans after ``--warmup`` untimed
-ones, each reusing the previous package as in deployment.
-
-Models: the checkpoints in ``--checkpoints`` (``teacher/``, ``student/``) when present, else a
-randomly initialised model of ``--size`` (default tiny: DiT width 128, 6 blocks) and its student
-(:func:`hapticwam.models.wam.student_from_teacher`); random weights cost the same time.  When
-:mod:`hapticwam.models.diffusion_policy` exists its tiny ``predict_action_chunk`` is timed in the
-same run (``dp_ms_median``).  References for the student, same run: the training-path DiT
-forward under no_grad (``student_plain_ms_median``; ``student_fast_path_speedup`` is the in-place
-inference path of :mod:`hapticwam.models.dit` against it) and, on top of that, the unmerged
-two-path LoRA forward (``student_unmerged_lora_ms_median``, ``student_merge_speedup``).  With
-``--compile`` both models are timed again with compiled DiT kernels
-(:mod:`hapticwam.models.compiled`: ``*_compiled_ms_median``, ``*_compile_s``).
-
-``--flow-steps`` defaults to the student checkpoint's recorded ``policy.flow_steps`` (what deployment
-uses; :func:`hapticwam.policy.replan.checkpoint_policy`), for random models to :class:`PolicyConfig`'s.
-Targets (reported, never asserted): student <= 100 ms median on 2 CPU cores at tiny size with 4
-candidates (``student_within_target``) and not slower than DP (``student_not_slower_than_dp``);
-the same two for the compiled student.
+steps, screening, selection, veto and playback -- on one observation with the shapes of the rig.
+Models: the checkpoints in ``--checkpoints`` when present, else random ones of ``--size`` (random
+weights cost the same time).  Targets (reported, never asserted): student <= 100 ms median on 2
+CPU cores at tiny size with 4 candidates (``student_within_target``) and not slower than DP
+(``student_not_slower_than_dp``); the same two for the compiled student.
 """
 from __future__ import annotations
 
@@ -41,7 +24,8 @@ DEFAULT_CKPTS = Path(__file__).resolve().parents[2] / "data_samples" / "checkpoi
 
 
 def example_obs(task: str = "waffles", tactile_grid=(48, 36), seed: int = 0) -> dict:
-    """An environment-shaped observation (teacher + student keys) from a synthetic episode."""
+    """An environment-shaped observation (teacher + student keys) from a synthetic episode: 64 x 64
+    RGB, 48 x 36 tactile grid, 32 x 6 wrench history, as on the rig."""
     from hapticwam.configs import WindowConfig
     from hapticwam.data.episode import Episode
     from hapticwam.data.synthetic import synthetic_episode
@@ -55,7 +39,7 @@ def example_obs(task: str = "waffles", tactile_grid=(48, 36), seed: int = 0) -> 
 
 def build_models(size: str = "tiny", checkpoints: str | Path | None = None):
     """``(teacher, student, source)``: loaded from ``checkpoints/{teacher,student}`` when both exist,
-    else random of ``size``."""
+    else random of ``size`` (tiny: DiT width 128, 6 blocks) and its :func:`student_from_teacher`."""
     from hapticwam.configs import ModelConfig
     from hapticwam.models.wam import HapticWAM, load_wam, student_from_teacher
     ck = Path(checkpoints) if checkpoints else None
@@ -69,7 +53,8 @@ def build_models(size: str = "tiny", checkpoints: str | Path | None = None):
 
 def replan_times_ms(policy, obs: dict, n: int = 20, warmup: int = 2) -> tuple[float, list[float]]:
     """``(first_ms, steady_ms)``: the first replan after ``reset`` and ``n`` timed replans after
-    ``warmup`` more (CUDA synchronised)."""
+    ``warmup`` more (CUDA synchronised).  The first also self-generates the previous package, so it
+    is reported apart; the steady ones reuse the previous package as in deployment."""
     if n < 1 or warmup < 0:
         raise ValueError(f"replan_times_ms: need n >= 1 and warmup >= 0, got n={n}, warmup={warmup}")
     cuda = policy.model.device.type == "cuda"
@@ -117,6 +102,15 @@ def _timed(result: dict, name: str, policy, obs, args) -> None:
 
 
 def run(args) -> dict:
+    """The bench's result dict: ``{teacher,student}_ms_median`` / ``_ms_p90`` / ``_first_ms``, the
+    student references (``student_plain_ms_median``: the training-path DiT forward, against which
+    ``student_fast_path_speedup`` measures the in-place inference path of :mod:`hapticwam.models.dit`;
+    ``student_unmerged_lora_ms_median``, ``student_merge_speedup``), ``dp_ms_median`` when
+    :mod:`hapticwam.models.diffusion_policy` exists, and with ``--compile`` ``*_compiled_ms_median``
+    / ``*_compile_s`` (:mod:`hapticwam.models.compiled`).  ``--flow-steps`` defaults to the student
+    checkpoint's recorded ``policy.flow_steps`` (what deployment uses;
+    :func:`hapticwam.policy.replan.checkpoint_policy`), for random models to :class:`PolicyConfig`'s.
+    """
     from hapticwam.models import lora
     from hapticwam.configs import PolicyConfig
     from hapticwam.policy.replan import HapticWAMPolicy, checkpoint_policy

@@ -1,41 +1,12 @@
 """``bench sim``: simulator throughput -- physics, tactile evaluation, rendering, whole episodes.
 
 Every number comes from one process on one core (MuJoCo steps single-threaded; OpenCV is set
-to one thread for the run).  The step-rate loops start from a *grasp-like state*: the
-scripted expert on ``--task`` (default waffles) seed ``--seed`` has closed on the object and
-lifted it, so both pads are in contact; each loop restores that state first and holds the
-controls.
-
-Keys
-----
-* ``physics_only_steps_per_s``: ``mj_step`` with ``mjDSBL_SENSOR`` set (the env's default).
-* ``tactile_native_steps_per_s``: ``mj_step`` + the native tactile stage (``mj_sensorVel``) on
-  every step, 48 x 36 taxels per pad.
-* ``tactile_steps_per_s``: ``mj_step`` + the whole 48 x 36 tactile evaluation on every step
-  (native stage + :meth:`TactileSensor.read`: fields and contact state) -- the worst case.
-* ``tactile_8hz_steps_per_s``: the same evaluation on 8 Hz ticks only (:class:`TactileClock`),
-  as the env runs it.
-* ``tactile_full_steps_per_s``: every-step evaluation at 384 x 288.
-* ``tactile_eval_ms`` / ``tactile_full_eval_ms``: cost of one evaluation (both pads), from the
-  difference of the step times.
-* ``render_ms``: one 64 x 64 render of the scene camera (``update_scene`` + ``render``).
-* ``realtime_factor``: a whole recorded expert episode (reset, physics, controller, wrench,
-  tactile at 8 Hz, 15 Hz rendering, gel images, stream arrays) at 48 x 36: sim s / wall s.
-* ``eval_realtime_factor``: an evaluation episode -- the same expert's rows replayed on a rig that
-  does not record, drawing the scene image only at every 8th row, where a deployed policy replans
-  (:attr:`HapticEnv.image_demand`) -- sim s / wall s.
-* ``realtime_factor_full``: the same episode at 384 x 288 (not recorded: the float32 field
-  lists of a full-grid episode hold ~0.8 GB; recording is list appends and costs no time).
-* ratios ``tactile_cost_ratio`` = physics_only / tactile, ``tactile_8hz_cost_ratio`` =
-  physics_only / tactile_8hz, ``tactile_full_cost_ratio`` = physics_only / tactile_full.
-* ``steps_per_episode``, ``episode_sim_s``, ``mujoco_version``, ``threads``, ``quick``, and
-  ``targets`` / ``meets_targets`` (the issue's goals, reported, never asserted).
-
-Loops report the best of ``repeats`` runs.  All of the above are wall-clock numbers; on a
-shared machine they depend on what else runs, so ``cpu_share`` (process CPU time / wall time
-over the episodes) says how much of a core the bench got, and ``cpu_time_based`` repeats every
-rate and ratio computed from this process's CPU time instead (what one uncontended core does).
-
+to one thread for the run).  The step-rate loops start from a *grasp-like state* (the scripted
+expert on ``--task`` has closed on the object and lifted it, so both pads are in contact) and
+report the best of ``repeats`` runs; the episode rates time whole expert episodes, recorded and
+replayed as in evaluation.  Wall-clock numbers depend on what else runs on a shared machine, so
+``cpu_share`` says how much of a core the bench got and ``cpu_time_based`` repeats every rate and
+ratio from this process's CPU time.  ``targets`` are the issue's goals, reported, never asserted.
 ``--quick`` shortens every loop and truncates the episodes (a smoke run for CI).
 """
 from __future__ import annotations
@@ -110,7 +81,14 @@ def best_rate(fn, n: int, repeats: int) -> tuple[float, float]:
 
 # --- loops -----------------------------------------------------------------------------------------
 def step_rates(env, state, spec, loops: dict, grid_env=None) -> dict:
-    """Steps/s of physics only, native tactile, full tactile evaluation, 8 Hz evaluation."""
+    """Steps/s from the grasp-like state, each loop restoring it first and holding the controls.
+
+    ``physics_only``: ``mj_step`` with ``mjDSBL_SENSOR`` set (the env's default); ``tactile_native``:
+    + the native tactile stage (``mj_sensorVel``) every step, 48 x 36 taxels per pad; ``tactile``:
+    + the whole evaluation every step (native stage + :meth:`TactileSensor.read`: fields and contact
+    state), the worst case; ``tactile_8hz``: the evaluation on 8 Hz ticks only (:class:`TactileClock`),
+    as the env runs it; ``tactile_full``: every-step evaluation at 384 x 288 (``grid_env``).
+    """
     import mujoco
     from hapticwam.sim.fingertip import TactileClock, evaluate_sensors
 
@@ -160,6 +138,7 @@ def step_rates(env, state, spec, loops: dict, grid_env=None) -> dict:
 
 
 def render_ms(env, state, spec, n: int, repeats: int) -> tuple[float, float]:
+    """Milliseconds of one scene-camera render (``update_scene`` + ``render``) at the rig's size (64 x 64)."""
     import mujoco
     from hapticwam.sim.scene import CAMERA_NAME
 
@@ -181,7 +160,13 @@ def render_ms(env, state, spec, n: int, repeats: int) -> tuple[float, float]:
 
 
 def episode_rate(task: str, seed: int, grid, record: bool, max_actions: int | None) -> dict:
-    """One expert episode with rendering and gel images on: sim s / wall s (and / CPU s)."""
+    """One expert episode with rendering and gel images on: sim s / wall s (and / CPU s).
+
+    Reset, physics, controller, wrench, tactile at 8 Hz, 15 Hz rendering, gel images and (with
+    ``record``) stream arrays: ``realtime_factor`` at 48 x 36.  ``realtime_factor_full`` runs at
+    384 x 288 unrecorded: a full-grid episode's float32 field lists hold ~0.8 GB, and recording
+    is list appends that cost no time.
+    """
     from hapticwam.configs import SimConfig
     from hapticwam.sim.env import make_env
     from hapticwam.sim.expert import run_expert_episode
@@ -280,7 +265,11 @@ def run(args) -> dict:
 
 
 def summarize(rates: dict, r_ms, ep: dict, ep_full: dict, clock: int) -> dict:
-    """The benchmark keys from one clock: 0 = wall clock, 1 = process CPU time."""
+    """The benchmark keys from one clock: 0 = wall clock, 1 = process CPU time.
+
+    ``tactile*_eval_ms``: one evaluation (both pads), from the difference of the step times;
+    ``tactile*_cost_ratio``: physics-only steps/s over the tactile loop's.
+    """
     r = {k: v[clock] for k, v in rates.items()}
     phys = r["physics_only_steps_per_s"]
     return {

@@ -4,33 +4,9 @@ chunk the demonstrator issued from there (the ladder's behaviour-cloning data).
     s = tick_samples(load_episode(path), n_actions=16)
     s["robot_state"].shape   # (T, 16): one row per recorded action tick
 
-At action tick ``t_i`` (the time the i-th action row was issued) the keys hold, with "at t" the
-latest sample at or before t as everywhere in :mod:`hapticwam.data.windows`:
-
-===============  ==================  ====================================================
-key              shape, dtype        content
-===============  ==================  ====================================================
-t                (T,) float64        t_i
-robot_state      (T, 16) float32     robot/state at t_i
-ee_target        (T, 3) float32      robot/target_pos < t_i (the commanded TCP target)
-wrench           (T, 6) float32      wrench/est < t_i
-contact_state    (T, 2, 11) float32  tactile/state < t_i (NaN CoP kept; zeros without tactile)
-prev_action      (T, 7) float32      the row issued at t_{i-1} (before the first: zero deltas
-                                     and the first row's aperture, as the env reports)
-object_pos       (T, 3) float32      object/pos at t_i (privileged)
-object_quat      (T, 4) float32      object/quat at t_i (privileged)
-min_grip_n       (T,) float32        the hidden physics' holding force (meta; privileged)
-crush_n          (T,) float32        and crushing force (N)
-rgb              (T, H, W, 3) uint8  rgb/frames < t_i (only if the episode has rgb)
-rgb_start        (T, H, W, 3) uint8  the episode's first frame (a read-only broadcast view)
-actions          (T, N, 7) float32   rows issued at t_i .. t_{i+N-1}; past the end: zero
-                                     deltas and the last aperture
-===============  ==================  ====================================================
-
-Wrench, tactile and RGB are the latest samples strictly before ``t_i`` (a sample due at ``t_i``
-itself is taken after the env returns its observation).  The env's observation after ``step`` carries the same quantities at the same instants
-(``hapticwam.sim.env``), so a policy trained on these samples sees in closed loop what it saw
-in training.
+Wrench, tactile and RGB are the latest samples strictly *before* each tick, as the env's
+observation after ``step`` carries them (``hapticwam.sim.env``), so a policy trained on these
+samples sees in closed loop what it saw in training.
 """
 from __future__ import annotations
 
@@ -52,7 +28,30 @@ def _before(t_stream: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarr
 
 
 def tick_samples(ep: Episode, n_actions: int = 16, with_rgb: bool = True) -> dict[str, np.ndarray]:
-    """Per-action-tick samples of ``ep`` (module docstring)."""
+    """Per-action-tick samples of ``ep``: at action tick ``t_i`` (the time the i-th row was issued),
+    with "at t" the latest sample at or before t as in :mod:`hapticwam.data.windows` and "< t" the
+    latest strictly before (a sample due at ``t_i`` itself is taken after the env's observation):
+
+    ===============  ==================  ====================================================
+    key              shape, dtype        content
+    ===============  ==================  ====================================================
+    t                (T,) float64        t_i
+    robot_state      (T, 16) float32     robot/state at t_i
+    ee_target        (T, 3) float32      robot/target_pos < t_i (the commanded TCP target)
+    wrench           (T, 6) float32      wrench/est < t_i
+    contact_state    (T, 2, 11) float32  tactile/state < t_i (NaN CoP kept; zeros without tactile)
+    prev_action      (T, 7) float32      the row issued at t_{i-1} (before the first: zero deltas
+                                         and the first row's aperture, as the env reports)
+    object_pos       (T, 3) float32      object/pos at t_i (privileged)
+    object_quat      (T, 4) float32      object/quat at t_i (privileged)
+    min_grip_n       (T,) float32        the hidden physics' holding force (meta; privileged)
+    crush_n          (T,) float32        and crushing force (N)
+    rgb              (T, H, W, 3) uint8  rgb/frames < t_i (only if the episode has rgb)
+    rgb_start        (T, H, W, 3) uint8  the episode's first frame (a read-only broadcast view)
+    actions          (T, N, 7) float32   rows issued at t_i .. t_{i+N-1}; past the end: zero
+                                         deltas and the last aperture
+    ===============  ==================  ====================================================
+    """
     a = ep.arrays
     t = a["action/t"].astype(np.float64)
     acts = a["action/value"].astype(np.float32)                     # (T, 7)

@@ -1,49 +1,11 @@
 """Training windows with the paper's timing (Training and Inference), as numpy arrays.
 
-One window is taken at an *anchor* time ``a`` of an episode (``H x W`` the RGB size,
-``Hg x Wg`` the tactile grid, ``C = len(cfg.contact_offsets)``, ``K = cfg.wrench_history``,
-``N = cfg.n_actions``; "at t" always means the latest sample at or before t):
-
-=================  ==========================  ===============================================
-key                shape, dtype                content
-=================  ==========================  ===============================================
-rgb                (13, H, W, 3) uint8         frames at a + k / 4 s, k = 0..12
-rgb_start          (H, W, 3) uint8             the episode's first frame (the object at rest:
-                                               what ``ModelConfig.locator_frame="start"`` reads)
-robot_state        (16,) float32               robot/state at a
-wrench_hist        (K, 6) float32              the last K controller ticks <= a, oldest first
-                                               (edge-padded at the episode start)
-prev_chunk         (N, 7) float32              actions at a - 1.6 ... a - 0.1 s (before the
-                                               start: zero deltas + the first gripper value)
-actions            (N, 7) float32              actions at a + 0.1 ... a + 1.6 s (past the end:
-                                               zero deltas + the last gripper value)
-gel                (2, Hg, Wg, 3) uint8        tactile/gel at a            (teacher only)
-fields             (2, 8, Hg, Wg) float32      tactile/fields at a         (teacher only)
-fields_prev        (2, 8, Hg, Wg) float32      the tactile tick before     (teacher only)
-contact_state      (2, 11) float32             tactile/state at a (CoP NaN without contact)
-c_event            (C,) int64                  event between a + o_{j-1} and a + o_j (o_0 = 0)
-c_dD               (C, 2, 2, Hg, Wg) float32   deform_x/y at a + o_j minus at a
-c_dFz              (C, 2, Hg, Wg) float32      force_z at a + o_j minus at a
-c_mask             (C, 2, Hg, Wg) float32      depth > 0 at a + o_j
-c_cop              (C, 2, 2) float32           CoP at a + o_j (NaN where undefined)
-c_slip             (C, 2) float32              slip score at a + o_j
-c_wrench           (C, 2, 6) float32           fingertip wrench (contact-state cols 0..5)
-c_arm_wrench       (C, 6) float32              wrench/est at a + o_j
-c_contact          () float32                  1 if in contact on any tactile tick in (a, a + o_1]
-object_pos         (3,) float32                object position at a (privileged: only the ladder's
-                                               WAM-on-state variant reads it; zeros without the stream)
-action_weight      () float32                  0 for failures and failed rollouts, else 1
-has_tactile        () float32                  1 if the episode recorded tactile (else the
-has_rgb            () float32                  tactile / rgb keys are zeros of the right shape)
-task_id            () int64                    index in schema.TASKS
-episode            str                         episode name
-anchor_t           float                       a (s)
-=================  ==========================  ===============================================
-
-Anchors: ``cfg.windows_per_episode`` per episode, stratified uniform over
-``[0, duration - horizon]`` (horizon = the longest of the video, contact and action spans,
-3 s by default; ``cfg.anchor_tail_s`` replaces the horizon there, so anchors reach the end), deterministic per ``(seed, episode name)``;
-``cfg.start_windows`` of them stratified over the first ``cfg.start_span_s`` instead.
+A window is one training example cut from an episode at an *anchor* time ``a``: the current and
+12 future frames at 4 Hz, robot state and wrench history, the previous and the next 16-row action
+chunk and, for the teacher, the tactile fields and the contact package at ``cfg.contact_offsets``
+after ``a`` (keys and shapes: :func:`make_window`).  "At t" means the latest sample at or before t,
+here and in :mod:`hapticwam.data.ticks`.  :class:`WindowSampler` draws anchors deterministically
+per episode and decodes each episode about once per pass.
 """
 from __future__ import annotations
 
@@ -110,7 +72,47 @@ def _actions_at(t_a: np.ndarray, value: np.ndarray, times: np.ndarray) -> np.nda
 
 
 def make_window(ep: Episode, anchor: float, cfg: WindowConfig) -> dict:
-    """The window of ``ep`` at ``anchor`` (see the module docstring for the keys)."""
+    """The window of ``ep`` at ``anchor`` ``a``, a dict of numpy arrays.
+
+    ``H x W`` is the RGB size, ``Hg x Wg`` the tactile grid, ``C = len(cfg.contact_offsets)``,
+    ``K = cfg.wrench_history``, ``N = cfg.n_actions``; ``o_j`` the j-th contact offset:
+
+    =================  ==========================  ===============================================
+    key                shape, dtype                content
+    =================  ==========================  ===============================================
+    rgb                (13, H, W, 3) uint8         frames at a + k / 4 s, k = 0..12
+    rgb_start          (H, W, 3) uint8             the episode's first frame (the object at rest:
+                                                   what ``ModelConfig.locator_frame="start"`` reads)
+    robot_state        (16,) float32               robot/state at a
+    wrench_hist        (K, 6) float32              the last K controller ticks <= a, oldest first
+                                                   (edge-padded at the episode start)
+    prev_chunk         (N, 7) float32              actions at a - 1.6 ... a - 0.1 s (before the
+                                                   start: zero deltas + the first gripper value)
+    actions            (N, 7) float32              actions at a + 0.1 ... a + 1.6 s (past the end:
+                                                   zero deltas + the last gripper value)
+    gel                (2, Hg, Wg, 3) uint8        tactile/gel at a            (teacher only)
+    fields             (2, 8, Hg, Wg) float32      tactile/fields at a         (teacher only)
+    fields_prev        (2, 8, Hg, Wg) float32      the tactile tick before     (teacher only)
+    contact_state      (2, 11) float32             tactile/state at a (CoP NaN without contact)
+    c_event            (C,) int64                  event between a + o_{j-1} and a + o_j (o_0 = 0)
+    c_dD               (C, 2, 2, Hg, Wg) float32   deform_x/y at a + o_j minus at a
+    c_dFz              (C, 2, Hg, Wg) float32      force_z at a + o_j minus at a
+    c_mask             (C, 2, Hg, Wg) float32      depth > 0 at a + o_j
+    c_cop              (C, 2, 2) float32           CoP at a + o_j (NaN where undefined)
+    c_slip             (C, 2) float32              slip score at a + o_j
+    c_wrench           (C, 2, 6) float32           fingertip wrench (contact-state cols 0..5)
+    c_arm_wrench       (C, 6) float32              wrench/est at a + o_j
+    c_contact          () float32                  1 if in contact on any tactile tick in (a, a + o_1]
+    object_pos         (3,) float32                object position at a (privileged: only the ladder's
+                                                   WAM-on-state variant reads it; zeros without the stream)
+    action_weight      () float32                  0 for failures and failed rollouts, else 1
+    has_tactile        () float32                  1 if the episode recorded tactile (else the
+    has_rgb            () float32                  tactile / rgb keys are zeros of the right shape)
+    task_id            () int64                    index in schema.TASKS
+    episode            str                         episode name
+    anchor_t           float                       a (s)
+    =================  ==========================  ===============================================
+    """
     m = ep.meta
     gw, gh = m["tactile_grid"]
     rh, rw = m["rgb_size"]
@@ -245,6 +247,13 @@ class WindowSampler:
 
     # --- anchors --------------------------------------------------------------------------
     def _make_anchors(self, name: str, duration: float) -> np.ndarray:
+        """``cfg.windows_per_episode`` anchors, deterministic per ``(seed, name)``, on the action clock.
+
+        Stratified uniform over ``[0, duration - horizon]`` (the longest of the video, contact and
+        action spans, 3 s by default; ``cfg.anchor_tail_s`` replaces the horizon there, so anchors
+        can reach the end); ``cfg.start_windows`` of them stratified over the first
+        ``cfg.start_span_s`` instead.
+        """
         n = self.cfg.windows_per_episode
         digest = hashlib.sha256(f"{self.seed}:{name}".encode()).digest()
         rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))

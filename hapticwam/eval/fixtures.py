@@ -2,26 +2,10 @@
 
 :func:`paper_trials` builds a ``trials.csv``-shaped table (list of row dicts) for the three
 models the workbench evaluates — ``teacher``, ``student``, ``dp`` (Diffusion Policy); π0.5
-cannot be run offline and is not invented here.  Per-start outcome levels are chosen so that,
-from these rows alone, the report reproduces:
-
-* Table rigpairs: teacher 14/20, 12/20, 4/10; student 19/20, 17/20, 5/10; DP 2/20, 3/20, 4/10.
-* Table force: sensor-defined placement counts and pinch-force mean ± sd per model and task
-  (teacher 16.7±4.7 (13), 11.4±1.4 (12), 24.9±9.2 (5); student 14.3±3.6 (19), 11.8±2.2 (16),
-  18.8±9.1 (6); DP 14.1 (1), 10.1 (2), 27.1±3.1 (4)).
-* Force analysis: two reference exceedances (teacher, waffles), none for the student;
-  under-grasps teacher 5/1/2, student 0/2/1, DP 10/1/1; two egg cracks for DP.
-* Sign tests, student vs teacher: p = 0.0625, 0.125, 1.0; student vs DP: p < 0.001 on waffles
-  and carton, p = 0.6875 on eggs.
-* Table imagination: intact student on the first ten starts 9/10, 7/10, 5/10; zero contact
-  1/10, 3/10, 0/10 (condition ``"zero_contact"``).
-* The endpoint-error probe (:data:`PAPER_PROBE`): intact 22.31 mm, zero contact 28.31 mm,
-  zero ACC 22.35 mm, no move 28.2 mm.
-
-F_ref is computed from the fixture's own placements (three models, 63 samples), so it differs
-from the paper's 24.8 N (four models, 73 samples).  The paper reports no closed-loop zero-ACC
-trials; ``zero_acc=True`` adds an *illustrative* ``"zero_acc"`` condition (8/10, 7/10, 4/10)
-that exercises that table column and is not a paper result.
+cannot be run offline and is not invented here.  Per-start outcome levels are chosen so that
+the report, from these rows alone, reproduces the paper's tables, force analysis and sign tests
+(the numbers: :func:`paper_trials`), which checks the report's statistics against known answers
+(``tests/eval/test_report.py``, notebook 08).
 """
 from __future__ import annotations
 
@@ -97,6 +81,25 @@ def paper_trials(zero_acc: bool = False) -> list[dict]:
 
     model, task, seed, condition, outcome_level, success, sensor_placed, touched, pinch_peak_n,
     grasp_label, cracked, replan_ms_median.
+
+    From these rows alone the report reproduces:
+
+    * Table rigpairs: teacher 14/20, 12/20, 4/10; student 19/20, 17/20, 5/10; DP 2/20, 3/20, 4/10.
+    * Table force: sensor-defined placement counts and pinch-force mean ± sd per model and task
+      (teacher 16.7±4.7 (13), 11.4±1.4 (12), 24.9±9.2 (5); student 14.3±3.6 (19), 11.8±2.2 (16),
+      18.8±9.1 (6); DP 14.1 (1), 10.1 (2), 27.1±3.1 (4)).
+    * Force analysis: two reference exceedances (teacher, waffles), none for the student;
+      under-grasps teacher 5/1/2, student 0/2/1, DP 10/1/1; two egg cracks for DP.
+    * Sign tests, student vs teacher: p = 0.0625, 0.125, 1.0; student vs DP: p < 0.001 on waffles
+      and carton, p = 0.6875 on eggs.
+    * Table imagination: intact student on the first ten starts 9/10, 7/10, 5/10; zero contact
+      1/10, 3/10, 0/10 (condition ``"zero_contact"``).
+    * The endpoint-error probe (:data:`PAPER_PROBE`): intact 22.31 mm, zero contact 28.31 mm,
+      zero ACC 22.35 mm, no move 28.2 mm.
+
+    The paper reports no closed-loop zero-ACC trials; ``zero_acc=True`` adds an *illustrative*
+    ``"zero_acc"`` condition (8/10, 7/10, 4/10) that exercises that table column and is not a
+    paper result.
     """
     rows: list[dict] = []
     for mi, model in enumerate(MODELS):
@@ -149,7 +152,11 @@ def paper_trials(zero_acc: bool = False) -> list[dict]:
 
 
 def fixture_force_reference(rows: list[dict]) -> float:
-    """F_ref over the intact waffle/carton sensor-rule placements of ``rows``."""
+    """F_ref, Eq. (30, force-reference), over the intact waffle/carton sensor-rule placements of ``rows``.
+
+    Computed from the fixture's own placements (three models, 63 samples), so it differs from the
+    paper's 24.8 N (four models, 73 samples).
+    """
     peaks = [r["pinch_peak_n"] for r in rows if r["condition"] == "intact" and r["task"] in ("waffles", "carton")
              and r["sensor_placed"]]
     return force_reference(peaks)

@@ -4,33 +4,11 @@ rung a policy evaluated by the same closed-loop protocol, so a failure is locate
     res = run_ladder("runs/dataset", "runs/ladder", models={"teacher": "...", "student": "..."})
     hapticwam ladder --data runs/dataset --out runs/ladder [--model dp=DIR ...] [--seeds 101-120]
 
-=====  ===========  ============================================================================
-rung   name         what it tells
-=====  ===========  ============================================================================
-0      replay       the expert's own rows replayed open-loop from its start: executor and
-                    success monitor are sound
-1      bc_state     cloning from privileged low-dimensional state (object pose, robot state,
-                    tactile contact state, wrench): data, action representation, executor
-                    are learnable at this size
-2      bc_image     the same head on the scene image and proprioception, no object pose:
-                    perception learned end to end from the demonstrations
-2      bc_locator   the same head on proprioception and the object locator's estimate from the
-                    episode's first scene image (:mod:`hapticwam.models.locator`, pretrained
-                    apart; ``BCConfig.locator_frame="start"``: the object at rest, unoccluded)
-1, 2   bc_pose,     optional (``rungs=SPLIT_RUNGS``): rung 1 without / rung 2 with the hidden
-       bc_locator_  holding and crushing forces the expert closes on (``BCConfig.hidden_forces``):
-       forces       what the object pose costs apart from what the force knowledge costs
-3      dp           Diffusion Policy (given checkpoint)
-4      teacher      the tactile HapticWAM teacher (given checkpoint)
-5      student      the tactile-free student (given checkpoint)
-=====  ===========  ============================================================================
-
-Rungs 1 and 2 (and the locator, unless one is given) are trained here (:mod:`hapticwam.train.bc`; reused when already trained with
-the same config and data).  Every rung runs through :func:`hapticwam.eval.protocol.evaluate`
-(``out_dir/eval``: trial files, diagnostics, resumable), then ``out_dir/report.md``,
-``ladder.csv`` and ``ladder.png`` give per rung and task: placed / n with Wilson intervals, the
-share of trials reaching each phase, the mean distance from the expert's path and the input
-monitor's flags.
+Rungs (:data:`RUNGS`, what each tells beside it): 0 the expert's rows replayed open-loop, 1
+behaviour cloning on privileged state, 2 the same on the scene image or the object locator's
+estimate, 3 Diffusion Policy, 4 the teacher, 5 the student.  Rungs 0-2 are written / trained here
+(:mod:`hapticwam.train.bc`), 3-5 are given checkpoints; all run through
+:func:`hapticwam.eval.protocol.evaluate` on the same starts.
 """
 from __future__ import annotations
 
@@ -47,6 +25,16 @@ from hapticwam.data import schema
 from hapticwam.eval.diagnostics import PHASES, tracking_slope
 from hapticwam.fileio import write_json, write_text
 
+# what a rung's success tells:
+#   0 replay      the expert's own rows replayed open-loop from its start: executor and success monitor are sound
+#   1 bc_state    cloning from privileged low-dimensional state (object pose, robot state, tactile contact
+#                 state, wrench): data, action representation, executor are learnable at this size
+#   2 bc_image    the same head on the scene image and proprioception, no object pose: perception learned
+#                 end to end from the demonstrations
+#   2 bc_locator  the same head on proprioception and the object locator's estimate from the episode's first
+#                 scene image (hapticwam.models.locator, pretrained apart; BCConfig.locator_frame="start":
+#                 the object at rest, unoccluded)
+#   1, 2 bc_pose, bc_locator_forces: SPLIT_RUNGS below;  3 dp, 4 teacher, 5 student: given checkpoints
 RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1, "BC on privileged state"),
          ("bc_pose", 1, "BC on state + object pose, without the hidden forces"),
          ("bc_image", 2, "BC on image + proprioception"),
@@ -265,6 +253,12 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
                eval_dir=None, locator_dir=None, locator_train=None, workers: int = 1,
                config=None) -> dict:
     """Train the cheap rungs, evaluate every rung on the shared starts, write the table (module docstring).
+
+    BC rungs and the locator (unless one is given) are reused when already trained with the same
+    config and data; the evaluation (``eval_dir``: trial files, diagnostics) resumes.  Then
+    ``out_dir/report.md``, ``ladder.csv`` and ``ladder.png`` give per rung and task: placed / n
+    with Wilson intervals, the share of trials reaching each phase, the mean distance from the
+    expert's path and the input monitor's flags.
 
     ``data_dir`` None: no rungs are trained here, only ``models`` are evaluated; ``seeds``: one
     list for every task or ``{task: seeds}``; ``eval_dir`` (default ``out_dir/eval``): where the

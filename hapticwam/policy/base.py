@@ -5,24 +5,9 @@
     row = policy.select_action(obs)                      # (7,) env action row per 10 Hz step
     policy.records, policy.replan_ms, policy.describe()
 
-The contract (LeRobot's, plus what evaluation records):
-
-* ``kind`` -- the checkpoint kind (``teacher``, ``student``, ``dp``, ``bc_state``, ``bc_image``, ``bc_locator``,
-  ``replay``); ``needs_privileged`` -- whether observations must carry the object pose (the
-  evaluation harness then sets ``env.privileged_obs``);
-* ``reset(seed)`` -- forget the episode, reseed sampling noise;
-* ``select_action(obs) -> (7,)``;
-* ``records`` -- one JSON-able dict (or an object with ``to_dict()``) per replan;
-  ``replan_ms`` -- wall-clock milliseconds per replan;
-* ``describe() -> {"kind", "ckpt", "config"}``;
-* ``monitor`` -- an :class:`InputMonitor` counting model inputs beyond a few standard deviations
-  of the training data (the policy feeds it at each replan);
-* ``image_keys() -> tuple`` -- which images (``"rgb"``, ``"gel"``) the *next* ``select_action``
-  call reads from its observation: the rig draws only those (``HapticEnv.image_demand``);
-  the default, both on every step, is always right.
-
-Every implementation lives in its own module; :func:`load_any_policy` dispatches on the kind
-found in the checkpoint's ``config.json``.
+The contract (:class:`PolicyBase`) is LeRobot's plus what evaluation records, so the evaluation
+protocol runs every learner the same way.  Every implementation lives in its own module;
+:func:`load_any_policy` dispatches on the kind found in the checkpoint's ``config.json``.
 """
 from __future__ import annotations
 
@@ -98,7 +83,22 @@ class GripContactTrigger:
 
 class PolicyBase:
     """Shared state of the interface (records, latencies, monitor); subclasses implement
-    :meth:`select_action` and :meth:`describe` and call ``super().reset(seed)``."""
+    :meth:`select_action` and :meth:`describe` and call ``super().reset(seed)``.
+
+    * ``kind`` -- the checkpoint kind (``teacher``, ``student``, ``dp``, ``bc_state``, ``bc_image``,
+      ``bc_locator``, ``replay``); ``needs_privileged`` -- whether observations must carry the
+      object pose (the evaluation harness then sets ``env.privileged_obs``);
+    * ``reset(seed)`` -- forget the episode, reseed sampling noise;
+    * ``select_action(obs) -> (7,)``;
+    * ``records`` -- one JSON-able dict (or an object with ``to_dict()``) per replan;
+      ``replan_ms`` -- wall-clock milliseconds per replan;
+    * ``describe() -> {"kind", "ckpt", "config"}``;
+    * ``monitor`` -- an :class:`InputMonitor` counting model inputs beyond a few standard
+      deviations of the training data (the policy feeds it at each replan);
+    * ``image_keys() -> tuple`` -- which images (``"rgb"``, ``"gel"``) the *next* ``select_action``
+      call reads from its observation: the rig draws only those (``HapticEnv.image_demand``);
+      the default, both on every step, is always right.
+    """
 
     kind: str = "policy"
     ckpt: str | None = None
@@ -156,7 +156,7 @@ def policy_kind(ckpt_dir) -> str:
 
 
 def load_any_policy(ckpt_dir, kinds: Sequence[str] | None = None, **kw):
-    """The policy of a checkpoint directory, whatever its kind (module docstring)."""
+    """The policy of a checkpoint directory, whatever its kind (``kinds``: the ones accepted)."""
     kind = policy_kind(ckpt_dir)
     allowed = tuple(kinds) if kinds is not None else tuple(LOADERS)
     if kind not in LOADERS or kind not in allowed:

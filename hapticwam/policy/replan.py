@@ -5,24 +5,10 @@
     action = policy.select_action(env_obs)          # (7,) per 10 Hz step; replans when due
     chunk = policy.predict_action_chunk(env_obs)    # (16, 7): one replan, made the current plan
 
-One class for both policies: the model knows whether it is a student (it then never reads the
-tactile keys of an observation -- they are dropped before batching).  One replan
-(:meth:`HapticWAMPolicy.predict_action_chunk`) samples ``n_candidates`` chunks in a single
-batched ``HapticWAM.sample`` call, screens them by predicted contact and descent, selects by
-continuity with the remainder of the previous plan, applies the contact-probability closing veto
-and picks the playback length from the predicted uncertainty (rules and their reasons:
-:class:`hapticwam.configs.PolicyConfig`).  The chosen candidate's packed contact package becomes the next
-replan's ``prev_package`` (ACC input); at the first replan it is None and the model self-generates
-one.  Every replan leaves a :class:`ReplanRecord` in ``policy.records``.  ``PolicyConfig.compile``
-runs the K-candidate sample on compiled DiT kernels (:mod:`hapticwam.models.compiled`, built when
-the policy is constructed).
-
-Observation: an environment observation dict (``hapticwam.sim.env``: ``rgb``, ``robot_state``,
-``wrench_hist``, ``t``, ``task`` and, for the teacher, ``gel``, ``fields``, ``fields_prev``,
-``contact_state``).  ``prev_chunk (16, 7)`` -- the last 16 executed rows, as in training windows
--- is kept by the policy (before the first row: zero deltas and the current commanded aperture,
-``prev_action[6]`` or the measured ``robot_state[9]``); an observation that carries its own
-``prev_chunk`` (e.g. a training window) uses that instead.
+One replan samples ``n_candidates`` chunks in a single batched ``HapticWAM.sample`` call, screens
+them by predicted contact and descent, selects by continuity with the remainder of the previous
+plan, applies the contact-probability closing veto and picks the playback length from the
+predicted uncertainty (rules and their reasons: :class:`hapticwam.configs.PolicyConfig`).
 """
 from __future__ import annotations
 
@@ -138,7 +124,15 @@ class ReplanRecord:
 # --- the policy -----------------------------------------------------------------------------------
 
 class HapticWAMPolicy(PolicyBase):
-    """Replanning policy around a :class:`HapticWAM` teacher or student (module docstring)."""
+    """Replanning policy around a :class:`HapticWAM` teacher or student (module docstring).
+
+    One class for both: the model knows whether it is a student, which then never reads the
+    tactile keys of an observation (they are dropped before batching).  An observation is an
+    environment observation dict (``hapticwam.sim.env``: ``rgb``, ``robot_state``, ``wrench_hist``,
+    ``t``, ``task`` and, for the teacher, ``gel``, ``fields``, ``fields_prev``, ``contact_state``).
+    Every replan leaves a :class:`ReplanRecord` in ``records``.  ``cfg.compile`` runs the
+    K-candidate sample on compiled DiT kernels (:mod:`hapticwam.models.compiled`, built here).
+    """
 
     def __init__(self, model: HapticWAM, cfg: PolicyConfig | None = None, ckpt: str | None = None):
         self.model = model.eval()
@@ -194,7 +188,11 @@ class HapticWAMPolicy(PolicyBase):
         return row
 
     def predict_action_chunk(self, obs: Mapping) -> np.ndarray:
-        """One replan -> the chosen chunk ``(16, 7)`` (after the veto), made the current plan."""
+        """One replan -> the chosen chunk ``(16, 7)`` (after the veto), made the current plan.
+
+        The chosen candidate's packed contact package becomes the next replan's ``prev_package``
+        (ACC input); at the first replan it is None and the model self-generates one.
+        """
         t0 = time.perf_counter()
         cfg, K = self.cfg, self.cfg.n_candidates
         obs = {k: v for k, v in obs.items() if not (self.model.student and k in TACTILE_KEYS)}
@@ -284,7 +282,10 @@ class HapticWAMPolicy(PolicyBase):
         self.monitor.check(z)
 
     def _prev_chunk(self, obs: Mapping) -> np.ndarray:
-        """The last 16 executed rows ``(16, 7)`` (see the module docstring)."""
+        """The last 16 executed rows ``(16, 7)``, as in training windows; before the first row: zero
+        deltas and the current commanded aperture (``prev_action[6]``, else the measured
+        ``robot_state[9]``).  An observation that carries its own ``prev_chunk`` (e.g. a training
+        window) uses that instead."""
         if "prev_chunk" in obs:
             pc = np.asarray(obs["prev_chunk"], np.float32)
             if pc.shape != (CHUNK, ACTION_DIM):

@@ -2,25 +2,12 @@
 
     report = train_dp("data/quick", "ckpt/dp", config=get_profile("quick"))   # also writes out_dir/report.json
 
-1. windows: a :class:`~hapticwam.data.windows.WindowSampler` over the nominal, successful
-   episodes of the train split (``episode_paths(dir, split="train", kind="nominal")``, failed
-   demonstrations dropped: Chi et al.'s DP sees no deliberate failures and no rollouts) and one
-   over the val split, wrapped in :class:`DPWindows`, which adds the observation history the
-   windows lack (the frame and robot state ``obs_spacing_s`` before the anchor);
-2. normalisation: :class:`~hapticwam.models.diffusion_policy.DPNormalizer` (min-max to [-1, 1])
-   fitted on up to ``norm_windows`` evenly spread training windows (reused from the checkpoint
-   on resume); it is saved inside the checkpoint (weights buffers and ``normalizers.json``);
-3. the shared :class:`~hapticwam.train.trainer.Trainer` with kind ``"dp"`` (AdamW with Chi et
-   al.'s betas, warm-up + cosine, EMA, atomic checkpoints, ``metrics.jsonl``, resume), run by
-   :func:`~hapticwam.train.runner.run_training`;
-4. ``out_dir/report.json``: initial and final validation denoising loss and the action MSE of
-   DDIM-sampled chunks against the ground truth of validation windows, next to the
-   repeat-last-action baseline (the last row of ``prev_chunk`` repeated 16 times).
-
-The training schedule is the experiment's ``baseline`` section (:class:`hapticwam.configs.DPTrainConfig`,
-its values per profile in :data:`hapticwam.configs.PROFILES`; the paper: 100,000 updates at batch
-64, all parameters trained from scratch, 263.0 M there and 265.0 M for the ``paper`` size here);
-the window timing is the same experiment's ``window`` section.
+Windows of the successful nominal episodes only (Chi et al.'s DP sees no deliberate failures and
+no rollouts), with DP's observation history added (:class:`DPWindows`); a min-max normaliser that
+travels inside the checkpoint; the shared :class:`~hapticwam.train.trainer.Trainer` with kind
+``"dp"`` (AdamW with Chi et al.'s betas).  The report checks that learning works: the validation
+loss falls and sampled chunks beat repeating the last action.  The paper trains 100,000 updates at
+batch 64, all parameters from scratch, 263.0 M there and 265.0 M for the ``paper`` size here.
 """
 from __future__ import annotations
 
@@ -89,7 +76,9 @@ def demonstration_paths(data_dir, split: str) -> list[str]:
 
 
 def fit_normalizer(windows, n: int) -> DPNormalizer:
-    """Min-max statistics of actions, robot state and wrench over up to ``n`` evenly spread windows."""
+    """Min-max statistics (to [-1, 1]) of actions, robot state and wrench over up to ``n`` evenly
+    spread windows; saved inside the checkpoint (weight buffers and ``normalizers.json``) and
+    reused from it on resume."""
     b = collate([windows[int(i)] for i in evaluation_indices(len(windows), n)])
     return DPNormalizer.fit(b["actions"], b["obs_state"], b["wrench_hist"])
 
@@ -103,7 +92,8 @@ def _rmse_parts(err: np.ndarray) -> dict:
 
 @torch.no_grad()
 def evaluate_dp(policy: DiffusionPolicy, batches: list[dict], seed: int = 0) -> dict[str, float]:
-    """Validation metrics: denoising loss (fixed noise), sampled-chunk MSE vs repeat-last-action.
+    """Validation metrics: denoising loss (fixed noise), sampled-chunk MSE vs repeat-last-action
+    (the last row of ``prev_chunk`` repeated 16 times).
 
     Errors in physical units over windows with ``action_weight > 0``; each batch uses the
     generator ``seed + i`` for both the loss and the DDIM draw, so two evaluations of the same
@@ -139,7 +129,10 @@ def train_dp(data_dir, out_dir, profile: str = "quick", resume: bool = False, st
              train: DPTrainConfig | None = None) -> dict:
     """Train the Diffusion Policy baseline; returns the report written to ``out_dir/report.json``.
 
-    ``config``: the experiment (default: the profile ``profile``) whose ``baseline`` section is
+    Run by :func:`~hapticwam.train.runner.run_training` (initial and final :func:`evaluate_dp` on
+    the val split's windows, warm-up + cosine, EMA, atomic checkpoints, ``metrics.jsonl``, resume).
+    ``config``: the experiment (default: the profile ``profile``) whose ``baseline`` section
+    (:class:`~hapticwam.configs.DPTrainConfig`, per profile in :data:`hapticwam.configs.PROFILES`) is
     the schedule (``train`` replaces it) and ``window`` section the window timing; ``steps``
     overrides the update count (warm-up, eval and checkpoint intervals are clipped to it).  The
     checkpoint's config records the resolved experiment (``experiment``).

@@ -1,34 +1,16 @@
 """Backbone pretraining: the causal video VAE, then the DiT as a video world model; both then frozen.
 
 No Cosmos weights can be loaded offline, so the workbench pretrains its own small backbone on
-the collected (simulated) video (DESIGN, Model):
-
-(a) **VAE** — :class:`~hapticwam.models.vae.CausalVideoVAE` on RGB clips (13 frames at 4 Hz,
-    64 x 64) and on gel images (resized to 64 x 64, encoded as single frames) of the train
-    split, loss = clip loss + gel loss (:meth:`CausalVideoVAE.loss` each: MSE + KL).  The EMA
-    weights are deployed; :meth:`CausalVideoVAE.fit_latent_stats` then normalises the latent
-    space on train clips (RGB: what the DiT models; gel latents pass through the teacher's
-    learned fusion conv, which absorbs their scale).  Reconstruction PSNR (posterior mean) is
-    measured on validation clips and gel images.
-(b) **Backbone** — the DiT (``dit_config(ModelConfig.dit_size, text_dim=ModelConfig.text_dim)``)
-    learns future-frame prediction by rectified flow (:func:`video_pretrain_loss`) on latents
-    of the frozen VAE (posterior means), conditioned on the task text through the frozen
-    :class:`~hapticwam.models.text.TextEncoder`.  The validation loss uses fixed noise, so the
-    initial and final values compare.
-
-Both stages run in :class:`~hapticwam.train.trainer.Trainer` (EMA, warm-up + cosine,
-checkpoints, ``resume`` per stage).  Outputs::
+the collected (simulated) video (DESIGN, Model), in two resumable stages of the shared
+:class:`~hapticwam.train.trainer.Trainer`::
 
     out_dir/vae/        kind "vae":      the VAE (state keys "vae.*"), latent stats fitted
     out_dir/backbone/   kind "backbone": everything downstream needs in one checkpoint — the
                         frozen VAE ("vae.*"), the DiT ("dit.*") and the text encoder ("text.*")
     out_dir/report.json {"vae": {...}, "backbone": {...}, "params": {...}, ...}
 
-The file format (the ``VAEObjective`` / ``BackboneObjective`` containers, whose state dicts are
-these checkpoints, and the readers ``load_vae`` / ``load_backbone``) lives in
-:mod:`hapticwam.models.backbone`, so models never import training code.  Stage schedule details the profiles do not set: warm-up
-``min(TrainConfig.warmup, steps // 10)`` updates, EMA decay ``TrainConfig.ema_decay`` (with EMA
-warm-up), logging / checkpoint / eval intervals and bf16 from ``TrainConfig``.
+The file format and its readers live in :mod:`hapticwam.models.backbone`, so models never
+import training code.
 """
 from __future__ import annotations
 
@@ -76,6 +58,7 @@ def text_encoder_config(cfg: ExperimentConfig) -> dict:
 
 
 def _stage_warmup(cfg: ExperimentConfig, steps: int) -> int:
+    # the profiles set no per-stage warm-up: ``TrainConfig.warmup``, at most a tenth of the stage
     return min(cfg.train.warmup, max(1, steps // 10), steps)
 
 
@@ -153,6 +136,7 @@ def _common_config(cfg: ExperimentConfig, data_dir) -> dict:
 
 
 def _trainer(objective, groups, steps, cfg: ExperimentConfig, out, kind, config, desc) -> Trainer:
+    """A stage's Trainer: EMA decay (with EMA warm-up), clipping, intervals and bf16 from ``TrainConfig``."""
     t = cfg.train
     return Trainer(objective, groups, steps=steps, warmup=_stage_warmup(cfg, steps), ema_decay=t.ema_decay,
                    out_dir=out, kind=kind, config=config, normalizers={}, grad_clip=t.grad_clip,
@@ -161,6 +145,13 @@ def _trainer(objective, groups, steps, cfg: ExperimentConfig, out, kind, config,
 
 
 def _train_vae(cfg, data_dir, out: Path, train: ClipSource, val_clips, val_gel, resume: bool) -> tuple:
+    """Stage (a): :class:`CausalVideoVAE` on RGB clips (13 frames at 4 Hz, 64 x 64) and gel images
+    (resized to 64 x 64, single frames) of the train split, loss = clip loss + gel loss
+    (:meth:`CausalVideoVAE.loss` each: MSE + KL).  The EMA weights are deployed, then
+    :meth:`CausalVideoVAE.fit_latent_stats` normalises the latent space on train clips (RGB: what
+    the DiT models; gel latents pass through the teacher's learned fusion conv, which absorbs their
+    scale).  Reconstruction PSNR (posterior mean) is measured on validation clips and gel images.
+    """
     p = cfg.pretrain
     config = _common_config(cfg, data_dir)
     if resume and _stage_done(out, VAE_KIND):
@@ -202,6 +193,11 @@ def _train_vae(cfg, data_dir, out: Path, train: ClipSource, val_clips, val_gel, 
 
 def _train_backbone(cfg, data_dir, out: Path, vae: CausalVideoVAE, train: ClipSource, val_clips, val_texts,
                     resume: bool) -> tuple:
+    """Stage (b): the DiT learns future-frame prediction by rectified flow, Eqs. (4)-(6)
+    (:func:`video_pretrain_loss`), on posterior-mean latents of the frozen VAE, conditioned on the
+    task text through the frozen :class:`TextEncoder`.  The validation loss uses fixed noise, so
+    the initial and final values compare.
+    """
     p = cfg.pretrain
     config = {**_common_config(cfg, data_dir), "dit": dataclasses.asdict(backbone_dit_config(cfg)),
               "text": text_encoder_config(cfg), "flow": dataclasses.asdict(RectifiedFlow())}

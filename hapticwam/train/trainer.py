@@ -5,37 +5,9 @@
                       config=cfg.to_dict(), normalizers=stats)
     result = trainer.fit(next_batch, eval_fn)     # {"step", "metrics", "eval"}
 
-Contract: ``model.forward(batch) -> (loss, metrics)`` (metrics: floats or 0-d tensors);
-``next_batch(step)`` returns the batch of global ``step`` (deterministic, so a resumed run sees
-the same data; under DDP draw a per-rank batch with :func:`hapticwam.train.ddp.step_rng`).
-Torch tensors in the batch (nested in dicts / lists / tuples) are moved to the training
-device; anything else is passed through.
-
-Per update: AdamW over the given parameter groups (each with its own ``"lr"``, optional
-``"weight_decay"`` and ``"name"``), linear warm-up + cosine decay
-(:mod:`hapticwam.train.schedule`), gradient-norm clipping, an EMA update
-(:mod:`hapticwam.train.ema`; :attr:`Trainer.ema_model` holds the deployed weights).
-Every ``log_every`` updates one JSON line goes to ``out_dir/metrics.jsonl`` (step, lr per
-group, loss, every metric averaged over the interval and over ranks, grad_norm, steps_per_s,
-time = training seconds so far); every ``eval_every`` updates ``eval_fn(ema_model)`` runs
-(rank 0, under ``torch.no_grad()``, with the RNG state forked so evaluation never changes the
-training trajectory) and its results enter the same line with ``"eval/"`` prefixes.  Every
-``ckpt_every`` updates and at the end the EMA weights are saved with
-:func:`hapticwam.checkpoint.save_checkpoint` into ``out_dir`` together with the training
-state (raw weights, optimizer, scheduler, EMA, step, every rank's RNG states, log
-accumulators).  ``fit(resume=True)`` continues from that state, and ends with the same
-weights as an uninterrupted run; it refuses (:class:`CheckpointError`) a run whose stored config
-differs from this one (profile, data, settings), and drops a ``metrics.jsonl`` line torn by a
-kill.  A fresh ``fit`` removes a previous ``out_dir/state/`` so it can never be resumed by mistake.
-
-Mixed precision (``bf16``): ``True`` / ``"auto"`` autocasts to bfloat16 on CUDA devices that
-support it and stays in float32 on the CPU, where it measured slower for the DiT (2-core
-Xeon with AMX, torch 2.13, tiny DiT + LoRA, batch 8 x 224 tokens, one thread: 0.41 s per
-update in float32, 0.53 s with bf16 autocast; the VAE alone was faster in bf16, 0.19 vs
-0.30 s); ``"always"`` also autocasts on a CPU with native bf16 (AVX512-BF16 / AMX);
-``False`` never does.
-
-Under ``torchrun`` with ``WORLD_SIZE > 1`` the model is wrapped in DDP
+Contract: ``model.forward(batch) -> (loss, metrics)``; ``next_batch(step)`` returns the batch of
+global ``step``, deterministic, so a resumed run sees the same data and ends with the same weights
+as an uninterrupted one.  Under ``torchrun`` with ``WORLD_SIZE > 1`` the model is wrapped in DDP
 (:mod:`hapticwam.train.ddp`) and only rank 0 writes files or shows the progress bar.
 """
 from __future__ import annotations
@@ -76,7 +48,14 @@ def cpu_supports_bf16() -> bool:
 
 
 def autocast_dtype(device: torch.device, bf16) -> torch.dtype | None:
-    """bfloat16 where autocast is used on ``device`` for the ``bf16`` mode, else None."""
+    """bfloat16 where autocast is used on ``device`` for the ``bf16`` mode, else None.
+
+    ``True`` / ``"auto"``: on CUDA devices that support it; float32 on the CPU, where bf16 measured
+    slower for the DiT (2-core Xeon with AMX, torch 2.13, tiny DiT + LoRA, batch 8 x 224 tokens, one
+    thread: 0.41 s per update in float32, 0.53 s with bf16 autocast; the VAE alone was faster in
+    bf16, 0.19 vs 0.30 s).  ``"always"`` also autocasts on a CPU with native bf16 (AVX512-BF16 /
+    AMX); ``False`` never does.
+    """
     if bf16 not in BF16_MODES:
         raise ValueError(f"bf16 must be one of {BF16_MODES}, got {bf16!r}")
     if bf16 is False:
@@ -149,6 +128,14 @@ def _positive(name: str, v: int) -> None:
 
 # --- the trainer ---------------------------------------------------------------------------
 class Trainer:
+    """One training run into ``out_dir``: per update AdamW over ``param_groups`` (each with its own
+    ``"lr"``, optional ``"weight_decay"`` and ``"name"``), linear warm-up + cosine decay
+    (:mod:`hapticwam.train.schedule`), gradient-norm clipping and an EMA update
+    (:mod:`hapticwam.train.ema`; :attr:`ema_model` holds the deployed weights).  Metrics are floats
+    or 0-d tensors; torch tensors in the batch (nested in dicts / lists / tuples) are moved to the
+    training device, anything else is passed through.  Under DDP draw a per-rank batch with
+    :func:`hapticwam.train.ddp.step_rng`.
+    """
     def __init__(self, model: nn.Module, param_groups: list[dict], steps: int, warmup: int,
                  ema_decay: float, out_dir: str | Path, kind: str, config: dict,
                  normalizers: dict, grad_clip: float = 1.0, weight_decay: float = 0.01,
@@ -369,7 +356,21 @@ class Trainer:
 
     def fit(self, next_batch: Callable[[int], dict], eval_fn: Callable[[nn.Module], dict] | None = None,
             eval_every: int = 500, resume: bool = False) -> dict:
-        """Train to ``steps`` updates; returns ``{"step", "metrics", "eval"}`` (last logged values)."""
+        """Train to ``steps`` updates; returns ``{"step", "metrics", "eval"}`` (last logged values).
+
+        Every ``log_every`` updates one JSON line goes to ``out_dir/metrics.jsonl`` (step, lr per
+        group, loss, every metric averaged over the interval and over ranks, grad_norm, steps_per_s,
+        time = training seconds so far); every ``eval_every`` updates ``eval_fn(ema_model)`` runs
+        (rank 0, under ``torch.no_grad()``, with the RNG state forked so evaluation never changes
+        the training trajectory) and its results enter the same line with ``"eval/"`` prefixes.
+        Every ``ckpt_every`` updates and at the end the EMA weights are saved with
+        :func:`hapticwam.checkpoint.save_checkpoint` together with the training state (raw weights,
+        optimizer, scheduler, EMA, step, every rank's RNG states, log accumulators).
+        ``resume=True`` continues from that state; it refuses (:class:`CheckpointError`) a run whose
+        stored config differs from this one (profile, data, settings) and drops a ``metrics.jsonl``
+        line torn by a kill.  A fresh run removes a previous ``out_dir/state/`` so it can never be
+        resumed by mistake.
+        """
         _positive("eval_every", eval_every)
         if resume and has_train_state(self.out_dir):
             start = self._restore()
