@@ -121,6 +121,11 @@ class PolicyConfig:
     veto_threshold: float = 0.5        # contact probability below which closing is vetoed
     veto_close_mm: float = 5.0         # aperture decrease over the chunk that counts as closing
     veto_source: str = "event"         # "event" (1 - p(none) at +1 s), "acc" (ACC gate) or "max"
+    # beyond the paper: mm above the task object's grip width (TaskSpec.grip_width, fixed per task)
+    # down to which a chunk may narrow without counting as closing, so the approach's pre-shaping
+    # (the expert narrows to width + 20-30 mm) passes the veto while a closing onto the object still
+    # needs contact; a vetoed chunk is held at max(row, min(current, floor)); None: off
+    veto_floor_mm: float | None = None
     contact_weight: float = 1.0        # penalty per cm of gripper motion contradicting the package
     descent_weight: float = 1.0        # penalty per cm of descent below descent_floor_z
     descent_floor_z: float = 0.014     # m: lowest planned TCP height before the descent penalty
@@ -148,6 +153,9 @@ class PolicyConfig:
                 f"must be > sigma_low={self.sigma_low}, got {self.sigma_high}")
         _pcheck(0.0 <= self.veto_threshold <= 1.0, "veto_threshold", f"must be in [0, 1], got {self.veto_threshold}")
         _pcheck(self.veto_close_mm >= 0.0, "veto_close_mm", f"must be >= 0, got {self.veto_close_mm}")
+        _pcheck(self.veto_floor_mm is None or (isinstance(self.veto_floor_mm, (int, float))
+                                                and 0.0 <= self.veto_floor_mm < 80.0),
+                "veto_floor_mm", f"must be None or mm in [0, 80), got {self.veto_floor_mm!r}")
         _pcheck(self.veto_source in VETO_SOURCES, "veto_source",
                 f"must be one of {VETO_SOURCES}, got {self.veto_source!r}")
         for name in ("contact_weight", "descent_weight", "continuity_weight", "pose_smoothing"):

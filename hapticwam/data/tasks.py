@@ -120,6 +120,11 @@ class TaskSpec:
         if self.damage not in DAMAGE_MODES:
             raise ValueError(f"TaskSpec({self.name!r}).damage: expected one of {DAMAGE_MODES}, got {self.damage!r}")
 
+    @property
+    def grip_width(self) -> float:
+        """The width (m) the gripper closes on: ``2 * object.size[1]``."""
+        return 2.0 * float(self.object.size[1])
+
     def seeds(self, profile: str) -> tuple[int, ...]:
         """Evaluation starts of ``profile`` (the paper's where the task names none for it)."""
         return self.eval_seeds.get(profile, self.eval_seeds["paper"])

@@ -26,6 +26,7 @@ import torch
 from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam
 from hapticwam.models.wam_obs import obs_to_batch
 from hapticwam.policy.base import GripContactTrigger, PolicyBase
+from hapticwam.data.tasks import get_task
 from hapticwam.configs import CHUNK, PolicyConfig
 from hapticwam.policy.smoothing import smooth_pose_rows
 
@@ -235,7 +236,12 @@ class HapticWAMPolicy(PolicyBase):
         # contact-probability closing veto
         p_veto = {"event": p_contact, "acc": np.full(K, gate),
                   "max": np.maximum(p_contact, gate)}[cfg.veto_source]
-        vetoed = (close_m * 1000.0 > cfg.veto_close_mm) & (p_veto < cfg.veto_threshold)
+        hold = ap_now                              # a vetoed chunk's aperture rows stay at or above this
+        closes = close_m * 1000.0 > cfg.veto_close_mm
+        if cfg.veto_floor_mm is not None:          # narrowing above the object's width is pre-shaping
+            hold = min(ap_now, get_task(obs["task"]).grip_width + cfg.veto_floor_mm / 1000.0)
+            closes &= actions[:, :, APERTURE].min(1) < hold
+        vetoed = closes & (p_veto < cfg.veto_threshold)
         chunk = actions[chosen].copy()
         if cfg.grip_consensus:                     # the aperture rows: the surviving candidates' median
             chunk[:, APERTURE] = np.median(actions[pool, :, APERTURE], axis=0)
@@ -243,7 +249,7 @@ class HapticWAMPolicy(PolicyBase):
             chunk = smooth_pose_rows(chunk, cfg.pose_smoothing)
         veto_applied = bool(cfg.veto and vetoed[chosen])
         if veto_applied:
-            chunk[:, APERTURE] = np.maximum(chunk[:, APERTURE], ap_now)
+            chunk[:, APERTURE] = np.maximum(chunk[:, APERTURE], hold)
 
         # uncertainty-dependent playback; the chosen package feeds the next replan's ACC
         ls_mean = log_sigma.reshape(K, -1).mean(1)                             # (K,)

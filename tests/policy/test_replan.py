@@ -218,6 +218,26 @@ def test_closing_veto_holds_the_aperture_when_contact_is_unlikely(student, env_o
     assert not policy.records[0].vetoed.any()
 
 
+def test_veto_floor_lets_pre_shaping_through_and_holds_a_closing_at_the_floor(student, env_obs, monkeypatch):
+    """PolicyConfig.veto_floor_mm: narrowing that stays above the task object's grip width + floor
+    (waffles: 55 mm + 10 mm) is not a closing; a closing below it, with contact unlikely, is held at
+    the floor rather than at the current aperture."""
+    from hapticwam.data.tasks import get_task
+    floor = get_task("waffles").grip_width + 0.010
+    assert floor == pytest.approx(0.065)
+    cfg = PolicyConfig(flow_steps=2, veto_floor_mm=10.0)
+    for end, vetoed, last in ((0.068, False, 0.068), (0.030, True, floor)):
+        monkeypatch.undo()
+        SampleSpy(student, monkeypatch, fabricate(actions=chunks(aperture_end=end), p_none=0.9))   # p_contact 0.1
+        policy = HapticWAMPolicy(student, cfg)
+        chunk = policy.predict_action_chunk(obs_at(env_obs))
+        assert policy.records[0].veto_applied == vetoed
+        assert chunk[-1, 6] == pytest.approx(last)
+        assert chunk[0, 6] == pytest.approx(AP0)                           # rows above the floor unchanged
+    with pytest.raises(ValueError, match="veto_floor_mm"):
+        PolicyConfig(veto_floor_mm=-1.0)
+
+
 @pytest.mark.parametrize("log_sigma, rows", [(-1.0, 8), (0.0, 8), (0.375, 6), (0.75, 4), (3.0, 4)])
 def test_playback_shortens_with_predicted_uncertainty(student, env_obs, monkeypatch, log_sigma, rows):
     spy = SampleSpy(student, monkeypatch, fabricate(log_sigma=log_sigma))
