@@ -10,19 +10,10 @@ import pytest
 
 from hapticwam.data import schema
 from hapticwam.data import tasks as reg
-from hapticwam.data.tasks import BOX, ObjectGeom, TaskSpec
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED_LOCATOR = ROOT / "data_samples" / "checkpoints" / "locator"
 
-# the toy fourth task: a 44 x 44 x 40 mm wooden block into the box (its scene asset: the object
-# geometry and the container); everything else every module needs is in the entry too
-BLOCK = TaskSpec(
-    "block", "pick the block and place it into the box", seed_key=3,
-    object=ObjectGeom("box", (0.022, 0.022, 0.02), (0.55, 0.35, 0.75, 1.0)),
-    container=BOX,
-    hidden_ranges=dict(mass=(0.15, 0.30), friction=(0.30, 0.60), softness=(0.004, 0.010), crush_ratio=(2.4, 3.4)),
-    eval_seeds=dict(ci=(101,), paper=(101, 102)))
 
 
 def test_the_registry_is_schema_s_task_list_in_order():
@@ -36,19 +27,19 @@ def test_the_registry_is_schema_s_task_list_in_order():
         reg.get_task("plate")
 
 
-def test_bad_specs_and_clashes_are_refused():
+def test_bad_specs_and_clashes_are_refused(block_task):
     with pytest.raises(ValueError, match="hidden_ranges"):
-        dataclasses.replace(BLOCK, hidden_ranges={"mass": (0.1, 0.2)})
+        dataclasses.replace(block_task, hidden_ranges={"mass": (0.1, 0.2)})
     with pytest.raises(ValueError, match="damage"):
-        dataclasses.replace(BLOCK, damage="melt")
+        dataclasses.replace(block_task, damage="melt")
     with pytest.raises(ValueError, match="already registered"):
         reg.register_task(reg.get_task("egg"))
     with pytest.raises(ValueError, match="seed_key 2 is already task 'egg'"):
-        reg.register_task(dataclasses.replace(BLOCK, seed_key=2))
+        reg.register_task(dataclasses.replace(block_task, seed_key=2))
     assert schema.TASKS == reg.ORIGINAL_TASKS
 
 
-def test_a_registered_task_runs_collect_validate_evaluate(tmp_path):
+def test_a_registered_task_runs_collect_validate_evaluate(tmp_path, block_task):
     """One entry: the block is collected, validates, and the replayed expert places it closed loop;
     the shipped checkpoints keep their three-task width and name the block when asked for it."""
     from hapticwam.configs import get_profile
@@ -59,8 +50,8 @@ def test_a_registered_task_runs_collect_validate_evaluate(tmp_path):
     from hapticwam.policy.replay import write_replay_checkpoint
     from hapticwam.sim.collect import collect
 
-    with reg.registered(BLOCK):
-        assert schema.TASKS[-1] == "block" and schema.TASK_TEXT["block"] == BLOCK.text
+    with reg.registered(block_task):
+        assert schema.TASKS[-1] == "block" and schema.TASK_TEXT["block"] == block_task.text
         a, m = synthetic_episode("block", 0, duration=3.0)                      # derived synthetic object
         validate_episode(a, m)
 
@@ -72,7 +63,7 @@ def test_a_registered_task_runs_collect_validate_evaluate(tmp_path):
 
         ckpt = write_replay_checkpoint(tmp_path / "replay", cfg.sim)
         ev = dataclasses.replace(cfg.eval, episode_seconds=cfg.sim.episode_seconds)   # the whole pick-and-place
-        res = evaluate({"replay": ckpt}, tmp_path / "ev", tasks=["block"], seeds={"block": BLOCK.seeds("ci")},
+        res = evaluate({"replay": ckpt}, tmp_path / "ev", tasks=["block"], seeds={"block": block_task.seeds("ci")},
                        profile="ci", cfg=ev, progress=False)
         (row,) = res["rows"]
         assert (row["task"], int(row["seed"])) == ("block", 101)

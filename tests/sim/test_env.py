@@ -8,7 +8,7 @@ from hapticwam.configs import SimConfig
 from hapticwam.data import schema
 from hapticwam.data import tasks as reg
 from hapticwam.data.episode import validate_episode
-from hapticwam.data.tasks import BOX, ObjectGeom, TaskSpec, registered
+from hapticwam.data.tasks import registered
 from hapticwam.sim.collect import record_episode
 from hapticwam.sim.env import HOME_APERTURE, HOME_TCP, STEPS_PER_ACTION, make_env, tool_down_rotation
 
@@ -196,20 +196,13 @@ def test_every_task_is_registered_with_gymnasium(task):
     env.close()
 
 
-# the toy fourth task of tests/data/test_tasks.py: a 44 x 44 x 40 mm block into the box
-BLOCK = TaskSpec(
-    "block", "pick the block and place it into the box", seed_key=3,
-    object=ObjectGeom("box", (0.022, 0.022, 0.02), (0.55, 0.35, 0.75, 1.0)),
-    container=BOX,
-    hidden_ranges=dict(mass=(0.15, 0.30), friction=(0.30, 0.60), softness=(0.004, 0.010), crush_ratio=(2.4, 3.4)),
-    eval_seeds=dict(ci=(101,), paper=(101, 102)))
 
 
-def test_a_task_registered_after_import_gets_a_gymnasium_id_while_registered():
+def test_a_task_registered_after_import_gets_a_gymnasium_id_while_registered(block_task):
     import gymnasium
     import hapticwam.sim as sim
     assert "block" not in sim.GYM_IDS
-    with registered(BLOCK):
+    with registered(block_task):
         assert sim.GYM_IDS == {**{t: f"HapticWAM/{t.capitalize()}-v0" for t in reg.ORIGINAL_TASKS},
                                "block": "HapticWAM/Block-v0"}
         assert sim.gym_id("block") == "HapticWAM/Block-v0" and "HapticWAM/Block-v0" in gymnasium.registry

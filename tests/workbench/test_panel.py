@@ -6,7 +6,7 @@ import torch
 
 from hapticwam.configs import ModelConfig
 from hapticwam.data import schema
-from hapticwam.data.tasks import BOX, ObjectGeom, TaskSpec, registered
+from hapticwam.data.tasks import registered
 from hapticwam.models.dit import DiT, DiTConfig
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import HapticWAM, student_from_teacher
@@ -99,17 +99,10 @@ def test_ablation_toggles_and_sliders_reach_the_policy_config(server, tmp_path):
         p.shutdown()
 
 
-# the toy fourth task of tests/data/test_tasks.py: a 44 x 44 x 40 mm block into the box
-BLOCK = TaskSpec(
-    "block", "pick the block and place it into the box", seed_key=3,
-    object=ObjectGeom("box", (0.022, 0.022, 0.02), (0.55, 0.35, 0.75, 1.0)),
-    container=BOX,
-    hidden_ranges=dict(mass=(0.15, 0.30), friction=(0.30, 0.60), softness=(0.004, 0.010), crush_ratio=(2.4, 3.4)),
-    eval_seeds=dict(ci=(101,), paper=(101, 102)))
 
 
-def test_a_task_registered_after_import_is_in_the_task_list(server, tmp_path):
-    with registered(BLOCK):
+def test_a_task_registered_after_import_is_in_the_task_list(server, tmp_path, block_task):
+    with registered(block_task):
         p = panel("block", 101, "expert", checkpoints=tmp_path, server=server, run_steps=1)
         try:
             assert list(p.task.options) == list(schema.TASKS) and p.task.options[-1] == "block"
