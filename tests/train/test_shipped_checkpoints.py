@@ -83,3 +83,34 @@ def test_legacy_replan_keys_are_dropped_on_load_and_read_as_the_policy():
     bad = {**config, "model": {**config["model"], "bogus": 1}}
     with pytest.raises(ValueError, match=r"^ModelConfig: unknown config keys \['bogus'\]$"):
         wam_from_checkpoint(state, bad, normalizers)
+
+
+@pytest.mark.parametrize("kind", ["teacher", "student"])
+def test_shipped_policies_act_as_before_the_restructuring(kind):
+    """The shipped teacher and student, deployed as the evaluation deploys them, give the actions
+    they gave before session 14's restructuring (data_samples/checkpoints/reference_actions.npz:
+    the first 16 actions from seed 101 on each task, recorded at 0ed0dea; equal to the bit on the
+    machine that restructured; 1e-5 m / rad leaves room for another CPU's float summation order)."""
+    import numpy as np
+    from hapticwam.configs import get_profile
+    from hapticwam.policy.base import load_any_policy
+    from hapticwam.sim.collect import record_episode
+    from hapticwam.sim.env import make_env
+    ref = np.load(CKPTS / "reference_actions.npz")
+    policy = load_any_policy(CKPTS / kind)
+    for task in ("waffles", "carton", "egg"):
+        want = ref[f"{kind}_{task}"]
+        acts = []
+
+        def act(obs):
+            if len(acts) == len(want):
+                return None                                  # ends the episode early
+            acts.append(np.asarray(policy.select_action(obs), np.float64))
+            return acts[-1]
+        env = make_env(task, get_profile("quick").sim, record=True)
+        try:
+            policy.reset(seed=policy.cfg.seed * 1_000_003 + 101)
+            record_episode(env, 101, kind="nominal", source="rollout", policy_fn=act)
+        finally:
+            env.close()
+        np.testing.assert_allclose(np.stack(acts), want, atol=1e-5, err_msg=f"{kind} on {task}")
