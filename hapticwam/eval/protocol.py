@@ -8,7 +8,7 @@ waffles and carton, 101-110 for eggs), so models are compared start by start; th
 alternates so no model always runs first.  This module plans the starts, runs them in one or N
 processes and resumes an interrupted evaluation; one trial (the arm, the shared executor, the
 trial files) is :mod:`hapticwam.eval.trials`.  Writes ``out_dir/trials.csv``
-(:data:`TRIAL_COLUMNS`) and ``out_dir/evaluation.json`` (the plan, incl. every start's launch order).
+(:data:`hapticwam.eval.trials.TRIAL_COLUMNS`) and ``out_dir/evaluation.json`` (the plan, incl. every start's launch order).
 """
 from __future__ import annotations
 
@@ -27,8 +27,7 @@ import numpy as np
 from hapticwam.configs import EvalConfig, ExperimentConfig, PolicyConfig
 from hapticwam.data import schema
 from hapticwam.data.tasks import ORIGINAL_TASKS, eval_seeds, get_task
-# TRIAL_COLUMNS: re-exported (the trials.csv columns; callers import them from here)
-from hapticwam.eval.trials import (CONDITIONS, HAPTICWAM_KINDS, TRIAL_COLUMNS, TRIALS_DIR,  # noqa: F401
+from hapticwam.eval.trials import (CONDITIONS, HAPTICWAM_KINDS, TRIALS_DIR,
                                    checkpoint_kind, load_eval_policies, read_summaries, run_trial, trial_finished,
                                    trial_stem, write_json_atomic, write_trials_csv)
 

@@ -68,8 +68,9 @@ class ScriptedExpert:
     def _plan(self) -> None:
         env, rng = self.env, self.rng
         p = env.privileged()
-        o = get_task(env.task).object
-        self.obj_half_width = o.size[1]
+        spec = get_task(env.task)
+        o = spec.object
+        self.obj_half_width = spec.grip_width / 2
         obj = p["object_pos"]
         R = p["object_R"]
         yaw = float(np.arctan2(R[1, 0], R[0, 0]))

@@ -33,7 +33,7 @@ from hapticwam.models.wam_obs import randn, to_tensors
 from hapticwam.models.wam import N_GEN, TACTILE_KEYS, HapticWAM, ObsEncoding, load_wam, student_from_teacher
 from hapticwam.checkpoint import CheckpointError, read_checkpoint_config
 from hapticwam.train.evaluation import baseline_comparisons, evaluate_teacher, evaluation_batches, window_samplers
-from hapticwam.train.runner import INITIAL_EVAL, REPORT, Outcome, is_resuming, run_training  # noqa: F401
+from hapticwam.train.runner import Outcome, is_resuming, run_training
 from hapticwam.train.teacher import EVENT_REPORT_KEYS, StepBatches
 from hapticwam.train.trainer import Trainer
 

@@ -25,7 +25,7 @@ from hapticwam.data.windows import WindowSampler, action_weight, collate
 from hapticwam.models.diffusion_policy import KIND, DiffusionPolicy, DPConfig, DPNormalizer, dp_config
 from hapticwam.checkpoint import load_checkpoint
 from hapticwam.train.evaluation import evaluation_batches, evaluation_indices
-from hapticwam.train.runner import INITIAL_EVAL, REPORT, Outcome, is_resuming, run_training  # noqa: F401
+from hapticwam.train.runner import Outcome, is_resuming, run_training
 from hapticwam.train.teacher import StepBatches
 from hapticwam.train.trainer import Trainer
 

@@ -34,7 +34,7 @@ from hapticwam.train import ddp
 from hapticwam.checkpoint import load_checkpoint
 from hapticwam.train.evaluation import (baseline_comparisons, evaluate_teacher, evaluation_batches,
                                         evaluation_indices, window_samplers)
-from hapticwam.train.runner import INITIAL_EVAL, REPORT, Outcome, is_resuming, run_training  # noqa: F401 (re-exported)
+from hapticwam.train.runner import Outcome, is_resuming, run_training
 from hapticwam.train.trainer import Trainer
 
 KIND = "teacher"

@@ -16,7 +16,6 @@ from hapticwam.data.episode import Episode, load_episode
 from hapticwam.data.manifest import episode_paths
 from hapticwam.eval.ablate import (SAMPLE_DATASET, ablate, anchor_seed, first_close_time, probe_anchors,
                                    probe_observation)
-from hapticwam.configs import PolicyConfig
 from hapticwam.policy.replan import load_policy
 
 CONDS = {"intact", "zero_contact", "zero_acc", "no_move"}

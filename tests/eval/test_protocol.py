@@ -14,7 +14,8 @@ from hapticwam.cli import main as cli_main
 from hapticwam.data.episode import load_episode
 from hapticwam.eval import protocol
 from hapticwam.configs import EvalConfig, get_profile
-from hapticwam.eval.protocol import (TRIAL_COLUMNS, evaluate, launch_order,
+from hapticwam.eval.trials import TRIAL_COLUMNS
+from hapticwam.eval.protocol import (evaluate, launch_order,
                                      trial_stem)
 from hapticwam.eval.report import render_report
 from hapticwam.models.diffusion_policy import DiffusionPolicy, DPNormalizer, dp_config

@@ -20,7 +20,8 @@ from hapticwam.models.dit import DiT, DiTConfig, perturb_zero_init
 from hapticwam.models.vae import CausalVideoVAE, VAEConfig
 from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam, student_from_teacher
 from hapticwam.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
-from hapticwam.train.distill import (HID_TERMS, REPORT, HIDObjective, distill, load_student, load_teacher,
+from hapticwam.train.runner import REPORT
+from hapticwam.train.distill import (HID_TERMS, HIDObjective, distill, load_student, load_teacher,
                                      predict_at, step_weights, student_view)
 from hapticwam.train.teacher import fit_normalizers
 

@@ -15,7 +15,8 @@ from hapticwam.models.diffusion_policy import DiffusionPolicy, dp_config, load_d
 from hapticwam.checkpoint import load_checkpoint
 from hapticwam.configs import DP_SIZE_NAMES, PROFILES, DPTrainConfig, get_profile
 from hapticwam.models.diffusion_policy import DP_SIZES
-from hapticwam.train.dp import REPORT, DPWindows, demonstration_paths, train_dp
+from hapticwam.train.runner import REPORT
+from hapticwam.train.dp import DPWindows, demonstration_paths, train_dp
 
 
 

@@ -40,7 +40,6 @@ def test_shipped_locator_follows_the_object():
     """The shipped object locator (trained on rendered start frames) beats the mean start position
     from afar on its validation episodes, and its estimate moves with the object when only the
     object moves (the shortcut it must not take: reading where the arm heads)."""
-    import numpy as np
     import torch
     from hapticwam.configs import get_profile
     from hapticwam.data import schema

@@ -17,7 +17,8 @@ from hapticwam.models.wam_loss import LOSS_TERMS
 from hapticwam.checkpoint import read_checkpoint_config
 from hapticwam.train.evaluation import evaluation_batches, macro_f1
 from hapticwam.configs import get_profile
-from hapticwam.train.teacher import REPORT, StepBatches, train_teacher
+from hapticwam.train.runner import REPORT
+from hapticwam.train.teacher import StepBatches, train_teacher
 
 GRID = (12, 9)
 
