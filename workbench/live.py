@@ -239,6 +239,10 @@ class LiveSession:
         cfg = getattr(self.policy, "cfg", None)
         if cfg is None or not hasattr(cfg, "replace") or not hasattr(self.policy, "records"):
             return {}
+        # the sampler settings asked for are the ones used, with or without an action readout
+        for field, readout_field in (("n_candidates", "readout_candidates"), ("flow_steps", "readout_flow_steps")):
+            if field in changes:
+                changes.setdefault(readout_field, changes[field])
         self.policy.cfg = cfg.replace(**changes)
         return self.policy.cfg.to_dict()
 

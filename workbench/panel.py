@@ -113,6 +113,10 @@ class WorkbenchPanel(widgets.VBox):
         for w in (self.zero_contact, self.zero_acc, self.candidates, self.flow_steps):
             w.disabled = not cfg
         if cfg:
+            # the sliders start at what the policy replans with (PolicyConfig.sampling)
+            pol = self.session.policy
+            self.candidates.value = int(getattr(pol, "n_candidates", cfg["n_candidates"]))
+            self.flow_steps.value = int(getattr(pol, "flow_steps", cfg["flow_steps"]))
             self.session.configure_policy(zero_contact=bool(self.zero_contact.value),
                                           zero_acc=bool(self.zero_acc.value),
                                           n_candidates=int(self.candidates.value),

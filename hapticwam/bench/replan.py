@@ -5,7 +5,8 @@ observation encoding, the batched sample of ``--candidates`` chunks with ``--flo
 steps, screening, selection, veto and playback -- on one observation with the shapes of the rig.
 Models: the checkpoints in ``--checkpoints`` when present, else random ones of ``--size`` (random
 weights cost the same time).  Targets (reported, never asserted): student <= 100 ms median on 2
-CPU cores at tiny size with 4 candidates (``student_within_target``) and not slower than DP
+CPU cores as deployed (``student_within_target``; a WAM with an action readout replans with
+``PolicyConfig.readout_candidates`` / ``readout_flow_steps``) and not slower than DP
 (``student_not_slower_than_dp``); the same two for the compiled student.
 """
 from __future__ import annotations
@@ -78,9 +79,11 @@ def replan_times_ms(policy, obs: dict, n: int = 20, warmup: int = 2) -> tuple[fl
 def add_parser(sub, parents) -> argparse.ArgumentParser:
     p = sub.add_parser("replan", parents=parents, help="HapticWAM teacher/student (and DP) replan latency",
                        description=__doc__.splitlines()[0])
-    p.add_argument("--candidates", type=int, default=4, help="candidate chunks per replan (default 4)")
+    p.add_argument("--candidates", type=int, default=None,
+                   help="candidate chunks per replan, with or without an action readout (default: as "
+                        "deployed, PolicyConfig.sampling of the checkpoints' policy)")
     p.add_argument("--flow-steps", type=int, default=None,
-                   help="Euler steps per replan (default: the checkpoints' policy.flow_steps)")
+                   help="Euler steps per replan, with or without an action readout (default: as deployed)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--n", type=int, default=12, help="timed replans per model (default 12, at least 10)")
     p.add_argument("--warmup", type=int, default=2, help="untimed replans after the first (default 2)")
@@ -116,21 +119,31 @@ def run(args) -> dict:
     from hapticwam.policy.replan import HapticWAMPolicy, checkpoint_policy
     if args.n < 10:
         raise SystemExit(f"bench replan: --n must be >= 10 (medians over at least 10 replans), got {args.n}")
-    if args.flow_steps is not None and args.flow_steps < 1:
-        raise SystemExit(f"bench replan: --flow-steps must be >= 1, got {args.flow_steps}")
+    for flag, v in (("--flow-steps", args.flow_steps), ("--candidates", args.candidates)):
+        if v is not None and v < 1:
+            raise SystemExit(f"bench replan: {flag} must be >= 1, got {v}")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     teacher, student, source = build_models(args.size, args.checkpoints)
     ckpt = source.startswith("checkpoints:")
     deployed = checkpoint_policy(Path(args.checkpoints) / "student") if ckpt else PolicyConfig()
-    steps = args.flow_steps or deployed.flow_steps
-    cfg = PolicyConfig(n_candidates=args.candidates, flow_steps=steps)
+    # the deployed sampling (a WAM with an action readout: PolicyConfig.readout_*), or what is asked
+    cfg = PolicyConfig(n_candidates=deployed.n_candidates, flow_steps=deployed.flow_steps,
+                       readout_candidates=deployed.readout_candidates, readout_flow_steps=deployed.readout_flow_steps)
+    if args.candidates is not None:
+        cfg = cfg.replace(n_candidates=args.candidates, readout_candidates=args.candidates)
+    if args.flow_steps is not None:
+        cfg = cfg.replace(flow_steps=args.flow_steps, readout_flow_steps=args.flow_steps)
     obs = example_obs()
-    result = {"candidates": args.candidates, "flow_steps": steps, "threads": torch.get_num_threads(),
+    pol = HapticWAMPolicy(student, cfg)
+    result = {"candidates": pol.n_candidates, "flow_steps": pol.flow_steps, "threads": torch.get_num_threads(),
               "models": source, "device": args.device, "n": args.n, "warmup": args.warmup}
     for name, model in (("teacher", teacher), ("student", student)):
         model = model.to(args.device)
-        _timed(result, name, HapticWAMPolicy(model, cfg), obs, args)
+        pol = HapticWAMPolicy(model, cfg)
+        result.update({f"{name}_candidates": pol.n_candidates, f"{name}_flow_steps": pol.flow_steps,
+                       f"{name}_readout": model.readout is not None})
+        _timed(result, name, pol, obs, args)
         result.update({f"{name}_params": model.report_params()[1],
                        f"{name}_dit": dataclasses.asdict(model.backbone.cfg)})
     # references, the same student replan: the training-path DiT forward under no_grad (no

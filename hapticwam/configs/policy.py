@@ -84,6 +84,15 @@ class PolicyConfig:
     command -- proprioception, no touch sensing), whatever is left of the plan: the chunk that squeezes
     is then planned from an observation in contact, not from one before it.
 
+    Replanning a WAM with an action readout (beyond the paper)
+    ----------------------------------------------------------
+    A WAM with an action readout (:mod:`hapticwam.models.readout`) reads its chunk at the first Euler
+    pass, and its candidates differ only through the DiT's hidden states, so it replans with
+    ``readout_candidates`` chunks of ``readout_flow_steps`` Euler steps instead of ``n_candidates`` /
+    ``flow_steps`` (None: those).  Measured on the shipped pair (README, *Session 12* and *Session 15*):
+    one candidate and one step place as many of the ladder's 60 starts as four and four, at a ninth of
+    the replan time.  :meth:`sampling` gives the pair a model replans with.
+
     Pose smoothing (beyond the paper)
     ---------------------------------
     ``pose_smoothing=lam > 0`` executes the chosen chunk with its cumulative pose targets smoothed
@@ -110,6 +119,8 @@ class PolicyConfig:
     """
     n_candidates: int = 4              # chunks per replan, one batched sample() call
     flow_steps: int = 10               # Euler steps of the sampler
+    readout_candidates: int | None = 1  # a WAM with an action readout: chunks per replan (None: n_candidates)
+    readout_flow_steps: int | None = 1  # and its Euler steps (None: flow_steps)
     n_execute: int = 8                 # rows executed per replan at nominal confidence
     min_execute: int = 4               # rows executed per replan when uncertain
     sigma_low: float = 0.0             # mean log σ at or below which n_execute rows are played
@@ -143,6 +154,10 @@ class PolicyConfig:
 
     def __post_init__(self):
         positive_ints(self, "n_candidates", "flow_steps", "n_execute")
+        for name in ("readout_candidates", "readout_flow_steps"):
+            v = getattr(self, name)
+            _pcheck(v is None or (isinstance(v, int) and not isinstance(v, bool) and v >= 1), name,
+                    f"must be None or an integer >= 1, got {v!r}")
         _pcheck(self.n_execute <= CHUNK, "n_execute", f"must be an integer in [1, {CHUNK}], got {self.n_execute!r}")
         _pcheck(isinstance(self.min_execute, int) and 1 <= self.min_execute <= self.n_execute, "min_execute",
                 f"must be an integer in [1, n_execute={self.n_execute}], got {self.min_execute!r}")
@@ -179,6 +194,12 @@ class PolicyConfig:
             return self.n_execute
         frac = (s - self.sigma_low) / (self.sigma_high - self.sigma_low)
         return int(round(self.n_execute - frac * (self.n_execute - self.min_execute)))
+
+    def sampling(self, has_readout: bool) -> tuple[int, int]:
+        """``(candidates, Euler steps)`` a replan of a model with / without an action readout uses."""
+        if has_readout:
+            return (self.readout_candidates or self.n_candidates, self.readout_flow_steps or self.flow_steps)
+        return self.n_candidates, self.flow_steps
 
     def replace(self, **changes) -> "PolicyConfig":
         return dataclasses.replace(self, **changes)

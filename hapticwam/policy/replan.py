@@ -145,12 +145,23 @@ class HapticWAMPolicy(PolicyBase):
         self.compiled = None                          # CompiledBackbone when cfg.compile
         if self.cfg.compile:
             from hapticwam.models.compiled import CompiledBackbone
-            self.compiled = CompiledBackbone(self.model, batch=self.cfg.n_candidates)
+            self.compiled = CompiledBackbone(self.model, batch=self.n_candidates)
         self.reset()
+
+    @property
+    def n_candidates(self) -> int:
+        """Chunks per replan (:meth:`PolicyConfig.sampling`: fewer for a WAM with an action readout)."""
+        return self.cfg.sampling(self.model.readout is not None)[0]
+
+    @property
+    def flow_steps(self) -> int:
+        """Euler steps per replan (:meth:`PolicyConfig.sampling`)."""
+        return self.cfg.sampling(self.model.readout is not None)[1]
 
     def describe(self) -> dict:
         """``{"kind", "ckpt", "config"}`` (what rollouts record in their meta)."""
-        return {"kind": self.kind, "ckpt": self.ckpt, "config": self.cfg.to_dict()}
+        return {"kind": self.kind, "ckpt": self.ckpt, "config": self.cfg.to_dict(),
+                "sampling": {"n_candidates": self.n_candidates, "flow_steps": self.flow_steps}}
 
     def reset(self, seed: int | None = None) -> None:
         """Forget the plan, the previous package, the action history and the records; reseed the
@@ -195,7 +206,7 @@ class HapticWAMPolicy(PolicyBase):
         (ACC input); at the first replan it is None and the model self-generates one.
         """
         t0 = time.perf_counter()
-        cfg, K = self.cfg, self.cfg.n_candidates
+        cfg, K = self.cfg, self.n_candidates
         obs = {k: v for k, v in obs.items() if not (self.model.student and k in TACTILE_KEYS)}
         prev_chunk = self._prev_chunk(obs)                                     # (16, 7)
         obs["prev_chunk"] = prev_chunk
@@ -203,7 +214,7 @@ class HapticWAMPolicy(PolicyBase):
             self._rgb_start = np.asarray(obs["rgb"]).copy()
         obs["rgb_start"] = self._rgb_start
         first = self._prev_package is None
-        out = self.model.sample(obs_to_batch([obs], self.model.tasks), n_candidates=K, n_steps=cfg.flow_steps,
+        out = self.model.sample(obs_to_batch([obs], self.model.tasks), n_candidates=K, n_steps=self.flow_steps,
                                 prev_package=self._prev_package, zero_contact=cfg.zero_contact,
                                 zero_acc=cfg.zero_acc, generator=self._generator, backbone=self.compiled)
         actions = out.actions[0].float().cpu().numpy().astype(np.float32)      # (K, 16, 7)

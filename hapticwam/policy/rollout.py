@@ -140,9 +140,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output dataset directory (resumed when it exists)")
     add_config_args(p)
     p.add_argument("--candidates", type=count(1), default=None,
-                   help="candidate chunks per replan (--set policy.n_candidates=N; default: the profile's)")
+                   help="candidate chunks per replan, with or without an action readout (--set "
+                        "policy.n_candidates=N --set policy.readout_candidates=N; default: the profile's)")
     p.add_argument("--flow-steps", type=count(1), default=None,
-                   help="Euler steps per replan (--set policy.flow_steps=N; default: the profile's)")
+                   help="Euler steps per replan, with or without an action readout (--set policy.flow_steps=N "
+                        "--set policy.readout_flow_steps=N; default: the profile's)")
     p.add_argument("--zero-contact", action="store_true", help="ablation: zero contact package during sampling")
     p.add_argument("--zero-acc", action="store_true", help="ablation: zero ACC previous-package input")
     p.add_argument("--no-veto", action="store_true", help="disable the contact-probability closing veto")
@@ -155,7 +157,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args) -> int:
     from hapticwam.cliargs import resolve_config, seed_range, task_list
-    flags = {"n_candidates": args.candidates, "flow_steps": args.flow_steps, "seed": args.seed,
+    flags = {"n_candidates": args.candidates, "flow_steps": args.flow_steps,
+             "readout_candidates": args.candidates, "readout_flow_steps": args.flow_steps, "seed": args.seed,
              "zero_contact": True if args.zero_contact else None, "zero_acc": True if args.zero_acc else None,
              "veto": False if args.no_veto else None}
     args.overrides = [*args.overrides, *(f"policy.{k}={json.dumps(v)}" for k, v in flags.items() if v is not None),

@@ -339,7 +339,8 @@ def test_same_seed_same_chunk(student, env_obs):
     ({"veto_threshold": 1.5}, "veto_threshold"),
     ({"veto_source": "gel"}, "veto_source"), ({"continuity_weight": -1.0}, "continuity_weight"),
     ({"screen_reject": 0.0}, "screen_reject"), ({"zero_contact": 1}, "zero_contact"),
-    ({"descent_floor_z": float("nan")}, "descent_floor_z")])
+    ({"descent_floor_z": float("nan")}, "descent_floor_z"), ({"readout_candidates": 0}, "readout_candidates"),
+    ({"readout_flow_steps": True}, "readout_flow_steps")])
 def test_config_validation_names_the_field(changes, field):
     with pytest.raises(ValueError, match=f"PolicyConfig.{field}"):
         PolicyConfig(**changes)
@@ -351,3 +352,16 @@ def test_config_playback_rule_and_round_trip():
     assert PolicyConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(ValueError, match="unknown keys"):
         PolicyConfig.from_dict({"n_candidate": 4})
+
+
+def test_sampling_is_the_readout_pair_only_for_a_wam_with_a_readout(student, env_obs, monkeypatch):
+    """PolicyConfig.sampling: a WAM without an action readout replans with n_candidates /
+    flow_steps whatever readout_* say (the readout case: tests/train/test_readout.py)."""
+    cfg = PolicyConfig(n_candidates=3, flow_steps=2, readout_candidates=1, readout_flow_steps=1)
+    assert cfg.sampling(False) == (3, 2) and cfg.sampling(True) == (1, 1)
+    assert cfg.replace(readout_candidates=None, readout_flow_steps=None).sampling(True) == (3, 2)
+    spy = SampleSpy(student, monkeypatch)
+    policy = HapticWAMPolicy(student, cfg)
+    policy.predict_action_chunk(env_obs)
+    assert (spy.calls[0]["n_candidates"], spy.calls[0]["n_steps"]) == (3, 2)
+    assert policy.describe()["sampling"] == {"n_candidates": 3, "flow_steps": 2}

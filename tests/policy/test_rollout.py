@@ -30,7 +30,7 @@ def ckpt(student, tmp_path_factory):
 @pytest.fixture(scope="module")
 def first(ckpt, tmp_path_factory):
     out = tmp_path_factory.mktemp("rollout") / "data"
-    res = rollout_mod.rollout(ckpt, "egg", [SEED], out, profile="ci", cfg=PolicyConfig(flow_steps=2),
+    res = rollout_mod.rollout(ckpt, "egg", [SEED], out, profile="ci", cfg=PolicyConfig(flow_steps=2, readout_flow_steps=2),
                               sim=SimConfig(episode_seconds=3.0), progress=False)
     return out, res
 
@@ -69,7 +69,7 @@ def test_rollout_writes_a_valid_dataset_with_records(first, ckpt):
 def test_rollout_resumes_without_rewriting(first, ckpt):
     out, res = first
     before = (out / "episodes" / f"{NAME}.npz").stat().st_mtime_ns
-    again = rollout_mod.rollout(ckpt, "egg", [SEED], out, profile="ci", cfg=PolicyConfig(flow_steps=2),
+    again = rollout_mod.rollout(ckpt, "egg", [SEED], out, profile="ci", cfg=PolicyConfig(flow_steps=2, readout_flow_steps=2),
                                 sim=SimConfig(episode_seconds=3.0), progress=False)
     assert again["episodes"][0]["skipped"] and again["episodes"][0]["outcome"] == res["episodes"][0]["outcome"]
     assert again["episodes"][0]["replans"] == res["episodes"][0]["replans"]

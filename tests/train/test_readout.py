@@ -178,6 +178,31 @@ def test_the_policy_monitors_the_readout_inputs(fitted, dataset):
     assert s.readout_inputs.shape == (2, 2, m.readout.in_dim)
 
 
+def test_a_wam_with_a_readout_replans_with_the_readout_sampling(fitted, dataset, monkeypatch):
+    """PolicyConfig.readout_candidates / readout_flow_steps (default 1 and 1) replace n_candidates /
+    flow_steps for a WAM with an action readout; None falls back to those."""
+    from hapticwam.configs import PolicyConfig
+    from hapticwam.policy.replan import HapticWAMPolicy
+    b = _obs_batch(dataset)
+    obs = {"rgb": b["rgb"][0], "robot_state": b["robot_state"][0], "wrench_hist": b["wrench_hist"][0],
+           "prev_action": b["prev_chunk"][0][-1].copy(), "t": 0.5, "task": "waffles",
+           **{k: b[k][0] for k in ("gel", "fields", "fields_prev", "contact_state")}}
+    m = load_wam(fitted[0])
+    calls = []
+    orig = m.sample
+    monkeypatch.setattr(m, "sample", lambda batch, **kw: calls.append(kw) or orig(batch, **kw))
+    for cfg, want in ((PolicyConfig(n_candidates=3, flow_steps=2), (1, 1)),
+                      (PolicyConfig(n_candidates=3, flow_steps=2, readout_flow_steps=None), (1, 2)),
+                      (PolicyConfig(n_candidates=3, flow_steps=2, readout_candidates=None,
+                                    readout_flow_steps=None), (3, 2))):
+        policy = HapticWAMPolicy(m, cfg)
+        rec_before = len(calls)
+        policy.predict_action_chunk(obs)
+        assert (calls[rec_before]["n_candidates"], calls[rec_before]["n_steps"]) == want
+        assert (policy.n_candidates, policy.flow_steps) == want
+        assert policy.records[0].actions.shape[0] == want[0]
+
+
 def test_a_fine_tune_leaves_the_readout_behind(fitted, dataset, tmp_path):
     from hapticwam.configs import get_profile
     from hapticwam.checkpoint import read_checkpoint_config

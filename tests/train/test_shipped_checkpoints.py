@@ -86,7 +86,7 @@ def test_legacy_replan_keys_are_dropped_on_load_and_read_as_the_policy():
 
 @pytest.mark.parametrize("kind", ["teacher", "student"])
 def test_shipped_policies_act_as_before_the_restructuring(kind):
-    """The shipped teacher and student, deployed as the evaluation deploys them, give the actions
+    """The shipped teacher and student, replanning with four candidates and four Euler steps (as deployed until session 15), give the actions
     they gave before session 14's restructuring (data_samples/checkpoints/reference_actions.npz:
     the first 16 actions from seed 101 on each task, recorded at 0ed0dea; equal to the bit on the
     machine that restructured; 1e-5 m / rad leaves room for another CPU's float summation order)."""
@@ -97,6 +97,10 @@ def test_shipped_policies_act_as_before_the_restructuring(kind):
     from hapticwam.sim.env import make_env
     ref = np.load(CKPTS / "reference_actions.npz")
     policy = load_any_policy(CKPTS / kind)
+    assert (policy.n_candidates, policy.flow_steps) == (1, 1)        # deployed since session 15 (readout)
+    # the references were recorded with four candidates and four Euler steps, as deployed then
+    policy.cfg = policy.cfg.replace(readout_candidates=None, readout_flow_steps=None)
+    assert (policy.n_candidates, policy.flow_steps) == (4, 4)
     for task in ("waffles", "carton", "egg"):
         want = ref[f"{kind}_{task}"]
         acts = []
