@@ -157,6 +157,12 @@ class ReadoutTrainConfig:
     # :func:`hapticwam.train.readout.closing_span`): the phase that decides the grip is ~1 s of a ~12 s demonstration, so uniform
     # anchors put about 3 of 40 windows there
     close_windows: int = 0
+    # beyond the paper: the quantile of the demonstrators' aperture the readout is fitted to (pinball
+    # loss on the aperture channel; 0.5: the median, i.e. L1 as on the pose).  The demonstrator's squeeze
+    # follows hidden mass and friction no observation shows before the lift; a lower quantile fits a
+    # firmer grip.  Measured at 0.3 on the shipped student: fewer under-grasps, more crushes, no more
+    # placements (README, *Session 15*)
+    aperture_quantile: float = 0.5
     batch_windows: int = 20              # windows per forward pass while extracting
     seed: int = 0
     max_episodes: int | None = None      # cap per split (tests)
@@ -165,6 +171,9 @@ class ReadoutTrainConfig:
         positive_ints(self, "steps", "batch_size", "windows_per_episode", "batch_windows")
         positive_ints(self, "close_windows", minimum=0)
         check(self.lr > 0, f"ReadoutTrainConfig.lr must be > 0, got {self.lr}")
+        check(isinstance(self.aperture_quantile, (int, float)) and not isinstance(self.aperture_quantile, bool)
+              and 0.0 < self.aperture_quantile < 1.0,
+              f"ReadoutTrainConfig.aperture_quantile must be in (0, 1), got {self.aperture_quantile!r}")
 
 
 @dataclass(frozen=True)

@@ -148,6 +148,20 @@ def chunk_errors(pred: np.ndarray, target: np.ndarray) -> dict:
     return {"pos_mm": float(pos.mean()), "aperture_mm": float(grip.mean())}
 
 
+def readout_loss(pred: torch.Tensor, target: torch.Tensor, aperture_quantile: float = 0.5) -> torch.Tensor:
+    """Mean over ``(B, 16 * 7)`` standardised rows of L1, with the aperture channel (every 7th)
+    by twice the pinball loss at ``aperture_quantile`` (equal to L1 at 0.5; below 0.5 a predicted
+    aperture wider than the target costs more than a narrower one, so the fit is a firmer grip)."""
+    err = target - pred
+    if aperture_quantile == 0.5:
+        return err.abs().mean()
+    q = float(aperture_quantile)
+    loss = err.abs()
+    grip = err[:, 6::7]
+    loss[:, 6::7] = 2.0 * torch.maximum(q * grip, (q - 1.0) * grip)
+    return loss.mean()
+
+
 def fit_readout(tr: dict, cfg: ReadoutConfig, tcfg: ReadoutTrainConfig, progress: bool = True,
                 desc: str = "train readout", tasks=None) -> tuple[ActionReadout, list[float]]:
     """Fit an :class:`ActionReadout` on extracted training features; returns it and the losses.
@@ -170,7 +184,7 @@ def fit_readout(tr: dict, cfg: ReadoutConfig, tcfg: ReadoutTrainConfig, progress
         idx = torch.as_tensor(rng.integers(0, len(Z), tcfg.batch_size))
         z = Z[idx] + tcfg.feature_noise * torch.as_tensor(rng.standard_normal((len(idx), Z.shape[1])),
                                                           dtype=torch.float32)
-        loss = (ro.predict_standardised(z) - Y[idx]).abs().mean()
+        loss = readout_loss(ro.predict_standardised(z), Y[idx], tcfg.aperture_quantile)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -193,11 +207,14 @@ def _sha(path: Path) -> str:
 
 def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None = None,
                   cfg: ReadoutConfig | None = None, progress: bool = True,
-                  config: ExperimentConfig | None = None) -> dict:
+                  config: ExperimentConfig | None = None, rollouts=()) -> dict:
     """Fit the readout of the WAM checkpoint ``model_dir`` on ``data_dir``; write the WAM with
     it to ``out_dir``; return the report (also ``out_dir/readout.json``; ``report.json`` and
     ``metrics.jsonl`` are the WAM's, copied).  ``config``: the experiment, whose ``readout``
-    section is the default ``tcfg`` and whose ``train.offline_flow_steps`` the features use."""
+    section is the default ``tcfg`` and whose ``train.offline_flow_steps`` the features use.
+    ``rollouts``: datasets written by ``hapticwam rollout`` whose successful episodes join the
+    training windows with their executed rows as targets (the paper's data loop: a failed rollout
+    has no ground-truth action weight; validation stays the demonstrations')."""
     tcfg = tcfg or (config.readout if config is not None else ReadoutTrainConfig())
     cfg = cfg or ReadoutConfig()
     flow_steps = config.train.offline_flow_steps if config is not None else None
@@ -209,6 +226,12 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
     run = {"readout_train": dataclasses.asdict(tcfg), "readout_model": dataclasses.asdict(cfg),
            "source": {"dir": str(model_dir), "weights_sha256": _sha(model_dir / "weights.safetensors")},
            "data": str(data_dir), "data_fingerprint": data_fingerprint(data_dir)}
+    rollouts = [Path(r) for r in rollouts]
+    for r in rollouts:
+        if not (r / "manifest.json").is_file():
+            raise ValueError(f"{r / 'manifest.json'}: not found; --rollouts takes datasets written by hapticwam rollout")
+    if rollouts:
+        run["rollouts"] = [{"dir": str(r), "data_fingerprint": data_fingerprint(r)} for r in rollouts]
     if (out_dir / "config.json").is_file():
         have = read_checkpoint_config(out_dir, kind)["config"].get("readout_run")
         if have == json.loads(json.dumps(run)) and (out_dir / REPORT).is_file():
@@ -230,10 +253,17 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
                      lambda: extract_features(model, data_dir, "val", tcfg, progress, flow_steps))
     except ValueError:
         va = None
+    n_demo = len(tr["state"])
+    for i, r in enumerate(rollouts):
+        rkey = hashlib.sha256(f"{key}:{run['rollouts'][i]['data_fingerprint']}".encode()).hexdigest()[:16]
+        more = _cached(out_dir / "state" / f"features_rollouts{i}.npz", rkey,
+                       lambda r=r: extract_features(model, r, "train", tcfg, progress, flow_steps))
+        tr = {k: np.concatenate([tr[k], more[k]]) for k in tr}
     t_feat = time.perf_counter() - t0
     ro, losses = fit_readout(tr, cfg, tcfg, progress, tasks=model.tasks)
     w = max(1, min(50, tcfg.steps // 4))
     report = {"kind": kind, "source": str(model_dir), "steps": tcfg.steps, "train_windows": int(len(tr["state"])),
+              "rollout_windows": int(len(tr["state"]) - n_demo),
               "train_loss_first": float(np.mean(losses[:w])), "train_loss_last": float(np.mean(losses[-w:])),
               "feature_seconds": round(t_feat, 1), "seconds": round(time.perf_counter() - t0, 1)}
     if va is not None:

@@ -303,3 +303,53 @@ def test_cli_set_reaches_the_readout_fit(dataset, wam_dir, tmp_path, capsys):
     assert report["steps"] == 3 and json.loads(capsys.readouterr().out)["steps"] == 3
     run = json.loads((out / "config.json").read_text())["config"]["readout_run"]["readout_train"]
     assert (run["steps"], run["windows_per_episode"], run["max_episodes"]) == (3, 4, 4)
+
+
+def test_the_aperture_quantile_loss_is_l1_at_the_median_and_firmer_below():
+    from hapticwam.train.readout import readout_loss
+    g = torch.Generator().manual_seed(0)
+    pred, target = torch.randn(8, 16 * 7, generator=g), torch.randn(8, 16 * 7, generator=g)
+    assert torch.equal(readout_loss(pred, target), (target - pred).abs().mean())
+    assert torch.equal(readout_loss(pred, target, 0.5), (target - pred).abs().mean())
+    wide, narrow = target.clone(), target.clone()
+    wide[:, 6::7] += 1.0                                             # every aperture 1 sigma too wide
+    narrow[:, 6::7] -= 1.0                                           # ... or too narrow
+    assert readout_loss(wide, target, 0.3) > readout_loss(narrow, target, 0.3)
+    assert readout_loss(wide, target, 0.3) == pytest.approx(2 * 0.7 * 16 / 112)
+    assert readout_loss(wide, target, 0.5) == readout_loss(narrow, target, 0.5)
+    with pytest.raises(ValueError, match="ReadoutTrainConfig.aperture_quantile must be in"):
+        ReadoutTrainConfig(aperture_quantile=1.0)
+
+
+def test_a_lower_aperture_quantile_fits_a_firmer_grip(dataset, wam_dir):
+    """On the same features, the readout fitted at the 0.2 quantile of the aperture predicts
+    narrower apertures than the median fit, and its pose channels stay close to it."""
+    from hapticwam.train.readout import fit_readout, predict
+    f = extract_features(load_wam(wam_dir), dataset, "train", TCFG, progress=False)
+    cfg = ReadoutConfig(hidden_pcs=4, width=32, layers=2)
+    tcfg = dataclasses.replace(TCFG, steps=300, feature_noise=0.0)
+    med, _ = fit_readout(f, cfg, tcfg, progress=False)
+    firm, _ = fit_readout(f, cfg, dataclasses.replace(tcfg, aperture_quantile=0.2), progress=False)
+    pm, pf = predict(med, f), predict(firm, f)
+    spread = float(np.abs(f["target"][..., 6]).mean())
+    assert (pm[..., 6] - pf[..., 6]).mean() > 0.1 * spread
+
+
+def test_successful_rollouts_join_the_training_windows(dataset, wam_dir, tmp_path):
+    """train_readout(rollouts=...): the successful episodes of a rollout dataset add their windows
+    to the fit (validation stays the demonstrations'); another rollout set is refused; a directory
+    that is not a dataset is a one-line error naming it."""
+    cfg = ReadoutConfig(hidden_pcs=4, width=32, layers=2)
+    base = train_readout(wam_dir, dataset, tmp_path / "base", TCFG, cfg, progress=False)
+    n_ok = sum(1 for e in read_manifest(dataset)["episodes"] if e["split"] == "train" and e["kind"] == "nominal"
+               and e["outcome"]["success"])
+    out = tmp_path / "with"
+    rep = train_readout(wam_dir, dataset, out, TCFG, cfg, progress=False, rollouts=[dataset])
+    assert base["rollout_windows"] == 0 and rep["rollout_windows"] == n_ok * TCFG.windows_per_episode
+    assert rep["train_windows"] == base["train_windows"] + rep["rollout_windows"]
+    assert rep["val_windows"] == base["val_windows"]
+    assert (out / "state" / "features_rollouts0.npz").is_file()
+    with pytest.raises(CheckpointError, match="another readout run"):
+        train_readout(wam_dir, dataset, out, TCFG, cfg, progress=False)
+    with pytest.raises(ValueError, match=r"nowhere/manifest.json: not found"):
+        train_readout(wam_dir, dataset, tmp_path / "x", TCFG, cfg, progress=False, rollouts=[tmp_path / "nowhere"])
