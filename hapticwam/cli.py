@@ -17,6 +17,7 @@
                         [--conditions ...] [--episode-seconds S] [--policy FIELD=VALUE ...]
     hapticwam ablate    --student DIR --out DIR [--data DIR] [--starts N] [--probe-only] [--workers N]
     hapticwam ladder    --data DIR --out DIR [--model NAME=DIR ...] [--seeds A-B] [--rungs ...]   the learning ladder
+    hapticwam experiments --out DIR [--model ROLE=DIR ...] [--from RUN] [--seeds A-B]   the paper's experiments, n = 50 per task
     hapticwam view      [--replay PATH] [--policy DIR] [--port N]   (the UI lives in workbench/)
     hapticwam quickstart [--out DIR]          the README's main job
 
@@ -245,6 +246,7 @@ COMMANDS = {
     "evaluate": "hapticwam.eval.protocol",
     "ablate": "hapticwam.eval.ablate",
     "ladder": "hapticwam.eval.ladder",
+    "experiments": "hapticwam.eval.experiments",
     "view": None,
     "quickstart": (add_quickstart, cmd_quickstart),
 }
