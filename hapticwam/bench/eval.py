@@ -30,7 +30,9 @@ def add_parser(sub, parents) -> argparse.ArgumentParser:
     p.add_argument("--student", default=None, help="student checkpoint (default: the shipped one)")
     p.add_argument("--dp", default=None, help="Diffusion Policy checkpoint (default: an untrained tiny one)")
     p.add_argument("--task", default="carton")
-    p.add_argument("--seeds", default="101-106", help="starts (default 101-106)")
+    p.add_argument("--seeds", default="101-130",
+                   help="starts (default 101-130: a one-step replan's trial takes about a second, and fewer starts "
+                        "do not amortise a worker's start-up)")
     p.add_argument("--episode-seconds", type=float, default=14.0)
     p.add_argument("--workers", default="1,2", help="worker counts, comma list starting with 1 (default 1,2)")
     p.add_argument("--out", default=None, help="keep the evaluation directories here (default: a temp dir)")
