@@ -9,7 +9,7 @@ Stages, each resumable (finished trials are reused, another run's refused): ``ev
 the same starts (default 101--150 per task, 50 shared starts per cell) with the evaluation's report
 (force analysis, grasp labels, diagnostics); ``ablation/`` the student intact / zero contact / zero
 ACC on the same starts and the endpoint-error probe; then ``report.md`` laid out like the paper's
-tables with its figures beside ours, ``comparisons.csv`` (paired exact sign tests on the four-level
+tables (main results, comparisons, ablation, probe, force analysis) with its figures beside ours, ``comparisons.csv`` (paired exact sign tests on the four-level
 outcome, as the paper's, with the smallest difference each could detect at alpha = 0.05) and
 ``success.png``.  Roles: ``teacher``, ``student``, ``action_only`` (the open question: a student
 distilled without contact supervision, same data and updates) and ``dp``; any subset.
@@ -43,6 +43,10 @@ PAPER = {
     "ablation": {"intact": {"waffles": (9, 10), "carton": (7, 10), "egg": (5, 10)},
                  "zero_contact": {"waffles": (1, 10), "carton": (3, 10), "egg": (0, 10)}},
     "probe_mm": {"intact": 22.31, "zero_contact": 28.31, "zero_acc": 22.35, "no_move": 28.2},
+    # Table force: pinch force (N) at sensor-defined placements, mean +- sd (samples)
+    "force": {"teacher": {"waffles": "16.7 ± 4.7 (13)", "carton": "11.4 ± 1.4 (12)", "egg": "24.9 ± 9.2 (5)"},
+              "student": {"waffles": "14.3 ± 3.6 (19)", "carton": "11.8 ± 2.2 (16)", "egg": "18.8 ± 9.1 (6)"},
+              "dp": {"waffles": "14.1 (1)", "carton": "10.1 (2)", "egg": "27.1 ± 3.1 (4)"}},
 }
 ROLE_NAMES = {"teacher": "Teacher", "student": "Student", "action_only": "Action-only student",
               "dp": "Diffusion Policy"}
@@ -129,6 +133,37 @@ def _conclusion(comp: Sequence[Mapping]) -> str:
             f"Contact supervision is not shown to help or to hurt here.")
 
 
+def _force_md(rows, roles, tasks) -> list[str]:
+    """Force analysis (paper, Table III): pinch force at placements beside the paper's, the force
+    reference F_ref and each model's over- / under-grasp shares (:mod:`hapticwam.eval.report`)."""
+    from hapticwam.eval.report import force_table, grasp_table, placement_peaks
+    from hapticwam.eval.stats import force_reference
+    peaks = placement_peaks(rows)
+    f_ref = force_reference(peaks) if len(peaks) >= 2 else float("nan")
+    force = {(r["model"], r["task"]): r for r in force_table(rows)}
+    grasp = [g for g in grasp_table(rows, f_ref) if g["condition"] == "intact"]
+    md = ["## Force analysis (paper, Table III)", "",
+          (f"Pinch force (N) at sensor-defined placements, mean ± sd (samples), ours and the paper's. Force reference "
+           f"F_ref = μ + 3s = {f_ref:.1f} N over {len(peaks)} waffle / carton placements; over-grasp: a waffle / carton "
+           f"pinch peak above F_ref or a cracked egg; under-grasp: the fingers touched the object but no held lift "
+           f"followed." if math.isfinite(f_ref) else
+           "Pinch force (N) at sensor-defined placements, ours and the paper's (F_ref undefined: fewer than two "
+           "waffle / carton placements, so no waffle / carton trial is an over-grasp)."), "",
+          "| model | " + " | ".join(tasks) + " | over-grasp | under-grasp |", "|---" * (len(tasks) + 3) + "|"]
+    for m in roles:
+        cells = []
+        for t in tasks:
+            f = force.get((m, t))
+            ours = f"{f['cell']} ({f['samples']})" if f and f.get("samples") else "--"
+            cells.append(f"{ours}; paper {PAPER['force'].get(m, {}).get(t, '--')}")
+        mine = [g for g in grasp if g["model"] == m]
+        n = sum(g["trials"] for g in mine)
+        over, under = sum(g["over_grasp"] for g in mine), sum(g["under_grasp"] for g in mine)
+        md.append(f"| {ROLE_NAMES[m]} | " + " | ".join(cells)
+                  + (f" | {over}/{n} ({100 * over / n:.0f} %) | {under}/{n} ({100 * under / n:.0f} %) |" if n else " | | |"))
+    return md + [""]
+
+
 def render_experiments(out_dir, models: Mapping[str, str], command: str = "") -> dict:
     """``report.md``, ``comparisons.csv`` and ``success.png`` from ``out_dir/eval`` and
     ``out_dir/ablation`` (what :func:`run_experiments` wrote)."""
@@ -178,9 +213,10 @@ def render_experiments(out_dir, models: Mapping[str, str], command: str = "") ->
         md += ["## Endpoint-error probe (mm; paper: intact 22.31, zero contact 28.31, zero ACC 22.35, no move 28.2)",
                "", "| " + " | ".join(probe) + " |", "|---" * len(probe) + "|",
                "| " + " | ".join(f"{v:.2f}" for v in probe.values()) + " |", ""]
-    md += ["## Force analysis, grasp labels and closed-loop diagnostics", "",
-           "In [`eval/report.md`](eval/report.md) (paper, Table III: pinch force at sensor-defined placements, "
-           "the force reference and over / under-grasp shares) and [`ablation/report.md`](ablation/report.md).", ""]
+    md += _force_md(rows, roles, tasks)
+    md += ["The evaluation's own report, [`eval/report.md`](eval/report.md), has the per-task grasp labels, the "
+           "sign tests per task and the closed-loop diagnostics; [`ablation/report.md`](ablation/report.md) the "
+           "ablation's.", ""]
     write_bytes(out_dir / "report.md", "\n".join(md).encode())
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(comp[0]) if comp else ["a", "b"])

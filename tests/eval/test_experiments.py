@@ -66,6 +66,10 @@ def test_the_report_counts_compares_and_concludes(tmp_path):
     assert "41/50 (82 %)" in md and "30/50 (60 %)" in md and "21/30 (70 %)" in md         # the paper's pooled figures beside ours
     assert "the two students are not told apart" in md and "hapticwam experiments --out X" in md
     assert "| 20.00 | 27.00 | 20.50 | 28.00 |" in md
+    # force analysis: 8 placements per task at 5 N for the student, beside the paper's; F_ref over the 44 waffle / carton
+    # placements of the four models (16 + 10 + 16 + 2)
+    assert "F_ref = μ + 3s = 5.0 N over 44 waffle / carton placements" in md
+    assert "5.0 ± 0.0 (8); paper 14.3 ± 3.6 (19)" in md
     with open(tmp_path / "comparisons.csv") as fh:
         assert len(list(csv.DictReader(fh))) == len(res["comparisons"]) == 5 + 2
     assert (tmp_path / "success.png").read_bytes()[:4] == b"\x89PNG"
