@@ -240,10 +240,8 @@ class LiveSession:
         if cfg is None or not hasattr(cfg, "replace") or not hasattr(self.policy, "records"):
             return {}
         # the sampler settings asked for are the ones used, with or without an action readout
-        for field, readout_field in (("n_candidates", "readout_candidates"), ("flow_steps", "readout_flow_steps")):
-            if field in changes:
-                changes.setdefault(readout_field, changes[field])
-        self.policy.cfg = cfg.replace(**changes)
+        sampling = {k: changes.pop(k) for k in ("n_candidates", "flow_steps") if k in changes}
+        self.policy.cfg = cfg.with_sampling(**sampling).replace(**changes)
         return self.policy.cfg.to_dict()
 
     def reset(self, seed: int | None = None, task: str | None = None) -> dict:

@@ -129,14 +129,11 @@ def run(args) -> dict:
     deployed = checkpoint_policy(Path(args.checkpoints) / "student") if ckpt else PolicyConfig()
     # the deployed sampling (a WAM with an action readout: PolicyConfig.readout_*), or what is asked
     cfg = PolicyConfig(n_candidates=deployed.n_candidates, flow_steps=deployed.flow_steps,
-                       readout_candidates=deployed.readout_candidates, readout_flow_steps=deployed.readout_flow_steps)
-    if args.candidates is not None:
-        cfg = cfg.replace(n_candidates=args.candidates, readout_candidates=args.candidates)
-    if args.flow_steps is not None:
-        cfg = cfg.replace(flow_steps=args.flow_steps, readout_flow_steps=args.flow_steps)
+                       readout_candidates=deployed.readout_candidates, readout_flow_steps=deployed.readout_flow_steps
+                       ).with_sampling(args.candidates, args.flow_steps)
     obs = example_obs()
-    pol = HapticWAMPolicy(student, cfg)
-    result = {"candidates": pol.n_candidates, "flow_steps": pol.flow_steps, "threads": torch.get_num_threads(),
+    candidates, steps = cfg.sampling(student.readout is not None)
+    result = {"candidates": candidates, "flow_steps": steps, "threads": torch.get_num_threads(),
               "models": source, "device": args.device, "n": args.n, "warmup": args.warmup}
     for name, model in (("teacher", teacher), ("student", student)):
         model = model.to(args.device)

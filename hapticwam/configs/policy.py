@@ -201,6 +201,16 @@ class PolicyConfig:
             return (self.readout_candidates or self.n_candidates, self.readout_flow_steps or self.flow_steps)
         return self.n_candidates, self.flow_steps
 
+    def with_sampling(self, n_candidates: int | None = None, flow_steps: int | None = None) -> "PolicyConfig":
+        """A copy that replans with ``n_candidates`` / ``flow_steps`` (those given) whether or not the
+        model has an action readout (both the plain and the ``readout_*`` fields set)."""
+        changes = {}
+        if n_candidates is not None:
+            changes.update(n_candidates=n_candidates, readout_candidates=n_candidates)
+        if flow_steps is not None:
+            changes.update(flow_steps=flow_steps, readout_flow_steps=flow_steps)
+        return self.replace(**changes)
+
     def replace(self, **changes) -> "PolicyConfig":
         return dataclasses.replace(self, **changes)
 

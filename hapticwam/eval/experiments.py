@@ -133,18 +133,16 @@ def _conclusion(comp: Sequence[Mapping]) -> str:
             f"Contact supervision is not shown to help or to hurt here.")
 
 
-def _force_md(rows, roles, tasks) -> list[str]:
-    """Force analysis (paper, Table III): pinch force at placements beside the paper's, the force
-    reference F_ref and each model's over- / under-grasp shares (:mod:`hapticwam.eval.report`)."""
-    from hapticwam.eval.report import force_table, grasp_table, placement_peaks
-    from hapticwam.eval.stats import force_reference
-    peaks = placement_peaks(rows)
-    f_ref = force_reference(peaks) if len(peaks) >= 2 else float("nan")
-    force = {(r["model"], r["task"]): r for r in force_table(rows)}
-    grasp = [g for g in grasp_table(rows, f_ref) if g["condition"] == "intact"]
+def _force_md(ev: Mapping, roles, tasks) -> list[str]:
+    """Force analysis (paper, Table III) from the evaluation's report (``ev``:
+    :func:`hapticwam.eval.report.render_report`'s result): pinch force at placements beside the
+    paper's, the force reference F_ref and each model's over- / under-grasp shares."""
+    f_ref, n_ref = ev["f_ref"], ev["f_ref_samples"]
+    force = {(r["model"], r["task"]): r for r in ev["force"]}
+    grasp = [g for g in ev["grasp"] if g["condition"] == "intact"]
     md = ["## Force analysis (paper, Table III)", "",
           (f"Pinch force (N) at sensor-defined placements, mean ± sd (samples), ours and the paper's. Force reference "
-           f"F_ref = μ + 3s = {f_ref:.1f} N over {len(peaks)} waffle / carton placements; over-grasp: a waffle / carton "
+           f"F_ref = μ + 3s = {f_ref:.1f} N over {n_ref} waffle / carton placements; over-grasp: a waffle / carton "
            f"pinch peak above F_ref or a cracked egg; under-grasp: the fingers touched the object but no held lift "
            f"followed." if math.isfinite(f_ref) else
            "Pinch force (N) at sensor-defined placements, ours and the paper's (F_ref undefined: fewer than two "
@@ -166,9 +164,11 @@ def _force_md(rows, roles, tasks) -> list[str]:
 
 def render_experiments(out_dir, models: Mapping[str, str], command: str = "") -> dict:
     """``report.md``, ``comparisons.csv`` and ``success.png`` from ``out_dir/eval`` and
-    ``out_dir/ablation`` (what :func:`run_experiments` wrote)."""
-    from hapticwam.eval.report import read_probe, read_trials
+    ``out_dir/ablation`` (what :func:`run_experiments` wrote), with the evaluation's own report
+    (``eval/report.md``, :func:`hapticwam.eval.report.render_report`) rendered first."""
+    from hapticwam.eval.report import read_probe, read_trials, render_report
     out_dir = Path(out_dir)
+    ev = render_report(out_dir / "eval")
     rows = read_trials(out_dir / "eval" / "trials.csv")
     abl_path = out_dir / "ablation" / "trials.csv"
     abl = read_trials(abl_path) if abl_path.is_file() else []
@@ -213,7 +213,7 @@ def render_experiments(out_dir, models: Mapping[str, str], command: str = "") ->
         md += ["## Endpoint-error probe (mm; paper: intact 22.31, zero contact 28.31, zero ACC 22.35, no move 28.2)",
                "", "| " + " | ".join(probe) + " |", "|---" * len(probe) + "|",
                "| " + " | ".join(f"{v:.2f}" for v in probe.values()) + " |", ""]
-    md += _force_md(rows, roles, tasks)
+    md += _force_md(ev, roles, tasks)
     md += ["The evaluation's own report, [`eval/report.md`](eval/report.md), has the per-task grasp labels, the "
            "sign tests per task and the closed-loop diagnostics; [`ablation/report.md`](ablation/report.md) the "
            "ablation's.", ""]
@@ -258,7 +258,6 @@ def run_experiments(models: Mapping[str, str], out_dir, data_dir=None, seeds: Ma
     from hapticwam.configs import get_profile
     from hapticwam.eval.ablate import ablate
     from hapticwam.eval.protocol import evaluate
-    from hapticwam.eval.report import render_report
     unknown = sorted(set(models) - set(ROLES))
     if unknown or not models:
         raise ValueError(f"experiments: model roles must be some of {ROLES}, got {sorted(models)}")
@@ -271,7 +270,6 @@ def run_experiments(models: Mapping[str, str], out_dir, data_dir=None, seeds: Ma
     say(f"[experiments] evaluate {', '.join(models)} on {sum(map(len, seeds.values()))} starts ...", flush=True)
     evaluate(dict(models), out_dir / "eval", tasks=tasks, seeds=seeds, config=config, workers=workers,
              progress=progress)
-    render_report(out_dir / "eval")
     if "student" in models:
         n = min(len(s) for s in seeds.values())
         say(f"[experiments] ablation of the student on {n} starts per task and the endpoint probe ...", flush=True)
