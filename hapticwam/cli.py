@@ -2,7 +2,7 @@
 
     hapticwam collect   --task {waffles,carton,egg,all} --nominal N --failures M --seed S --out DIR [--workers W]
     hapticwam validate  DIR
-    hapticwam study     {expert,touch} [--tasks ...] [--seeds A-B] [--json FILE]
+    hapticwam study     {expert,touch} [--tasks ...] [--seeds A-B] [--json FILE] [--set sim.physics=touch]
     hapticwam tour      [--out DIR]            rig pictures: scene, tactile modalities, a grasp
     hapticwam pretrain  --data DIR --out DIR [--resume]
     hapticwam train-teacher --data DIR --backbone DIR --out DIR [--resume] [--finetune-from DIR] [--locator DIR]
@@ -21,7 +21,7 @@
     hapticwam view      [--replay PATH] [--policy DIR] [--port N]   (the UI lives in workbench/)
     hapticwam quickstart [--out DIR]          the README's main job
 
-Every command but validate, study, report and view takes ``--profile P`` (ci, quick, standard or
+Every command but validate, report and view takes ``--profile P`` (ci, quick, standard or
 paper; default ``$HAPTICWAM_PROFILE`` or quick) and ``--set SECTION.FIELD=VALUE`` (repeat; e.g.
 ``--set model.lora_rank=8``, ``--set policy.veto=false``): the experiment config is resolved once
 (:func:`hapticwam.cliargs.resolve_config`) and passed to the stage as ``config=``; the stage's run
@@ -92,18 +92,20 @@ def add_study(sub):
                    help="touch: the starts the fixed image-chosen grip is tuned on (default 1-10; not in --seeds)")
     s.add_argument("--workers", type=count(1), default=2)
     s.add_argument("--json", default=None)
+    add_config_args(s)
     return s
 
 
 def cmd_study(args) -> int:
     from hapticwam.sim import studies
     tasks = task_list(args.tasks, "--tasks")
+    sim = resolve_config(args).sim
     if args.what == "expert":
         seeds = seed_range(args.seeds)
-        res = [studies.expert_success(t, seeds, workers=args.workers) for t in tasks]
+        res = [studies.expert_success(t, seeds, workers=args.workers, sim=sim) for t in tasks]
         for r in res:
             print(f"{r['task']:<8} expert placed {r['successes']}/{r['trials']} "
-                  f"({100 * r['success_rate']:.0f} %) on seeds {seeds[0]}-{seeds[-1]}")
+                  f"({100 * r['success_rate']:.0f} %) on seeds {seeds[0]}-{seeds[-1]} (physics {sim.physics!r})")
     else:
         seeds = seed_range(args.seeds)
         calib = seed_range(args.calib_seeds, "--calib-seeds")
@@ -111,7 +113,8 @@ def cmd_study(args) -> int:
         if shared:
             raise UsageError(f"--calib-seeds {args.calib_seeds!r}: shares seeds {shared} with --seeds {args.seeds!r}; "
                              f"the fixed grip is tuned on calibration seeds and tested on others")
-        res = [studies.touch_matters(t, calib_seeds=calib, test_seeds=seeds, workers=args.workers) for t in tasks]
+        res = [studies.touch_matters(t, calib_seeds=calib, test_seeds=seeds, workers=args.workers, sim=sim)
+               for t in tasks]
         print(studies.summarize_touch(res))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

@@ -12,7 +12,7 @@ import resource
 import time
 from pathlib import Path
 
-from hapticwam.configs import ExperimentConfig, get_profile
+from hapticwam.configs import ExperimentConfig, get_profile, with_recorded_defaults
 from hapticwam.fileio import write_json
 
 
@@ -44,7 +44,7 @@ def _record_config(out: Path, cfg: ExperimentConfig) -> None:
     p = out / RESOLVED_CONFIG
     now = json.loads(json.dumps(cfg.to_dict()))
     if p.is_file():
-        prev = json.loads(p.read_text())
+        prev = with_recorded_defaults(json.loads(p.read_text()))
         if prev.get("name") != now["name"]:      # another profile: its finished stages refuse the run (_done)
             if not any((out / "stages").glob("*.json")):
                 write_json(p, now, indent=1)

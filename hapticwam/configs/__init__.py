@@ -17,11 +17,11 @@ and :mod:`hapticwam.data.tasks` (the evaluation starts per task and profile).
 from hapticwam.configs.model import LOCATOR_FRAMES, ModelConfig
 from hapticwam.configs.policy import CHUNK, LEGACY_MODEL_KEYS, VETO_SOURCES, EvalConfig, PolicyConfig
 from hapticwam.configs.profiles import PROFILES, QUICK_LR, ExperimentConfig, get_profile
-from hapticwam.configs.sim import CollectConfig, SimConfig, WindowConfig
+from hapticwam.configs.sim import CollectConfig, SimConfig, WindowConfig, with_recorded_defaults
 from hapticwam.configs.train import (DP_SIZE_NAMES, BCTrainConfig, DistillConfig, DPTrainConfig, LocatorTrainConfig,
                                      PretrainConfig, ReadoutTrainConfig, TrainConfig)
 
 __all__ = ["BCTrainConfig", "CHUNK", "CollectConfig", "DP_SIZE_NAMES", "DPTrainConfig", "DistillConfig",
            "EvalConfig", "ExperimentConfig", "LEGACY_MODEL_KEYS", "LOCATOR_FRAMES", "LocatorTrainConfig",
            "ModelConfig", "PROFILES", "PolicyConfig", "PretrainConfig", "QUICK_LR", "ReadoutTrainConfig",
-           "SimConfig", "TrainConfig", "VETO_SOURCES", "WindowConfig", "get_profile"]
+           "SimConfig", "TrainConfig", "VETO_SOURCES", "WindowConfig", "get_profile", "with_recorded_defaults"]

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 from hapticwam.configs.checks import check as _check
 from hapticwam.data import schema
+from hapticwam.data.tasks import PHYSICS
 
 
 @dataclass(frozen=True)
@@ -21,6 +22,9 @@ class SimConfig:
     gripper_force_limit_n: float = 80.0        # actuator force range of the gripper
     tactile_noise_std: float = 0.03            # relative noise of the per-taxel (uncalibrated) force field
     tactile_bias: float = 0.05                 # multiplicative gain error of the per-taxel force field
+    # how each seed's hidden physics is drawn: "uniform" (the tasks' hidden_ranges, independent) or
+    # "touch" (the tasks' TouchRanges: a grip the image cannot choose; issue 16)
+    physics: str = "uniform"
 
     def __post_init__(self):
         _check(tuple(self.tactile_grid) in [tuple(g) for g in schema.TACTILE_GRIDS.values()]
@@ -30,7 +34,23 @@ class SimConfig:
                f"SimConfig.rgb_size must be multiples of 8 (VAE downsampling), got {self.rgb_size}")
         _check(self.guard_action in ("open", "halt"),
                f"SimConfig.guard_action must be 'open' or 'halt', got {self.guard_action!r}")
+        _check(self.physics in PHYSICS, f"SimConfig.physics must be one of {PHYSICS}, got {self.physics!r}")
         _check(self.episode_seconds > 1.0, f"SimConfig.episode_seconds must be > 1, got {self.episode_seconds}")
+
+
+# settings a recorded config may lack (written before the field existed), and what such a config meant
+RECORDED_DEFAULTS = {"sim": {"physics": "uniform"}}
+
+
+def with_recorded_defaults(config: dict) -> dict:
+    """A recorded config dict (a manifest's, a run's ``resolved_config.json``) with the settings it
+    predates filled in as they were then (:data:`RECORDED_DEFAULTS`): a dataset collected before
+    ``SimConfig.physics`` existed is a ``"uniform"`` one, not one that matches any physics."""
+    out = dict(config or {})
+    for section, fields in RECORDED_DEFAULTS.items():
+        if isinstance(out.get(section), dict):
+            out[section] = {**fields, **out[section]}
+    return out
 
 
 @dataclass(frozen=True)

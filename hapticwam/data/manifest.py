@@ -23,7 +23,7 @@ import re
 import shlex
 from pathlib import Path
 
-from hapticwam.configs import CollectConfig
+from hapticwam.configs import CollectConfig, with_recorded_defaults
 from hapticwam.data import schema
 from hapticwam.data.episode import checksum_episode, canonical_meta_json, save_episode, validate_episode
 from hapticwam.errors import WorkbenchError
@@ -193,7 +193,7 @@ def _check_same_run(path: Path, manifest: dict, config: dict, profile) -> None:
     if manifest.get("profile") != profile:
         raise DatasetError(f"{path}: profile: the dataset was written with profile {manifest.get('profile')!r}, "
                            f"this run uses {profile!r}; resume with the same profile or write another directory")
-    diff = first_difference(manifest.get("config"), config)
+    diff = first_difference(with_recorded_defaults(manifest.get("config")), config)
     if diff is not None:
         raise DatasetError(f"{path}: the dataset was written with another config ({diff}); resume with the same "
                            f"config or write another directory")

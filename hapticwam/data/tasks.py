@@ -22,6 +22,9 @@ from dataclasses import dataclass, field
 from typing import Iterator, Mapping
 
 HIDDEN_KEYS = ("mass", "friction", "softness", "crush_ratio")   # drawn in this order per seed
+# how a seed's hidden physics is drawn (``SimConfig.physics``): "uniform", each of HIDDEN_KEYS uniform
+# and independent (the tasks as they were until session 16); "touch", the task's TouchRanges
+PHYSICS = ("uniform", "touch")
 DAMAGE_MODES = ("crush", "crack")    # crack: the damage is scored by ``cracked``, not by F_ref
 OBJECT_TYPES = ("box", "ellipsoid", "cylinder", "capsule", "sphere")
 _NAME = re.compile(r"^[a-z][a-z0-9_]*$")
@@ -67,6 +70,33 @@ class Container:
             raise ValueError(f"Container: expected two positive half sizes, wall > 0 and height > 0, got {self}")
 
 
+@dataclass(frozen=True)
+class TouchRanges:
+    """A task's hidden physics under ``SimConfig.physics="touch"``: a grip that touch has to choose.
+
+    One latent ``u`` ~ U(0, 1) per seed sets the minimum grip force ``m g / (2 mu)`` log-uniformly in
+    ``grip`` (N): a fixed grip fits only a slice of the seeds, light and grippy objects crush under the
+    force a heavy and slippery one needs.  ``u`` (plus a little independent noise per quantity) also
+    moves ``friction`` from ``friction[1]`` (u = 0) to ``friction[0]`` (u = 1) and the contact
+    ``softness`` (solref time constant, s) from ``softness[1]`` (soft) to ``softness[0]`` (stiff): the
+    objects that need a firm grip are the stiff ones, which a fingertip feels (indentation per newton)
+    and the scene camera does not show.  The mass follows, ``2 mu F_min / g``; the crush or crack force
+    is ``crush_ratio`` (uniform) times the minimum grip: a window narrower than ``grip``'s spread."""
+    grip: tuple[float, float]
+    friction: tuple[float, float]
+    softness: tuple[float, float]
+    crush_ratio: tuple[float, float]
+
+    def __post_init__(self):
+        for k in ("grip", "friction", "softness", "crush_ratio"):
+            v = tuple(float(x) for x in getattr(self, k))
+            if len(v) != 2 or not 0 < v[0] <= v[1]:
+                raise ValueError(f"TouchRanges.{k}: expected (lo, hi) with 0 < lo <= hi, got {getattr(self, k)}")
+            object.__setattr__(self, k, v)
+        if self.crush_ratio[0] <= 1.0:
+            raise ValueError(f"TouchRanges.crush_ratio: expected lo > 1 (a feasible grip window), got {self.crush_ratio}")
+
+
 BOX = Container(half=(0.085, 0.07), wall=0.005, height=0.05, rgba=(0.62, 0.45, 0.28, 1.0))
 TRAY = Container(half=(0.06, 0.06), wall=0.004, height=0.012, rgba=(0.35, 0.55, 0.35, 1.0))
 
@@ -85,6 +115,8 @@ class TaskSpec:
     * ``eval_seeds``: the evaluation starts per profile (``"paper"`` required: the default).
     * ``synthetic``: the fake episodes' object (width, mass, friction, stiffness, crush, patch,
       colour; :mod:`hapticwam.data.synthetic`); ``None`` derives them from the object and ranges.
+    * ``touch``: the hidden physics under ``SimConfig.physics="touch"`` (:class:`TouchRanges`);
+      ``None``: the task has no such variant.
     """
     name: str
     text: str
@@ -96,6 +128,7 @@ class TaskSpec:
     damage: str = "crush"
     force_reference: bool = False
     synthetic: Mapping[str, object] | None = field(default=None, compare=False)
+    touch: TouchRanges | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not _NAME.match(self.name):
@@ -117,6 +150,8 @@ class TaskSpec:
             raise ValueError(f"TaskSpec({self.name!r}).eval_seeds: expected distinct seeds per profile, "
                              f"'paper' included, got {self.eval_seeds!r:.80}")
         object.__setattr__(self, "eval_seeds", seeds)
+        if self.touch is not None and not isinstance(self.touch, TouchRanges):
+            raise ValueError(f"TaskSpec({self.name!r}).touch: expected a TouchRanges or None, got {type(self.touch).__name__}")
         if self.damage not in DAMAGE_MODES:
             raise ValueError(f"TaskSpec({self.name!r}).damage: expected one of {DAMAGE_MODES}, got {self.damage!r}")
 
@@ -204,6 +239,7 @@ register_task(TaskSpec(
     hidden_ranges=dict(mass=(0.15, 0.40), friction=(0.15, 0.70), softness=(0.004, 0.020), crush_ratio=(2.4, 3.4)),
     eval_seeds=dict(ci=(101, 102), quick=_R(101, 110), standard=_R(101, 120), paper=_R(101, 120)),
     damage="crush", force_reference=True,
+    touch=TouchRanges(grip=(1.5, 12.0), friction=(0.25, 0.7), softness=(0.004, 0.025), crush_ratio=(1.9, 2.3)),
     synthetic=dict(width=0.050, mass=0.15, friction=0.6, stiffness=800.0, crush=25.0,
                    patch=(0.008, 0.006), colour=(225, 175, 85))))
 register_task(TaskSpec(
@@ -213,6 +249,7 @@ register_task(TaskSpec(
     hidden_ranges=dict(mass=(0.20, 0.45), friction=(0.15, 0.60), softness=(0.004, 0.012), crush_ratio=(2.4, 3.4)),
     eval_seeds=dict(ci=(101, 102), quick=_R(101, 110), standard=_R(101, 120), paper=_R(101, 120)),
     damage="crush", force_reference=True,
+    touch=TouchRanges(grip=(1.5, 12.0), friction=(0.25, 0.6), softness=(0.004, 0.025), crush_ratio=(1.9, 2.3)),
     synthetic=dict(width=0.060, mass=0.25, friction=0.5, stiffness=3000.0, crush=40.0,
                    patch=(0.010, 0.004), colour=(200, 205, 225))))
 # the egg lies on its side, slightly flattened (z) so that it does not roll like a cylinder;
@@ -224,6 +261,7 @@ register_task(TaskSpec(
     hidden_ranges=dict(mass=(0.05, 0.07), friction=(0.10, 0.35), softness=(0.004, 0.006), crush_ratio=(2.4, 3.4)),
     eval_seeds=dict(ci=(101, 102), quick=_R(101, 105), standard=_R(101, 120), paper=_R(101, 110)),
     damage="crack", force_reference=False,
+    touch=TouchRanges(grip=(0.6, 4.0), friction=(0.15, 0.35), softness=(0.004, 0.010), crush_ratio=(1.9, 2.3)),
     synthetic=dict(width=0.044, mass=0.06, friction=0.4, stiffness=20000.0, crush=30.0,
                    patch=(0.003, 0.003), colour=(245, 235, 210))))
 

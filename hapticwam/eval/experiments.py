@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import json
 import math
 import time
 from pathlib import Path
@@ -181,6 +182,12 @@ def render_experiments(out_dir, models: Mapping[str, str], command: str = "") ->
     md = ["# The paper's experiments on shared starts", ""]
     if command:
         md += [f"`{command}`", ""]
+    plan = out_dir / "eval" / "evaluation.json"
+    physics = ((json.loads(plan.read_text()).get("config") or {}).get("sim") or {}).get("physics", "uniform") \
+        if plan.is_file() else "uniform"
+    md += [f"Hidden physics (`sim.physics`): {physics}"
+           + (" -- the grip that touch has to choose (issue 16; `hapticwam study touch --set sim.physics=touch`)."
+              if physics == "touch" else " -- each task's independent uniform ranges."), ""]
     md += ["Starts per task: " + ", ".join(f"{t} {n_per[t]}" for t in tasks) + " (the same starts for every model "
            "and condition). Each cell: placed / trials, rate, 95 % Wilson interval. The paper's figures "
            "(20 / 20 / 10 real trials per model) beside ours.", "", "## Main results (paper, Table II)", "",
@@ -324,10 +331,19 @@ def run(args) -> int:
     if not models:
         raise UsageError("experiments: give --model ROLE=DIR (repeat) or --from RUN")
     check_models(models)
+    config = resolve_config(args)
+    if args.from_run:
+        rc = Path(args.from_run) / "resolved_config.json"
+        if rc.is_file():
+            from hapticwam.configs import with_recorded_defaults
+            trained = with_recorded_defaults(json.loads(rc.read_text())).get("sim", {}).get("physics", "uniform")
+            if trained != config.sim.physics:
+                raise UsageError(f"--from {args.from_run}: its models were trained on sim.physics {trained!r} "
+                                 f"({rc}), this run evaluates {config.sim.physics!r}; add --set sim.physics={trained}")
     seeds = seed_range(args.seeds)
     data = args.data or (str(Path(args.from_run) / "dataset") if args.from_run else None)
     argv = getattr(args, "argv", None)
     cmd = "hapticwam " + " ".join(argv) if argv else ""
     run_experiments(models, args.out, data_dir=data, seeds={t: seeds for t in task_names()},
-                    config=resolve_config(args), workers=args.workers, progress=not args.quiet, command=cmd)
+                    config=config, workers=args.workers, progress=not args.quiet, command=cmd)
     return 0

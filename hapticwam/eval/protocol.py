@@ -150,7 +150,7 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
                 stem = trial_stem(m, c, task, seed)
                 if trial_finished(out_dir, stem):
                     s = json.loads((out_dir / TRIALS_DIR / f"{stem}.json").read_text())
-                    _check_same_trial(s, stem, models[m], sim.episode_seconds, exp.policy)
+                    _check_same_trial(s, stem, models[m], sim.episode_seconds, exp.policy, sim.physics)
                     rows.append(s)
                     skipped += 1
                 else:
@@ -278,9 +278,14 @@ def _run_unit(job: _EvalJob, unit) -> list[dict]:
 
 
 def _check_same_trial(summary: dict, stem: str, ckpt, episode_seconds: float,
-                      policy: PolicyConfig | None = None) -> None:
-    """A finished trial is reused only if it ran the same checkpoint, cap and (for a HapticWAM
+                      policy: PolicyConfig | None = None, physics: str = "uniform") -> None:
+    """A finished trial is reused only if it ran the same checkpoint, cap, hidden physics
+    (``SimConfig.physics``; a trial recorded before it existed ran ``"uniform"``) and (for a HapticWAM
     model) the same replanning settings that the policy section asks for."""
+    if summary.get("physics", "uniform") != physics:
+        raise ValueError(f"trial {stem!r} in this output directory ran with sim.physics "
+                         f"{summary.get('physics', 'uniform')!r}, this evaluation asks for {physics!r}; "
+                         f"use another --out")
     same_ckpt = Path(summary.get("ckpt", "")).resolve() == Path(ckpt).resolve()
     same_cap = abs(float(summary.get("episode_seconds", episode_seconds)) - float(episode_seconds)) < 1e-9
     if not (same_ckpt and same_cap):

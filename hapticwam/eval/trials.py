@@ -253,7 +253,8 @@ def run_trial(env, arm: EvalPolicy, task: str, seed: int, order: int, out_dir, e
                "grasp_err_mm": (diag["grasp"] or {}).get("err_xy_mm"), "grasp": diag["grasp"],
                "protective_stop": bool(o.get("protective_stop", False)),
                "episode_error": episode_error, "ckpt": arm.ckpt,
-               "episode_seconds": float(env.cfg.episode_seconds), "outcome": o, "policy": arm.describe}
+               "episode_seconds": float(env.cfg.episode_seconds), "physics": env.cfg.physics,
+               "outcome": o, "policy": arm.describe}
     write_json_atomic(d / f"{stem}.json", summary)
     return summary
 

@@ -130,7 +130,7 @@ class HapticEnv(gymnasium.Env):
         super().reset(seed=seed)
         seed = 0 if seed is None else int(seed)
         self.seed = seed
-        self.hidden, self.start = tasks_mod.sample_task(self.task, seed)
+        self.hidden, self.start = tasks_mod.sample_task(self.task, seed, self.cfg.physics)
         if options and "hidden" in options:
             self.hidden = tasks_mod.HiddenPhysics(**{**self.hidden.__dict__, **options["hidden"]})
         tasks_mod.apply_hidden_physics(self.scene, self.hidden)

@@ -230,7 +230,8 @@ def expert_trace(env: HapticEnv, seed: int) -> dict[str, np.ndarray]:
 class ExpertTraces:
     """:func:`expert_trace` per (task, seed), computed once on a private non-rendering rig per task;
     kept in memory, and on disk as ``<cache_dir>/<task>__<seed>__<cap>s.npz`` when ``cache_dir`` is given
-    (the episode cap is in the name: a 3 s expert never places)."""
+    (the episode cap is in the name: a 3 s expert never places; a physics other than ``"uniform"``
+    adds ``__<physics>``: the same start is another episode there)."""
 
     def __init__(self, sim=None, cache_dir=None):
         import dataclasses
@@ -242,7 +243,10 @@ class ExpertTraces:
         self._mem: dict = {}
 
     def path(self, task: str, seed: int):
-        return None if self.dir is None else self.dir / f"{task}__{int(seed)}__{self.sim.episode_seconds:g}s.npz"
+        if self.dir is None:
+            return None
+        physics = "" if self.sim.physics == "uniform" else f"__{self.sim.physics}"
+        return self.dir / f"{task}__{int(seed)}__{self.sim.episode_seconds:g}s{physics}.npz"
 
     def cached_success(self, task: str, seed: int) -> bool | None:
         """Whether the expert placed from this start, if its trace is cached on disk (else None)."""

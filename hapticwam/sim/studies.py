@@ -8,10 +8,13 @@
   share of seeds where the fixed grip fails but the force-aware grip places the object is
   the measurement the issue asks for.
 
-Both run on worker processes (spawn) and return plain dicts (JSON-ready).
+Both run on worker processes (spawn) and return plain dicts (JSON-ready).  ``sim`` (a
+:class:`~hapticwam.configs.SimConfig`, default the rig's) sets the rig, its ``physics`` included:
+``SimConfig(physics="touch")`` measures the tasks of issue 16.
 """
 from __future__ import annotations
 
+import dataclasses
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
@@ -19,14 +22,14 @@ import numpy as np
 
 from hapticwam.configs import SimConfig
 
-DEFAULT_SQUEEZES = (0.003, 0.005, 0.007, 0.009, 0.012)
+DEFAULT_SQUEEZES = (0.002, 0.003, 0.004, 0.005, 0.006, 0.007, 0.009, 0.012, 0.015)
 
 
 def _run_many(job: tuple) -> list[dict]:
-    task, seeds, kind, failure_mode, squeeze = job
+    task, seeds, kind, failure_mode, squeeze, sim = job
     from hapticwam.sim.env import make_env
     from hapticwam.sim.expert import run_expert_episode
-    env = make_env(task, SimConfig(render=False))
+    env = make_env(task, SimConfig(**{**sim, "render": False}))
     out = []
     for s in seeds:
         o, _, ex = run_expert_episode(env, int(s), kind, failure_mode, fixed_squeeze=squeeze)
@@ -49,33 +52,40 @@ def _split(seeds, n):
     return [seeds[i::n] for i in range(n)] if n > 1 else [seeds]
 
 
+def _sim_dict(sim: SimConfig | None) -> dict:
+    return dataclasses.asdict(sim or SimConfig())
+
+
 def expert_success(task: str, seeds, workers: int = 2, kind: str = "nominal",
-                   failure_mode: str | None = None) -> dict:
-    parts = _map([(task, chunk, kind, failure_mode, None) for chunk in _split(seeds, workers)], workers)
+                   failure_mode: str | None = None, sim: SimConfig | None = None) -> dict:
+    sd = _sim_dict(sim)
+    parts = _map([(task, chunk, kind, failure_mode, None, sd) for chunk in _split(seeds, workers)], workers)
     rows = sorted(sum(parts, []), key=lambda r: r["seed"])
     n_ok = sum(r["success"] for r in rows)
-    return {"task": task, "kind": kind, "failure_mode": failure_mode, "trials": len(rows),
+    return {"task": task, "physics": sd["physics"], "kind": kind, "failure_mode": failure_mode, "trials": len(rows),
             "successes": n_ok, "success_rate": n_ok / max(len(rows), 1), "episodes": rows}
 
 
 def touch_matters(task: str, calib_seeds=range(1, 11), test_seeds=range(101, 121),
-                  squeezes=DEFAULT_SQUEEZES, workers: int = 2) -> dict:
+                  squeezes=DEFAULT_SQUEEZES, workers: int = 2, sim: SimConfig | None = None) -> dict:
+    sd = _sim_dict(sim)
     calib = {}
     for sq in squeezes:
-        parts = _map([(task, chunk, "nominal", None, sq) for chunk in _split(calib_seeds, workers)], workers)
+        parts = _map([(task, chunk, "nominal", None, sq, sd) for chunk in _split(calib_seeds, workers)], workers)
         rows = sum(parts, [])
         calib[f"{sq * 1000:.0f}mm"] = {"squeeze_m": sq, "successes": sum(r["success"] for r in rows),
                                         "trials": len(rows)}
     best = max(calib.values(), key=lambda c: (c["successes"], -c["squeeze_m"]))
     sq = best["squeeze_m"]
-    fixed = sorted(sum(_map([(task, c, "nominal", None, sq) for c in _split(test_seeds, workers)], workers), []),
+    fixed = sorted(sum(_map([(task, c, "nominal", None, sq, sd) for c in _split(test_seeds, workers)], workers), []),
                    key=lambda r: r["seed"])
-    expert = sorted(sum(_map([(task, c, "nominal", None, None) for c in _split(test_seeds, workers)], workers), []),
+    expert = sorted(sum(_map([(task, c, "nominal", None, None, sd) for c in _split(test_seeds, workers)], workers), []),
                     key=lambda r: r["seed"])
     fixed_fail_expert_ok = [f["seed"] for f, e in zip(fixed, expert) if e["success"] and not f["success"]]
     n = len(expert)
     return {
         "task": task,
+        "physics": sd["physics"],
         "calibration": calib,
         "chosen_squeeze_m": sq,
         "calibration_seeds": [int(s) for s in calib_seeds],
@@ -97,8 +107,8 @@ def summarize_touch(results: list[dict]) -> str:
     lines = []
     if results:
         r0 = results[0]
-        lines.append(f"fixed grip tuned on seeds {_seed_text(r0['calibration_seeds'])}, "
-                     f"tested on seeds {_seed_text(r0['test_seeds'])}")
+        lines.append(f"physics {r0.get('physics', 'uniform')!r}: fixed grip tuned on seeds "
+                     f"{_seed_text(r0['calibration_seeds'])}, tested on seeds {_seed_text(r0['test_seeds'])}")
     lines.append("task     expert   fixed-aperture  fixed fails where expert succeeds  (squeeze)")
     for r in results:
         lines.append(f"{r['task']:<8} {r['expert_successes']:>2}/{r['trials']:<5} {r['fixed_successes']:>2}/{r['trials']:<13}"
@@ -116,7 +126,8 @@ def _seed_text(seeds) -> str:
     return ",".join(map(str, s))
 
 
-def pinch_window(task: str, seeds) -> np.ndarray:
+def pinch_window(task: str, seeds, physics: str = "uniform") -> np.ndarray:
     """(n, 2) feasible pinch-force windows [min grip, crush] of ``seeds`` (hidden physics)."""
     from hapticwam.sim.tasks import sample_task
-    return np.array([[sample_task(task, s)[0].min_grip_n, sample_task(task, s)[0].crush_n] for s in seeds])
+    hps = [sample_task(task, s, physics)[0] for s in seeds]
+    return np.array([[h.min_grip_n, h.crush_n] for h in hps])

@@ -9,6 +9,12 @@ multiple (``crush_ratio``) of the pinch force the object needs not to slip,
 varies several-fold from seed to seed.  The right grip therefore depends on touch: too
 little force and the object slips out during the lift, too much and it is damaged.
 
+Under ``SimConfig.physics="touch"`` (issue 16) a seed's physics comes from the task's
+:class:`~hapticwam.data.tasks.TouchRanges` instead: a minimum grip spread log-uniformly over
+several-fold, a crush window of about twice it, and stiffness and friction that move with it, so
+that a grip chosen from the image alone fits only a slice of the seeds while the fingertips feel
+which slice (indentation per newton).  The start pose of a seed is the same under both.
+
 Outcome levels (paper, Evaluation Protocol): 0 no held grasp, 1 held, 2 lifted,
 3 placed.  A damaged object never counts as placed (its level is capped at 2).
 """
@@ -19,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 import mujoco
 import numpy as np
 
-from hapticwam.data.tasks import HIDDEN_KEYS, get_task
+from hapticwam.data.tasks import HIDDEN_KEYS, PHYSICS, get_task
 from hapticwam.sim.scene import START_CENTER, Scene
 from hapticwam.sim.fingertip import FACE_COS
 
@@ -27,6 +33,7 @@ from hapticwam.sim.fingertip import FACE_COS
 START_JITTER = 0.03     # m, uniform in x and y
 START_YAW = 0.35        # rad, uniform in [-START_YAW, START_YAW]
 CONTACT_N = 0.5         # normal force for "a pad touches the object"
+TOUCH_COUPLING_SD = 0.1   # sd of the per-quantity noise on the touch variant's latent (in units of u)
 LIFT_M = 0.03           # object rise for "lifted"
 HOLD_S = 0.25           # both pads in contact this long for "held"
 G = 9.81
@@ -57,15 +64,44 @@ class StartPose:
     yaw: float
 
 
-def sample_task(task: str, seed: int) -> tuple[HiddenPhysics, StartPose]:
-    """Hidden physics and start pose for ``seed`` (deterministic)."""
+def sample_task(task: str, seed: int, physics: str = "uniform") -> tuple[HiddenPhysics, StartPose]:
+    """Hidden physics and start pose for ``seed`` (deterministic); ``physics`` is one of
+    :data:`~hapticwam.data.tasks.PHYSICS` (``SimConfig.physics``).  The start pose does not depend on it."""
     spec = get_task(task)
+    if physics not in PHYSICS:
+        raise ValueError(f"physics: expected one of {PHYSICS}, got {physics!r}")
     rng = np.random.default_rng([spec.seed_key, int(seed), 7919])
     d = {k: float(rng.uniform(*spec.hidden_ranges[k])) for k in HIDDEN_KEYS}
     ratio = d.pop("crush_ratio")
     hp = HiddenPhysics(**d, crush_n=d["mass"] * G / (2.0 * d["friction"]) * ratio)
     xy = START_CENTER + rng.uniform(-START_JITTER, START_JITTER, size=2)
-    return hp, StartPose(float(xy[0]), float(xy[1]), float(rng.uniform(-START_YAW, START_YAW)))
+    pose = StartPose(float(xy[0]), float(xy[1]), float(rng.uniform(-START_YAW, START_YAW)))
+    if physics == "touch":
+        hp = sample_touch_physics(task, seed)
+    return hp, pose
+
+
+def sample_touch_physics(task: str, seed: int) -> HiddenPhysics:
+    """The hidden physics of ``seed`` under the task's :class:`~hapticwam.data.tasks.TouchRanges`
+    (a ``ValueError`` naming the task when it has none)."""
+    spec = get_task(task)
+    tr = spec.touch
+    if tr is None:
+        raise ValueError(f"task {task!r} has no touch physics (TaskSpec.touch is None); use physics='uniform'")
+    rng = np.random.default_rng([spec.seed_key, int(seed), 7919, 16])
+    u = float(rng.uniform())
+    v_mu, v_soft = np.clip(u + rng.normal(0.0, TOUCH_COUPLING_SD, size=2), 0.0, 1.0)
+
+    def geo(lo_hi, x):     # log-interpolate: lo at x = 0, hi at x = 1
+        lo, hi = lo_hi
+        return float(lo * (hi / lo) ** x)
+
+    grip = geo(tr.grip, u)
+    friction = geo(tr.friction[::-1], v_mu)          # the firm-grip end is slippery
+    softness = geo(tr.softness[::-1], v_soft)        # ... and stiff
+    ratio = float(rng.uniform(*tr.crush_ratio))
+    return HiddenPhysics(mass=2.0 * friction * grip / G, friction=friction, softness=softness,
+                         crush_n=grip * ratio)
 
 
 def apply_hidden_physics(scene: Scene, hp: HiddenPhysics) -> None:

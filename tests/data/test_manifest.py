@@ -189,6 +189,16 @@ def test_resume_refuses_another_profile_or_config_and_keeps_the_stored_one(tmp_p
     assert DatasetWriter(root, CONFIG, "collect", profile="ci").has("egg-n-0")
 
 
+def test_a_dataset_collected_before_sim_physics_existed_resumes_as_uniform_only(tmp_path, make_episode):
+    root = tmp_path / "ds"
+    old = {**CONFIG, "sim": {"render": True}}                       # recorded before SimConfig.physics
+    DatasetWriter(root, old, "collect", profile="ci").add("egg-n-0", *make_episode("egg", 0))
+    assert DatasetWriter(root, {**CONFIG, "sim": {"render": True, "physics": "uniform"}}, "collect", profile="ci").has("egg-n-0")
+    with pytest.raises(DatasetError, match=r"config.sim.physics: stored \"uniform\", now \"touch\""):
+        DatasetWriter(root, {**CONFIG, "sim": {"render": True, "physics": "touch"}}, "collect", profile="ci")
+    assert read_manifest(root)["config"]["sim"].get("physics", "uniform") == "uniform"     # never rewritten to touch
+
+
 def test_manifest_fingerprint_follows_content_not_order(tmp_path, make_dataset):
     from hapticwam.data.manifest import manifest_fingerprint
     root = tmp_path / "ds"

@@ -37,6 +37,13 @@ def test_bad_specs_and_clashes_are_refused(block_task):
     with pytest.raises(ValueError, match="seed_key 2 is already task 'egg'"):
         reg.register_task(dataclasses.replace(block_task, seed_key=2))
     assert schema.TASKS == reg.ORIGINAL_TASKS
+    with pytest.raises(ValueError, match=r"TouchRanges.grip: expected \(lo, hi\) with 0 < lo <= hi"):
+        reg.TouchRanges(grip=(5.0, 1.0), friction=(0.2, 0.5), softness=(0.004, 0.02), crush_ratio=(1.9, 2.3))
+    with pytest.raises(ValueError, match="TouchRanges.crush_ratio: expected lo > 1"):
+        reg.TouchRanges(grip=(1.0, 5.0), friction=(0.2, 0.5), softness=(0.004, 0.02), crush_ratio=(0.8, 2.3))
+    with pytest.raises(ValueError, match=r"TaskSpec\('block'\).touch: expected a TouchRanges"):
+        dataclasses.replace(block_task, touch={"grip": (1, 2)})
+    assert all(reg.get_task(t).touch is not None for t in reg.ORIGINAL_TASKS)
 
 
 def test_a_registered_task_runs_collect_validate_evaluate(tmp_path, block_task):

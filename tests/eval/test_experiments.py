@@ -85,6 +85,7 @@ def test_a_tiny_run_end_to_end(student_dir, tmp_path):
         assert sorted({r["condition"] for r in csv.DictReader(fh)}) == ["intact", "zero_acc", "zero_contact"]
     assert {c["a"] for c in res["comparisons"]} == {"student:zero_contact", "student:zero_acc"}
     assert "No action-only student was evaluated" in (out / "report.md").read_text()
+    assert "Hidden physics (`sim.physics`): uniform" in (out / "report.md").read_text()
     again = run_experiments({"student": str(student_dir)}, out, data_dir=SAMPLE_DATASET,
                             seeds={t: [101] for t in TASKS}, config=get_profile("ci"), workers=1, progress=False)
     assert again["comparisons"] == res["comparisons"]          # resumed: every trial reused
@@ -95,3 +96,16 @@ def test_the_command_refuses_bad_roles_in_one_line(tmp_path, capsys):
     assert "--model 'oracle=runs/o': expected ROLE=DIR with ROLE one of" in capsys.readouterr().err
     assert cli_main(["experiments", "--out", str(tmp_path / "x")]) == 2
     assert "give --model ROLE=DIR" in capsys.readouterr().err
+
+
+def test_the_command_refuses_a_main_job_trained_on_other_physics(student_dir, tmp_path, capsys):
+    run = tmp_path / "qs"
+    (run / "student_ro").mkdir(parents=True)
+    for f in ("config.json", "weights.safetensors", "normalizers.json"):
+        (run / "student_ro" / f).write_bytes((student_dir / f).read_bytes())
+    cfg = json.loads(json.dumps(get_profile("ci").override(["sim.physics=touch"]).to_dict()))
+    (run / "resolved_config.json").write_text(json.dumps(cfg))
+    assert cli_main(["experiments", "--out", str(tmp_path / "x"), "--from", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "its models were trained on sim.physics 'touch'" in err and "add --set sim.physics=touch" in err
+    assert not (tmp_path / "x").exists()

@@ -145,6 +145,12 @@ def test_rerun_skips_finished_trials_and_resumes_interrupted_ones(first, ckpts, 
     # a finished trial recorded with another checkpoint under the same name is refused
     with pytest.raises(ValueError, match="recorded with checkpoint"):
         evaluate({"student": ckpts["dp"]}, out, tasks=(TASK,), seeds={TASK: SEEDS}, profile="ci", progress=False)
+    # ... and so is one recorded on other hidden physics (nothing is rewritten)
+    assert {r["physics"] for r in again["rows"]} == {"uniform"}
+    with pytest.raises(ValueError, match="ran with sim.physics 'uniform', this evaluation asks for 'touch'"):
+        evaluate(ckpts, out, tasks=(TASK,), seeds={TASK: SEEDS}, progress=False,
+                 config=get_profile("ci").override(["sim.physics=touch"]))
+    assert len(_csv(out / "trials.csv")) == 4
 
 
 def test_render_report_and_cli_on_the_output(first, ckpts, capsys):

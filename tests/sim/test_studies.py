@@ -15,3 +15,14 @@ def test_study_touch_runs_on_the_seeds_it_is_given_and_prints_them(tmp_path, cap
     assert res["trials"] == 2 and len(res["expert_pinch_peak_n"]) == 2
     assert all(c["trials"] == 2 for c in res["calibration"].values())
     assert f"carton    {res['expert_successes']}/2" in text
+
+
+def test_study_expert_measures_the_touch_physics_when_asked(tmp_path, capsys):
+    out = tmp_path / "expert.json"
+    assert cli.main(["study", "expert", "--tasks", "egg", "--seeds", "101", "--workers", "1",
+                     "--set", "sim.physics=touch", "--json", str(out)]) == 0
+    assert "(physics 'touch')" in capsys.readouterr().out
+    (res,) = json.loads(out.read_text())
+    from hapticwam.sim.tasks import sample_task
+    assert res["physics"] == "touch"
+    assert res["episodes"][0]["crush_n"] == sample_task("egg", 101, "touch")[0].crush_n

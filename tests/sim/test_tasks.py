@@ -36,6 +36,62 @@ def test_hidden_physics_is_deterministic_per_seed_and_within_ranges(task):
     assert np.all(np.abs(starts[:, 2]) <= tasks.START_YAW)
 
 
+@pytest.mark.parametrize("task", schema.TASKS)
+def test_touch_physics_spreads_the_grip_and_couples_stiffness_and_friction_to_it(task):
+    """``physics="touch"`` (issue 16): the minimum grip log-uniform over its range, a crush window about
+    twice it, the firm-grip objects stiff and slippery; the start pose is the uniform physics' one."""
+    tr = get_task(task).touch
+    draws = [tasks.sample_task(task, s, "touch") for s in SEEDS]
+    assert draws == [tasks.sample_task(task, s, "touch") for s in SEEDS]
+    assert [p for _, p in draws] == [tasks.sample_task(task, s)[1] for s in SEEDS]
+    g = np.array([h.min_grip_n for h, _ in draws])
+    ratio = np.array([h.crush_n / h.min_grip_n for h, _ in draws])
+    soft = np.array([h.softness for h, _ in draws])
+    mu = np.array([h.friction for h, _ in draws])
+    assert g.min() >= tr.grip[0] - 1e-9 and g.max() <= tr.grip[1] + 1e-9
+    lg = np.log(g / tr.grip[0]) / np.log(tr.grip[1] / tr.grip[0])             # the latent u, in [0, 1]
+    assert lg.min() < 0.1 and lg.max() > 0.9 and abs(np.median(lg) - 0.5) < 0.1
+    assert ratio.min() >= tr.crush_ratio[0] and ratio.max() <= tr.crush_ratio[1]
+    assert soft.min() >= tr.softness[0] and soft.max() <= tr.softness[1]
+    assert mu.min() >= tr.friction[0] and mu.max() <= tr.friction[1]
+    # a firm grip goes with a stiff (small time constant) and slippery object
+    assert np.corrcoef(lg, np.log(soft))[0, 1] < -0.8 and np.corrcoef(lg, np.log(mu))[0, 1] < -0.8
+    # no single force suits more than about half of the seeds: the best F inside [1.3 F_min, crush]
+    fs = np.geomspace(tr.grip[0], tr.grip[1] * tr.crush_ratio[1], 200)
+    best = max(np.mean((f >= 1.3 * g) & (f <= g * ratio)) for f in fs)
+    assert best < 0.5, best
+
+
+def test_physics_is_checked_where_it_is_given():
+    with pytest.raises(ValueError, match=r"physics: expected one of \('uniform', 'touch'\), got 'hard'"):
+        tasks.sample_task("egg", 1, "hard")
+    with pytest.raises(ValueError, match="SimConfig.physics must be one of"):
+        SimConfig(physics="hard")
+
+
+@pytest.mark.parametrize("task", schema.TASKS)
+def test_the_scene_image_does_not_show_the_touch_physics(task):
+    """The two ends of the touch variant's ranges, from the same start: the scene camera's frames are
+    identical pixel for pixel at the start and after a second of the object resting on the table."""
+    tr = get_task(task).touch
+    env = make_env(task, SimConfig(physics="touch"))
+    light = dict(mass=2 * tr.friction[1] * tr.grip[0] / tasks.G, friction=tr.friction[1], softness=tr.softness[1],
+                 crush_n=tr.grip[0] * tr.crush_ratio[0])                     # u = 0: light, grippy, soft
+    heavy = dict(mass=2 * tr.friction[0] * tr.grip[1] / tasks.G, friction=tr.friction[0], softness=tr.softness[0],
+                 crush_n=tr.grip[1] * tr.crush_ratio[1])                     # u = 1: heavy, slippery, stiff
+    frames = []
+    for h in (light, heavy):
+        obs, _ = env.reset(seed=101, options={"hidden": h})
+        first = obs["rgb"].copy()
+        hold = np.concatenate([np.zeros(6), [obs["prev_action"][6]]]).astype(np.float32)
+        for _ in range(10):
+            obs, *_ = env.step(hold)
+        frames.append((first, obs["rgb"].copy()))
+        assert env.hidden.mass == h["mass"]
+    env.close()
+    assert np.array_equal(frames[0][0], frames[1][0]) and np.array_equal(frames[0][1], frames[1][1])
+
+
 def test_tasks_draw_independent_physics_for_the_same_seed():
     a, _ = tasks.sample_task("waffles", 5)
     b, _ = tasks.sample_task("carton", 5)
