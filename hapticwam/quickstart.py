@@ -194,7 +194,8 @@ def _stage_ladder_rungs(out: Path, cfg) -> dict:
     """The learning ladder's own rungs (:func:`ladder_rungs`), trained on the dataset."""
     from hapticwam.eval.ladder import prepare_rungs
     return prepare_rungs(out / "dataset", out / "ladder", bc_train=cfg.bc, rungs=ladder_rungs(cfg),
-                         locator_dir=out / "locator" if cfg.model.object_locator else None, locator_train=cfg.locator)
+                         locator_dir=out / "locator" if cfg.model.object_locator else None, locator_train=cfg.locator,
+                         sim=cfg.sim)
 
 
 def _eval_models(out: Path, cfg) -> dict[str, str]:

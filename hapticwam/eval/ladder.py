@@ -56,8 +56,12 @@ SPLIT_RUNGS = ("bc_pose", "bc_locator_forces")
 
 
 def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
-                  rungs: Sequence[str] = DEFAULT_RUNGS, locator_dir=None, locator_train=None) -> dict[str, str]:
+                  rungs: Sequence[str] = DEFAULT_RUNGS, locator_dir=None, locator_train=None,
+                  sim=None) -> dict[str, str]:
     """Write / train the ladder's own rungs in ``out_dir``; ``{name: checkpoint dir}``.
+
+    ``sim``: the rig the rungs are evaluated on (default ``SimConfig()``); the replay rung replays the
+    expert of that rig (its hidden physics), so its checkpoint is rewritten when it names another.
 
     ``bc_locator`` reads ``locator_dir`` (a trained object locator) or, without one, a locator
     trained here in ``out_dir/locator`` (``locator_train``: its :class:`LocatorTrainConfig`)."""
@@ -67,8 +71,9 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
     out_dir = Path(out_dir)
     ckpts = {}
     if "replay" in rungs:
-        if not (out_dir / "replay" / "config.json").is_file():
-            write_replay_checkpoint(out_dir / "replay")
+        from hapticwam.policy.replay import replay_sim
+        if not (out_dir / "replay" / "config.json").is_file() or replay_sim(out_dir / "replay") != replay_sim(sim):
+            write_replay_checkpoint(out_dir / "replay", sim)           # stateless: nothing is lost
         ckpts["replay"] = str(out_dir / "replay")
     tcfg = bc_train or BCTrainConfig()
     for name, mcfg in (("bc_state", BCConfig(privileged=True)), ("bc_image", BCConfig(privileged=False, image=True)),
@@ -273,8 +278,8 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     if episode_seconds is not None:
         exp = exp.replace("eval", episode_seconds=episode_seconds)
     out_dir = Path(out_dir)
-    ckpts = (prepare_rungs(data_dir, out_dir, bc_train or exp.bc, progress, rungs, locator_dir, locator_train)
-             if data_dir is not None else {})
+    ckpts = (prepare_rungs(data_dir, out_dir, bc_train or exp.bc, progress, rungs, locator_dir, locator_train,
+                           sim=exp.sim) if data_dir is not None else {})
     ckpts.update(models or {})
     if not ckpts:
         raise ValueError("run_ladder: no rungs to evaluate")

@@ -69,9 +69,18 @@ def write_replay_checkpoint(out_dir, sim: SimConfig | None = None) -> Path:
     return Path(out_dir)
 
 
-def load_replay_policy(ckpt_dir) -> ReplayPolicy:
+def _stored_sim(ckpt_dir) -> SimConfig:
     from hapticwam.checkpoint import read_checkpoint_config
-    doc = read_checkpoint_config(ckpt_dir, KIND)
-    sim = doc["config"].get("sim", {})
-    sim = SimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in sim.items()})
-    return ReplayPolicy(sim, ckpt=str(ckpt_dir))
+    sim = read_checkpoint_config(ckpt_dir, KIND)["config"].get("sim", {})
+    return SimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in sim.items()})
+
+
+def replay_sim(sim_or_ckpt=None) -> SimConfig:
+    """The rig whose expert a replay replays: a replay checkpoint's (a path), or ``sim`` (default
+    ``SimConfig()``), without ``render`` (the traces are computed on a non-rendering rig)."""
+    sim = _stored_sim(sim_or_ckpt) if isinstance(sim_or_ckpt, (str, Path)) else (sim_or_ckpt or SimConfig())
+    return dataclasses.replace(sim, render=False)
+
+
+def load_replay_policy(ckpt_dir) -> ReplayPolicy:
+    return ReplayPolicy(_stored_sim(ckpt_dir), ckpt=str(ckpt_dir))

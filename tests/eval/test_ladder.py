@@ -130,3 +130,23 @@ def test_cli_bc_rungs_train_the_profile_bc_section_with_set_overrides(monkeypatc
     assert main(base + ["--set", "bc.steps=7", "--set", "bc.lr=0.002"]) == 0
     assert main(base + ["--set", "bc.lr=0.002", "--bc-steps", "9"]) == 0
     assert [(b.steps, b.lr) for b in seen] == [(7, 0.002), (9, 0.002)]
+
+
+def test_the_replay_rung_replays_the_expert_of_the_rig_it_runs_on(tmp_path):
+    """On ``sim.physics=touch`` rung 0 replays that rig's expert (its force targets follow the seed's
+    touch physics) and places what it places; a replay written for another physics is rewritten by the
+    ladder and refused by a bare evaluation."""
+    from hapticwam.configs import get_profile
+    from hapticwam.eval.protocol import evaluate
+    from hapticwam.policy.replay import replay_sim, write_replay_checkpoint
+    touch = get_profile("ci").override(["sim.physics=touch"])
+    write_replay_checkpoint(tmp_path / "lad" / "replay")                   # a uniform one, as before
+    res = run_ladder(DATA, tmp_path / "lad", tasks=["waffles"], seeds=[102, 103], rungs=("replay",),
+                     episode_seconds=14.0, progress=False, config=touch)
+    assert replay_sim(tmp_path / "lad" / "replay").physics == "touch"
+    pooled = next(r for r in res["table"] if r["task"] == "pooled")
+    assert pooled["placed"] == pooled["expert_placed"] == 2
+    write_replay_checkpoint(tmp_path / "uniform")
+    with pytest.raises(ValueError, match="a replay of the expert on sim.physics 'uniform', this evaluation runs 'touch'"):
+        evaluate({"replay": tmp_path / "uniform"}, tmp_path / "ev", tasks=("waffles",), seeds={"waffles": [102]},
+                 config=touch, progress=False)
