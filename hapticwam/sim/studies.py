@@ -131,3 +131,46 @@ def pinch_window(task: str, seeds, physics: str = "uniform") -> np.ndarray:
     from hapticwam.sim.tasks import sample_task
     hps = [sample_task(task, s, physics)[0] for s in seeds]
     return np.array([[h.min_grip_n, h.crush_n] for h in hps])
+
+
+LIFT_MARGIN = 1.3    # a grip this far above the static minimum holds through the lift (the expert's is 1.33-1.7)
+
+
+def best_fixed_force(windows: np.ndarray, margin: float = LIFT_MARGIN) -> tuple[float, float]:
+    """``(force, share)``: the one pinch force (N) that lies inside ``[margin * min grip, crush]`` on the
+    largest share of the ``(n, 2)`` ``windows`` -- the best a grip that cannot feel could do."""
+    w = np.asarray(windows, np.float64)
+    cand = np.unique(np.concatenate([w[:, 0] * margin, w[:, 1]]))
+    share = [float(np.mean((f >= w[:, 0] * margin) & (f <= w[:, 1]))) for f in cand]
+    i = int(np.argmax(share))
+    return float(cand[i]), share[i]
+
+
+def grip_window_figure(tasks=None, seeds=range(101, 151), physics=("uniform", "touch")):
+    """One panel per task and physics: each seed's feasible pinch window (``LIFT_MARGIN`` x minimum grip
+    up to the crush / crack force; log scale), sorted by the minimum grip, with the best single fixed
+    force and the share of seeds it suits.  No simulation: the windows are the seeds' hidden values."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from hapticwam.data import schema
+    tasks = list(tasks or schema.TASKS)
+    fig, axes = plt.subplots(len(physics), len(tasks), figsize=(3.6 * len(tasks), 2.8 * len(physics)),
+                             squeeze=False, sharey="col")
+    for i, ph in enumerate(physics):
+        for j, task in enumerate(tasks):
+            ax = axes[i][j]
+            w = pinch_window(task, seeds, ph)
+            w = w[np.argsort(w[:, 0])]
+            x = np.arange(len(w))
+            ax.vlines(x, w[:, 0] * LIFT_MARGIN, w[:, 1], color="tab:blue", lw=2)
+            f, share = best_fixed_force(w)
+            ax.axhline(f, color="tab:red", lw=1)
+            ax.set_yscale("log")
+            ax.set_title(f"{task}, physics {ph!r}: best fixed {f:.1f} N fits {100 * share:.0f} %", fontsize=8)
+            ax.set_xticks([])
+            if j == 0:
+                ax.set_ylabel("pinch window (N)")
+    axes[-1][0].set_xlabel(f"seeds {min(seeds)}-{max(seeds)}, sorted by minimum grip")
+    fig.tight_layout()
+    return fig

@@ -26,3 +26,19 @@ def test_study_expert_measures_the_touch_physics_when_asked(tmp_path, capsys):
     from hapticwam.sim.tasks import sample_task
     assert res["physics"] == "touch"
     assert res["episodes"][0]["crush_n"] == sample_task("egg", 101, "touch")[0].crush_n
+
+
+def test_best_fixed_force_and_the_window_figure():
+    import numpy as np
+    from hapticwam.sim import studies
+    w = np.array([[1.0, 2.0], [1.2, 2.5], [5.0, 10.0]])
+    f, share = studies.best_fixed_force(w, margin=1.0)
+    assert 1.2 <= f <= 2.0 and share == 2 / 3
+    assert studies.best_fixed_force(w, margin=1.5)[1] == 2 / 3
+    assert studies.best_fixed_force(w, margin=2.2)[1] == 0.0          # no window is 2.2x its minimum wide
+    # the touch physics leaves a fixed force far fewer of the 50 starts than the uniform one
+    share = {ph: [studies.best_fixed_force(studies.pinch_window(t, range(101, 151), ph))[1] for t in ("waffles", "egg")]
+             for ph in ("uniform", "touch")}
+    assert max(share["touch"]) < 0.45 < min(share["uniform"])
+    fig = studies.grip_window_figure(tasks=("egg",), seeds=range(101, 111))
+    assert len(fig.axes) == 2 and "physics 'touch'" in fig.axes[1].get_title()
