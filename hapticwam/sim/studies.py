@@ -109,12 +109,15 @@ def summarize_touch(results: list[dict]) -> str:
         r0 = results[0]
         lines.append(f"physics {r0.get('physics', 'uniform')!r}: fixed grip tuned on seeds "
                      f"{_seed_text(r0['calibration_seeds'])}, tested on seeds {_seed_text(r0['test_seeds'])}")
-    lines.append("task     expert   fixed-aperture  fixed fails where expert succeeds  (squeeze)")
+    lines.append("task     expert   fixed-aperture  fixed fails where expert succeeds  (squeeze)  "
+                 "fixed grip's failures: over / under-grasp")
     for r in results:
+        lab = r.get("fixed_failure_labels", {})
         lines.append(f"{r['task']:<8} {r['expert_successes']:>2}/{r['trials']:<5} {r['fixed_successes']:>2}/{r['trials']:<13}"
                      f" {r['fixed_fails_where_expert_succeeds']:>2}/{r['trials']} = "
                      f"{100 * r['share_fixed_fails_where_expert_succeeds']:.0f} %"
-                     f"                  ({r['chosen_squeeze_m'] * 1000:.0f} mm)")
+                     f"                  ({r['chosen_squeeze_m'] * 1000:.0f} mm)"
+                     f"      {lab.get('over_grasp', 0)} / {lab.get('under_grasp', 0)}")
     return "\n".join(lines)
 
 

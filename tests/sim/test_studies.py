@@ -15,6 +15,10 @@ def test_study_touch_runs_on_the_seeds_it_is_given_and_prints_them(tmp_path, cap
     assert res["trials"] == 2 and len(res["expert_pinch_peak_n"]) == 2
     assert all(c["trials"] == 2 for c in res["calibration"].values())
     assert f"carton    {res['expert_successes']}/2" in text
+    lab = res["fixed_failure_labels"]
+    assert sum(lab.values()) == 2 - res["fixed_successes"]
+    row = next(ln for ln in text.splitlines() if ln.startswith("carton "))
+    assert row.endswith(f"{lab['over_grasp']} / {lab['under_grasp']}")
 
 
 def test_study_expert_measures_the_touch_physics_when_asked(tmp_path, capsys):
