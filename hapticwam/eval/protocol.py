@@ -134,9 +134,10 @@ def evaluate(models: Mapping[str, str | os.PathLike], out_dir, tasks: Sequence[s
     for name, ckpt in models.items():
         if kinds[name] == "replay":
             from hapticwam.policy.replay import replay_sim
-            if replay_sim(ckpt).physics != sim.physics:
+            replayed = replay_sim(ckpt).physics
+            if replayed != sim.physics:
                 raise ValueError(f"model {name!r} ({ckpt}): a replay of the expert on sim.physics "
-                                 f"{replay_sim(ckpt).physics!r}, this evaluation runs {sim.physics!r}; "
+                                 f"{replayed!r}, this evaluation runs {sim.physics!r}; "
                                  f"write it again with hapticwam.policy.replay.write_replay_checkpoint(DIR, sim)")
     arms = [(m, c) for m in models for c in conditions if kinds[m] in HAPTICWAM_KINDS or c == "intact"]
     orders = {t: {s: [f"{m}/{c}" for m, c in launch_order(arms, i)] for i, s in enumerate(seeds_by_task[t])}

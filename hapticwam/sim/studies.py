@@ -153,10 +153,8 @@ def grip_window_figure(tasks=None, seeds=range(101, 151), physics=("uniform", "t
     """One panel per task and physics: each seed's feasible pinch window (``LIFT_MARGIN`` x minimum grip
     up to the crush / crack force; log scale), sorted by the minimum grip, with the best single fixed
     force and the share of seeds it suits.  No simulation: the windows are the seeds' hidden values."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from hapticwam.data import schema
+    from hapticwam.sim.tour import plt      # the rig tour's backend rule: inline in Jupyter, else Agg
     tasks = list(tasks or schema.TASKS)
     fig, axes = plt.subplots(len(physics), len(tasks), figsize=(3.6 * len(tasks), 2.8 * len(physics)),
                              squeeze=False, sharey="col")

@@ -262,9 +262,11 @@ class Trainer:
     def _check_same_config(self, where: Path) -> None:
         """The run being resumed was started with this config: same profile, data (the dataset's
         manifest fingerprint where the caller records it) and settings.  A key only one side
-        has (a field added by a newer version of the code) is not a difference."""
+        has (a field added by a newer version of the code) is not a difference, except where a config
+        that predates a field had a meaning for it (``configs.with_recorded_defaults``: ``sim.physics``)."""
+        from hapticwam.configs import with_recorded_defaults
         from hapticwam.data.manifest import first_difference
-        stored = read_checkpoint_config(where, self.kind)["config"]
+        stored = with_recorded_defaults(read_checkpoint_config(where, self.kind)["config"])
         diff = first_difference(stored, to_jsonable(self.config, "config"), missing_ok=True)
         if diff is not None:
             raise CheckpointError(f"{where}: resume refused: the saved run has another config ({diff}); resume "
