@@ -26,6 +26,7 @@ import torch
 from hapticwam.models.wam import TACTILE_KEYS, HapticWAM, load_wam
 from hapticwam.models.wam_obs import obs_to_batch
 from hapticwam.policy.base import GripContactTrigger, PolicyBase
+from hapticwam.data import schema
 from hapticwam.data.tasks import get_task
 from hapticwam.configs import CHUNK, PolicyConfig
 from hapticwam.policy.smoothing import smooth_pose_rows
@@ -261,6 +262,10 @@ class HapticWAMPolicy(PolicyBase):
         veto_applied = bool(cfg.veto and vetoed[chosen])
         if veto_applied:
             chunk[:, APERTURE] = np.maximum(chunk[:, APERTURE], hold)
+        # the gripper's command range: the executor clips there, and the rows this policy records as
+        # executed (its next previous chunk) must be the ones executed -- an unclipped aperture row
+        # relative to the last command would otherwise wind up below the pads replan after replan
+        chunk[:, APERTURE] = np.clip(chunk[:, APERTURE], 0.0, schema.GRIPPER_MAX)
 
         # uncertainty-dependent playback; the chosen package feeds the next replan's ACC
         ls_mean = log_sigma.reshape(K, -1).mean(1)                             # (K,)

@@ -156,6 +156,25 @@ def test_grip_consensus_executes_the_candidates_median_aperture(student, env_obs
     assert chunk[-1, 6] == pytest.approx(0.045)
 
 
+def test_aperture_rows_are_clipped_to_the_gripper_range_in_the_plan_and_the_history(student, env_obs, monkeypatch):
+    """A chunk whose aperture rows leave [0, GRIPPER_MAX] (a readout extrapolating: -0.4 m was seen
+    in closed loop) is executed, and recorded as the previous chunk, as the executor clips it."""
+    from hapticwam.data.schema import GRIPPER_MAX
+    cand = chunks(aperture_end=-0.4)
+    cand[0, :, :4, 6] = 0.2                                                   # above the range, then below
+    SampleSpy(student, monkeypatch, fabricate(actions=cand, p_none=0.1))       # contact likely: no veto
+    policy = HapticWAMPolicy(student, PolicyConfig(flow_steps=2, n_execute=8))
+    rows = [policy.select_action(obs_at(env_obs)) for _ in range(8)]
+    chunk = policy.records[0].chunk
+    np.testing.assert_allclose(chunk[:4, 6], GRIPPER_MAX)
+    assert chunk[-1, 6] == 0.0
+    assert (chunk[:, 6] >= 0.0).all() and (chunk[:, 6] <= np.float32(GRIPPER_MAX)).all()
+    np.testing.assert_array_equal(np.stack(rows), chunk[:8])
+    hist = policy._prev_chunk(obs_at(env_obs))[-8:]
+    np.testing.assert_array_equal(hist, chunk[:8])
+    np.testing.assert_array_equal(chunk[:, :6], cand[0, policy.records[0].chosen, :, :6].numpy())
+
+
 def test_contact_replan_replans_once_the_gripper_detects_an_object(student, env_obs, monkeypatch):
     """PolicyConfig.contact_replan: the step after the measured aperture stalls above the command
     is a replan (recorded as such), whatever is left of the plan; off, the plan plays out."""
