@@ -54,6 +54,8 @@ BAD_ARGUMENTS = [
       "-2"], "--close-windows: -2: expected an integer >= 0"),
     (["train-readout", "--model", str(CKPTS / "student"), "--data", str(DATA), "--out", "{tmp}/r"],
      "already has an action readout"),
+    (["train-readout", "--model", str(CKPTS / "student"), "--data", str(DATA), "--out", "{tmp}/r", "--relabel-grip"],
+     "readout.relabel_rollouts relabels rollout datasets: give them (--rollouts DIR ...)"),
     (["train-dp", "--data", str(DATA), "--out", "{tmp}/d", "--set", "model.nope=1"], "ModelConfig has no field 'nope'"),
     (["train-dp", "--data", str(DATA), "--out", "{tmp}/d", "--set", "modle.lora_rank=8"], "no section 'modle'"),
     (["train-dp", "--data", str(DATA), "--out", "{tmp}/d", "--set", "model.lora_rank=0"], "lora_rank must be >= 1"),

@@ -163,6 +163,10 @@ class ReadoutTrainConfig:
     # firmer grip.  Measured at 0.3 on the shipped student: fewer under-grasps, more crushes, no more
     # placements (README, *Session 15*)
     aperture_quantile: float = 0.5
+    # beyond the paper: DAgger on the grip.  Every episode of ``--rollouts`` datasets (failed ones
+    # too) joins the fit with the aperture of its rows in a grip relabelled by the scripted expert's
+    # rule (:mod:`hapticwam.train.relabel`); a failed rollout's other rows carry no loss weight
+    relabel_rollouts: bool = False
     batch_windows: int = 20              # windows per forward pass while extracting
     seed: int = 0
     max_episodes: int | None = None      # cap per split (tests)
@@ -174,6 +178,8 @@ class ReadoutTrainConfig:
         check(isinstance(self.aperture_quantile, (int, float)) and not isinstance(self.aperture_quantile, bool)
               and 0.0 < self.aperture_quantile < 1.0,
               f"ReadoutTrainConfig.aperture_quantile must be in (0, 1), got {self.aperture_quantile!r}")
+        check(isinstance(self.relabel_rollouts, bool),
+              f"ReadoutTrainConfig.relabel_rollouts must be true or false, got {self.relabel_rollouts!r}")
 
 
 @dataclass(frozen=True)

@@ -58,7 +58,7 @@ def action_weight(meta: dict) -> float:
     return 1.0
 
 
-def _actions_at(t_a: np.ndarray, value: np.ndarray, times: np.ndarray) -> np.ndarray:
+def actions_at(t_a: np.ndarray, value: np.ndarray, times: np.ndarray) -> np.ndarray:
     """(len(times), 7): the action issued at the latest action tick <= each time."""
     idx = tick_at(t_a, times)
     out = value[np.clip(idx, 0, len(t_a) - 1)].astype(np.float32)
@@ -134,8 +134,8 @@ def make_window(ep: Episode, anchor: float, cfg: WindowConfig) -> dict:
     w["wrench_hist"] = a["wrench/est"][hist].astype(np.float32)
 
     prev_t, fut_t = action_times(anchor, cfg)
-    w["prev_chunk"] = _actions_at(a["action/t"], a["action/value"], prev_t)
-    w["actions"] = _actions_at(a["action/t"], a["action/value"], fut_t)
+    w["prev_chunk"] = actions_at(a["action/t"], a["action/value"], prev_t)
+    w["actions"] = actions_at(a["action/t"], a["action/value"], fut_t)
 
     if ep.has("tactile"):
         tt, fields, state = a["tactile/t"], a["tactile/fields"], a["tactile/state"]

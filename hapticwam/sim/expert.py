@@ -23,6 +23,15 @@ from hapticwam.sim.controller import MAX_STEP_POS, PAD_HALF_LEN, mat_to_rotvec
 from hapticwam.sim.env import HapticEnv, tool_down_rotation
 from hapticwam.sim.scene import GRIPPER_KP
 
+CONTACT_N = 0.3     # both pads above this normal force (N): the expert squeezes on the measured pinch
+
+
+def nominal_force_target(min_grip_n: float, crush_n: float) -> float:
+    """The nominal expert's pinch target (N) at the middle of its random draws: a margin over the
+    static minimum grip for the lift's acceleration, at most 0.7 of the crushing force
+    (:meth:`ScriptedExpert.force_target`)."""
+    return float(min(1.6 * min_grip_n + 0.35, 0.7 * crush_n))
+
 
 
 def min_jerk(s: float) -> float:
@@ -62,6 +71,7 @@ class ScriptedExpert:
                 return hi * self.rng.uniform(1.25, 1.6)
             return lo * self.rng.uniform(0.25, 0.55)
         # a margin over the static minimum for the lift's acceleration, well below the crush force
+        # (nominal_force_target is this at the middle of both draws)
         f = lo * self.rng.uniform(1.5, 1.7) + self.rng.uniform(0.2, 0.5)
         return float(min(f, 0.7 * hi))
 
@@ -142,7 +152,7 @@ class ScriptedExpert:
         elif self.phase == "close":
             pos, R = self.seg_start_pos, self.R_grasp
             f = p["pad_forces"]
-            pinch = float(f.mean()) if f.min() > 0.3 else 0.0
+            pinch = float(f.mean()) if f.min() > CONTACT_N else 0.0
             self.close_t += dt
             if self.fixed_squeeze is not None:
                 goal = 2 * self.obj_half_width - self.fixed_squeeze

@@ -28,7 +28,10 @@ from tqdm.auto import tqdm
 
 from hapticwam.configs import ExperimentConfig, ReadoutTrainConfig, TrainConfig, WindowConfig
 from hapticwam.data.episode import load_episode
-from hapticwam.data.windows import collate, make_window
+from hapticwam.data.events import tick_at
+from hapticwam.data.manifest import read_manifest
+from hapticwam.data.windows import actions_at, action_times, collate, make_window
+from hapticwam.errors import UsageError, WorkbenchError
 from hapticwam.fileio import write_json
 from hapticwam.models import layout as L
 from hapticwam.models.acc import package_summary
@@ -37,6 +40,7 @@ from hapticwam.models.readout import ActionReadout, ReadoutConfig, touch_inputs
 from hapticwam.models.wam import N_GEN, HapticWAM, wam_from_checkpoint
 from hapticwam.models.wam_obs import to_tensors
 from hapticwam.train.bc import _episodes, data_fingerprint
+from hapticwam.train.relabel import grip_labels
 from hapticwam.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
 from hapticwam.train.schedule import head_schedule
 
@@ -76,14 +80,20 @@ def window_features(model: HapticWAM, batch: dict, generator: torch.Generator,
 
 
 def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainConfig,
-                     progress: bool = True, flow_steps: int | None = None) -> dict[str, np.ndarray]:
-    """Features of every successful nominal ``split`` episode (module docstring)."""
+                     progress: bool = True, flow_steps: int | None = None,
+                     relabel: bool = False) -> dict[str, np.ndarray]:
+    """Features of every successful nominal ``split`` episode (module docstring).  ``relabel``:
+    every nominal episode, failed ones too, with its grip rows relabelled by the expert's rule
+    (:func:`hapticwam.train.relabel.grip_labels`) and a ``"weight"`` ``(N, 16, 7)`` per target
+    element: 1 on a successful episode, on a failed one only on relabelled apertures."""
     wcfg = WindowConfig()
     root = Path(data_dir).resolve()
-    ents = _episodes(data_dir, split, cfg.max_episodes)
+    ents = (_nominal_episodes(data_dir, split, cfg.max_episodes) if relabel
+            else _episodes(data_dir, split, cfg.max_episodes))
     if not ents:
-        raise ValueError(f"{root / 'manifest.json'}: no successful nominal {split!r} episodes to read out")
-    parts = {k: [] for k in KEYS + ("wam_x0",)}
+        raise ValueError(f"{root / 'manifest.json'}: no {'' if relabel else 'successful '}nominal {split!r} "
+                         f"episodes to read out")
+    parts = {k: [] for k in KEYS + ("wam_x0",) + (("weight",) if relabel else ())}
     model.eval()
     split_seed = {"train": 0, "val": 1}.get(split, 2)
     for i, e in enumerate(tqdm(ents, desc=f"readout features ({split})", disable=not progress)):
@@ -96,13 +106,38 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
             anchors = np.concatenate([anchors, rng.uniform(max(t0 - 1.0, 0.0), min(t1, t_end - 0.2),
                                                           size=cfg.close_windows)])
         anchors = np.sort(anchors)
+        if relabel:
+            labels, row_weight = _relabelled_rows(ep)
         g = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
         for s in range(0, len(anchors), cfg.batch_windows):
-            b = collate([make_window(ep, float(a), wcfg) for a in anchors[s:s + cfg.batch_windows]])
+            ws = [make_window(ep, float(a), wcfg) for a in anchors[s:s + cfg.batch_windows]]
+            if relabel:
+                t_a = ep.arrays["action/t"]
+                fut = [action_times(float(a), wcfg)[1] for a in anchors[s:s + cfg.batch_windows]]
+                for w, ft in zip(ws, fut):
+                    w["actions"][:, 6] = actions_at(t_a, labels, ft)[:, 6]
+                parts["weight"].append(np.stack([row_weight[np.clip(tick_at(t_a, ft), 0, len(t_a) - 1)]
+                                                 for ft in fut]))
+            b = collate(ws)
             b["rgb"] = b["rgb"][:, 0]
             for k, v in window_features(model, b, g, flow_steps).items():
                 parts[k].append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def _nominal_episodes(data_dir, split: str, limit: int | None) -> list[dict]:
+    ents = [e for e in read_manifest(data_dir)["episodes"] if e.get("split") == split and e["kind"] == "nominal"]
+    return ents[:limit] if limit else ents
+
+
+def _relabelled_rows(ep) -> tuple[np.ndarray, np.ndarray]:
+    """The episode's rows with the expert's grip and the loss weight ``(T, 7)`` of each element."""
+    labels, relabelled = grip_labels(ep)
+    if ep.meta.get("outcome", {}).get("success", False):
+        return labels, np.ones(labels.shape, np.float32)
+    weight = np.zeros(labels.shape, np.float32)
+    weight[relabelled, 6] = 1.0
+    return labels, weight
 
 
 def closing_span(ep, min_step_m: float = 1e-4) -> tuple[float, float]:
@@ -124,13 +159,21 @@ def _cached(path: Path, run_key: str, make) -> dict[str, np.ndarray]:
     if path.is_file():
         with np.load(path) as z:
             if str(z["run_key"]) == run_key and set(KEYS) <= set(z.files):
-                return {k: z[k] for k in KEYS + ("wam_x0",) if k in z.files}
+                return {k: z[k] for k in KEYS + ("wam_x0", "weight") if k in z.files}
     d = make()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, run_key=np.asarray(run_key), **d)
     tmp.replace(path)
     return d
+
+
+def _concat(a: dict, b: dict) -> dict:
+    """Two feature sets in one; a set without ``"weight"`` weighs every target element 1."""
+    out = {k: np.concatenate([a[k], b[k]]) for k in a if k in b and k != "weight"}
+    if "weight" in a or "weight" in b:
+        out["weight"] = np.concatenate([d.get("weight", np.ones(d["target"].shape, np.float32)) for d in (a, b)])
+    return out
 
 
 def _tensors(d: dict) -> tuple[torch.Tensor, ...]:
@@ -148,18 +191,21 @@ def chunk_errors(pred: np.ndarray, target: np.ndarray) -> dict:
     return {"pos_mm": float(pos.mean()), "aperture_mm": float(grip.mean())}
 
 
-def readout_loss(pred: torch.Tensor, target: torch.Tensor, aperture_quantile: float = 0.5) -> torch.Tensor:
+def readout_loss(pred: torch.Tensor, target: torch.Tensor, aperture_quantile: float = 0.5,
+                 weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean over ``(B, 16 * 7)`` standardised rows of L1, with the aperture channel (every 7th)
     by twice the pinball loss at ``aperture_quantile`` (equal to L1 at 0.5; below 0.5 a predicted
-    aperture wider than the target costs more than a narrower one, so the fit is a firmer grip)."""
+    aperture wider than the target costs more than a narrower one, so the fit is a firmer grip).
+    ``weight`` (same shape): each element's loss weight, the mean then over the weighted ones."""
     err = target - pred
-    if aperture_quantile == 0.5:
-        return err.abs().mean()
-    q = float(aperture_quantile)
     loss = err.abs()
-    grip = err[:, 6::7]
-    loss[:, 6::7] = 2.0 * torch.maximum(q * grip, (q - 1.0) * grip)
-    return loss.mean()
+    if aperture_quantile != 0.5:
+        q = float(aperture_quantile)
+        grip = err[:, 6::7]
+        loss[:, 6::7] = 2.0 * torch.maximum(q * grip, (q - 1.0) * grip)
+    if weight is None:
+        return loss.mean()
+    return (loss * weight).sum() / weight.sum().clamp(min=1.0)
 
 
 def fit_readout(tr: dict, cfg: ReadoutConfig, tcfg: ReadoutTrainConfig, progress: bool = True,
@@ -175,6 +221,7 @@ def fit_readout(tr: dict, cfg: ReadoutConfig, tcfg: ReadoutTrainConfig, progress
     with torch.no_grad():
         Z = ro.standardised(ro.raw_features(state, task, pooled, gate, p_evt, touch))
         Y = (torch.as_tensor(tr["target"]).reshape(len(Z), -1) - ro.target_mean) / ro.target_std
+    W = torch.as_tensor(tr["weight"]).reshape(len(Z), -1).float() if "weight" in tr else None
     opt = torch.optim.AdamW(ro.net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     sched = head_schedule(opt, tcfg.steps)
     losses = []
@@ -184,7 +231,8 @@ def fit_readout(tr: dict, cfg: ReadoutConfig, tcfg: ReadoutTrainConfig, progress
         idx = torch.as_tensor(rng.integers(0, len(Z), tcfg.batch_size))
         z = Z[idx] + tcfg.feature_noise * torch.as_tensor(rng.standard_normal((len(idx), Z.shape[1])),
                                                           dtype=torch.float32)
-        loss = readout_loss(ro.predict_standardised(z), Y[idx], tcfg.aperture_quantile)
+        loss = readout_loss(ro.predict_standardised(z), Y[idx], tcfg.aperture_quantile,
+                            None if W is None else W[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -214,10 +262,14 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
     section is the default ``tcfg`` and whose ``train.offline_flow_steps`` the features use.
     ``rollouts``: datasets written by ``hapticwam rollout`` whose successful episodes join the
     training windows with their executed rows as targets (the paper's data loop: a failed rollout
-    has no ground-truth action weight; validation stays the demonstrations')."""
+    has no ground-truth action weight; validation stays the demonstrations'; with
+    ``readout.relabel_rollouts`` every rollout joins, its grip relabelled by the expert's rule:
+    :mod:`hapticwam.train.relabel`)."""
     tcfg = tcfg or (config.readout if config is not None else ReadoutTrainConfig())
     cfg = cfg or ReadoutConfig()
     flow_steps = config.train.offline_flow_steps if config is not None else None
+    if tcfg.relabel_rollouts and not rollouts:
+        raise UsageError("readout.relabel_rollouts relabels rollout datasets: give them (--rollouts DIR ...)")
     model_dir, out_dir = Path(model_dir), Path(out_dir)
     doc = read_checkpoint_config(model_dir, ("teacher", "student"))
     if doc["config"].get("readout"):
@@ -229,11 +281,14 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
     rollouts = [Path(r) for r in rollouts]
     for r in rollouts:
         if not (r / "manifest.json").is_file():
-            raise ValueError(f"{r / 'manifest.json'}: not found; --rollouts takes datasets written by hapticwam rollout")
+            raise WorkbenchError(f"{r / 'manifest.json'}: not found; --rollouts takes datasets written by hapticwam rollout")
     if rollouts:
         run["rollouts"] = [{"dir": str(r), "data_fingerprint": data_fingerprint(r)} for r in rollouts]
     if (out_dir / "config.json").is_file():
         have = read_checkpoint_config(out_dir, kind)["config"].get("readout_run")
+        if isinstance(have, dict) and isinstance(have.get("readout_train"), dict):
+            # a setting added since that run was written had its default there
+            have = {**have, "readout_train": {**dataclasses.asdict(ReadoutTrainConfig()), **have["readout_train"]}}
         if have == json.loads(json.dumps(run)) and (out_dir / REPORT).is_file():
             return json.loads((out_dir / REPORT).read_text())
         raise CheckpointError(f"{out_dir}: holds another readout run (other settings, WAM or dataset); "
@@ -255,10 +310,12 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
         va = None
     n_demo = len(tr["state"])
     for i, r in enumerate(rollouts):
-        rkey = hashlib.sha256(f"{key}:{run['rollouts'][i]['data_fingerprint']}".encode()).hexdigest()[:16]
+        relabel = tcfg.relabel_rollouts
+        rkey = hashlib.sha256(f"{key}:{run['rollouts'][i]['data_fingerprint']}{':relabel' if relabel else ''}"
+                              .encode()).hexdigest()[:16]
         more = _cached(out_dir / "state" / f"features_rollouts{i}.npz", rkey,
-                       lambda r=r: extract_features(model, r, "train", tcfg, progress, flow_steps))
-        tr = {k: np.concatenate([tr[k], more[k]]) for k in tr}
+                       lambda r=r: extract_features(model, r, "train", tcfg, progress, flow_steps, relabel))
+        tr = _concat(tr, more)
     t_feat = time.perf_counter() - t0
     ro, losses = fit_readout(tr, cfg, tcfg, progress, tasks=model.tasks)
     w = max(1, min(50, tcfg.steps // 4))

@@ -353,3 +353,50 @@ def test_successful_rollouts_join_the_training_windows(dataset, wam_dir, tmp_pat
         train_readout(wam_dir, dataset, out, TCFG, cfg, progress=False)
     with pytest.raises(ValueError, match=r"nowhere/manifest.json: not found"):
         train_readout(wam_dir, dataset, tmp_path / "x", TCFG, cfg, progress=False, rollouts=[tmp_path / "nowhere"])
+
+
+def _rollout_dataset(root):
+    """Two rollouts with the hidden forces the grip relabelling reads: one placed, one crushed."""
+    from hapticwam.data.manifest import DatasetWriter
+    from hapticwam.data.synthetic import synthetic_episode
+    w = DatasetWriter(root, {"name": "rollouts"}, ["test"])
+    for i in range(2):
+        a, m = synthetic_episode("carton", 50 + i, "nominal", tactile_grid=GRID)
+        m["source"] = "rollout"
+        m["hidden"].update(min_grip_n=2.0, crush_n=9.0)
+        if i:
+            m["outcome"].update(success=False, level=2, grasp_label="over_grasp", damaged=True)
+        w.add(f"carton_rollout_teacher_{50 + i:05d}", a, m)
+    w.finalize(0.0)
+    return root
+
+
+def test_grip_relabelled_rollouts_join_the_fit_failed_ones_by_their_grip_rows(dataset, wam_dir, tmp_path):
+    rolls = _rollout_dataset(tmp_path / "rolls")
+    assert [e["outcome"]["success"] for e in read_manifest(rolls)["episodes"]] == [True, False]
+    ro = ReadoutConfig(hidden_pcs=2, width=32, layers=2)
+    plain = train_readout(wam_dir, dataset, tmp_path / "plain", TCFG, ro, progress=False, rollouts=[rolls])
+    assert plain["rollout_windows"] == TCFG.windows_per_episode               # the placed one only
+    tcfg = dataclasses.replace(TCFG, relabel_rollouts=True)
+    report = train_readout(wam_dir, dataset, tmp_path / "dagger", tcfg, ro, progress=False, rollouts=[rolls])
+    assert report["rollout_windows"] == 2 * TCFG.windows_per_episode          # the crushed one too
+    with np.load(tmp_path / "dagger" / "state" / "features_rollouts0.npz") as z:
+        weight, target = z["weight"], z["target"]
+    n = TCFG.windows_per_episode
+    assert weight.shape == target.shape == (2 * n, 16, 7)
+    assert (weight[:n] == 1).all()                                            # placed: every element
+    failed = weight[n:]
+    assert failed[..., :6].sum() == 0 and failed[..., 6].sum() > 0            # crushed: relabelled grip rows only
+    with pytest.raises(ValueError, match="relabel_rollouts.*--rollouts"):
+        train_readout(wam_dir, dataset, tmp_path / "none", tcfg, ro, progress=False)
+
+
+def test_readout_loss_weights_elements():
+    pred, target = torch.zeros(2, 14), torch.ones(2, 14)
+    target[0] = 3.0
+    w = torch.zeros(2, 14)
+    w[1] = 1.0
+    from hapticwam.train.readout import readout_loss
+    assert float(readout_loss(pred, target)) == pytest.approx(2.0)
+    assert float(readout_loss(pred, target, weight=w)) == pytest.approx(1.0)
+    assert float(readout_loss(pred, target, weight=torch.zeros(2, 14))) == 0.0

@@ -1,0 +1,56 @@
+import numpy as np
+import pytest
+
+from hapticwam.data.episode import Episode
+from hapticwam.data.synthetic import synthetic_episode
+from hapticwam.sim.expert import nominal_force_target
+from hapticwam.sim.scene import GRIPPER_KP
+from hapticwam.train.relabel import grip_labels
+
+
+def _grip_episode(crush_n=10.0, min_grip_n=2.0):
+    """A synthetic episode whose grip is set by hand: the pads press from 3 s to 6 s at a
+    measured 45 mm, the command squeezes to 30 mm until 5.5 s, then opens to 70 mm."""
+    a, m = synthetic_episode("carton", 0, "nominal", tactile_grid=(12, 9))
+    ta, tr, tt = a["action/t"], a["robot/t"], a["tactile/t"]
+    ap = np.where(ta < 3.0, 0.060, np.where(ta < 5.5, 0.030, 0.070))
+    a["action/value"][:, 6] = ap
+    a["robot/gripper"][:, 0] = np.where(tr < 3.0, 0.060, 0.045)
+    fz = np.where((tt >= 3.0) & (tt < 6.0), 15.0, 0.0)
+    a["tactile/state"][:, :, 2] = fz[:, None]
+    m["hidden"] = {"min_grip_n": min_grip_n, "crush_n": crush_n}
+    return Episode(a, m)
+
+
+def test_grip_rows_get_the_command_that_holds_the_experts_force():
+    ep = _grip_episode()
+    value, relabelled = grip_labels(ep)
+    t = ep.arrays["action/t"]
+    f = nominal_force_target(2.0, 10.0)
+    assert f == pytest.approx(1.6 * 2.0 + 0.35)
+    # every squeezing row while both pads press (a tactile tick at or after 3 s) is relabelled ...
+    press = (t >= 3.0) & (t < 5.5)
+    assert relabelled[press].all() and not relabelled[t < 3.0].any()
+    assert np.allclose(value[relabelled, 6], 0.045 - f / GRIPPER_KP)
+    # ... at a pinch of f: GRIPPER_KP * (measured - commanded)
+    assert np.allclose(GRIPPER_KP * (0.045 - value[relabelled, 6]), f, atol=1e-3)
+    # the release (a command above the measured aperture) and the arm rows stay as issued
+    assert not relabelled[t >= 5.5].any()
+    assert np.array_equal(value[~relabelled], ep.arrays["action/value"][~relabelled])
+    assert np.array_equal(value[:, :6], ep.arrays["action/value"][:, :6])
+
+
+def test_the_force_target_is_capped_below_the_crush_force():
+    ep = _grip_episode(crush_n=4.0, min_grip_n=3.0)
+    value, relabelled = grip_labels(ep)
+    assert np.allclose(GRIPPER_KP * (0.045 - value[relabelled, 6]), 0.7 * 4.0, atol=1e-3)
+
+
+def test_an_episode_without_the_hidden_forces_is_refused_by_name():
+    a, m = synthetic_episode("carton", 0, "nominal", tactile_grid=(12, 9))
+    with pytest.raises(ValueError, match="meta.hidden must hold min_grip_n and crush_n"):
+        grip_labels(Episode(a, m))
+    del a["tactile/state"]
+    m["hidden"] = {"min_grip_n": 1.0, "crush_n": 5.0}
+    with pytest.raises(ValueError, match="tactile/state"):
+        grip_labels(Episode(a, m))
