@@ -7,7 +7,7 @@
     hapticwam pretrain  --data DIR --out DIR [--resume]
     hapticwam train-teacher --data DIR --backbone DIR --out DIR [--resume] [--finetune-from DIR] [--locator DIR]
     hapticwam train-locator --data DIR --out DIR
-    hapticwam train-readout --model DIR --data DIR --out DIR [--hidden-pcs K] [--close-windows N] [--rollouts DIR ... [--relabel-grip]] [--touch]   a WAM's action readout
+    hapticwam train-readout --model DIR --data DIR --out DIR [--hidden-pcs K] [--close-windows N] [--rollouts DIR ... [--relabel-grip]] [--refit] [--touch]   a WAM's action readout
     hapticwam distill   --teacher DIR --data DIR [--rollouts DIR ...] --out DIR [--resume] [--action-only]
     hapticwam train-dp  --data DIR --out DIR [--resume]
     hapticwam rollout   --policy DIR --task T --seeds A-B --out DIR [--candidates K] [--flow-steps N] [--zero-contact]
@@ -198,6 +198,8 @@ def add_train_readout(sub):
     rd.add_argument("--relabel-grip", action="store_true",
                     help="DAgger on the grip: every --rollouts episode joins, failed ones too, its grip rows "
                          "relabelled by the scripted expert's force rule (readout.relabel_rollouts; beyond the paper)")
+    rd.add_argument("--refit", action="store_true",
+                    help="--model may carry a readout already (a shipped teacher or student): replace it")
     rd.add_argument("--touch", action="store_true",
                     help="it also reads touch: ACC's contact-package summary and, for a teacher, the measured contact state")
     return rd
@@ -212,7 +214,8 @@ def cmd_train_readout(args) -> int:
     if args.relabel_grip:
         config = config.replace("readout", relabel_rollouts=True)
     report = train_readout(args.model, args.data, args.out, config=config,
-                           cfg=ReadoutConfig(hidden_pcs=args.hidden_pcs, touch=args.touch), rollouts=args.rollouts)
+                           cfg=ReadoutConfig(hidden_pcs=args.hidden_pcs, touch=args.touch), rollouts=args.rollouts,
+                           refit=args.refit)
     return _print_report(report)
 
 

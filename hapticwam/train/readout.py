@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from hapticwam.configs import ExperimentConfig, ReadoutTrainConfig, TrainConfig, WindowConfig
+from hapticwam.configs import LEGACY_MODEL_KEYS, ExperimentConfig, ReadoutTrainConfig, TrainConfig, WindowConfig
 from hapticwam.data.episode import load_episode
 from hapticwam.data.events import tick_at
 from hapticwam.data.manifest import read_manifest
@@ -255,7 +255,7 @@ def _sha(path: Path) -> str:
 
 def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None = None,
                   cfg: ReadoutConfig | None = None, progress: bool = True,
-                  config: ExperimentConfig | None = None, rollouts=()) -> dict:
+                  config: ExperimentConfig | None = None, rollouts=(), refit: bool = False) -> dict:
     """Fit the readout of the WAM checkpoint ``model_dir`` on ``data_dir``; write the WAM with
     it to ``out_dir``; return the report (also ``out_dir/readout.json``; ``report.json`` and
     ``metrics.jsonl`` are the WAM's, copied).  ``config``: the experiment, whose ``readout``
@@ -264,7 +264,8 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
     training windows with their executed rows as targets (the paper's data loop: a failed rollout
     has no ground-truth action weight; validation stays the demonstrations'; with
     ``readout.relabel_rollouts`` every rollout joins, its grip relabelled by the expert's rule:
-    :mod:`hapticwam.train.relabel`)."""
+    :mod:`hapticwam.train.relabel`).  ``refit``: ``model_dir`` may carry a readout already (a
+    shipped WAM); it is dropped and the new one fitted on the WAM alone."""
     tcfg = tcfg or (config.readout if config is not None else ReadoutTrainConfig())
     cfg = cfg or ReadoutConfig()
     flow_steps = config.train.offline_flow_steps if config is not None else None
@@ -272,12 +273,16 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
         raise UsageError("readout.relabel_rollouts relabels rollout datasets: give them (--rollouts DIR ...)")
     model_dir, out_dir = Path(model_dir), Path(out_dir)
     doc = read_checkpoint_config(model_dir, ("teacher", "student"))
-    if doc["config"].get("readout"):
-        raise CheckpointError(f"{model_dir}: already has an action readout; give the WAM it was fitted on")
+    replaces = bool(doc["config"].get("readout"))
+    if replaces and not refit:
+        raise CheckpointError(f"{model_dir}: already has an action readout; give the WAM it was fitted on, "
+                              f"or --refit to replace it")
     kind = doc["kind"]
     run = {"readout_train": dataclasses.asdict(tcfg), "readout_model": dataclasses.asdict(cfg),
            "source": {"dir": str(model_dir), "weights_sha256": _sha(model_dir / "weights.safetensors")},
            "data": str(data_dir), "data_fingerprint": data_fingerprint(data_dir)}
+    if replaces:
+        run["replaces_readout"] = True
     rollouts = [Path(r) for r in rollouts]
     for r in rollouts:
         if not (r / "manifest.json").is_file():
@@ -296,6 +301,8 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
     t0 = time.perf_counter()
     state, config, normalizers, _ = load_checkpoint(model_dir, kind)
     model = wam_from_checkpoint(state, config, normalizers).eval()
+    if replaces:                      # the features are the WAM's own, as from the WAM it was fitted on
+        model.attach_readout(None)
     key = hashlib.sha256(json.dumps({k: run[k] for k in ("source", "data_fingerprint")} |
                                     {"t": {k: v for k, v in run["readout_train"].items()
                                            if k in ("windows_per_episode", "close_windows", "seed",
@@ -331,7 +338,11 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
             report["val_wam_x0"] = chunk_errors(va["wam_x0"], va["target"])
     model.attach_readout(ro)
     config = dict(config)
+    # the replan settings a checkpoint from before the policy section recorded in its model config
+    # (PolicyConfig.from_checkpoint) stay what they were: a readout does not change them
+    legacy = {k: config["model"][k] for k in LEGACY_MODEL_KEYS if k in config.get("model", {})}
     config.update(model.checkpoint_config())
+    config["model"] = {**config["model"], **legacy}
     config["readout_run"] = run
     save_checkpoint(out_dir, model, kind, config, normalizers, extra={"readout_report": report})
     for name in ("report.json", "metrics.jsonl"):          # the WAM's own training record

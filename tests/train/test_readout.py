@@ -75,7 +75,7 @@ def test_train_readout_writes_a_loadable_wam_and_reuses_or_refuses(fitted, datas
     with pytest.raises(CheckpointError, match="another readout run"):
         train_readout(wam_dir, dataset, out, TCFG, ReadoutConfig(hidden_pcs=2, width=32, layers=2), progress=False)
     assert (out / "weights.safetensors").read_bytes() == before     # nothing on disk lost
-    with pytest.raises(CheckpointError, match="already has an action readout"):
+    with pytest.raises(CheckpointError, match="already has an action readout.*--refit"):
         train_readout(out, dataset, tmp_path / "x", TCFG, progress=False)
 
 
@@ -400,3 +400,30 @@ def test_readout_loss_weights_elements():
     assert float(readout_loss(pred, target)) == pytest.approx(2.0)
     assert float(readout_loss(pred, target, weight=w)) == pytest.approx(1.0)
     assert float(readout_loss(pred, target, weight=torch.zeros(2, 14))) == 0.0
+
+
+def test_refit_replaces_a_readout_on_the_same_wam_features(fitted, dataset, wam_dir, tmp_path):
+    out, report = fitted
+    ro = ReadoutConfig(hidden_pcs=4, width=32, layers=2)
+    again = train_readout(out, dataset, tmp_path / "re", TCFG, ro, progress=False, refit=True)
+    with np.load(out / "state" / "features_train.npz") as a, np.load(tmp_path / "re" / "state" / "features_train.npz") as b:
+        assert all(np.array_equal(a[k], b[k]) for k in ("state", "pooled", "summary", "target"))
+    assert again["val_readout"] == report["val_readout"]             # same features, same seed: same fit
+    src, _, _, _ = load_checkpoint(wam_dir)
+    got = load_wam(tmp_path / "re").state_dict()
+    assert all(torch.equal(src[k], got[k]) for k in src)
+    cfg = json.loads((tmp_path / "re" / "config.json").read_text())["config"]
+    assert cfg["readout_run"]["replaces_readout"] is True
+
+
+def test_a_readout_keeps_the_replan_settings_its_wam_recorded(dataset, wam_dir, tmp_path):
+    import shutil
+    legacy = tmp_path / "legacy"
+    shutil.copytree(wam_dir, legacy)
+    doc = json.loads((legacy / "config.json").read_text())
+    doc["config"]["model"].update(n_candidates=4, flow_steps=4)         # a checkpoint from before the policy section
+    (legacy / "config.json").write_text(json.dumps(doc))
+    from hapticwam.policy.replan import checkpoint_policy
+    assert (checkpoint_policy(legacy).n_candidates, checkpoint_policy(legacy).flow_steps) == (4, 4)
+    train_readout(legacy, dataset, tmp_path / "ro", TCFG, ReadoutConfig(hidden_pcs=2, width=32, layers=2), progress=False)
+    assert (checkpoint_policy(tmp_path / "ro").n_candidates, checkpoint_policy(tmp_path / "ro").flow_steps) == (4, 4)
