@@ -85,11 +85,12 @@ def test_legacy_replan_keys_are_dropped_on_load_and_read_as_the_policy():
 
 
 @pytest.mark.parametrize("kind", ["teacher", "student"])
-def test_shipped_policies_act_as_before_the_restructuring(kind):
+def test_shipped_policies_act_as_when_they_were_shipped(kind):
     """The shipped teacher and student, replanning with four candidates and four Euler steps (as deployed until session 15), give the actions
-    they gave before session 14's restructuring (data_samples/checkpoints/reference_actions.npz:
-    the first 16 actions from seed 101 on each task, recorded at 0ed0dea; equal to the bit on the
-    machine that restructured; 1e-5 m / rad leaves room for another CPU's float summation order)."""
+    they gave when they were shipped (data_samples/checkpoints/reference_actions.npz: the first 16
+    actions from seed 101 on each task, recorded at 0ed0dea, before session 14's restructuring, and
+    again in session 18 for their grip-relabelled readouts; 1e-5 m / rad leaves room for another
+    CPU's float summation order)."""
     import numpy as np
     from hapticwam.configs import get_profile
     from hapticwam.policy.base import load_any_policy
