@@ -40,10 +40,11 @@ def bc_kind(cfg: BCConfig) -> str:
     return "bc_locator" if cfg.locator else "bc_image" if cfg.image else "bc_state"
 
 
-def _episodes(data_dir, split: str, limit: int | None) -> list[dict]:
+def _episodes(data_dir, split: str, limit: int | None, failed_too: bool = False) -> list[dict]:
+    """The split's nominal episodes, the successful ones only unless ``failed_too``."""
     m = read_manifest(data_dir)
     ents = [e for e in m["episodes"] if e.get("split") == split and e["kind"] == "nominal"
-            and e.get("outcome", {}).get("success", False)]
+            and (failed_too or e.get("outcome", {}).get("success", False))]
     return ents[:limit] if limit else ents
 
 

@@ -29,7 +29,6 @@ from tqdm.auto import tqdm
 from hapticwam.configs import LEGACY_MODEL_KEYS, ExperimentConfig, ReadoutTrainConfig, TrainConfig, WindowConfig
 from hapticwam.data.episode import load_episode
 from hapticwam.data.events import tick_at
-from hapticwam.data.manifest import read_manifest
 from hapticwam.data.windows import actions_at, action_times, collate, make_window
 from hapticwam.errors import UsageError, WorkbenchError
 from hapticwam.fileio import write_json
@@ -88,8 +87,7 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
     element: 1 on a successful episode, on a failed one only on relabelled apertures."""
     wcfg = WindowConfig()
     root = Path(data_dir).resolve()
-    ents = (_nominal_episodes(data_dir, split, cfg.max_episodes) if relabel
-            else _episodes(data_dir, split, cfg.max_episodes))
+    ents = _episodes(data_dir, split, cfg.max_episodes, failed_too=relabel)
     if not ents:
         raise ValueError(f"{root / 'manifest.json'}: no {'' if relabel else 'successful '}nominal {split!r} "
                          f"episodes to read out")
@@ -123,11 +121,6 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
             for k, v in window_features(model, b, g, flow_steps).items():
                 parts[k].append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}
-
-
-def _nominal_episodes(data_dir, split: str, limit: int | None) -> list[dict]:
-    ents = [e for e in read_manifest(data_dir)["episodes"] if e.get("split") == split and e["kind"] == "nominal"]
-    return ents[:limit] if limit else ents
 
 
 def _relabelled_rows(ep) -> tuple[np.ndarray, np.ndarray]:
