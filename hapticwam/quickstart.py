@@ -129,12 +129,12 @@ def _stage_action_only_readout(out: Path, cfg) -> dict:
 ROLLOUT_SEEDS = range(3001, 3003)     # DAgger-style rollouts (not evaluation starts), teacher and student
 
 
-def _rollouts(out: Path, cfg, policy: str, name: str | None = None) -> dict:
+def _rollouts(out: Path, cfg, policy: str, name: str | None = None, seeds=ROLLOUT_SEEDS) -> dict:
     from hapticwam.data import schema
     from hapticwam.policy.rollout import rollout
     res = {}
     for task in schema.TASKS:
-        r = rollout(out / policy, task, list(ROLLOUT_SEEDS), out / "rollouts" / (name or policy), config=cfg)
+        r = rollout(out / policy, task, list(seeds), out / "rollouts" / (name or policy), config=cfg)
         res[task] = r.get("success_rate") if isinstance(r, dict) else r
     return {"success_rate": res}
 
@@ -179,6 +179,66 @@ def _stage_action_only(out: Path, cfg) -> dict:
                    action_only=True)
 
 
+# DAgger on the grip (beyond the paper; README, *Session 18*; ``cfg.dagger``): each round rolls the
+# WAM's current readout out on new starts and refits the readout of the frozen WAM on the
+# demonstrations and every round's rollouts so far, their grip relabelled by the scripted expert's
+# force rule, into ``OUT/<wam>_dag<round>``.  The deployed WAM is the last round's.
+
+
+def deployed(out: Path, cfg, wam: str) -> Path:
+    """The directory of the deployed ``wam`` (teacher, student, action_only): its last DAgger
+    round's readout, or with ``dagger.rounds = 0`` the demonstration-fitted one."""
+    from hapticwam.train.readout import deployed_name
+    return out / deployed_name(wam, cfg.dagger.rounds)
+
+
+def _seed_feature_cache(src: Path, dst: Path) -> None:
+    """Copy the feature caches of an earlier readout of the same WAM (``src/state``) into ``dst``:
+    the demonstrations' features and earlier rounds' rollouts are the same windows of the same
+    frozen WAM (each cache carries its key, so one that does not match is recomputed)."""
+    import shutil
+    if not (src / "state").is_dir() or (dst / "config.json").is_file():
+        return
+    (dst / "state").mkdir(parents=True, exist_ok=True)
+    for f in sorted((src / "state").glob("features_*.npz")):
+        if not (dst / "state" / f.name).exists():
+            shutil.copyfile(f, dst / "state" / f.name)
+
+
+def _dagger(out: Path, cfg, wam: str) -> dict:
+    if not cfg.dagger.rounds:
+        return {"skipped": f"dagger.rounds is 0 on profile {cfg.name!r}: the deployed {wam} is {wam}{READOUT_SUFFIX}"}
+    import dataclasses
+    from hapticwam.train.readout import deployed_name, train_readout
+    tcfg = dataclasses.replace(cfg.readout, relabel_rollouts=True)
+    current, rolls, rounds = out / (wam + READOUT_SUFFIX), [], []
+    for r in range(cfg.dagger.rounds):
+        name = deployed_name(wam, r + 1)
+        seeds = cfg.dagger.seeds(r)
+        placed = _rollouts(out, cfg, current.name, name, seeds)["success_rate"]
+        rolls.append(out / "rollouts" / name)
+        dst = out / name
+        _seed_feature_cache(current, dst)
+        rep = train_readout(out / wam, out / "dataset", dst, tcfg, config=cfg, rollouts=rolls)
+        rounds.append({"round": r + 1, "policy": current.name, "seeds": f"{seeds.start}-{seeds.stop - 1}",
+                       "rollout_success_rate": placed, "readout": str(dst),
+                       "rollout_windows": rep.get("rollout_windows"), "val_readout": rep.get("val_readout")})
+        current = dst
+    return {"deployed": str(current), "rounds": rounds}
+
+
+def _stage_teacher_dagger(out: Path, cfg) -> dict:
+    return _dagger(out, cfg, "teacher")
+
+
+def _stage_student_dagger(out: Path, cfg) -> dict:
+    return _dagger(out, cfg, "student")
+
+
+def _stage_action_only_dagger(out: Path, cfg) -> dict:
+    return _dagger(out, cfg, "action_only")
+
+
 def _stage_dp(out: Path, cfg) -> dict:
     from hapticwam.train.dp import train_dp
     return train_dp(out / "dataset", out / "dp", config=cfg, resume=True)
@@ -201,7 +261,7 @@ def _stage_ladder_rungs(out: Path, cfg) -> dict:
 def _eval_models(out: Path, cfg) -> dict[str, str]:
     """What the evaluation compares: the deployed WAMs (with their readouts), Diffusion Policy and
     the ladder's rungs."""
-    models = {w: out / (w + READOUT_SUFFIX) for w in ("teacher", "student", "action_only")}
+    models = {w: deployed(out, cfg, w) for w in ("teacher", "student", "action_only")}
     models.update({"dp": out / "dp", **{r: out / "ladder" / r for r in ladder_rungs(cfg)}})
     return {k: str(v) for k, v in models.items()}
 
@@ -224,7 +284,7 @@ def _stage_ladder(out: Path, cfg) -> dict:
 
 def _stage_ablate(out: Path, cfg) -> dict:
     from hapticwam.eval.ablate import ablate
-    return ablate(out / ("student" + READOUT_SUFFIX), out / "ablation", data_dir=out / "dataset", config=cfg,
+    return ablate(deployed(out, cfg, "student"), out / "ablation", data_dir=out / "dataset", config=cfg,
                   workers=cfg.collect.workers)
 
 
@@ -249,6 +309,9 @@ STAGES = [
     ("student_readout", _stage_student_readout),
     ("action_only", _stage_action_only),
     ("action_only_readout", _stage_action_only_readout),
+    ("teacher_dagger", _stage_teacher_dagger),
+    ("student_dagger", _stage_student_dagger),
+    ("action_only_dagger", _stage_action_only_dagger),
     ("dp", _stage_dp),
     ("ladder_rungs", _stage_ladder_rungs),
     ("evaluate", _stage_evaluate),
@@ -320,8 +383,10 @@ def quickstart(out_dir="runs/quickstart", profile: str = "quick", stages: list[s
     print("\nDone. Outputs:")
     for label, rel in (("rig tour plots", "tour"), ("dataset + outcomes.md", "dataset"),
                        ("backbone report", "backbone/report.json"), ("teacher report", "teacher/report.json"),
-                       ("teacher readout", "teacher_ro/readout.json"),
-                       ("student report", "student/report.json"), ("student readout", "student_ro/readout.json"), ("DP report", "dp/report.json"),
+                       ("teacher readout", f"{deployed(out, cfg, 'teacher').name}/readout.json"),
+                       ("student report", "student/report.json"),
+                       ("student readout", f"{deployed(out, cfg, 'student').name}/readout.json"),
+                       ("DP report", "dp/report.json"),
                        ("evaluation report", "eval/report.md"), ("evaluation plots", "eval"),
                        ("learning ladder", "ladder/report.md"),
                        ("ablation report", "ablation/report.md"), ("timings and memory", "quickstart.json")):

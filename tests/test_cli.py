@@ -50,6 +50,8 @@ BAD_ARGUMENTS = [
     (["view", "--policy", "{tmp}/none", "--seconds", "1"], "none"),
     (["view", "--port", "eighty"], "invalid int value: 'eighty'"),
     (["quickstart", "--profile", "nope", "--out", "{tmp}/q"], "--profile 'nope': unknown profile"),
+    (["quickstart", "--out", "{tmp}/q", "--set", "dagger.rounds=-1"], "DaggerConfig.rounds must be an integer >= 0"),
+    (["quickstart", "--out", "{tmp}/q", "--set", "dagger.seeds_per_task=2000"], "seeds_per_task must be <= 1000"),
     (["train-readout", "--model", str(CKPTS / "student"), "--data", str(DATA), "--out", "{tmp}/r", "--close-windows",
       "-2"], "--close-windows: -2: expected an integer >= 0"),
     (["train-readout", "--model", str(CKPTS / "student"), "--data", str(DATA), "--out", "{tmp}/r"],

@@ -67,8 +67,10 @@ def test_the_evaluated_wams_are_the_frozen_ones_with_their_readouts(tmp_path, mo
         dict(qs.STAGES)[wam + "_readout"](tmp_path, cfg)
     assert names.index("teacher_readout") < names.index("rollouts")        # the teacher rolls out with it
     assert seen == [(w, "dataset", w + "_ro", 4, 3) for w in ("teacher", "student", "action_only")]
-    models = qs._eval_models(tmp_path, qs.get_profile("ci"))
+    models = qs._eval_models(tmp_path, qs.get_profile("ci").override(["dagger.rounds=0"]))
     assert all(models[w] == str(tmp_path / (w + "_ro")) for w in ("teacher", "student", "action_only"))
+    models = qs._eval_models(tmp_path, qs.get_profile("ci").override(["dagger.rounds=2"]))   # the last round's
+    assert all(models[w] == str(tmp_path / (w + "_dag2")) for w in ("teacher", "student", "action_only"))
     assert [n for n, _ in qs.STAGES].index("ladder_rungs") < [n for n, _ in qs.STAGES].index("evaluate") \
         < [n for n, _ in qs.STAGES].index("ladder")
 
@@ -134,3 +136,40 @@ def test_the_student_is_distilled_on_teacher_and_earlier_student_rollouts(tmp_pa
     rolled.clear()
     dict(qs.STAGES)["rollouts"](tmp_path, cfg)                        # the deployed teacher, with its readout
     assert {p for p, _ in rolled} == {"teacher_ro"} and {o for _, o in rolled} == {teacher_ro} and len(rolled) == 3
+
+
+def test_dagger_rounds_roll_out_the_current_readout_and_refit_on_every_round_so_far(tmp_path, monkeypatch):
+    """``dagger.rounds``: each round rolls the last readout out on its own starts, then refits the
+    frozen WAM's readout on the demonstrations and every round's rollouts, grip relabelled, into
+    ``<wam>_dag<r>``, seeded with the earlier readout's feature caches; the deployed WAM is the last."""
+    import hapticwam.train.readout as tr
+    import hapticwam.policy.rollout as pr
+    names = [n for n, _ in qs.STAGES]
+    for wam in ("teacher", "student", "action_only"):
+        assert names.index(wam + "_readout") < names.index(wam + "_dagger") < names.index("evaluate")
+    assert names.index("student_dagger") > names.index("action_only")      # the student data is unchanged
+    rolled, fitted = [], []
+    monkeypatch.setattr(pr, "rollout", lambda policy, task, seeds, out, **k:
+                        rolled.append((policy.name, task, seeds[0], seeds[-1], out.name)) or {"success_rate": 0.5})
+
+    def fake_readout(model, data, out, tcfg, config, rollouts):
+        fitted.append((model.name, out.name, tcfg.relabel_rollouts, [r.name for r in rollouts],
+                       sorted(p.name for p in (out / "state").glob("*.npz"))))
+        (out / "state").mkdir(parents=True, exist_ok=True)
+        (out / "state" / f"features_rollouts{len(rollouts) - 1}.npz").write_bytes(b"r")
+        return {"rollout_windows": 7}
+    monkeypatch.setattr(tr, "train_readout", fake_readout)
+    (tmp_path / "student_ro" / "state").mkdir(parents=True)
+    (tmp_path / "student_ro" / "state" / "features_train.npz").write_bytes(b"demo")
+    cfg = qs.get_profile("ci").override(["dagger.rounds=2", "dagger.seeds_per_task=3"])
+    res = dict(qs.STAGES)["student_dagger"](tmp_path, cfg)
+    assert [r[0] for r in rolled] == ["student_ro"] * 3 + ["student_dag1"] * 3
+    assert {(r[2], r[3], r[4]) for r in rolled} == {(6001, 6003, "student_dag1"), (7001, 7003, "student_dag2")}
+    assert fitted == [("student", "student_dag1", True, ["student_dag1"], ["features_train.npz"]),
+                      ("student", "student_dag2", True, ["student_dag1", "student_dag2"],
+                       ["features_rollouts0.npz", "features_train.npz"])]
+    assert res["deployed"] == str(tmp_path / "student_dag2") == str(qs.deployed(tmp_path, cfg, "student"))
+    assert [r["seeds"] for r in res["rounds"]] == ["6001-6003", "7001-7003"]
+    off = qs.get_profile("ci").override(["dagger.rounds=0"])
+    assert "skipped" in dict(qs.STAGES)["teacher_dagger"](tmp_path, off)
+    assert qs.deployed(tmp_path, off, "teacher") == tmp_path / "teacher_ro"

@@ -11,8 +11,8 @@ from typing import Mapping
 from hapticwam.configs.model import ModelConfig
 from hapticwam.configs.policy import EvalConfig, PolicyConfig
 from hapticwam.configs.sim import CollectConfig, SimConfig, WindowConfig
-from hapticwam.configs.train import (BCTrainConfig, DistillConfig, DPTrainConfig, LocatorTrainConfig, PretrainConfig,
-                                     ReadoutTrainConfig, TrainConfig)
+from hapticwam.configs.train import (BCTrainConfig, DaggerConfig, DistillConfig, DPTrainConfig, LocatorTrainConfig,
+                                     PretrainConfig, ReadoutTrainConfig, TrainConfig)
 from hapticwam.data.tasks import eval_seeds
 
 
@@ -33,6 +33,7 @@ class ExperimentConfig:
     locator: LocatorTrainConfig = field(default_factory=LocatorTrainConfig)   # beyond the paper:
     readout: ReadoutTrainConfig = field(default_factory=ReadoutTrainConfig)   # the main job's extra
     bc: BCTrainConfig = field(default_factory=BCTrainConfig)                  # stages, the ladder's rungs
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)               # and DAgger on the grip
 
     def replace(self, section: str | None = None, **changes) -> "ExperimentConfig":
         """A copy with ``changes`` applied to ``section`` (or to top-level fields)."""
@@ -131,6 +132,7 @@ def _ci() -> ExperimentConfig:
         locator=LocatorTrainConfig(steps=30),
         readout=ReadoutTrainConfig(steps=40, windows_per_episode=4, max_episodes=4),
         bc=BCTrainConfig(steps=50),
+        dagger=DaggerConfig(rounds=1, seeds_per_task=1),
     )
 
 
@@ -174,6 +176,8 @@ def _quick() -> ExperimentConfig:
         locator=LocatorTrainConfig(steps=1500),
         readout=ReadoutTrainConfig(steps=4000, windows_per_episode=32),
         bc=BCTrainConfig(steps=4000),
+        # since session 19: one DAgger round on the grip for each deployed WAM (README, *Session 19*)
+        dagger=DaggerConfig(rounds=1, seeds_per_task=20),
     )
 
 
@@ -204,6 +208,7 @@ def _standard() -> ExperimentConfig:
         locator=LocatorTrainConfig(steps=3000),
         readout=ReadoutTrainConfig(steps=4000),
         bc=BCTrainConfig(steps=4000),
+        dagger=q.dagger,
     )
 
 

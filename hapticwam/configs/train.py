@@ -183,6 +183,31 @@ class ReadoutTrainConfig:
 
 
 @dataclass(frozen=True)
+class DaggerConfig:
+    """The main job's DAgger rounds on the grip (beyond the paper; README, *Session 18*): after a
+    deployed WAM's readout is fitted on the demonstrations, each round rolls the current readout
+    out on ``seeds_per_task`` new starts per task and refits the readout on the demonstrations and
+    every round's rollouts so far, their grip relabelled by the scripted expert's force rule
+    (``readout.relabel_rollouts``).  Round ``r`` (from 0) starts at seeds
+    ``first_seed + 1000 r``, away from the evaluation (101-150), tuning (201-220), demonstration
+    (1000+, 5000+) and main-job rollout (3001+) starts."""
+    rounds: int = 0               # 0: the deployed WAMs are the demonstration-fitted readouts
+    seeds_per_task: int = 20
+    first_seed: int = 6001
+
+    def __post_init__(self):
+        positive_ints(self, "seeds_per_task", "first_seed")
+        positive_ints(self, "rounds", minimum=0)
+        check(self.seeds_per_task <= 1000, f"DaggerConfig.seeds_per_task must be <= 1000 (a round's starts are "
+                                           f"1000 apart), got {self.seeds_per_task}")
+
+    def seeds(self, round_index: int) -> range:
+        """The rollout starts (per task) of round ``round_index`` (from 0)."""
+        base = self.first_seed + 1000 * int(round_index)
+        return range(base, base + self.seeds_per_task)
+
+
+@dataclass(frozen=True)
 class BCTrainConfig:
     """The learning ladder's behaviour-cloning rungs (hapticwam.train.bc; beyond the paper)."""
     steps: int = 4000

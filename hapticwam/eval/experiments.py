@@ -292,9 +292,13 @@ def run_experiments(models: Mapping[str, str], out_dir, data_dir=None, seeds: Ma
 # --- command line ------------------------------------------------------------------------------
 
 def models_from_run(run_dir) -> dict[str, str]:
-    """The main job's models (``hapticwam quickstart``): its WAMs with their readouts and its DP."""
+    """The main job's models (``hapticwam quickstart``): its deployed WAMs (with their readouts,
+    after the DAgger rounds its ``resolved_config.json`` records) and its DP."""
+    from hapticwam.train.readout import deployed_name
     run_dir = Path(run_dir)
-    cand = {"teacher": "teacher_ro", "student": "student_ro", "action_only": "action_only_ro", "dp": "dp"}
+    rc = run_dir / "resolved_config.json"
+    rounds = (json.loads(rc.read_text()).get("dagger") or {}).get("rounds", 0) if rc.is_file() else 0
+    cand = {w: deployed_name(w, rounds) for w in ("teacher", "student", "action_only")} | {"dp": "dp"}
     return {role: str(run_dir / d) for role, d in cand.items() if (run_dir / d / "config.json").is_file()}
 
 
@@ -307,8 +311,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--model", action="append", default=[], metavar="ROLE=DIR",
                    help=f"a model by role ({', '.join(ROLES)}); repeat; overrides --from")
     p.add_argument("--from", dest="from_run", default=None, metavar="RUN",
-                   help="take the models of a main-job directory (runs/quickstart: teacher_ro, student_ro, "
-                        "action_only_ro, dp)")
+                   help="take the models of a main-job directory (runs/quickstart: its deployed teacher, "
+                        "student and action-only student, e.g. teacher_dag1, and dp)")
     p.add_argument("--data", default=None, help="dataset of the endpoint probe (default: RUN/dataset with --from, "
                                                 "else the ablation's default)")
     p.add_argument("--seeds", default="101-150", help="start seeds per task, A-B or a comma list (default 101-150)")

@@ -44,6 +44,13 @@ from hapticwam.checkpoint import CheckpointError, load_checkpoint, read_checkpoi
 from hapticwam.train.schedule import head_schedule
 
 REPORT = "readout.json"      # the readout's report; report.json stays the WAM's
+
+
+def deployed_name(wam: str, dagger_rounds: int) -> str:
+    """The main job's directory name of its deployed ``wam`` (teacher, student, action_only): the
+    demonstration-fitted readout ``<wam>_ro``, or after ``dagger_rounds`` DAgger rounds on the grip
+    (``dagger`` section) the last round's ``<wam>_dag<rounds>``."""
+    return f"{wam}_dag{int(dagger_rounds)}" if dagger_rounds else f"{wam}_ro"
 KEYS = ("state", "task", "gate", "p_evt", "pooled", "target", "summary", "measured")
 
 

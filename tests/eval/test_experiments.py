@@ -98,11 +98,29 @@ def test_the_command_refuses_bad_roles_in_one_line(tmp_path, capsys):
     assert "give --model ROLE=DIR" in capsys.readouterr().err
 
 
-def test_the_command_refuses_a_main_job_trained_on_other_physics(student_dir, tmp_path, capsys):
+def test_a_main_job_gives_its_deployed_wams_those_of_its_last_dagger_round(tmp_path):
+    from hapticwam.eval.experiments import models_from_run
     run = tmp_path / "qs"
-    (run / "student_ro").mkdir(parents=True)
+    for d in ("teacher_ro", "student_ro", "student_dag1", "student_dag2", "dp"):
+        (run / d).mkdir(parents=True)
+        (run / d / "config.json").write_text("{}")
+    assert models_from_run(run) == {"student": str(run / "student_ro"), "teacher": str(run / "teacher_ro"),
+                                    "dp": str(run / "dp")}                       # no recorded config: no rounds
+    for rounds, want in ((0, "student_ro"), (2, "student_dag2")):
+        cfg = get_profile("ci").override([f"dagger.rounds={rounds}"]).to_dict()
+        (run / "resolved_config.json").write_text(json.dumps(cfg))
+        got = models_from_run(run)
+        assert got["student"] == str(run / want) and got["dp"] == str(run / "dp")
+        assert ("teacher" in got) == (rounds == 0)                    # no teacher_dag2: not taken in its place
+
+
+def test_the_command_refuses_a_main_job_trained_on_other_physics(student_dir, tmp_path, capsys):
+    from hapticwam.train.readout import deployed_name
+    run = tmp_path / "qs"
+    student = run / deployed_name("student", get_profile("ci").dagger.rounds)
+    student.mkdir(parents=True)
     for f in ("config.json", "weights.safetensors", "normalizers.json"):
-        (run / "student_ro" / f).write_bytes((student_dir / f).read_bytes())
+        (student / f).write_bytes((student_dir / f).read_bytes())
     cfg = json.loads(json.dumps(get_profile("ci").override(["sim.physics=touch"]).to_dict()))
     (run / "resolved_config.json").write_text(json.dumps(cfg))
     assert cli_main(["experiments", "--out", str(tmp_path / "x"), "--from", str(run)]) == 2
