@@ -10,6 +10,7 @@ import json
 import os
 import resource
 import time
+from functools import partial
 from pathlib import Path
 
 from hapticwam.configs import ExperimentConfig, get_profile, with_recorded_defaults
@@ -114,18 +115,6 @@ def _readout(out: Path, cfg, wam: str) -> dict:
     return train_readout(out / wam, out / "dataset", out / (wam + READOUT_SUFFIX), config=cfg)
 
 
-def _stage_teacher_readout(out: Path, cfg) -> dict:
-    return _readout(out, cfg, "teacher")
-
-
-def _stage_student_readout(out: Path, cfg) -> dict:
-    return _readout(out, cfg, "student")
-
-
-def _stage_action_only_readout(out: Path, cfg) -> dict:
-    return _readout(out, cfg, "action_only")
-
-
 ROLLOUT_SEEDS = range(3001, 3003)     # DAgger-style rollouts (not evaluation starts), teacher and student
 
 
@@ -227,18 +216,6 @@ def _dagger(out: Path, cfg, wam: str) -> dict:
     return {"deployed": str(current), "rounds": rounds}
 
 
-def _stage_teacher_dagger(out: Path, cfg) -> dict:
-    return _dagger(out, cfg, "teacher")
-
-
-def _stage_student_dagger(out: Path, cfg) -> dict:
-    return _dagger(out, cfg, "student")
-
-
-def _stage_action_only_dagger(out: Path, cfg) -> dict:
-    return _dagger(out, cfg, "action_only")
-
-
 def _stage_dp(out: Path, cfg) -> dict:
     from hapticwam.train.dp import train_dp
     return train_dp(out / "dataset", out / "dp", config=cfg, resume=True)
@@ -301,17 +278,17 @@ STAGES = [
     ("pretrain", _stage_pretrain),
     ("locator", _stage_locator),
     ("teacher", _stage_teacher),
-    ("teacher_readout", _stage_teacher_readout),
+    ("teacher_readout", partial(_readout, wam="teacher")),
     ("rollouts", _stage_rollouts),
     ("student_draft", _stage_student_draft),
     ("student_rollouts", _stage_student_rollouts),
     ("student", _stage_student),
-    ("student_readout", _stage_student_readout),
+    ("student_readout", partial(_readout, wam="student")),
     ("action_only", _stage_action_only),
-    ("action_only_readout", _stage_action_only_readout),
-    ("teacher_dagger", _stage_teacher_dagger),
-    ("student_dagger", _stage_student_dagger),
-    ("action_only_dagger", _stage_action_only_dagger),
+    ("action_only_readout", partial(_readout, wam="action_only")),
+    ("teacher_dagger", partial(_dagger, wam="teacher")),
+    ("student_dagger", partial(_dagger, wam="student")),
+    ("action_only_dagger", partial(_dagger, wam="action_only")),
     ("dp", _stage_dp),
     ("ladder_rungs", _stage_ladder_rungs),
     ("evaluate", _stage_evaluate),
