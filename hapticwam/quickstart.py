@@ -204,7 +204,8 @@ def _dagger(out: Path, cfg, wam: str) -> dict:
     for r in range(cfg.dagger.rounds):
         name = deployed_name(wam, r + 1)
         seeds = cfg.dagger.seeds(r)
-        placed = _rollouts(out, cfg, current.name, name, seeds)["success_rate"]
+        # the rollouts record the experiment as of their round, so a later run with more rounds resumes them
+        placed = _rollouts(out, cfg.replace("dagger", rounds=r + 1), current.name, name, seeds)["success_rate"]
         rolls.append(out / "rollouts" / name)
         dst = out / name
         _seed_feature_cache(current, dst)

@@ -150,7 +150,8 @@ def test_dagger_rounds_roll_out_the_current_readout_and_refit_on_every_round_so_
     assert names.index("student_dagger") > names.index("action_only")      # the student data is unchanged
     rolled, fitted = [], []
     monkeypatch.setattr(pr, "rollout", lambda policy, task, seeds, out, **k:
-                        rolled.append((policy.name, task, seeds[0], seeds[-1], out.name)) or {"success_rate": 0.5})
+                        rolled.append((policy.name, task, seeds[0], seeds[-1], out.name, k["config"].dagger.rounds))
+                        or {"success_rate": 0.5})
 
     def fake_readout(model, data, out, tcfg, config, rollouts):
         fitted.append((model.name, out.name, tcfg.relabel_rollouts, [r.name for r in rollouts],
@@ -164,7 +165,7 @@ def test_dagger_rounds_roll_out_the_current_readout_and_refit_on_every_round_so_
     cfg = qs.get_profile("ci").override(["dagger.rounds=2", "dagger.seeds_per_task=3"])
     res = dict(qs.STAGES)["student_dagger"](tmp_path, cfg)
     assert [r[0] for r in rolled] == ["student_ro"] * 3 + ["student_dag1"] * 3
-    assert {(r[2], r[3], r[4]) for r in rolled} == {(6001, 6003, "student_dag1"), (7001, 7003, "student_dag2")}
+    assert {r[2:] for r in rolled} == {(6001, 6003, "student_dag1", 1), (7001, 7003, "student_dag2", 2)}
     assert fitted == [("student", "student_dag1", True, ["student_dag1"], ["features_train.npz"]),
                       ("student", "student_dag2", True, ["student_dag1", "student_dag2"],
                        ["features_rollouts0.npz", "features_train.npz"])]
