@@ -132,7 +132,7 @@ def _ci() -> ExperimentConfig:
         locator=LocatorTrainConfig(steps=30),
         readout=ReadoutTrainConfig(steps=40, windows_per_episode=4, max_episodes=4),
         bc=BCTrainConfig(steps=50),
-        dagger=DaggerConfig(rounds=1, seeds_per_task=1),
+        dagger=DaggerConfig(rounds=1, seeds_per_task=1),       # so the ci pipeline runs the DAgger stages
     )
 
 
@@ -176,8 +176,10 @@ def _quick() -> ExperimentConfig:
         locator=LocatorTrainConfig(steps=1500),
         readout=ReadoutTrainConfig(steps=4000, windows_per_episode=32),
         bc=BCTrainConfig(steps=4000),
-        # since session 19: one DAgger round on the grip for each deployed WAM (README, *Session 19*)
-        dagger=DaggerConfig(rounds=1, seeds_per_task=20),
+        # DAgger on the grip stays off: at these sizes one round (20 starts per task) took the 60 ladder
+        # starts from 12 / 17 / 10 placed (teacher / student / action-only) to 7 / 18 / 5, two rounds to
+        # 8 / 12 / 4 (README, *Session 19*); ``--set dagger.rounds=N`` runs it
+        dagger=DaggerConfig(rounds=0, seeds_per_task=20),
     )
 
 
