@@ -176,9 +176,10 @@ def _quick() -> ExperimentConfig:
         locator=LocatorTrainConfig(steps=1500),
         readout=ReadoutTrainConfig(steps=4000, windows_per_episode=32),
         bc=BCTrainConfig(steps=4000),
-        # DAgger on the grip stays off: at these sizes one round (20 starts per task) took the 60 ladder
+        # DAgger on the grip stays off: at these sizes one round of 20 starts per task took the 60 ladder
         # starts from 12 / 17 / 10 placed (teacher / student / action-only) to 7 / 18 / 5, two rounds to
-        # 8 / 12 / 4 (README, *Session 19*); ``--set dagger.rounds=N`` runs it
+        # 8 / 12 / 4; one round of 100 starts per task took the teacher to 21/60 but costs ~23 min per WAM
+        # and was not measured on the students (README, *Session 19*); ``--set dagger.rounds=N`` runs it
         dagger=DaggerConfig(rounds=0, seeds_per_task=20),
     )
 
