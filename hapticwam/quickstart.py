@@ -106,13 +106,13 @@ def _stage_teacher(out: Path, cfg) -> dict:
 
 
 # The deployed WAMs: each frozen WAM with an action readout fitted on the demonstrations
-# (hapticwam.models.readout, beyond the paper: README, session 12), in ``OUT/<wam>_ro``.
-READOUT_SUFFIX = "_ro"
+# (hapticwam.models.readout, beyond the paper: README, session 12), in ``OUT/<wam>_ro``
+# (``hapticwam.train.readout.deployed_name(wam, 0)``).
 
 
 def _readout(out: Path, cfg, wam: str) -> dict:
-    from hapticwam.train.readout import train_readout
-    return train_readout(out / wam, out / "dataset", out / (wam + READOUT_SUFFIX), config=cfg)
+    from hapticwam.train.readout import deployed_name, train_readout
+    return train_readout(out / wam, out / "dataset", out / deployed_name(wam, 0), config=cfg)
 
 
 ROLLOUT_SEEDS = range(3001, 3003)     # DAgger-style rollouts (not evaluation starts), teacher and student
@@ -131,7 +131,8 @@ def _rollouts(out: Path, cfg, policy: str, name: str | None = None, seeds=ROLLOU
 def _stage_rollouts(out: Path, cfg) -> dict:
     """The teacher's rollouts (the paper's teacher rollouts in the student's data), by the deployed
     teacher (with its readout); written to ``rollouts/teacher``."""
-    return _rollouts(out, cfg, "teacher" + READOUT_SUFFIX, "teacher")
+    from hapticwam.train.readout import deployed_name
+    return _rollouts(out, cfg, deployed_name("teacher", 0), "teacher")
 
 
 def _stage_student_draft(out: Path, cfg) -> dict:
@@ -195,12 +196,12 @@ def _seed_feature_cache(src: Path, dst: Path) -> None:
 
 
 def _dagger(out: Path, cfg, wam: str) -> dict:
-    if not cfg.dagger.rounds:
-        return {"skipped": f"dagger.rounds is 0 on profile {cfg.name!r}: the deployed {wam} is {wam}{READOUT_SUFFIX}"}
-    import dataclasses
     from hapticwam.train.readout import deployed_name, train_readout
+    if not cfg.dagger.rounds:
+        return {"skipped": f"dagger.rounds is 0 on profile {cfg.name!r}: the deployed {wam} is {deployed_name(wam, 0)}"}
+    import dataclasses
     tcfg = dataclasses.replace(cfg.readout, relabel_rollouts=True)
-    current, rolls, rounds = out / (wam + READOUT_SUFFIX), [], []
+    current, rolls, rounds = out / deployed_name(wam, 0), [], []
     for r in range(cfg.dagger.rounds):
         name = deployed_name(wam, r + 1)
         seeds = cfg.dagger.seeds(r)
