@@ -46,6 +46,8 @@ BAD_ARGUMENTS = [
     (["ladder", "--data", "{tmp}/none", "--out", "{tmp}/l"], "none/manifest.json: no manifest"),
     (["ladder", "--data", str(DATA), "--out", "{tmp}/l", "--profile", "nope"], "unknown profile"),
     (["ladder", "--data", str(DATA), "--out", "{tmp}/l", "--model", f"dp={CKPTS / 'backbone'}"], "a 'backbone'"),
+    (["ladder", "--data", str(DATA), "--out", "{tmp}/l", "--dagger-rounds", "-1"],
+     "--dagger-rounds: -1: expected an integer >= 0"),
     (["view", "--replay", "{tmp}/none.npz"], "none.npz: no such file"),
     (["view", "--policy", "{tmp}/none", "--seconds", "1"], "none"),
     (["view", "--port", "eighty"], "invalid int value: 'eighty'"),

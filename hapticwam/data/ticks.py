@@ -27,6 +27,18 @@ def _before(t_stream: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarr
     return _at(t_stream, values, t - 0.5 * schema.PHYSICS_DT)
 
 
+def action_chunks(rows: np.ndarray, n_actions: int = 16) -> np.ndarray:
+    """(T, 7) action rows -> (T, N, 7): the rows issued at t_i .. t_{i+N-1}; past the end zero
+    deltas and the last aperture (:func:`tick_samples`'s ``actions``)."""
+    T = len(rows)
+    idx = np.arange(T)[:, None] + np.arange(n_actions)[None]       # (T, N)
+    chunk = rows[np.minimum(idx, T - 1)].copy()
+    past = idx >= T
+    chunk[past, :6] = 0.0
+    chunk[past, 6] = rows[-1, 6]
+    return chunk
+
+
 def tick_samples(ep: Episode, n_actions: int = 16, with_rgb: bool = True) -> dict[str, np.ndarray]:
     """Per-action-tick samples of ``ep``: at action tick ``t_i`` (the time the i-th row was issued),
     with "at t" the latest sample at or before t as in :mod:`hapticwam.data.windows` and "< t" the
@@ -70,12 +82,7 @@ def tick_samples(ep: Episode, n_actions: int = 16, with_rgb: bool = True) -> dic
     prev[1:] = acts[:-1]
     prev[0, 6] = acts[0, 6]
     out["prev_action"] = prev
-    idx = np.arange(T)[:, None] + np.arange(n_actions)[None]       # (T, N)
-    chunk = acts[np.minimum(idx, T - 1)].copy()
-    past = idx >= T
-    chunk[past, :6] = 0.0
-    chunk[past, 6] = acts[-1, 6]
-    out["actions"] = chunk
+    out["actions"] = action_chunks(acts, n_actions)
     hidden = ep.meta.get("hidden") or {}
     for k in ("min_grip_n", "crush_n"):
         out[k] = np.full(T, float(hidden.get(k, np.nan)), np.float32)

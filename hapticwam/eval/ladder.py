@@ -16,10 +16,12 @@ import argparse
 import csv
 import dataclasses
 import io
+import re
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from hapticwam.data import schema
 from hapticwam.eval.diagnostics import PHASES, tracking_slope
@@ -43,6 +45,16 @@ RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1,
          ("dp", 3, "Diffusion Policy"),
          ("teacher", 4, "HapticWAM teacher"), ("student", 5, "HapticWAM student"))
 RUNG_OF = {name: (i, desc) for name, i, desc in RUNGS}
+# a BC rung after DAgger on the grip (:func:`dagger_rung`): ``<rung>_dag<rounds>``, the rung it refits
+DAGGER_SUFFIX = re.compile(r"_dag(\d+)$")
+
+
+def rung_of(name: str) -> tuple[int | None, str]:
+    """``(rung number, what it is)`` of a ladder row's model name (a ``_dag<k>`` refit keeps its rung)."""
+    m = DAGGER_SUFFIX.search(name)
+    base = name[:m.start()] if m else name
+    i, desc = RUNG_OF.get(base, (None, ""))
+    return i, f"{desc}, DAgger on the grip ({m.group(1)} rounds)" if m and i is not None else desc
 LADDER_SEEDS = tuple(range(101, 121))
 COLUMNS = ("rung", "model", "task", "n", "placed", "success_rate", "ci_low", "ci_high", "expert_placed",
            *(f"reached_{p}" for p in PHASES[1:]), "expert_dist_mm", "grasp_err_mm", "tracking",
@@ -103,7 +115,7 @@ def ladder_table(rows: list[dict], experts: Mapping | None = None) -> list[dict]
     """Per (rung, task) and pooled rows of :data:`COLUMNS` from trial summaries."""
     from hapticwam.eval.stats import wilson_interval
     out = []
-    models = sorted({r["model"] for r in rows}, key=lambda m: (RUNG_OF.get(m, (99,))[0], m))
+    models = sorted({r["model"] for r in rows}, key=lambda m: (99 if rung_of(m)[0] is None else rung_of(m)[0], m))
     for m in models:
         for task in [*(t for t in schema.TASKS if any(r["task"] == t for r in rows)), "pooled"]:
             sel = [r for r in rows if r["model"] == m and (task == "pooled" or r["task"] == task)
@@ -124,7 +136,7 @@ def ladder_table(rows: list[dict], experts: Mapping | None = None) -> list[dict]
             ex = None
             if experts is not None:
                 ex = sum(bool(experts.get((r["task"], int(r["seed"])), False)) for r in sel)
-            out.append({"rung": RUNG_OF.get(m, (None,))[0], "model": m, "task": task, "n": n, "placed": k,
+            out.append({"rung": rung_of(m)[0], "model": m, "task": task, "n": n, "placed": k,
                         "success_rate": k / n, "ci_low": lo, "ci_high": hi, "expert_placed": ex,
                         **{f"reached_{p}": reach[p] / n for p in reach},
                         "expert_dist_mm": float(np.mean(d)) if d else None,
@@ -204,7 +216,7 @@ def _plot(table: list[dict], path: Path):
         ax.bar(x, ys, wdt, yerr=[lo, hi], capsize=2, label=t, color="k" if t == "pooled" else None,
                alpha=0.85 if t == "pooled" else 0.7)
     ax.set_xticks(np.arange(len(models)))
-    ax.set_xticklabels([f"{RUNG_OF.get(m, ('?',))[0]}: {m}" for m in models], fontsize=8)
+    ax.set_xticklabels([f"{_fmt(rung_of(m)[0]) or '?'}: {m}" for m in models], fontsize=8)
     ax.set_ylabel("placed (%)")
     ax.set_ylim(0, 120)
     ax.set_yticks(range(0, 101, 20))
@@ -251,12 +263,82 @@ def plot_trial_endings(groups: Sequence[tuple[str, Sequence[Mapping]]], tasks: S
     return fig
 
 
+# the rungs DAgger on the grip refits (:func:`dagger_rung`): rung 2, whose grip cannot read the
+# hidden forces the expert closes on
+DAGGER_RUNGS = ("bc_image", "bc_locator")
+
+
+def _rollout_task(ckpt: str, task: str, seeds: list[int], out: str, config) -> tuple[str, int, int]:
+    """One task's rollouts of a DAgger round (a worker's job: one torch thread)."""
+    import torch
+    from hapticwam.policy.rollout import rollout
+    torch.set_num_threads(1)
+    r = rollout(ckpt, task, seeds, out, config=config, progress=False)
+    return task, int(r["successes"]), int(r["n"])
+
+
+def dagger_rung(data_dir, out_dir, name: str, config, bc_train=None, locator_dir=None,
+                tasks: Sequence[str] = schema.TASKS, workers: int = 1, progress: bool = True) -> dict:
+    """DAgger on the grip for the trained BC rung ``out_dir/name`` (beyond the paper, as the main job's
+    WAMs': README, *Session 18*).  Round ``r`` (from 0) rolls the current rung out on
+    ``config.dagger.seeds(r)`` of every task (one dataset per task, ``out_dir/rollouts/<name>_dag<r+1>/
+    <task>``; ``workers`` tasks side by side, the same files as one) and refits the rung on the
+    demonstrations and every round's rollouts so far, each rollout's grip relabelled by the expert's
+    force rule (:func:`hapticwam.train.bc.train_bc` with ``relabel_grip``), into ``out_dir/<name>_dag<r+1>``.
+    The rollouts run to the evaluation's episode cap (``config.eval.episode_seconds``) and record the
+    experiment as of their round, so a run with more rounds resumes the earlier ones.  Returns
+    ``{"deployed": dir of the last round, "rounds": [...]}`` (also ``out_dir/<name>_dagger.json``)."""
+    from hapticwam.checkpoint import read_checkpoint_config
+    from hapticwam.models.bc import BCConfig
+    from hapticwam.train.bc import train_bc
+    out_dir = Path(out_dir)
+    doc = read_checkpoint_config(out_dir / name, ("bc_state", "bc_image", "bc_locator"))["config"]
+    mcfg = BCConfig(**doc["model"])
+    if mcfg.locator and locator_dir is None:
+        locator_dir = doc["locator"]["dir"]
+    exp = config
+    if exp.eval.episode_seconds is not None:
+        exp = exp.replace("sim", episode_seconds=exp.eval.episode_seconds)
+    current, rolls, rounds = out_dir / name, [], []
+    for r in range(exp.dagger.rounds):
+        dst = f"{name}_dag{r + 1}"
+        seeds = list(exp.dagger.seeds(r))
+        rcfg = exp.replace("dagger", rounds=r + 1)
+        jobs = [(str(current), t, seeds, str(out_dir / "rollouts" / dst / t), rcfg) for t in tasks]
+        bar = tqdm(total=len(jobs), desc=f"DAgger {dst}: rollouts", unit="task", disable=not progress)
+        placed = {}
+        if workers > 1:
+            from concurrent.futures import ProcessPoolExecutor
+            from multiprocessing import get_context
+            with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
+                for task, k, n in pool.map(_rollout_task, *zip(*jobs)):
+                    placed[task] = f"{k}/{n}"
+                    bar.update()
+        else:
+            for job in jobs:
+                task, k, n = _rollout_task(*job)
+                placed[task] = f"{k}/{n}"
+                bar.update()
+        bar.close()
+        rolls += [out_dir / "rollouts" / dst / t for t in tasks]
+        rep = train_bc(data_dir, out_dir / dst, bc_train, mcfg, progress=progress, locator_dir=locator_dir,
+                       rollouts=rolls, relabel_grip=True)
+        rounds.append({"round": r + 1, "policy": current.name, "seeds": f"{seeds[0]}-{seeds[-1]}",
+                       "rollouts_placed": placed, "rung": str(out_dir / dst),
+                       "rollout_samples": rep.get("rollout_samples"), "val_pos_err_mm": rep.get("val_pos_err_mm"),
+                       "val_aperture_err_mm": rep.get("val_aperture_err_mm")})
+        current = out_dir / dst
+    res = {"rung": name, "deployed": str(current), "rounds": rounds}
+    write_json(out_dir / f"{name}_dagger.json", res, indent=1)
+    return res
+
+
 def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks: Sequence[str] = schema.TASKS,
                seeds: Sequence[int] | Mapping[str, Sequence[int]] = LADDER_SEEDS, profile: str = "quick",
                episode_seconds: float | None = 14.0, bc_train=None,
                rungs: Sequence[str] = DEFAULT_RUNGS, progress: bool = True,
                eval_dir=None, locator_dir=None, locator_train=None, workers: int = 1,
-               config=None) -> dict:
+               config=None, dagger_rounds: int = 0) -> dict:
     """Train the cheap rungs, evaluate every rung on the shared starts, write the table (module docstring).
 
     BC rungs and the locator (unless one is given) are reused when already trained with the same
@@ -270,7 +352,9 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     trials go -- the main job passes its evaluation directory, so rungs 3-5 are not run twice;
     ``workers``: evaluation processes (:func:`hapticwam.eval.protocol.evaluate`); ``config``: the
     experiment (default: the profile ``profile``; ``episode_seconds`` replaces its ``eval`` cap; its
-    ``bc`` section trains the BC rungs unless ``bc_train`` is given).
+    ``bc`` section trains the BC rungs unless ``bc_train`` is given).  ``dagger_rounds``: rounds of
+    DAgger on the grip (:func:`dagger_rung`, the experiment's ``dagger`` section's starts) for each
+    rung-2 rung trained here (:data:`DAGGER_RUNGS`), evaluated beside it as ``<rung>_dag<rounds>``.
     """
     from hapticwam.configs import get_profile
     from hapticwam.eval.protocol import evaluate
@@ -280,6 +364,14 @@ def run_ladder(data_dir, out_dir, models: Mapping[str, str] | None = None, tasks
     out_dir = Path(out_dir)
     ckpts = (prepare_rungs(data_dir, out_dir, bc_train or exp.bc, progress, rungs, locator_dir, locator_train,
                            sim=exp.sim) if data_dir is not None else {})
+    if dagger_rounds:
+        if data_dir is None:
+            raise ValueError("run_ladder: dagger_rounds refits the BC rungs trained here: give data_dir")
+        dexp = exp.replace("dagger", rounds=int(dagger_rounds))
+        for name in [n for n in DAGGER_RUNGS if n in ckpts]:
+            res = dagger_rung(data_dir, out_dir, name, dexp, bc_train or exp.bc, tasks=tasks, workers=workers,
+                              progress=progress)
+            ckpts[f"{name}_dag{int(dagger_rounds)}"] = res["deployed"]
     ckpts.update(models or {})
     if not ckpts:
         raise ValueError("run_ladder: no rungs to evaluate")
@@ -325,6 +417,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--locator", default=None,
                    help="trained object locator for bc_locator (default: train one in OUT/locator)")
     p.add_argument("--workers", type=count(1), default=1, help="evaluation processes (default 1; same trials)")
+    p.add_argument("--dagger-rounds", type=count(0), default=0,
+                   help="rounds of DAgger on the grip for rung 2 (bc_image, bc_locator), evaluated beside it as "
+                        "<rung>_dag<N>; each rolls the rung out on --set dagger.seeds_per_task starts per task "
+                        "(default 20, from dagger.first_seed 6001) and refits it with their grip relabelled")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -339,7 +435,7 @@ def run(args) -> int:
     bc = config.bc if args.bc_steps is None else dataclasses.replace(config.bc, steps=args.bc_steps)
     res = run_ladder(args.data, args.out, models, tasks, seeds, episode_seconds=args.episode_seconds, bc_train=bc,
                      rungs=args.rungs, progress=not args.quiet, locator_dir=args.locator, workers=args.workers,
-                     config=config)
+                     config=config, dagger_rounds=args.dagger_rounds)
     for r in res["table"]:
         if r["task"] == "pooled":
             print(f"rung {_fmt(r['rung']):>2} {r['model']:>10}: {r['placed']}/{r['n']} placed "

@@ -264,10 +264,13 @@ class BCNet(nn.Module):
                 x = torch.cat([x, self.locator.features(rgb, task_id, feats[:, :3])], 1)
         return self.mlp(x).view(-1, CHUNK, schema.ACTION_DIM)
 
-    def loss(self, feats, rgb, targets) -> torch.Tensor:
-        """L1 on standardised targets (as ACT)."""
-        y = (targets - self.target_mean) / self.target_std
-        return (self(feats, rgb) - y).abs().mean()
+    def loss(self, feats, rgb, targets, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """L1 on standardised targets (as ACT); ``weight`` (B, 16, 7): each element's loss weight,
+        the mean then over the weighted ones (a relabelled rollout's grip rows alone)."""
+        err = (self(feats, rgb) - (targets - self.target_mean) / self.target_std).abs()
+        if weight is None:
+            return err.mean()
+        return (err * weight).sum() / weight.sum().clamp(min=1.0)
 
     @torch.no_grad()
     def predict(self, feats: np.ndarray, rgb: np.ndarray | None = None) -> np.ndarray:

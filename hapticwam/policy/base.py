@@ -160,6 +160,7 @@ def load_any_policy(ckpt_dir, kinds: Sequence[str] | None = None, **kw):
     kind = policy_kind(ckpt_dir)
     allowed = tuple(kinds) if kinds is not None else tuple(LOADERS)
     if kind not in LOADERS or kind not in allowed:
-        raise ValueError(f"{Path(ckpt_dir) / 'config.json'}: kind {kind!r} is not a policy this can run; "
+        from hapticwam.checkpoint import CheckpointError
+        raise CheckpointError(f"{Path(ckpt_dir) / 'config.json'}: a {kind!r} checkpoint is not a policy this can run; "
                          f"expected one of {allowed}")
     return LOADERS[kind](ckpt_dir, **kw)

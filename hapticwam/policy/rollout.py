@@ -1,9 +1,10 @@
-"""Closed-loop rollouts of a teacher / student policy, recorded as a dataset (DAgger-style data).
+"""Closed-loop rollouts of a policy, recorded as a dataset (DAgger-style data).
 
     summary = rollout("runs/student", "waffles", range(101, 111), "runs/rollouts", config=get_profile("quick"))
     hapticwam rollout --policy runs/student --task waffles --seeds 101-110 --out runs/rollouts [--set policy.veto=false]
 
-Each seed runs the policy on the shared executor through
+Each seed runs the policy (any kind :func:`hapticwam.policy.base.load_any_policy` loads: a
+teacher / student, Diffusion Policy, a ladder rung) on the shared executor through
 :func:`hapticwam.sim.collect.record_episode` (``kind="nominal"``, ``source="rollout"``) and is
 written by :class:`hapticwam.data.manifest.DatasetWriter` as ``out_dir/episodes/<name>.npz``
 with ``meta["policy"] = {"kind", "ckpt", "config"}``; the data layer gives failed rollouts zero
@@ -30,7 +31,7 @@ from hapticwam.configs import ExperimentConfig, PolicyConfig, SimConfig, get_pro
 from hapticwam.data import schema
 from hapticwam.data.episode import EpisodeError
 from hapticwam.data.manifest import DatasetWriter
-from hapticwam.policy.replan import HapticWAMPolicy, load_policy
+from hapticwam.policy.base import PolicyBase, load_any_policy
 from hapticwam.fileio import write_json
 
 RECORDS_DIR = "records"
@@ -58,8 +59,9 @@ def rollout(policy_dir, task: str, seeds: Iterable[int], out_dir, profile: str =
             command=("hapticwam", "rollout"), config: ExperimentConfig | None = None) -> dict:
     """Roll the policy out on ``seeds`` of ``task`` into the dataset ``out_dir`` (resumable).
 
-    ``policy_dir``: a teacher / student checkpoint directory (or a ready
-    :class:`HapticWAMPolicy`, which keeps its own settings unless ``cfg`` is given); ``config``:
+    ``policy_dir``: a policy checkpoint directory of any kind (or a ready policy, e.g. a
+    :class:`~hapticwam.policy.replan.HapticWAMPolicy`, which keeps its own replan settings unless
+    ``cfg`` is given); ``config``:
     the experiment (default: the profile ``profile``) whose ``sim`` runs the rig (``sim`` replaces
     it, e.g. a shorter episode cap) and whose ``policy`` section replans (``cfg`` replaces it); the
     dataset's manifest records the resolved experiment.  Returns ``{"out_dir", "task", "profile",
@@ -75,12 +77,14 @@ def rollout(policy_dir, task: str, seeds: Iterable[int], out_dir, profile: str =
         exp = exp.replace(sim=sim)
     if cfg is not None:
         exp = exp.replace(policy=cfg)
-    if isinstance(policy_dir, HapticWAMPolicy):
+    if isinstance(policy_dir, PolicyBase):
         policy = policy_dir
-        if cfg is not None:
+        if cfg is not None and hasattr(policy, "cfg"):
             policy.cfg = cfg
     else:
-        policy = load_policy(policy_dir, exp.policy)
+        policy = load_any_policy(policy_dir, cfg=exp.policy)
+    # the sampling seed of a policy with one (the WAMs' PolicyConfig.seed), as the evaluation's trials
+    cfg_seed = getattr(getattr(policy, "cfg", None), "seed", None)
     info = policy.describe()
     writer = DatasetWriter(out_dir, {**exp.to_dict(), "policy": info}, command, profile=exp.name)
     env = None
@@ -97,14 +101,15 @@ def rollout(policy_dir, task: str, seeds: Iterable[int], out_dir, profile: str =
                 continue
             if env is None:
                 env = make_env(task, exp.sim, record=True)
+                env.privileged_obs = bool(getattr(policy, "needs_privileged", False))
             t0 = time.perf_counter()
-            policy.reset(seed=policy.cfg.seed * 1_000_003 + seed)
+            policy.reset(seed=seed if cfg_seed is None else cfg_seed * 1_000_003 + seed)
             arrays, meta = record_episode(env, seed, kind="nominal", source="rollout",
                                           policy_fn=policy.select_action)
             meta["policy"] = info
             write_json(rpath, {"episode": name, "task": task, "seed": seed, "policy": info,
                                "outcome": meta["outcome"],
-                               "records": [r.to_dict() for r in policy.records]}, allow_nan=False)
+                               "records": policy.record_dicts()}, allow_nan=False)
             try:
                 writer.add(name, arrays, meta)
             except EpisodeError as err:
@@ -134,7 +139,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     from hapticwam.cliargs import add_config_args, count
     p = sub.add_parser("rollout", help="run a policy on the rig and record the rollouts as a dataset",
                        description=__doc__.splitlines()[0])
-    p.add_argument("--policy", required=True, help="teacher or student checkpoint directory")
+    p.add_argument("--policy", required=True, help="policy checkpoint directory (teacher, student, dp or a ladder rung)")
     p.add_argument("--task", required=True, help=f"one of {schema.TASKS}, a comma list, or 'all'")
     p.add_argument("--seeds", default="101-110", help="start seeds, A-B or a comma list (default 101-110)")
     p.add_argument("--out", required=True, help="output dataset directory (resumed when it exists)")
@@ -166,7 +171,7 @@ def run(args) -> int:
     config = resolve_config(args)
     tasks = task_list(args.task)
     seeds = seed_range(args.seeds)
-    policy = load_policy(args.policy, config.policy)
+    policy = load_any_policy(args.policy, cfg=config.policy)
     cmd = ["hapticwam", "rollout", *args.argv] if hasattr(args, "argv") else ["hapticwam", "rollout"]
     for task in tasks:
         res = rollout(policy, task, seeds, args.out, progress=not args.quiet, command=cmd, config=config)

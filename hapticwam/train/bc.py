@@ -28,9 +28,11 @@ from hapticwam.data.episode import load_episode
 from hapticwam.data.tasks import model_tasks
 from hapticwam.fileio import write_json
 from hapticwam.data.manifest import read_manifest
-from hapticwam.data.ticks import tick_samples
+from hapticwam.data.ticks import action_chunks, tick_samples
 from hapticwam.models.bc import BCConfig, BCNet, BCNorm, chunk_to_target, obs_features
 from hapticwam.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
+from hapticwam.errors import WorkbenchError
+from hapticwam.train.relabel import relabelled_rows
 from hapticwam.train.schedule import head_schedule
 
 KINDS = ("bc_state", "bc_image", "bc_locator")
@@ -49,23 +51,40 @@ def _episodes(data_dir, split: str, limit: int | None, failed_too: bool = False)
 
 
 def load_samples(data_dir, split: str, image: bool, limit: int | None = None,
-                 start_frame: bool = False) -> dict[str, np.ndarray]:
+                 start_frame: bool = False, relabel: bool = False) -> dict[str, np.ndarray]:
     """Every action tick of the split's successful nominal episodes, concatenated; with
-    ``start_frame`` the ``rgb`` key holds each episode's first frame (``BCConfig.locator_frame``)."""
+    ``start_frame`` the ``rgb`` key holds each episode's first frame (``BCConfig.locator_frame``).
+    ``relabel`` (DAgger on the grip, :mod:`hapticwam.train.relabel`): every nominal episode, failed
+    ones too, its chunks' apertures relabelled by the expert's rule, and a ``"weight"`` (T, 16, 7)
+    per target element (1 on a successful episode; on a failed one only on relabelled apertures)."""
     root = Path(data_dir).resolve()
     parts = []
-    for e in _episodes(data_dir, split, limit):
+    for e in _episodes(data_dir, split, limit, failed_too=relabel):
         ep = load_episode(root / e["file"])
         s = tick_samples(ep, with_rgb=image)
         if "rgb_start" in s:                      # keep one image per tick: the one the rung reads
             start = s.pop("rgb_start")
             if start_frame:
                 s["rgb"] = start
+        if relabel:                               # the inputs stay what the policy saw and did
+            labels, row_weight = relabelled_rows(ep)
+            s["actions"] = action_chunks(labels, s["actions"].shape[1])
+            T, N = s["actions"].shape[:2]               # past the end: the last row's weight
+            s["weight"] = row_weight[np.minimum(np.arange(T)[:, None] + np.arange(N)[None], T - 1)]
         s["task"] = np.asarray([ep.meta["task"]] * len(s["t"]))
         parts.append(s)
     if not parts:
-        raise ValueError(f"{Path(data_dir) / 'manifest.json'}: no successful nominal {split!r} episodes to clone")
+        raise ValueError(f"{Path(data_dir) / 'manifest.json'}: no {'' if relabel else 'successful '}nominal "
+                         f"{split!r} episodes to clone")
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _concat(a: dict, b: dict) -> dict:
+    """Two sample sets in one; a set without ``"weight"`` weighs every target element 1."""
+    out = {k: np.concatenate([a[k], b[k]]) for k in a if k in b and k != "weight"}
+    if "weight" in a or "weight" in b:
+        out["weight"] = np.concatenate([d.get("weight", np.ones(d["actions"].shape, np.float32)) for d in (a, b)])
+    return out
 
 
 def data_fingerprint(data_dir) -> str:
@@ -77,12 +96,24 @@ def data_fingerprint(data_dir) -> str:
 
 
 def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfig | None = None,
-             progress: bool = True, locator_dir=None) -> dict:
+             progress: bool = True, locator_dir=None, rollouts=(), relabel_grip: bool = False) -> dict:
     """Train one rung; returns its report (also ``out_dir/report.json``).  ``locator_dir``: the
-    trained object locator a ``BCConfig(locator=True)`` rung reads (``hapticwam train-locator``)."""
+    trained object locator a ``BCConfig(locator=True)`` rung reads (``hapticwam train-locator``).
+
+    ``rollouts``: datasets written by ``hapticwam rollout`` (of this rung, for DAgger) whose
+    successful episodes join the training samples with their executed rows; with ``relabel_grip``
+    every rollout episode joins, failed ones too, its grip relabelled by the scripted expert's
+    force rule (:mod:`hapticwam.train.relabel`, beyond the paper; a failed rollout's other rows
+    carry no loss weight).  The normaliser and the validation stay the demonstrations'."""
     tcfg, mcfg = tcfg or BCTrainConfig(), mcfg or BCConfig()
     if mcfg.locator and locator_dir is None:
         raise ValueError("train_bc: a BCConfig(locator=True) rung needs locator_dir (a trained object locator)")
+    if relabel_grip and not rollouts:
+        raise ValueError("train_bc: relabel_grip relabels rollout datasets: give them (rollouts=[DIR, ...])")
+    rollouts = [Path(r) for r in rollouts]
+    for r in rollouts:
+        if not (r / "manifest.json").is_file():
+            raise WorkbenchError(f"{r / 'manifest.json'}: not found; rollouts are datasets written by hapticwam rollout")
     if tcfg.batch_size is None:
         tcfg = dataclasses.replace(tcfg, batch_size=64 if (mcfg.image or mcfg.locator) else 256)
     kind = bc_kind(mcfg)
@@ -93,9 +124,13 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         read_checkpoint_config(locator_dir, "locator")                     # a locator, or a named error
         weights = (Path(locator_dir) / "weights.safetensors").read_bytes()
         run["locator"] = {"dir": str(locator_dir), "weights_sha256": hashlib.sha256(weights).hexdigest()[:16]}
+    if rollouts:
+        run["rollouts"] = [{"dir": str(r), "data_fingerprint": data_fingerprint(r)} for r in rollouts]
+        run["relabel_grip"] = bool(relabel_grip)
     if (out_dir / "config.json").is_file():
         doc = read_checkpoint_config(out_dir, kind)
-        same = {k: doc["config"].get(k) for k in ("train", "model", "data_fingerprint", "locator")}
+        same = {k: doc["config"].get(k) for k in ("train", "model", "data_fingerprint", "locator", "rollouts",
+                                                  "relabel_grip")}
         if same == {k: json.loads(json.dumps(run.get(k))) for k in same}:
             return json.loads((out_dir / "report.json").read_text())
         raise CheckpointError(f"{out_dir}: holds a {kind} run with another config or dataset; "
@@ -110,6 +145,9 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         va = load_samples(data_dir, "val", with_rgb, tcfg.max_episodes, start)
     except ValueError:
         va = None
+    n_demo = len(tr["t"])
+    for r in rollouts:
+        tr = _concat(tr, load_samples(r, "train", with_rgb, None, start, relabel=relabel_grip))
     f_tr = obs_features(tr, mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"])
     if not np.isfinite(f_tr).all():
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack what rung "
@@ -117,7 +155,7 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
                          f"poses): non-finite features")
     ap_ref = tr["prev_action"][:, 6] if mcfg.relative_aperture else 0.0
     y_tr = chunk_to_target(tr["actions"], ap_ref)
-    norm = BCNorm.fit(f_tr, y_tr, mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"])
+    norm = BCNorm.fit(f_tr[:n_demo], y_tr[:n_demo], mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"])
     net = BCNet(mcfg, norm, run["tasks"])
     if mcfg.locator:
         from hapticwam.train.locator import load_locator
@@ -127,6 +165,7 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     sched = head_schedule(opt, tcfg.steps)
     F = torch.as_tensor(f_tr)
     Y = torch.as_tensor(y_tr)
+    W = torch.as_tensor(tr["weight"]) if "weight" in tr else None
     img = torch.as_tensor(tr["rgb"]) if with_rgb else None                # (N, H, W, 3) uint8
     fstd = net.feat_std
     losses = []
@@ -137,7 +176,7 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         f = F[idx] + tcfg.feature_noise * fstd * torch.as_tensor(rng.standard_normal((len(idx), F.shape[1])),
                                                                   dtype=torch.float32)
         im = _augment(img[idx], mcfg.crop, rng) if img is not None else None
-        loss = net.loss(f, im, Y[idx])
+        loss = net.loss(f, im, Y[idx], None if W is None else W[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -147,7 +186,7 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         if step % 50 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
     net.eval()
-    report = {"kind": kind, "steps": tcfg.steps, "train_samples": int(len(F)),
+    report = {"kind": kind, "steps": tcfg.steps, "train_samples": int(len(F)), "rollout_samples": int(len(F) - n_demo),
               "train_loss_first": float(np.mean(losses[:50])), "train_loss_last": float(np.mean(losses[-50:])),
               "seconds": round(time.perf_counter() - t0, 1)}
     if va is not None:

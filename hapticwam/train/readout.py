@@ -39,7 +39,7 @@ from hapticwam.models.readout import ActionReadout, ReadoutConfig, touch_inputs
 from hapticwam.models.wam import N_GEN, HapticWAM, wam_from_checkpoint
 from hapticwam.models.wam_obs import to_tensors
 from hapticwam.train.bc import _episodes, data_fingerprint
-from hapticwam.train.relabel import grip_labels
+from hapticwam.train.relabel import relabelled_rows
 from hapticwam.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
 from hapticwam.train.schedule import head_schedule
 
@@ -112,7 +112,7 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
                                                           size=cfg.close_windows)])
         anchors = np.sort(anchors)
         if relabel:
-            labels, row_weight = _relabelled_rows(ep)
+            labels, row_weight = relabelled_rows(ep)
         g = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
         for s in range(0, len(anchors), cfg.batch_windows):
             ws = [make_window(ep, float(a), wcfg) for a in anchors[s:s + cfg.batch_windows]]
@@ -128,16 +128,6 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
             for k, v in window_features(model, b, g, flow_steps).items():
                 parts[k].append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}
-
-
-def _relabelled_rows(ep) -> tuple[np.ndarray, np.ndarray]:
-    """The episode's rows with the expert's grip and the loss weight ``(T, 7)`` of each element."""
-    labels, relabelled = grip_labels(ep)
-    if ep.meta.get("outcome", {}).get("success", False):
-        return labels, np.ones(labels.shape, np.float32)
-    weight = np.zeros(labels.shape, np.float32)
-    weight[relabelled, 6] = 1.0
-    return labels, weight
 
 
 def closing_span(ep, min_step_m: float = 1e-4) -> tuple[float, float]:

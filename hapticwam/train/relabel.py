@@ -48,3 +48,15 @@ def grip_labels(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
     f_target = nominal_force_target(float(hidden["min_grip_n"]), float(hidden["crush_n"]))
     value[relabelled, 6] = np.maximum(measured[relabelled] - f_target / GRIPPER_KP, 0.0)
     return value, relabelled
+
+
+def relabelled_rows(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
+    """The episode's rows with the expert's grip (:func:`grip_labels`) and the loss weight ``(T, 7)``
+    of each element: 1 everywhere on a successful episode; on a failed one only on the relabelled
+    apertures (its arm motion and its release carry no label)."""
+    labels, relabelled = grip_labels(ep)
+    if ep.meta.get("outcome", {}).get("success", False):
+        return labels, np.ones(labels.shape, np.float32)
+    weight = np.zeros(labels.shape, np.float32)
+    weight[relabelled, 6] = 1.0
+    return labels, weight

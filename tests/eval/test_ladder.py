@@ -150,3 +150,40 @@ def test_the_replay_rung_replays_the_expert_of_the_rig_it_runs_on(tmp_path):
     with pytest.raises(ValueError, match="a replay of the expert on sim.physics 'uniform', this evaluation runs 'touch'"):
         evaluate({"replay": tmp_path / "uniform"}, tmp_path / "ev", tasks=("waffles",), seeds={"waffles": [102]},
                  config=touch, progress=False)
+
+
+def test_dagger_refits_rung_2_on_its_relabelled_rollouts_and_evaluates_it_beside(tmp_path):
+    """``run_ladder(..., dagger_rounds=1)``: rung 2 rolls out on the dagger section's starts (one
+    dataset per task, worker processes), is refitted on the demonstrations and those rollouts with
+    their grip relabelled, and the refit is a rung-2 row of the table; a rerun resumes everything."""
+    from hapticwam.checkpoint import read_checkpoint_config
+    from hapticwam.configs import get_profile
+    from hapticwam.data.manifest import read_manifest
+    exp = get_profile("ci").replace("dagger", seeds_per_task=1, first_seed=6001)
+    kw = dict(tasks=["carton"], seeds=[101], episode_seconds=3.0, bc_train=BCTrainConfig(steps=20),
+              rungs=("bc_image",), progress=False, config=exp, dagger_rounds=1, workers=2)
+    res = run_ladder(DATA, tmp_path, **kw)
+    assert set(res["rungs"]) == {"bc_image", "bc_image_dag1"}
+    rolls = tmp_path / "rollouts" / "bc_image_dag1" / "carton"
+    eps = read_manifest(rolls)["episodes"]
+    assert [e["name"] for e in eps] == ["carton_rollout_bc_image_06001"]
+    run = read_checkpoint_config(tmp_path / "bc_image_dag1", "bc_image")["config"]
+    assert run["relabel_grip"] is True and [r["dir"] for r in run["rollouts"]] == [str(rolls)]
+    assert run["model"] == read_checkpoint_config(tmp_path / "bc_image", "bc_image")["config"]["model"]
+    rounds = json.loads((tmp_path / "bc_image_dagger.json").read_text())["rounds"]
+    assert rounds[0]["policy"] == "bc_image" and rounds[0]["seeds"] == "6001-6001"
+    assert rounds[0]["rollout_samples"] == 30                      # 3 s at 10 Hz
+    pooled = {r["model"]: r for r in res["table"] if r["task"] == "pooled"}
+    assert pooled["bc_image_dag1"]["rung"] == 2 and pooled["bc_image_dag1"]["n"] == 1
+    before = (rolls / "manifest.json").read_bytes()
+    again = run_ladder(DATA, tmp_path, **kw)
+    assert again["eval"]["ran"] == 0 and (rolls / "manifest.json").read_bytes() == before
+    with pytest.raises(ValueError, match="dagger_rounds.*data_dir"):
+        run_ladder(None, tmp_path, models={"bc_image": str(tmp_path / "bc_image")}, dagger_rounds=1, config=exp)
+
+
+def test_a_dagger_refit_keeps_its_rung():
+    from hapticwam.eval.ladder import rung_of
+    assert rung_of("bc_locator_dag2")[0] == 2 and "DAgger on the grip (2 rounds)" in rung_of("bc_locator_dag2")[1]
+    assert rung_of("bc_locator") == (2, "BC on proprioception + object locator (image)")
+    assert rung_of("teacher")[0] == 4 and rung_of("mystery_dag1") == (None, "")

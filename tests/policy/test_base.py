@@ -141,7 +141,7 @@ def test_bc_contact_replan_replans_at_the_step_after_the_gripper_detects_the_obj
 def test_loader_refuses_a_kind_it_cannot_run(tmp_path):
     save_checkpoint(tmp_path / "bb", torch.nn.Linear(1, 1), "backbone", {}, {})
     assert policy_kind(tmp_path / "bb") == "backbone"
-    with pytest.raises(ValueError, match="kind 'backbone'"):
+    with pytest.raises(ValueError, match="a 'backbone' checkpoint is not a policy"):
         load_any_policy(tmp_path / "bb")
 
 

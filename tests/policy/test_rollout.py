@@ -87,3 +87,25 @@ def test_main_parses_seeds_and_refuses_bad_input(first, ckpt, capsys):
     assert cli_main(["rollout", "--policy", str(ckpt), "--task", "egg", "--seeds", str(SEED), "--out", str(out),
                              "--profile", "ci", "--flow-steps", "2", "--episode-seconds", "3", "--quiet"]) == 0
     assert "egg: " in capsys.readouterr().out
+
+
+def test_a_ladder_rung_rolls_out_with_the_observations_it_reads(tmp_path):
+    """Any policy kind rolls out (DAgger for the ladder's rungs): a privileged state rung gets the
+    object pose it reads, and the recorded rows are the rung's own chunks."""
+    from pathlib import Path
+    from hapticwam.models.bc import BCConfig
+    from hapticwam.train.bc import BCTrainConfig, train_bc
+    data = Path(__file__).resolve().parents[2] / "data_samples" / "dataset"
+    rung = tmp_path / "bc_state"
+    train_bc(data, rung, BCTrainConfig(steps=3, batch_size=16), BCConfig(privileged=True), progress=False)
+    res = rollout_mod.rollout(rung, "carton", [SEED], tmp_path / "rolls", profile="ci",
+                              sim=SimConfig(episode_seconds=2.0), progress=False)
+    name = f"carton_rollout_bc_state_{SEED:05d}"
+    assert res["policy"]["kind"] == "bc_state" and res["episodes"][0]["name"] == name
+    assert validate_dataset(tmp_path / "rolls") == []
+    ep = load_episode(tmp_path / "rolls" / "episodes" / f"{name}.npz")
+    recs = json.loads((tmp_path / "rolls" / "records" / f"{name}.json").read_text())["records"]
+    n_exec = res["policy"]["config"]["n_execute"]
+    played = np.concatenate([np.asarray(r["chunk"], np.float32)[:n_exec] for r in recs])
+    acts = ep.arrays["action/value"]
+    np.testing.assert_allclose(acts, played[:len(acts)], atol=1e-6)

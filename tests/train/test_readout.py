@@ -355,24 +355,9 @@ def test_successful_rollouts_join_the_training_windows(dataset, wam_dir, tmp_pat
         train_readout(wam_dir, dataset, tmp_path / "x", TCFG, cfg, progress=False, rollouts=[tmp_path / "nowhere"])
 
 
-def _rollout_dataset(root):
-    """Two rollouts with the hidden forces the grip relabelling reads: one placed, one crushed."""
-    from hapticwam.data.manifest import DatasetWriter
-    from hapticwam.data.synthetic import synthetic_episode
-    w = DatasetWriter(root, {"name": "rollouts"}, ["test"])
-    for i in range(2):
-        a, m = synthetic_episode("carton", 50 + i, "nominal", tactile_grid=GRID)
-        m["source"] = "rollout"
-        m["hidden"].update(min_grip_n=2.0, crush_n=9.0)
-        if i:
-            m["outcome"].update(success=False, level=2, grasp_label="over_grasp", damaged=True)
-        w.add(f"carton_rollout_teacher_{50 + i:05d}", a, m)
-    w.finalize(0.0)
-    return root
-
-
-def test_grip_relabelled_rollouts_join_the_fit_failed_ones_by_their_grip_rows(dataset, wam_dir, tmp_path):
-    rolls = _rollout_dataset(tmp_path / "rolls")
+def test_grip_relabelled_rollouts_join_the_fit_failed_ones_by_their_grip_rows(dataset, wam_dir, tmp_path,
+                                                                              grip_rollouts):
+    rolls = grip_rollouts(tmp_path / "rolls")
     assert [e["outcome"]["success"] for e in read_manifest(rolls)["episodes"]] == [True, False]
     ro = ReadoutConfig(hidden_pcs=2, width=32, layers=2)
     plain = train_readout(wam_dir, dataset, tmp_path / "plain", TCFG, ro, progress=False, rollouts=[rolls])

@@ -1,0 +1,77 @@
+"""Behaviour cloning of the ladder's rungs (hapticwam.train.bc): DAgger on the grip."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hapticwam.checkpoint import CheckpointError, load_checkpoint
+from hapticwam.data.episode import load_episode
+from hapticwam.data.manifest import read_manifest
+from hapticwam.data.synthetic import write_synthetic_dataset
+from hapticwam.errors import WorkbenchError
+from hapticwam.models.bc import BCConfig
+from hapticwam.train.bc import BCTrainConfig, load_samples, train_bc
+from hapticwam.train.relabel import grip_labels
+
+from tests.train.conftest import GRID
+
+TCFG = BCTrainConfig(steps=10, batch_size=32)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("bc") / "data", tactile_grid=GRID)
+
+
+def test_relabelled_samples_weigh_a_failed_rollout_by_its_grip_rows_alone(tmp_path, grip_rollouts):
+    rolls = grip_rollouts(tmp_path / "rolls")
+    plain = load_samples(rolls, "train", image=False)
+    assert "weight" not in plain
+    s = load_samples(rolls, "train", image=False, relabel=True)
+    eps = [load_episode(rolls / e["file"]) for e in read_manifest(rolls)["episodes"]]
+    n0, n1 = (len(ep.arrays["action/t"]) for ep in eps)
+    assert len(plain["t"]) == n0 and len(s["t"]) == n0 + n1          # the crushed one joins only relabelled
+    w = s["weight"]
+    assert w.shape == s["actions"].shape == (n0 + n1, 16, 7)
+    assert (w[:n0] == 1).all()                                        # placed: every element
+    assert w[n0:, :, :6].sum() == 0 and w[n0:, :, 6].sum() > 0
+    labels, relabelled = grip_labels(eps[1])
+    assert relabelled.any()
+    np.testing.assert_array_equal(s["actions"][n0:, 0], labels)       # each chunk's first row: the label
+    assert not np.allclose(labels[relabelled, 6], eps[1].arrays["action/value"][relabelled, 6])
+    # the inputs stay what the policy saw and issued
+    np.testing.assert_array_equal(s["prev_action"][n0 + 1:, 6], eps[1].arrays["action/value"][:-1, 6])
+
+
+def test_train_bc_with_relabelled_rollouts_reuses_refuses_and_names_bad_input(dataset, tmp_path, grip_rollouts):
+    rolls = grip_rollouts(tmp_path / "rolls")
+    mcfg = BCConfig(privileged=True, hidden_forces=False)
+    base = train_bc(dataset, tmp_path / "base", TCFG, mcfg, progress=False)
+    out = tmp_path / "dag"
+    rep = train_bc(dataset, out, TCFG, mcfg, progress=False, rollouts=[rolls], relabel_grip=True)
+    n_roll = sum(len(load_episode(rolls / e["file"]).arrays["action/t"]) for e in read_manifest(rolls)["episodes"])
+    assert base["rollout_samples"] == 0 and rep["rollout_samples"] == n_roll
+    assert rep["train_samples"] == base["train_samples"] + n_roll
+    assert rep["val_samples"] == base["val_samples"]                  # validation: the demonstrations'
+    assert train_bc(dataset, out, TCFG, mcfg, progress=False, rollouts=[rolls], relabel_grip=True) == rep
+    with pytest.raises(CheckpointError, match="another config or dataset"):
+        train_bc(dataset, out, TCFG, mcfg, progress=False, rollouts=[rolls])           # not relabelled
+    with pytest.raises(CheckpointError, match="another config or dataset"):
+        train_bc(dataset, out, TCFG, mcfg, progress=False)                             # no rollouts
+    with pytest.raises(ValueError, match="relabel_grip.*rollouts"):
+        train_bc(dataset, tmp_path / "x", TCFG, mcfg, progress=False, relabel_grip=True)
+    with pytest.raises(WorkbenchError, match=r"nowhere/manifest.json: not found"):
+        train_bc(dataset, tmp_path / "y", TCFG, mcfg, progress=False, rollouts=[tmp_path / "nowhere"])
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_same_seed_same_rung_with_rollouts(dataset, tmp_path, grip_rollouts):
+    rolls = grip_rollouts(tmp_path / "rolls")
+    mcfg = BCConfig(privileged=True, hidden_forces=False)
+    reps = [train_bc(dataset, tmp_path / f"r{i}", TCFG, mcfg, progress=False, rollouts=[rolls], relabel_grip=True)
+            for i in range(2)]
+    states = [load_checkpoint(tmp_path / f"r{i}", "bc_state")[0] for i in range(2)]
+    assert states[0].keys() == states[1].keys()
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    assert reps[0]["train_loss_last"] == reps[1]["train_loss_last"]
