@@ -79,11 +79,12 @@ def load_samples(data_dir, split: str, image: bool, limit: int | None = None,
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def _concat(a: dict, b: dict) -> dict:
-    """Two sample sets in one; a set without ``"weight"`` weighs every target element 1."""
+def concat_samples(a: dict, b: dict, target: str = "actions") -> dict:
+    """Two sample (or readout feature) sets in one; a set without ``"weight"`` weighs every element
+    of its ``target`` array 1."""
     out = {k: np.concatenate([a[k], b[k]]) for k in a if k in b and k != "weight"}
     if "weight" in a or "weight" in b:
-        out["weight"] = np.concatenate([d.get("weight", np.ones(d["actions"].shape, np.float32)) for d in (a, b)])
+        out["weight"] = np.concatenate([d.get("weight", np.ones(d[target].shape, np.float32)) for d in (a, b)])
     return out
 
 
@@ -147,7 +148,7 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         va = None
     n_demo = len(tr["t"])
     for r in rollouts:
-        tr = _concat(tr, load_samples(r, "train", with_rgb, None, start, relabel=relabel_grip))
+        tr = concat_samples(tr, load_samples(r, "train", with_rgb, None, start, relabel=relabel_grip))
     f_tr = obs_features(tr, mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"])
     if not np.isfinite(f_tr).all():
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack what rung "

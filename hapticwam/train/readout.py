@@ -38,7 +38,7 @@ from hapticwam.models.contact_codec import SUMMARY_DIM, decode_action_rows, enco
 from hapticwam.models.readout import ActionReadout, ReadoutConfig, touch_inputs
 from hapticwam.models.wam import N_GEN, HapticWAM, wam_from_checkpoint
 from hapticwam.models.wam_obs import to_tensors
-from hapticwam.train.bc import _episodes, data_fingerprint
+from hapticwam.train.bc import _episodes, concat_samples, data_fingerprint
 from hapticwam.train.relabel import relabelled_rows
 from hapticwam.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
 from hapticwam.train.schedule import head_schedule
@@ -156,14 +156,6 @@ def _cached(path: Path, run_key: str, make) -> dict[str, np.ndarray]:
     np.savez(tmp, run_key=np.asarray(run_key), **d)
     tmp.replace(path)
     return d
-
-
-def _concat(a: dict, b: dict) -> dict:
-    """Two feature sets in one; a set without ``"weight"`` weighs every target element 1."""
-    out = {k: np.concatenate([a[k], b[k]]) for k in a if k in b and k != "weight"}
-    if "weight" in a or "weight" in b:
-        out["weight"] = np.concatenate([d.get("weight", np.ones(d["target"].shape, np.float32)) for d in (a, b)])
-    return out
 
 
 def _tensors(d: dict) -> tuple[torch.Tensor, ...]:
@@ -312,7 +304,7 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
                               .encode()).hexdigest()[:16]
         more = _cached(out_dir / "state" / f"features_rollouts{i}.npz", rkey,
                        lambda r=r: extract_features(model, r, "train", tcfg, progress, flow_steps, relabel))
-        tr = _concat(tr, more)
+        tr = concat_samples(tr, more, "target")
     t_feat = time.perf_counter() - t0
     ro, losses = fit_readout(tr, cfg, tcfg, progress, tasks=model.tasks)
     w = max(1, min(50, tcfg.steps // 4))
