@@ -36,12 +36,15 @@ from hapticwam.fileio import write_json, write_text
 #   2 bc_locator  the same head on proprioception and the object locator's estimate from the episode's first
 #                 scene image (hapticwam.models.locator, pretrained apart; BCConfig.locator_frame="start":
 #                 the object at rest, unoccluded)
-#   1, 2 bc_pose, bc_locator_forces: SPLIT_RUNGS below;  3 dp, 4 teacher, 5 student: given checkpoints
+#   1, 2 bc_pose, bc_locator_forces: SPLIT_RUNGS below; 2 bc_locator_touch, bc_locator_cr: TOUCH_RUNGS below
+#   3 dp, 4 teacher, 5 student: given checkpoints
 RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1, "BC on privileged state"),
          ("bc_pose", 1, "BC on state + object pose, without the hidden forces"),
          ("bc_image", 2, "BC on image + proprioception"),
          ("bc_locator", 2, "BC on proprioception + object locator (image)"),
          ("bc_locator_forces", 2, "BC on proprioception + object locator + the hidden forces"),
+         ("bc_locator_touch", 2, "BC on proprioception + object locator + the pads' pinch history, replanning at contact"),
+         ("bc_locator_cr", 2, "BC on proprioception + object locator, replanning at contact"),
          ("dp", 3, "Diffusion Policy"),
          ("teacher", 4, "HapticWAM teacher"), ("student", 5, "HapticWAM student"))
 RUNG_OF = {name: (i, desc) for name, i, desc in RUNGS}
@@ -65,6 +68,9 @@ DEFAULT_RUNGS = ("replay", "bc_state", "bc_image", "bc_locator")
 # optional: rung 1 without, rung 2 with the hidden holding / crushing forces (BCConfig.hidden_forces),
 # which split what the object pose costs from what the expert's force knowledge costs
 SPLIT_RUNGS = ("bc_pose", "bc_locator_forces")
+# optional: rung 2 replanning when the gripper meets the object, with and without what the pads felt
+# since (BCConfig.touch_history: how far the object gave way at what force; README, *Session 21*)
+TOUCH_RUNGS = ("bc_locator_touch", "bc_locator_cr")
 
 
 def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
@@ -93,7 +99,7 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
         if name in rungs:
             train_bc(data_dir, out_dir / name, tcfg, mcfg, progress=progress)
             ckpts[name] = str(out_dir / name)
-    locator_rungs = [n for n in ("bc_locator", "bc_locator_forces") if n in rungs]
+    locator_rungs = [n for n in ("bc_locator", "bc_locator_forces", *TOUCH_RUNGS) if n in rungs]
     if locator_rungs:
         if locator_dir is None:
             from hapticwam.train.locator import LocatorTrainConfig, train_locator
@@ -105,7 +111,8 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
         for name in locator_rungs:
             train_bc(data_dir, out_dir / name, tcfg,
                      BCConfig(privileged=False, locator=True, crop=0, locator_frame="start",
-                              hidden_forces=name == "bc_locator_forces"),
+                              hidden_forces=name == "bc_locator_forces", contact_replan=name in TOUCH_RUNGS,
+                              touch_history=name == "bc_locator_touch"),
                      progress=progress, locator_dir=locator_dir)
             ckpts[name] = str(out_dir / name)
     return ckpts
@@ -265,7 +272,7 @@ def plot_trial_endings(groups: Sequence[tuple[str, Sequence[Mapping]]], tasks: S
 
 # the rungs DAgger on the grip refits (:func:`dagger_rung`): rung 2, whose grip cannot read the
 # hidden forces the expert closes on
-DAGGER_RUNGS = ("bc_image", "bc_locator")
+DAGGER_RUNGS = ("bc_image", "bc_locator", *TOUCH_RUNGS)
 
 
 def _rollout_task(ckpt: str, task: str, seeds: list[int], out: str, config) -> tuple[str, int, int]:
@@ -411,15 +418,16 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--episode-seconds", type=float, default=14.0, help="episode cap (default 14 s)")
     p.add_argument("--bc-steps", type=count(1), default=None,
                    help="updates per BC rung (default: the profile's bc.steps, quick 4000)")
-    p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS), choices=list(DEFAULT_RUNGS + SPLIT_RUNGS),
+    p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS), choices=list(DEFAULT_RUNGS + SPLIT_RUNGS + TOUCH_RUNGS),
                    help=f"the ladder's own rungs to train and evaluate (default {' '.join(DEFAULT_RUNGS)}; "
-                        f"{' and '.join(SPLIT_RUNGS)} split rung 1 -> 2 into the object pose and the hidden forces)")
+                        f"{' and '.join(SPLIT_RUNGS)} split rung 1 -> 2 into the object pose and the hidden forces; "
+                        f"{' and '.join(TOUCH_RUNGS)} replan rung 2 at contact, with and without the pads' pinch history)")
     p.add_argument("--locator", default=None,
                    help="trained object locator for bc_locator (default: train one in OUT/locator)")
     p.add_argument("--workers", type=count(1), default=1, help="evaluation processes (default 1; same trials)")
     p.add_argument("--dagger-rounds", type=count(0), default=0,
-                   help="rounds of DAgger on the grip for rung 2 (bc_image, bc_locator), evaluated beside it as "
-                        "<rung>_dag<N>; each rolls the rung out on --set dagger.seeds_per_task starts per task "
+                   help="rounds of DAgger on the grip for rung 2 (bc_image, bc_locator, bc_locator_touch, bc_locator_cr), "
+                        "evaluated beside it as <rung>_dag<N>; each rolls the rung out on --set dagger.seeds_per_task starts per task "
                         "(default 20, from dagger.first_seed 6001) and refits it with their grip relabelled")
     p.add_argument("--quiet", action="store_true")
     return p

@@ -42,6 +42,8 @@ STATE_FEATURES = (("tcp_pos", 3, 1e-3), ("tcp_rot6d", 6, 1e-2), ("aperture", 1, 
 OBJECT_FEATURES = (("object_pos", 3, 1e-3), ("object_minus_tcp", 3, 1e-3), ("object_xaxis_xy", 2, 1e-2))
 HIDDEN_FEATURES = (("log_min_grip_crush_n", 2, 0.05),)
 PRIVILEGED_FEATURES = OBJECT_FEATURES + HIDDEN_FEATURES
+# BCConfig.touch_history: what the pads felt since they closed on the object (:class:`PinchHistory`)
+TOUCH_HISTORY_FEATURES = (("pinch_on", 1, 0.1), ("pinch_indent", 1, 1e-4), ("pinch_log_stiffness", 1, 0.1))
 TARGET_FLOORS = (1e-3,) * 3 + (1e-2,) * 3 + (1e-3,)     # m, rad, m per action column
 APERTURE_CMD = 3 + 6 + 1 + 3                            # feature column of the commanded aperture
 TASK_COL = sum(w for _, w, _ in STATE_FEATURES)   # first task one-hot column
@@ -51,13 +53,58 @@ def _with_forces(privileged: bool, hidden_forces: bool | None) -> bool:
     return bool(privileged if hidden_forces is None else hidden_forces)
 
 
+class PinchHistory:
+    """What the pads have felt since they closed on the object, from the observations alone: one
+    :meth:`update` per action tick with the measured aperture (``robot_state[9]``) and the pads'
+    normal forces.  The pinch starts at the first tick with both pads above ``contact_n`` (its
+    aperture ``a0`` kept) and ends when neither pad is; its features are ``(on, indent, log
+    stiffness)``: 1, how far the pads have closed since (``a0 - a``, m) and ``log(mean pad force /
+    indent)`` (N/m, the indent floored at ``min_indent_m``); zeros outside a pinch.  On the touch
+    physics a soft object gives way about 30 times as far as a stiff one at the same force
+    (README, *Session 16*); what squeeze it needs follows its stiffness there."""
+
+    def __init__(self, contact_n: float = 0.3, min_indent_m: float = 1e-5):
+        self.contact_n, self.min_indent_m = float(contact_n), float(min_indent_m)
+        self.reset()
+
+    def reset(self) -> None:
+        self._a0: float | None = None
+
+    def update(self, aperture: float, fz) -> np.ndarray:
+        fz = np.nan_to_num(np.asarray(fz, np.float64).reshape(-1))
+        if fz.min() > self.contact_n:
+            if self._a0 is None:
+                self._a0 = float(aperture)
+        elif fz.max() <= self.contact_n:
+            self._a0 = None
+        if self._a0 is None:
+            return np.zeros(3, np.float32)
+        indent = self._a0 - float(aperture)
+        stiff = np.log(max(float(fz.mean()), 1e-3) / max(indent, self.min_indent_m))
+        return np.asarray([1.0, indent, stiff], np.float32)
+
+    def update_state(self, robot_state, contact_state) -> np.ndarray:
+        """:meth:`update` from one tick's ``robot_state`` (16,) and ``contact_state`` (2, 11)."""
+        cs = np.asarray(contact_state).reshape(schema.N_FINGERS, -1)
+        return self.update(float(np.asarray(robot_state).reshape(-1)[9]), cs[:, _CS["fz"]])
+
+
+def pinch_history(robot_state: np.ndarray, contact_state: np.ndarray) -> np.ndarray:
+    """(T, 3) :class:`PinchHistory` features of one episode's action ticks in time order
+    (``robot_state`` (T, 16), ``contact_state`` (T, 2, 11)): what a deployed policy computes tick by tick."""
+    h = PinchHistory()
+    rows = [h.update_state(r, c) for r, c in zip(robot_state, contact_state)]
+    return np.stack(rows) if rows else np.zeros((0, 3), np.float32)
+
+
 def feature_layout(privileged: bool, hidden_forces: bool | None = None,
-                   tasks=None) -> tuple[tuple[str, int, float], ...]:
+                   tasks=None, touch_history: bool = False) -> tuple[tuple[str, int, float], ...]:
     """The feature columns: the state and the one-hot of ``tasks`` (default: every registered task),
     then the object pose (``privileged``), then the hidden holding / crushing forces
-    (``hidden_forces``; None: with the object pose)."""
+    (``hidden_forces``; None: with the object pose), then the pinch history (``touch_history``)."""
     return (STATE_FEATURES + (("task", len(model_tasks(tasks)), 1.0),) + (OBJECT_FEATURES if privileged else ())
-            + (HIDDEN_FEATURES if _with_forces(privileged, hidden_forces) else ()))
+            + (HIDDEN_FEATURES if _with_forces(privileged, hidden_forces) else ())
+            + (TOUCH_HISTORY_FEATURES if touch_history else ()))
 
 
 def _quat_xaxis(q: np.ndarray) -> np.ndarray:
@@ -66,10 +113,12 @@ def _quat_xaxis(q: np.ndarray) -> np.ndarray:
     return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z)], axis=1)
 
 
-def obs_features(b: Mapping, privileged: bool, hidden_forces: bool | None = None, tasks=None) -> np.ndarray:
+def obs_features(b: Mapping, privileged: bool, hidden_forces: bool | None = None, tasks=None,
+                 touch_history: bool = False) -> np.ndarray:
     """(B, F) float32 features from a batch of observations (keys of
     :func:`hapticwam.data.ticks.tick_samples` or env observations stacked; ``task`` as names
-    or ``task_id`` ints, positions in ``tasks``, the net's task names; default every registered task)."""
+    or ``task_id`` ints, positions in ``tasks``, the net's task names; default every registered task;
+    ``touch_history``: ``pinch_history`` (B, 3), :func:`pinch_history`'s features)."""
     tasks = model_tasks(tasks)
     rs = np.asarray(b["robot_state"], np.float32)
     B = rs.shape[0]
@@ -88,6 +137,10 @@ def obs_features(b: Mapping, privileged: bool, hidden_forces: bool | None = None
     if _with_forces(privileged, hidden_forces):
         hid = np.stack([np.asarray(b["min_grip_n"], np.float32).reshape(B), np.asarray(b["crush_n"], np.float32).reshape(B)], 1)
         parts.append(np.log(np.maximum(hid, 1e-3)))
+    if touch_history:
+        if "pinch_history" not in b:
+            raise ValueError("obs_features: touch_history needs the 'pinch_history' features (pinch_history())")
+        parts.append(np.asarray(b["pinch_history"], np.float32).reshape(B, 3))
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
@@ -127,8 +180,9 @@ class BCNorm:
 
     @staticmethod
     def fit(feats: np.ndarray, targets: np.ndarray, privileged: bool, hidden_forces: bool | None = None,
-            tasks=None) -> "BCNorm":
-        floors = np.concatenate([np.full(w, f) for _, w, f in feature_layout(privileged, hidden_forces, tasks)])
+            tasks=None, touch_history: bool = False) -> "BCNorm":
+        floors = np.concatenate([np.full(w, f) for _, w, f in feature_layout(privileged, hidden_forces, tasks,
+                                                                             touch_history)])
         if floors.shape[0] != feats.shape[1]:
             raise ValueError(f"BCNorm.fit: {feats.shape[1]} features, layout has {floors.shape[0]}")
         fs = np.maximum(feats.std(0), floors)
@@ -170,6 +224,9 @@ class BCConfig:
     # deployment: replan at the step after the gripper detects an object while closing
     # (hapticwam.policy.base.GripContactTrigger), whatever is left of the chunk
     contact_replan: bool = False
+    # the pads' pinch so far (:class:`PinchHistory`: closed how far at what force, i.e. the object's
+    # stiffness) as three more features; beyond the paper (README, *Session 21*)
+    touch_history: bool = False
 
     @property
     def uses_hidden_forces(self) -> bool:

@@ -18,7 +18,7 @@ from typing import Mapping
 import numpy as np
 
 from hapticwam.data.tasks import checkpoint_tasks
-from hapticwam.models.bc import BCConfig, BCNet, BCNorm, feature_layout, obs_features
+from hapticwam.models.bc import BCConfig, BCNet, BCNorm, PinchHistory, feature_layout, obs_features
 from hapticwam.policy.base import GripContactTrigger, PolicyBase
 from hapticwam.checkpoint import load_checkpoint, load_into
 
@@ -34,7 +34,8 @@ class BCPolicy(PolicyBase):
         self.net, self.kind, self.ckpt, self.n_execute = net.eval(), kind, ckpt, int(n_execute)
         self.needs_privileged = bool(net.cfg.privileged or net.cfg.uses_hidden_forces)
         self._slices, i = [], 0
-        for name, w, _ in feature_layout(net.cfg.privileged, net.cfg.uses_hidden_forces, net.tasks):
+        for name, w, _ in feature_layout(net.cfg.privileged, net.cfg.uses_hidden_forces, net.tasks,
+                                         net.cfg.touch_history):
             self._slices.append((name, slice(i, i + w)))
             i += w
         self.reset()
@@ -49,6 +50,8 @@ class BCPolicy(PolicyBase):
         self._contact = GripContactTrigger()      # BCConfig.contact_replan
         self._replan_now = False
         self._rgb_start = None                     # the episode's first scene image (locator_frame="start")
+        self._pinch = PinchHistory()               # BCConfig.touch_history, updated every tick
+        self._pinch_now = np.zeros(3, np.float32)
 
     def _replans_next(self) -> bool:
         return self._plan is None or self._i >= self.n_execute or self._replan_now
@@ -59,6 +62,8 @@ class BCPolicy(PolicyBase):
         return ("rgb",) if self._replans_next() and (self.net.cfg.image or self.net.cfg.locator) else ()
 
     def select_action(self, obs: Mapping) -> np.ndarray:
+        if self.net.cfg.touch_history:
+            self._pinch_now = self._pinch.update_state(obs["robot_state"], obs["contact_state"])
         if self._replans_next():
             self.predict_action_chunk(obs)
         row = self._plan[self._i].copy()
@@ -72,7 +77,7 @@ class BCPolicy(PolicyBase):
         contact = bool(self._replan_now and self._plan is not None and self._i < self.n_execute)
         b = {"robot_state": obs["robot_state"][None], "ee_target": obs["ee_target"][None],
              "contact_state": obs["contact_state"][None], "wrench": np.asarray(obs["wrench_hist"])[-1:],
-             "prev_action": obs["prev_action"][None], "task": [obs["task"]]}
+             "prev_action": obs["prev_action"][None], "task": [obs["task"]], "pinch_history": self._pinch_now[None]}
         if self.needs_privileged:
             for k in ("object_pos", "object_quat", "min_grip_n", "crush_n"):
                 b[k] = np.asarray(obs[k])[None]
@@ -84,7 +89,8 @@ class BCPolicy(PolicyBase):
                 rgb = self._rgb_start[None]
             else:
                 rgb = np.asarray(obs["rgb"])[None]
-        feats = obs_features(b, self.net.cfg.privileged, self.net.cfg.uses_hidden_forces, self.net.tasks)
+        feats = obs_features(b, self.net.cfg.privileged, self.net.cfg.uses_hidden_forces, self.net.tasks,
+                             self.net.cfg.touch_history)
         z = (feats[0] - self.net.feat_mean.numpy()) / self.net.feat_std.numpy()
         self.monitor.check({name: z[s] for name, s in self._slices})
         chunk = self.net.predict(feats, rgb)[0]

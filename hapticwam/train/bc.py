@@ -29,7 +29,7 @@ from hapticwam.data.tasks import model_tasks
 from hapticwam.fileio import write_json
 from hapticwam.data.manifest import read_manifest
 from hapticwam.data.ticks import action_chunks, tick_samples
-from hapticwam.models.bc import BCConfig, BCNet, BCNorm, chunk_to_target, obs_features
+from hapticwam.models.bc import BCConfig, BCNet, BCNorm, chunk_to_target, obs_features, pinch_history
 from hapticwam.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
 from hapticwam.errors import WorkbenchError
 from hapticwam.train.relabel import relabelled_rows
@@ -72,6 +72,7 @@ def load_samples(data_dir, split: str, image: bool, limit: int | None = None,
             T, N = s["actions"].shape[:2]               # past the end: the last row's weight
             s["weight"] = row_weight[np.minimum(np.arange(T)[:, None] + np.arange(N)[None], T - 1)]
         s["task"] = np.asarray([ep.meta["task"]] * len(s["t"]))
+        s["pinch_history"] = pinch_history(s["robot_state"], s["contact_state"])   # BCConfig.touch_history
         parts.append(s)
     if not parts:
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: no {'' if relabel else 'successful '}nominal "
@@ -132,6 +133,9 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
         doc = read_checkpoint_config(out_dir, kind)
         same = {k: doc["config"].get(k) for k in ("train", "model", "data_fingerprint", "locator", "rollouts",
                                                   "relabel_grip")}
+        for k, cls in (("train", BCTrainConfig), ("model", BCConfig)):   # fields added since: their defaults
+            if isinstance(same[k], dict):
+                same[k] = {**json.loads(json.dumps(dataclasses.asdict(cls()))), **same[k]}
         if same == {k: json.loads(json.dumps(run.get(k))) for k in same}:
             return json.loads((out_dir / "report.json").read_text())
         raise CheckpointError(f"{out_dir}: holds a {kind} run with another config or dataset; "
@@ -149,14 +153,15 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     n_demo = len(tr["t"])
     for r in rollouts:
         tr = concat_samples(tr, load_samples(r, "train", with_rgb, None, start, relabel=relabel_grip))
-    f_tr = obs_features(tr, mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"])
+    f_tr = obs_features(tr, mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"], mcfg.touch_history)
     if not np.isfinite(f_tr).all():
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack what rung "
                          f"{'1' if mcfg.privileged else '2'} reads (meta.hidden min_grip_n / crush_n or object "
                          f"poses): non-finite features")
     ap_ref = tr["prev_action"][:, 6] if mcfg.relative_aperture else 0.0
     y_tr = chunk_to_target(tr["actions"], ap_ref)
-    norm = BCNorm.fit(f_tr[:n_demo], y_tr[:n_demo], mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"])
+    norm = BCNorm.fit(f_tr[:n_demo], y_tr[:n_demo], mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"],
+                      mcfg.touch_history)
     net = BCNet(mcfg, norm, run["tasks"])
     if mcfg.locator:
         from hapticwam.train.locator import load_locator
@@ -210,7 +215,7 @@ def _augment(im: torch.Tensor, crop: int, rng) -> torch.Tensor:
 
 @torch.no_grad()
 def validate_bc(net: BCNet, va: dict) -> dict:
-    f = obs_features(va, net.cfg.privileged, net.cfg.uses_hidden_forces, net.tasks)
+    f = obs_features(va, net.cfg.privileged, net.cfg.uses_hidden_forces, net.tasks, net.cfg.touch_history)
     pred = net.predict(f, va.get("rgb") if (net.cfg.image or net.cfg.locator) else None)
     y = va["actions"]
     pos_err = np.linalg.norm(np.cumsum(pred[..., :3], 1) - np.cumsum(y[..., :3], 1), axis=-1)   # (N, 16)

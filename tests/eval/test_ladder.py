@@ -132,6 +132,23 @@ def test_cli_bc_rungs_train_the_profile_bc_section_with_set_overrides(monkeypatc
     assert [(b.steps, b.lr) for b in seen] == [(7, 0.002), (9, 0.002)]
 
 
+def test_touch_rungs_replan_at_contact_with_and_without_the_pinch_history(ladder):
+    """``bc_locator_touch`` and its control ``bc_locator_cr``: rung 2 replanning when the gripper meets
+    the object, one of them reading the pads' pinch history (BCConfig.touch_history)."""
+    from hapticwam.eval.ladder import DAGGER_RUNGS, TOUCH_RUNGS, prepare_rungs
+    from hapticwam.checkpoint import read_checkpoint_config
+    out, _ = ladder
+    ckpts = prepare_rungs(DATA, out, BCTrainConfig(steps=5), progress=False, rungs=TOUCH_RUNGS,
+                          locator_dir=out / "locator")
+    assert set(ckpts) == set(TOUCH_RUNGS) and set(TOUCH_RUNGS) <= set(DAGGER_RUNGS)
+    touch, cr = (read_checkpoint_config(out / n, "bc_locator")["config"]["model"] for n in TOUCH_RUNGS)
+    assert touch["touch_history"] and touch["contact_replan"] and touch["locator_frame"] == "start"
+    assert not cr["touch_history"] and cr["contact_replan"] and not cr["privileged"]
+    rows = [{"model": m, "task": "carton", "success": True, "phase": "placed"} for m in (*TOUCH_RUNGS, "bc_locator_touch_dag2")]
+    assert {r["model"]: r["rung"] for r in ladder_table(rows) if r["task"] == "pooled"} == dict.fromkeys(
+        (*TOUCH_RUNGS, "bc_locator_touch_dag2"), 2)
+
+
 def test_the_replay_rung_replays_the_expert_of_the_rig_it_runs_on(tmp_path):
     """On ``sim.physics=touch`` rung 0 replays that rig's expert (its force targets follow the seed's
     touch physics) and places what it places; a replay written for another physics is rewritten by the

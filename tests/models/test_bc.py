@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from hapticwam.models.bc import (BCConfig, BCNet, BCNorm, chunk_to_target, feature_layout, obs_features,
-                                 target_to_chunk)
+from hapticwam.models.bc import (BCConfig, BCNet, BCNorm, PinchHistory, chunk_to_target, feature_layout,
+                                 obs_features, pinch_history, target_to_chunk)
 
 
 def _batch(n, rng):
@@ -41,6 +41,58 @@ def test_hidden_forces_apart_from_the_object_pose():
     assert "object_pos" not in [n for n, _, _ in feature_layout(False, True)]
     with pytest.raises(ValueError, match="hidden_forces"):
         BCConfig(hidden_forces=1)
+
+
+def _squeeze(stiffness_n_per_m, forces=(0.0, 0.1, 1.0, 2.0, 3.0), a_contact=0.050):
+    """Apertures and pad forces of a squeeze on an object of the given stiffness (contact at 0.1 N)."""
+    ap = [a_contact + 0.002, a_contact] + [a_contact - f / stiffness_n_per_m for f in forces[2:]]
+    return np.asarray(ap), np.asarray([[f, f] for f in forces])
+
+
+def test_pinch_history_tells_a_soft_object_from_a_stiff_one_and_forgets_a_released_pinch():
+    """Before both pads press: zeros; from then on how far the pads closed and the force per metre of it."""
+    feats = {}
+    for name, k in (("soft", 6e3), ("stiff", 2e5)):
+        ap, fz = _squeeze(k, forces=(0.0, 0.4, 1.0, 2.0, 3.0))
+        h = PinchHistory()
+        feats[name] = np.stack([h.update(a, f) for a, f in zip(ap, fz)])
+    for f in feats.values():
+        np.testing.assert_array_equal(f[0], 0.0)                     # no pinch yet
+        assert f[1, 0] == 1.0 and f[1, 1] == 0.0                      # the pinch starts here
+        assert (f[2:, 0] == 1.0).all() and (np.diff(f[1:, 1]) > 0).all()
+    np.testing.assert_allclose(feats["soft"][-1, 1], 3.0 / 6e3, rtol=1e-4)
+    np.testing.assert_allclose(feats["soft"][-1, 2], np.log(3.0 / (3.0 / 6e3)), rtol=1e-4)
+    # log(2e5 / 6e3) = 3.5, less where the stiff indent is below its 0.01 mm floor
+    assert (feats["stiff"][2:, 2] > feats["soft"][2:, 2] + 2.5).all()
+    h = PinchHistory()
+    h.update(0.05, [1.0, 1.0])
+    assert h.update(0.049, [0.0, 2.0])[0] == 1.0                      # one pad still presses: the same pinch
+    np.testing.assert_array_equal(h.update(0.06, [0.0, 0.0]), 0.0)   # released
+    assert h.update(0.04, [1.0, 1.0])[1] == 0.0                       # a new pinch from its own contact
+
+
+def test_pinch_history_of_an_episode_is_the_tick_by_tick_one_and_joins_the_features_last():
+    rng = np.random.default_rng(3)
+    ap, fz = _squeeze(2e4)
+    rs = np.zeros((len(ap), 16), np.float32)
+    rs[:, 9] = ap
+    cs = rng.normal(size=(len(ap), 2, 11)).astype(np.float32)
+    cs[:, :, 2] = fz
+    h = PinchHistory()
+    np.testing.assert_array_equal(pinch_history(rs, cs), np.stack([h.update_state(r, c) for r, c in zip(rs, cs)]))
+    assert pinch_history(rs[:0], cs[:0]).shape == (0, 3)
+    b = _batch(len(ap), rng)
+    with pytest.raises(ValueError, match="pinch_history"):
+        obs_features(b, False, touch_history=True)
+    b["pinch_history"] = pinch_history(rs, cs)
+    f = obs_features(b, False, touch_history=True)
+    layout = feature_layout(False, touch_history=True)
+    assert f.shape[1] == sum(w for _, w, _ in layout) == obs_features(b, False).shape[1] + 3
+    assert [n for n, _, _ in layout][-3:] == ["pinch_on", "pinch_indent", "pinch_log_stiffness"]
+    np.testing.assert_array_equal(f[:, -3:], b["pinch_history"])
+    np.testing.assert_array_equal(f[:, :-3], obs_features(b, False))
+    norm = BCNorm.fit(f, np.zeros((len(f), 16, 7)), False, touch_history=True)
+    assert len(norm.feat_std) == f.shape[1] and norm.feat_std[-2] >= 1e-4
 
 
 def test_target_chunk_round_trip():

@@ -188,3 +188,34 @@ def test_image_keys_name_the_images_of_the_next_call(tmp_path, teacher, student,
     _assert_images_asked_exactly_at_replans(HapticWAMPolicy(student, cfg), lambda: dict(env_obs), 12, ("rgb",))
     _assert_images_asked_exactly_at_replans(HapticWAMPolicy(teacher, cfg), lambda: dict(env_obs), 12, ("rgb", "gel"))
     assert ReplayPolicy().image_keys() == ()
+
+
+def test_a_touch_history_rung_computes_tick_by_tick_the_pinch_features_it_was_trained_on():
+    """BCConfig.touch_history: fed a demonstration's observations tick by tick, the policy's pinch
+    features are those training reads from the recorded episode (hapticwam.models.bc.pinch_history)."""
+    from pathlib import Path
+    from hapticwam.data.episode import load_episode
+    from hapticwam.data.ticks import tick_samples
+    from hapticwam.models.bc import pinch_history
+    root = Path(__file__).resolve().parents[2] / "data_samples" / "dataset" / "episodes"
+    ep = load_episode(sorted(root.glob("carton_nominal_*.npz"))[0])
+    s = tick_samples(ep, with_rgb=False)
+    want = pinch_history(s["robot_state"], s["contact_state"])
+    assert want[:, 0].any() and not want[:, 0].all()                  # the demonstration pinches, not throughout
+    layout = feature_layout(True, touch_history=True)
+    n_f = sum(w for _, w, _ in layout)
+    norm = BCNorm((0.0,) * n_f, (1.0,) * n_f, ((0.0,) * 7,) * 16, ((0.01,) * 7,) * 16)
+    pol = BCPolicy(BCNet(BCConfig(privileged=True, touch_history=True, hidden=16, layers=1), norm), "bc_state",
+                   n_execute=4)
+    pol.reset(0)
+    got = []
+    for i in range(len(s["t"])):
+        obs = {"robot_state": s["robot_state"][i], "ee_target": s["ee_target"][i],
+               "contact_state": s["contact_state"][i], "wrench_hist": s["wrench"][i][None],
+               "prev_action": s["prev_action"][i], "task": "carton", "t": float(s["t"][i]),
+               "object_pos": s["object_pos"][i], "object_quat": s["object_quat"][i],
+               "min_grip_n": np.float32(2.0), "crush_n": np.float32(6.0)}
+        pol.select_action(obs)
+        got.append(pol._pinch_now.copy())
+    np.testing.assert_array_equal(np.stack(got), want)
+    assert "pinch_log_stiffness" in pol.monitor.summary()["max_sigma"]

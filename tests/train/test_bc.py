@@ -75,3 +75,33 @@ def test_same_seed_same_rung_with_rollouts(dataset, tmp_path, grip_rollouts):
     assert states[0].keys() == states[1].keys()
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
     assert reps[0]["train_loss_last"] == reps[1]["train_loss_last"]
+
+
+def test_a_touch_history_rung_trains_on_each_episodes_pinch_and_an_older_run_is_still_reused(dataset, tmp_path):
+    """BCConfig.touch_history: the samples carry each episode's pinch features (computed tick by tick
+    from its own start), the rung's features end with them; a run recorded before a BC setting existed
+    (its config lacks the field) is reused when the setting is at its default, not refused."""
+    import json
+    from hapticwam.models.bc import feature_layout, pinch_history
+    from hapticwam.data.ticks import tick_samples
+    s = load_samples(dataset, "train", image=False)
+    eps = [load_episode(dataset / e["file"]) for e in read_manifest(dataset)["episodes"]
+           if e["split"] == "train" and e["kind"] == "nominal" and e["outcome"]["success"]]
+    per = [pinch_history(*(lambda t: (t["robot_state"], t["contact_state"]))(tick_samples(ep, with_rgb=False)))
+           for ep in eps]
+    np.testing.assert_array_equal(s["pinch_history"], np.concatenate(per))
+    assert s["pinch_history"][:, 0].any()
+    out = tmp_path / "touch"
+    rep = train_bc(dataset, out, TCFG, BCConfig(privileged=True, hidden_forces=False, touch_history=True), progress=False)
+    state, config, norms, _ = load_checkpoint(out, "bc_state")
+    n_f = sum(w for _, w, _ in feature_layout(True, False, touch_history=True))
+    assert len(norms["bc"]["feat_mean"]) == n_f and config["model"]["touch_history"] is True
+    assert np.isfinite(rep["val_pos_err_mm"])
+    plain = tmp_path / "plain"
+    first = train_bc(dataset, plain, TCFG, BCConfig(privileged=True, hidden_forces=False), progress=False)
+    doc = json.loads((plain / "config.json").read_text())
+    del doc["config"]["model"]["touch_history"]                      # as written before the field existed
+    (plain / "config.json").write_text(json.dumps(doc))
+    assert train_bc(dataset, plain, TCFG, BCConfig(privileged=True, hidden_forces=False), progress=False) == first
+    with pytest.raises(CheckpointError, match="another config"):
+        train_bc(dataset, plain, TCFG, BCConfig(privileged=True, hidden_forces=False, touch_history=True), progress=False)

@@ -1,0 +1,115 @@
+"""Does the pinch tell the grip?  What the pads' pinch history says about the squeeze each object
+needs, in demonstrations and in closed-loop rollouts (README, *Session 21*).
+
+    rows = pinch_signal({"expert": "runs/ds", "rung 2": "runs/ladder/rollouts/bc_locator_dag1/carton"})
+    fig = plot_pinch_signal(rows_by_episode)          # episode_pinches(...) per dataset
+
+For every episode with a pinch (both pads pressing, :class:`hapticwam.models.bc.PinchHistory`, the
+features a ``BCConfig(touch_history=True)`` rung reads, tick by tick at 10 Hz) it takes the log
+stiffness the history shows ``k`` action ticks into the pinch and the log of the grip the scripted
+expert would close to on that object (:func:`hapticwam.sim.expert.nominal_force_target` of its
+hidden physics), and the speed at which the gripper was closing as the pinch began.  Per dataset
+and task: the correlation of the two logs at each ``k``.  On the touch physics the grip a box needs
+follows its stiffness (README, *Session 16*), so a pinch read at the expert's slow close carries it;
+a policy that closes fast reads mostly its own motion.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from hapticwam.data.episode import load_episode
+from hapticwam.data.manifest import read_manifest
+from hapticwam.data.ticks import tick_samples
+from hapticwam.models.bc import pinch_history
+from hapticwam.sim.expert import nominal_force_target
+
+TICKS = (1, 2, 3)
+SPEED_TICKS = 3            # the closing speed: aperture change over the 0.3 s before the pinch
+
+
+def episode_pinch(ep, ticks: Sequence[int] = TICKS) -> dict | None:
+    """``{"task", "log_target", "closing_mm_s", "log_stiffness": {k: value or None}}`` of one
+    episode's first pinch, or None when its pads never both press."""
+    hidden = ep.meta.get("hidden") or {}
+    if not {"min_grip_n", "crush_n"} <= set(hidden):
+        raise ValueError(f"{ep.name}: meta.hidden must hold min_grip_n and crush_n")
+    s = tick_samples(ep, with_rgb=False)
+    ph = pinch_history(s["robot_state"], s["contact_state"])
+    on = np.flatnonzero(ph[:, 0] > 0)
+    if not len(on):
+        return None
+    i0 = int(on[0])
+    ap = s["robot_state"][:, 9].astype(np.float64)
+    j = max(i0 - SPEED_TICKS, 0)
+    speed = (ap[j] - ap[i0]) / max(float(s["t"][i0] - s["t"][j]), 1e-9)
+    stiff = {int(k): (float(ph[i0 + k, 2]) if i0 + k < len(ph) and ph[i0 + k, 0] > 0 else None) for k in ticks}
+    return {"task": ep.meta["task"], "name": ep.name,
+            "log_target": float(np.log(nominal_force_target(float(hidden["min_grip_n"]), float(hidden["crush_n"])))),
+            "closing_mm_s": 1e3 * float(speed), "log_stiffness": stiff}
+
+
+def episode_pinches(data_dir, ticks: Sequence[int] = TICKS, split: str | None = None) -> list[dict]:
+    """:func:`episode_pinch` of every nominal episode of a dataset (``split``: one split only)."""
+    root = Path(data_dir)
+    out = []
+    for e in read_manifest(root)["episodes"]:
+        if e.get("kind") != "nominal" or (split is not None and e.get("split") != split):
+            continue
+        p = episode_pinch(load_episode(root / e["file"]), ticks)
+        if p is not None:
+            out.append(p)
+    return out
+
+
+def _corr(x: np.ndarray, y: np.ndarray) -> float | None:
+    if len(x) < 3 or np.std(x) == 0 or np.std(y) == 0:
+        return None
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def pinch_table(pinches: Mapping[str, list[dict]], ticks: Sequence[int] = TICKS) -> list[dict]:
+    """Rows ``{"data", "task", "episodes", "closing_mm_s", "corr_tick<k>", "n_tick<k>"}`` per dataset
+    label and task: the correlation of the log stiffness ``k`` ticks into the pinch with the log grip
+    the object needs, over the episodes still pinching then."""
+    rows = []
+    for label, eps in pinches.items():
+        for task in sorted({p["task"] for p in eps}):
+            sel = [p for p in eps if p["task"] == task]
+            row = {"data": label, "task": task, "episodes": len(sel),
+                   "closing_mm_s": float(np.median([p["closing_mm_s"] for p in sel]))}
+            for k in ticks:
+                pts = [(p["log_stiffness"][k], p["log_target"]) for p in sel if p["log_stiffness"].get(k) is not None]
+                xy = np.asarray(pts, np.float64).reshape(-1, 2)
+                row[f"corr_tick{k}"] = _corr(xy[:, 0], xy[:, 1])
+                row[f"n_tick{k}"] = len(xy)
+            rows.append(row)
+    return rows
+
+
+def pinch_signal(datasets: Mapping[str, str | Path], ticks: Sequence[int] = TICKS) -> list[dict]:
+    """:func:`pinch_table` of ``{label: dataset dir}`` (demonstrations or ``hapticwam rollout`` output)."""
+    return pinch_table({label: episode_pinches(d, ticks) for label, d in datasets.items()}, ticks)
+
+
+def plot_pinch_signal(pinches: Mapping[str, list[dict]], tick: int = 1):
+    """One panel per task: the log grip the object needs against the log stiffness the pinch shows
+    ``tick`` ticks in, one colour per dataset (its correlation in the legend)."""
+    import matplotlib.pyplot as plt
+    tasks = sorted({p["task"] for eps in pinches.values() for p in eps})
+    fig, axes = plt.subplots(1, max(len(tasks), 1), figsize=(3.8 * max(len(tasks), 1), 3.2), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for label, eps in pinches.items():
+            pts = np.asarray([(p["log_stiffness"][tick], p["log_target"]) for p in eps
+                              if p["task"] == task and p["log_stiffness"].get(tick) is not None]).reshape(-1, 2)
+            r = _corr(pts[:, 0], pts[:, 1])
+            ax.scatter(pts[:, 0], pts[:, 1], s=8, alpha=0.6,
+                       label=f"{label} (n={len(pts)}, r={'n/a' if r is None else f'{r:.2f}'})")
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel(f"log stiffness the pinch shows {tick} tick(s) in (log N/m)", fontsize=8)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("log grip the object needs (log N)", fontsize=8)
+    fig.tight_layout()
+    return fig
