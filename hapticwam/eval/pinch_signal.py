@@ -2,7 +2,8 @@
 needs, in demonstrations and in closed-loop rollouts (README, *Session 21*).
 
     rows = pinch_signal({"expert": "runs/ds", "rung 2": "runs/ladder/rollouts/bc_locator_dag1/carton"})
-    fig = plot_pinch_signal(rows_by_episode)          # episode_pinches(...) per dataset
+    pinches = {"expert": episode_pinches("runs/ds"), ...}     # one dict per episode
+    fig = plot_pinch_signal(pinches); write_pinches_csv(pinches, "pinches.csv"); read_pinches_csv(...)
 
 For every episode with a pinch (both pads pressing, :class:`hapticwam.models.bc.PinchHistory`, the
 features a ``BCConfig(touch_history=True)`` rung reads, tick by tick at 10 Hz) it takes the log
@@ -15,6 +16,7 @@ a policy that closes fast reads mostly its own motion.
 """
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -92,6 +94,38 @@ def pinch_table(pinches: Mapping[str, list[dict]], ticks: Sequence[int] = TICKS)
 def pinch_signal(datasets: Mapping[str, str | Path], ticks: Sequence[int] = TICKS) -> list[dict]:
     """:func:`pinch_table` of ``{label: dataset dir}`` (demonstrations or ``hapticwam rollout`` output)."""
     return pinch_table({label: episode_pinches(d, ticks) for label, d in datasets.items()}, ticks)
+
+
+def write_pinches_csv(pinches: Mapping[str, list[dict]], path) -> Path:
+    """One row per episode: ``data, task, name, log_target, closing_mm_s, log_stiffness_tick<k>``
+    (empty where the pinch had ended); :func:`read_pinches_csv` reads it back."""
+    ticks = sorted({k for eps in pinches.values() for p in eps for k in p["log_stiffness"]})
+    path = Path(path)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["data", "task", "name", "log_target", "closing_mm_s", *(f"log_stiffness_tick{k}" for k in ticks)])
+        for label, eps in pinches.items():
+            for p in eps:
+                w.writerow([label, p["task"], p["name"], f"{p['log_target']:.9g}", f"{p['closing_mm_s']:.9g}",
+                            *("" if p["log_stiffness"].get(k) is None else f"{p['log_stiffness'][k]:.9g}"
+                              for k in ticks)])
+    return path
+
+
+def read_pinches_csv(path) -> dict[str, list[dict]]:
+    """``{data label: [pinch, ...]}`` from :func:`write_pinches_csv`'s file."""
+    out: dict[str, list[dict]] = {}
+    with Path(path).open(newline="") as f:
+        for r in csv.DictReader(f):
+            try:
+                stiff = {int(k[len("log_stiffness_tick"):]): (float(v) if v != "" else None)
+                         for k, v in r.items() if k.startswith("log_stiffness_tick")}
+                p = {"task": r["task"], "name": r["name"], "log_target": float(r["log_target"]),
+                     "closing_mm_s": float(r["closing_mm_s"]), "log_stiffness": stiff}
+            except (KeyError, ValueError) as e:
+                raise ValueError(f"{path}: not a pinch table written by write_pinches_csv ({e})") from None
+            out.setdefault(r["data"], []).append(p)
+    return out
 
 
 def plot_pinch_signal(pinches: Mapping[str, list[dict]], tick: int = 1):

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from hapticwam.data.episode import load_episode
-from hapticwam.eval.pinch_signal import episode_pinch, episode_pinches, pinch_table, plot_pinch_signal
+from hapticwam.eval.pinch_signal import (episode_pinch, episode_pinches, pinch_table, plot_pinch_signal,
+                                         read_pinches_csv, write_pinches_csv)
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "dataset"
 
@@ -40,3 +41,18 @@ def test_an_episode_without_the_hidden_grip_is_named():
     ep.meta = {**ep.meta, "hidden": {}}
     with pytest.raises(ValueError, match="meta.hidden must hold min_grip_n and crush_n"):
         episode_pinch(ep)
+
+
+def test_the_pinches_round_trip_through_their_csv_and_a_foreign_file_is_named(tmp_path):
+    pinches = {"demos": episode_pinches(DATA, ticks=(1, 2))}
+    pinches["demos"][0]["log_stiffness"][2] = None
+    back = read_pinches_csv(write_pinches_csv(pinches, tmp_path / "p.csv"))
+    assert list(back) == ["demos"] and len(back["demos"]) == len(pinches["demos"])
+    assert back["demos"][0]["log_stiffness"][2] is None
+    for a, b in zip(pinches["demos"], back["demos"]):
+        assert a["name"] == b["name"] and b["log_target"] == pytest.approx(a["log_target"], rel=1e-5)
+    assert pinch_table(back, ticks=(1,))[0]["corr_tick1"] == pytest.approx(pinch_table(pinches, ticks=(1,))[0]["corr_tick1"],
+                                                                           rel=1e-4)
+    (tmp_path / "bad.csv").write_text("data,task\nx,carton\n")
+    with pytest.raises(ValueError, match="bad.csv: not a pinch table"):
+        read_pinches_csv(tmp_path / "bad.csv")
