@@ -84,23 +84,60 @@ def cmd_collect(args) -> int:
 
 
 def add_study(sub):
-    s = sub.add_parser("study", help="measure the rig: expert success, touch-matters")
-    s.add_argument("what", choices=["expert", "touch"])
+    s = sub.add_parser("study", help="measure the rig: expert success, touch-matters, does the pinch tell the grip")
+    s.add_argument("what", choices=["expert", "touch", "pinch"])
     s.add_argument("--tasks", default="all")
     s.add_argument("--seeds", default="101-120", help="test starts, A-B or a comma list (default 101-120)")
     s.add_argument("--calib-seeds", default="1-10",
                    help="touch: the starts the fixed image-chosen grip is tuned on (default 1-10; not in --seeds)")
     s.add_argument("--workers", type=count(1), default=2)
+    s.add_argument("--data", action="append", default=[], metavar="[LABEL=]DIR",
+                   help="pinch: a dataset (demonstrations or hapticwam rollout output); repeat to compare")
+    s.add_argument("--csv", default=None, help="pinch: write the per-episode pinches here")
+    s.add_argument("--plot", default=None, help="pinch: write the scatter plot (PNG) here")
     s.add_argument("--json", default=None)
     add_config_args(s)
     return s
+
+
+def _study_pinch(args) -> list[dict]:
+    """``hapticwam study pinch``: hapticwam.eval.pinch_signal on every ``--data``."""
+    from hapticwam.eval import pinch_signal as ps
+    if not args.data:
+        raise UsageError("study pinch: give at least one --data [LABEL=]DIR (demonstrations or rollouts)")
+    dirs = {}
+    for v in args.data:
+        label, _, d = v.rpartition("=")
+        label = label or Path(d).name
+        if not (Path(d) / "manifest.json").is_file():
+            raise UsageError(f"--data {v!r}: {Path(d) / 'manifest.json'} not found; expected a dataset directory")
+        if label in dirs:
+            raise UsageError(f"--data {v!r}: the label {label!r} is given twice")
+        dirs[label] = d
+    pinches = {label: ps.episode_pinches(d) for label, d in dirs.items()}
+    rows = ps.pinch_table(pinches)
+    print(f"{'data':>24} {'task':>8} {'episodes':>8} {'closing mm/s':>12} " + " ".join(f"{'r, tick ' + str(k):>9}"
+                                                                                       for k in ps.TICKS))
+    for r in rows:
+        corr = " ".join(f"{'n/a' if r[f'corr_tick{k}'] is None else format(r[f'corr_tick{k}'], '.2f'):>9}"
+                        for k in ps.TICKS)
+        print(f"{r['data']:>24} {r['task']:>8} {r['episodes']:>8} {r['closing_mm_s']:>12.1f} {corr}")
+    if args.csv:
+        print(f"wrote {ps.write_pinches_csv(pinches, args.csv)}")
+    if args.plot:
+        fig = ps.plot_pinch_signal(pinches)
+        fig.savefig(args.plot, dpi=110)
+        print(f"wrote {args.plot}")
+    return rows
 
 
 def cmd_study(args) -> int:
     from hapticwam.sim import studies
     tasks = task_list(args.tasks, "--tasks")
     sim = resolve_config(args).sim
-    if args.what == "expert":
+    if args.what == "pinch":
+        res = _study_pinch(args)
+    elif args.what == "expert":
         seeds = seed_range(args.seeds)
         res = [studies.expert_success(t, seeds, workers=args.workers, sim=sim) for t in tasks]
         for r in res:

@@ -24,6 +24,9 @@ BAD_ARGUMENTS = [
     (["study", "sideways"], "invalid choice: 'sideways'"),
     (["study", "touch", "--seeds", "5-12"], "--calib-seeds '1-10': shares seeds [5, 6, 7, 8, 9, 10] with --seeds"),
     (["study", "touch", "--calib-seeds", "x"], "--calib-seeds 'x': expected A-B"),
+    (["study", "pinch"], "give at least one --data"),
+    (["study", "pinch", "--data", "x={tmp}/nowhere"], "nowhere/manifest.json not found"),
+    (["study", "pinch", "--data", f"a={DATA}", "--data", f"a={DATA}"], "the label 'a' is given twice"),
     (["tour", "--profile", "nope", "--out", "{tmp}/t"], "--profile 'nope': unknown profile"),
     (["pretrain", "--data", "{tmp}/none", "--out", "{tmp}/p"], "none/manifest.json: no manifest"),
     (["train-teacher", "--data", str(DATA), "--backbone", str(CKPTS / "teacher"), "--out", "{tmp}/t"],
@@ -178,3 +181,14 @@ def test_train_locator_bad_arguments(tmp_path, capsys):
     assert "no manifest" in capsys.readouterr().err
     assert main(["train-locator", "--data", str(DATA), "--out", str(tmp_path / "l"), "--profile", "nope"]) == 2
     assert "unknown profile" in capsys.readouterr().err
+
+
+def test_study_pinch_prints_the_table_and_writes_the_pinches_and_plot(tmp_path, capsys):
+    from hapticwam.eval.pinch_signal import read_pinches_csv
+    argv = ["study", "pinch", "--data", f"demos={DATA}", "--csv", str(tmp_path / "p.csv"), "--plot",
+            str(tmp_path / "p.png"), "--json", str(tmp_path / "p.json")]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "closing mm/s" in out and "demos" in out and "carton" in out
+    assert (tmp_path / "p.png").stat().st_size > 0 and (tmp_path / "p.json").is_file()
+    assert set(read_pinches_csv(tmp_path / "p.csv")) == {"demos"}
