@@ -51,12 +51,14 @@ def _episodes(data_dir, split: str, limit: int | None, failed_too: bool = False)
 
 
 def load_samples(data_dir, split: str, image: bool, limit: int | None = None,
-                 start_frame: bool = False, relabel: bool = False) -> dict[str, np.ndarray]:
+                 start_frame: bool = False, relabel: bool = False, pinch: bool = False) -> dict[str, np.ndarray]:
     """Every action tick of the split's successful nominal episodes, concatenated; with
     ``start_frame`` the ``rgb`` key holds each episode's first frame (``BCConfig.locator_frame``).
     ``relabel`` (DAgger on the grip, :mod:`hapticwam.train.relabel`): every nominal episode, failed
     ones too, its chunks' apertures relabelled by the expert's rule, and a ``"weight"`` (T, 16, 7)
-    per target element (1 on a successful episode; on a failed one only on relabelled apertures)."""
+    per target element (1 on a successful episode; on a failed one only on relabelled apertures).
+    ``pinch`` (``BCConfig.touch_history``): a ``"pinch_history"`` (T, 3), each episode's
+    :func:`hapticwam.models.bc.pinch_history` from its own start."""
     root = Path(data_dir).resolve()
     parts = []
     for e in _episodes(data_dir, split, limit, failed_too=relabel):
@@ -72,7 +74,8 @@ def load_samples(data_dir, split: str, image: bool, limit: int | None = None,
             T, N = s["actions"].shape[:2]               # past the end: the last row's weight
             s["weight"] = row_weight[np.minimum(np.arange(T)[:, None] + np.arange(N)[None], T - 1)]
         s["task"] = np.asarray([ep.meta["task"]] * len(s["t"]))
-        s["pinch_history"] = pinch_history(s["robot_state"], s["contact_state"])   # BCConfig.touch_history
+        if pinch:
+            s["pinch_history"] = pinch_history(s["robot_state"], s["contact_state"])
         parts.append(s)
     if not parts:
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: no {'' if relabel else 'successful '}nominal "
@@ -145,14 +148,15 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     t0 = time.perf_counter()
     with_rgb = mcfg.image or mcfg.locator
     start = mcfg.locator_frame == "start"
-    tr = load_samples(data_dir, "train", with_rgb, tcfg.max_episodes, start)
+    tr = load_samples(data_dir, "train", with_rgb, tcfg.max_episodes, start, pinch=mcfg.touch_history)
     try:
-        va = load_samples(data_dir, "val", with_rgb, tcfg.max_episodes, start)
+        va = load_samples(data_dir, "val", with_rgb, tcfg.max_episodes, start, pinch=mcfg.touch_history)
     except ValueError:
         va = None
     n_demo = len(tr["t"])
     for r in rollouts:
-        tr = concat_samples(tr, load_samples(r, "train", with_rgb, None, start, relabel=relabel_grip))
+        tr = concat_samples(tr, load_samples(r, "train", with_rgb, None, start, relabel=relabel_grip,
+                                             pinch=mcfg.touch_history))
     f_tr = obs_features(tr, mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"], mcfg.touch_history)
     if not np.isfinite(f_tr).all():
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack what rung "

@@ -84,7 +84,8 @@ def test_a_touch_history_rung_trains_on_each_episodes_pinch_and_an_older_run_is_
     import json
     from hapticwam.models.bc import feature_layout, pinch_history
     from hapticwam.data.ticks import tick_samples
-    s = load_samples(dataset, "train", image=False)
+    assert "pinch_history" not in load_samples(dataset, "train", image=False)      # only when a rung reads it
+    s = load_samples(dataset, "train", image=False, pinch=True)
     eps = [load_episode(dataset / e["file"]) for e in read_manifest(dataset)["episodes"]
            if e["split"] == "train" and e["kind"] == "nominal" and e["outcome"]["success"]]
     per = [pinch_history(*(lambda t: (t["robot_state"], t["contact_state"]))(tick_samples(ep, with_rgb=False)))
