@@ -43,7 +43,8 @@ RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1,
          ("bc_image", 2, "BC on image + proprioception"),
          ("bc_locator", 2, "BC on proprioception + object locator (image)"),
          ("bc_locator_forces", 2, "BC on proprioception + object locator + the hidden forces"),
-         ("bc_locator_touch", 2, "BC on proprioception + object locator + the pads' pinch history, replanning at contact"),
+         ("bc_locator_touch", 2,
+          "BC on proprioception + object locator + the pads' pinch history, replanning at contact"),
          ("bc_locator_cr", 2, "BC on proprioception + object locator, replanning at contact"),
          ("dp", 3, "Diffusion Policy"),
          ("teacher", 4, "HapticWAM teacher"), ("student", 5, "HapticWAM student"))
@@ -418,17 +419,19 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--episode-seconds", type=float, default=14.0, help="episode cap (default 14 s)")
     p.add_argument("--bc-steps", type=count(1), default=None,
                    help="updates per BC rung (default: the profile's bc.steps, quick 4000)")
-    p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS), choices=list(DEFAULT_RUNGS + SPLIT_RUNGS + TOUCH_RUNGS),
+    p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS),
+                   choices=list(DEFAULT_RUNGS + SPLIT_RUNGS + TOUCH_RUNGS),
                    help=f"the ladder's own rungs to train and evaluate (default {' '.join(DEFAULT_RUNGS)}; "
                         f"{' and '.join(SPLIT_RUNGS)} split rung 1 -> 2 into the object pose and the hidden forces; "
-                        f"{' and '.join(TOUCH_RUNGS)} replan rung 2 at contact, with and without the pads' pinch history)")
+                        f"{' and '.join(TOUCH_RUNGS)} replan rung 2 at contact, with and without the pads' "
+                        f"pinch history)")
     p.add_argument("--locator", default=None,
                    help="trained object locator for bc_locator (default: train one in OUT/locator)")
     p.add_argument("--workers", type=count(1), default=1, help="evaluation processes (default 1; same trials)")
     p.add_argument("--dagger-rounds", type=count(0), default=0,
-                   help="rounds of DAgger on the grip for rung 2 (bc_image, bc_locator, bc_locator_touch, bc_locator_cr), "
-                        "evaluated beside it as <rung>_dag<N>; each rolls the rung out on --set dagger.seeds_per_task starts per task "
-                        "(default 20, from dagger.first_seed 6001) and refits it with their grip relabelled")
+                   help=f"rounds of DAgger on the grip for rung 2 ({', '.join(DAGGER_RUNGS)}), evaluated beside "
+                        "it as <rung>_dag<N>; each rolls the rung out on --set dagger.seeds_per_task starts per "
+                        "task (default 20, from dagger.first_seed 6001) and refits it with their grip relabelled")
     p.add_argument("--quiet", action="store_true")
     return p
 
