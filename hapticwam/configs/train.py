@@ -217,7 +217,12 @@ class BCTrainConfig:
     feature_noise: float = 0.05     # Gaussian noise on standardised features (robustness to drift)
     seed: int = 0
     max_episodes: int | None = None  # cap on training episodes (tests)
+    # relabelled rollouts (DAgger on the grip) get the expert's closing pace in their chunks too
+    # (hapticwam.train.relabel.paced_chunks; README, *Session 22*)
+    relabel_pace: bool = False
 
     def __post_init__(self):
         positive_ints(self, "steps", *(("batch_size",) if self.batch_size is not None else ()))
         check(self.lr > 0, f"BCTrainConfig.lr must be > 0, got {self.lr}")
+        check(isinstance(self.relabel_pace, bool),
+              f"BCTrainConfig.relabel_pace must be true or false, got {self.relabel_pace!r}")

@@ -14,6 +14,15 @@ target over the gripper servo's stiffness, the command whose steady pinch is tha
 (``pinch = GRIPPER_KP * (measured - commanded)``, exact on the rig).  The target is the expert's
 own (:func:`hapticwam.sim.expert.nominal_force_target` of the episode's recorded hidden physics):
 privileged, as a DAgger expert is; the policy never reads it.
+
+The rule relabels a grip's *target*, row by row, at the state the rollout reached, and a policy
+that replans whole chunks learns its closing *pace* from the rollout's own rows: it closes into the
+object three to five times as fast as the expert (README, *Session 21*), so its pinch reads its own
+motion and its peak overshoots the target.  :func:`pace_chunks` (``pace=True``) relabels the pace
+of every chunk too: no chunk closes faster than the expert's rule would from the chunk's own start
+(``FREE_STEP_M`` per row while more than ``NEAR_M`` open of the object's width, ``NEAR_STEP_M``
+within it, ``PINCH_STEP_M`` once past the width: the expert's fast and slow free closing and the
+cap of its proportional squeeze, :class:`hapticwam.sim.expert.ScriptedExpert`).
 """
 from __future__ import annotations
 
@@ -21,11 +30,17 @@ import numpy as np
 
 from hapticwam.data.episode import Episode
 from hapticwam.data.events import tick_at
+from hapticwam.data.tasks import get_task
+from hapticwam.data.ticks import action_chunks
 from hapticwam.sim.expert import CONTACT_N, nominal_force_target
 from hapticwam.sim.scene import GRIPPER_KP
 
 RELEASE_M = 0.001      # a command this far above the measured aperture is an opening: kept
 MIN_APERTURE_M = 0.005  # below this the pads press on each other, not on the object
+FREE_STEP_M = 0.004     # the expert's free closing per row, far from the object
+NEAR_M = 0.003          # ... and within this of the object's width:
+NEAR_STEP_M = 0.0006
+PINCH_STEP_M = 0.0015   # the cap of its proportional squeeze per row
 
 
 def grip_labels(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
@@ -48,6 +63,39 @@ def grip_labels(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
     f_target = nominal_force_target(float(hidden["min_grip_n"]), float(hidden["crush_n"]))
     value[relabelled, 6] = np.maximum(measured[relabelled] - f_target / GRIPPER_KP, 0.0)
     return value, relabelled
+
+
+def pace_chunks(aperture: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(paced, changed)`` of action chunks' commanded apertures ``(T, N)``: each chunk's row ``j``
+    raised to at least row ``j - 1`` of the paced chunk less the expert's step at that aperture
+    (module docstring; ``width``: the object's, m), so that a chunk opens and closes slowly where it
+    did but never closes faster than the expert; row 0 is kept.  ``changed`` ``(T, N)`` bool: the
+    rows raised."""
+    ap = np.asarray(aperture, np.float64)
+    if ap.ndim != 2:
+        raise ValueError(f"pace_chunks: aperture must be (T, N) chunks, got shape {ap.shape}")
+    if not np.isfinite(width) or width <= 0:
+        raise ValueError(f"pace_chunks: width must be a positive object width in m, got {width!r}")
+    out = ap.copy()
+    for j in range(1, ap.shape[1]):
+        prev = out[:, j - 1]
+        step = np.where(prev > width + NEAR_M, FREE_STEP_M, np.where(prev > width, NEAR_STEP_M, PINCH_STEP_M))
+        out[:, j] = np.maximum(ap[:, j], prev - step)
+    changed = out > ap + 1e-6                 # a micrometre: float32 rows are not raised
+    return out.astype(np.float32), changed
+
+
+def paced_chunks(ep: Episode, labels: np.ndarray, row_weight: np.ndarray,
+                 n_actions: int) -> tuple[np.ndarray, np.ndarray]:
+    """The episode's relabelled rows (:func:`relabelled_rows`) as ``(T, N, 7)`` action chunks with
+    their paced apertures (:func:`pace_chunks`, the episode task's grip width) and the chunks' loss
+    weights ``(T, N, 7)``: the rows' weights, and 1 on every aperture the pacing raised."""
+    chunks = action_chunks(labels, n_actions)
+    T = len(labels)
+    weight = row_weight[np.minimum(np.arange(T)[:, None] + np.arange(n_actions)[None], T - 1)].copy()
+    chunks[..., 6], changed = pace_chunks(chunks[..., 6], get_task(ep.meta["task"]).grip_width)
+    weight[..., 6] = np.where(changed, 1.0, weight[..., 6])
+    return chunks, weight
 
 
 def relabelled_rows(ep: Episode) -> tuple[np.ndarray, np.ndarray]:

@@ -44,6 +44,19 @@ def test_relabelled_samples_weigh_a_failed_rollout_by_its_grip_rows_alone(tmp_pa
     np.testing.assert_array_equal(s["prev_action"][n0 + 1:, 6], eps[1].arrays["action/value"][:-1, 6])
 
 
+def test_paced_samples_close_no_faster_and_weigh_what_the_pace_raised(tmp_path, grip_rollouts):
+    rolls = grip_rollouts(tmp_path / "rolls")
+    s = load_samples(rolls, "train", image=False, relabel=True)
+    p = load_samples(rolls, "train", image=False, relabel=True, pace=True)
+    assert p["actions"].shape == s["actions"].shape and p["weight"].shape == s["weight"].shape
+    np.testing.assert_array_equal(p["actions"][..., :6], s["actions"][..., :6])
+    np.testing.assert_array_equal(p["actions"][:, 0], s["actions"][:, 0])      # each chunk's first row
+    assert (p["actions"][..., 6] >= s["actions"][..., 6] - 1e-7).all()
+    raised = p["actions"][..., 6] > s["actions"][..., 6] + 1e-7
+    assert raised.any() and (p["weight"][..., 6][raised] == 1).all()
+    assert (p["weight"] >= s["weight"]).all()
+
+
 def test_train_bc_with_relabelled_rollouts_reuses_refuses_and_names_bad_input(dataset, tmp_path, grip_rollouts):
     rolls = grip_rollouts(tmp_path / "rolls")
     mcfg = BCConfig(privileged=True, hidden_forces=False)
@@ -59,6 +72,9 @@ def test_train_bc_with_relabelled_rollouts_reuses_refuses_and_names_bad_input(da
         train_bc(dataset, out, TCFG, mcfg, progress=False, rollouts=[rolls])           # not relabelled
     with pytest.raises(CheckpointError, match="another config or dataset"):
         train_bc(dataset, out, TCFG, mcfg, progress=False)                             # no rollouts
+    with pytest.raises(CheckpointError, match="another config or dataset"):        # paced: another run
+        train_bc(dataset, out, BCTrainConfig(steps=10, batch_size=32, relabel_pace=True), mcfg, progress=False,
+                 rollouts=[rolls], relabel_grip=True)
     with pytest.raises(ValueError, match="relabel_grip.*rollouts"):
         train_bc(dataset, tmp_path / "x", TCFG, mcfg, progress=False, relabel_grip=True)
     with pytest.raises(WorkbenchError, match=r"nowhere/manifest.json: not found"):

@@ -3,9 +3,11 @@ import pytest
 
 from hapticwam.data.episode import Episode
 from hapticwam.data.synthetic import synthetic_episode
+from hapticwam.data.ticks import action_chunks
 from hapticwam.sim.expert import nominal_force_target
 from hapticwam.sim.scene import GRIPPER_KP
-from hapticwam.train.relabel import grip_labels
+from hapticwam.train.relabel import (FREE_STEP_M, NEAR_M, NEAR_STEP_M, PINCH_STEP_M, grip_labels, pace_chunks,
+                                     paced_chunks, relabelled_rows)
 
 
 def _grip_episode(crush_n=10.0, min_grip_n=2.0):
@@ -54,3 +56,34 @@ def test_an_episode_without_the_hidden_forces_is_refused_by_name():
     m["hidden"] = {"min_grip_n": 1.0, "crush_n": 5.0}
     with pytest.raises(ValueError, match="tactile/state"):
         grip_labels(Episode(a, m))
+
+
+def test_a_chunk_never_closes_faster_than_the_expert_and_keeps_its_openings():
+    w = 0.040
+    # one chunk slams from 70 mm to 30 mm in a row and holds; one opens from 30 mm to 70 mm
+    slam = np.r_[0.070, np.full(15, 0.030)]
+    opening = np.r_[0.030, np.full(15, 0.070)]
+    paced, changed = pace_chunks(np.stack([slam, opening]), w)
+    assert paced.shape == (2, 16) and paced[0, 0] == pytest.approx(0.070)
+    steps = -np.diff(paced[0].astype(np.float64))
+    far, near, pinch = paced[0, :-1] > w + NEAR_M, (paced[0, :-1] > w) & (paced[0, :-1] <= w + NEAR_M), paced[0, :-1] <= w
+    assert (steps[far] <= FREE_STEP_M + 1e-7).all() and (steps[near] <= NEAR_STEP_M + 1e-7).all()
+    assert (steps[pinch] <= PINCH_STEP_M + 1e-7).all() and near.sum() >= 3
+    assert (paced[0] >= slam - 1e-7).all() and changed[0, 1:].all() and not changed[0, 0]
+    assert np.allclose(paced[1], opening) and not changed[1].any()      # an opening stays as issued
+    with pytest.raises(ValueError, match="width"):
+        pace_chunks(np.stack([slam]), 0.0)
+    with pytest.raises(ValueError, match="chunks"):
+        pace_chunks(slam, w)
+
+
+def test_paced_chunks_weigh_the_raised_apertures_of_a_failed_rollout():
+    ep = _grip_episode()
+    ep.meta["outcome"] = {"success": False}
+    labels, row_weight = relabelled_rows(ep)
+    chunks, weight = paced_chunks(ep, labels, row_weight, 16)
+    t = ep.arrays["action/t"]
+    k = int(np.argmax(t >= 3.0)) - 1                      # the chunk that starts just before the pinch
+    assert chunks[k, 1, 6] > labels[k + 1, 6]              # the 30 mm jump is paced ...
+    assert weight[k, 1, 6] == 1.0 and not weight[k, :, :6].any()   # ... and carries the loss
+    assert np.array_equal(chunks[..., :6], action_chunks(labels, 16)[..., :6])   # the arm rows as relabelled
