@@ -139,9 +139,13 @@ class LocatorTrainConfig:
     near_frames: int = 0
     seed: int = 0
     max_episodes: int | None = None    # per split (tests)
+    # the locator estimates the object's yaw too (LocatorConfig.yaw; README, *Session 22*), for
+    # a rung 2 with BCConfig.locator_yaw; off: the shipped position-only locator
+    yaw: bool = False
 
     def __post_init__(self):
         positive_ints(self, "steps", "batch_size")
+        check(isinstance(self.yaw, bool), f"LocatorTrainConfig.yaw must be true or false, got {self.yaw!r}")
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,8 @@ from hapticwam.fileio import write_json, write_text
 #   2 bc_locator  the same head on proprioception and the object locator's estimate from the episode's first
 #                 scene image (hapticwam.models.locator, pretrained apart; BCConfig.locator_frame="start":
 #                 the object at rest, unoccluded)
-#   1, 2 bc_pose, bc_locator_forces: SPLIT_RUNGS below; 2 bc_locator_touch, bc_locator_cr: TOUCH_RUNGS below
+#   1, 2 bc_pose, bc_locator_forces: SPLIT_RUNGS below; 2 bc_locator_touch, bc_locator_cr: TOUCH_RUNGS below;
+#   2 bc_locator_yaw: YAW_RUNGS below
 #   3 dp, 4 teacher, 5 student: given checkpoints
 RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1, "BC on privileged state"),
          ("bc_pose", 1, "BC on state + object pose, without the hidden forces"),
@@ -46,6 +47,7 @@ RUNGS = (("replay", 0, "open-loop replay of the expert's rows"), ("bc_state", 1,
          ("bc_locator_touch", 2,
           "BC on proprioception + object locator + the pads' pinch history, replanning at contact"),
          ("bc_locator_cr", 2, "BC on proprioception + object locator, replanning at contact"),
+         ("bc_locator_yaw", 2, "BC on proprioception + object locator with its yaw estimate"),
          ("dp", 3, "Diffusion Policy"),
          ("teacher", 4, "HapticWAM teacher"), ("student", 5, "HapticWAM student"))
 RUNG_OF = {name: (i, desc) for name, i, desc in RUNGS}
@@ -72,6 +74,9 @@ SPLIT_RUNGS = ("bc_pose", "bc_locator_forces")
 # optional: rung 2 replanning when the gripper meets the object, with and without what the pads felt
 # since (BCConfig.touch_history: how far the object gave way at what force; README, *Session 21*)
 TOUCH_RUNGS = ("bc_locator_touch", "bc_locator_cr")
+# optional: rung 2 reading the locator's estimate of the object's yaw too (BCConfig.locator_yaw, a
+# LocatorConfig(yaw=True) locator; README, *Session 22*): rung 2 alone grips at the mean turn
+YAW_RUNGS = ("bc_locator_yaw",)
 
 
 def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
@@ -100,21 +105,33 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
         if name in rungs:
             train_bc(data_dir, out_dir / name, tcfg, mcfg, progress=progress)
             ckpts[name] = str(out_dir / name)
-    locator_rungs = [n for n in ("bc_locator", "bc_locator_forces", *TOUCH_RUNGS) if n in rungs]
+    locator_rungs = [n for n in ("bc_locator", "bc_locator_forces", *TOUCH_RUNGS, *YAW_RUNGS) if n in rungs]
     if locator_rungs:
-        if locator_dir is None:
-            from hapticwam.train.locator import LocatorTrainConfig, train_locator
-            locator_dir = out_dir / "locator"
-            train_locator(data_dir, locator_dir, locator_train or LocatorTrainConfig(), progress=progress)
+        from hapticwam.train.locator import LocatorTrainConfig, train_locator
+        yaw = [n in YAW_RUNGS for n in locator_rungs]
+        if locator_dir is not None:
+            from hapticwam.checkpoint import read_checkpoint_config
+            has_yaw = bool(read_checkpoint_config(locator_dir, "locator")["config"]["model"].get("yaw", False))
+            if any(y != has_yaw for y in yaw):
+                raise ValueError(f"{locator_dir}: a locator {'with' if has_yaw else 'without'} yaw for rungs "
+                                 f"{', '.join(n for n, y in zip(locator_rungs, yaw) if y != has_yaw)}: "
+                                 f"{' '.join(YAW_RUNGS)} needs a yaw locator (train-locator --set locator.yaw=true), "
+                                 f"the other locator rungs one without")
+            dirs = {False: locator_dir, True: locator_dir}
+        else:
+            ltcfg = locator_train or LocatorTrainConfig()
+            dirs = {False: out_dir / "locator", True: out_dir / "locator_yaw"}
+            for y in sorted(set(yaw)):
+                train_locator(data_dir, dirs[y], dataclasses.replace(ltcfg, yaw=y), progress=progress)
         # no image shift: a shifted image moves the locator's estimate by centimetres while the
         # demonstrated action stays, which teaches the head to ignore the estimate; the first frame:
         # the locator errs by ~2 mm there and by ~20 mm once the gripper is within 4 cm of the object
-        for name in locator_rungs:
+        for name, y in zip(locator_rungs, yaw):
             train_bc(data_dir, out_dir / name, tcfg,
                      BCConfig(privileged=False, locator=True, crop=0, locator_frame="start",
                               hidden_forces=name == "bc_locator_forces", contact_replan=name in TOUCH_RUNGS,
-                              touch_history=name == "bc_locator_touch"),
-                     progress=progress, locator_dir=locator_dir)
+                              touch_history=name == "bc_locator_touch", locator_yaw=y),
+                     progress=progress, locator_dir=dirs[y])
             ckpts[name] = str(out_dir / name)
     return ckpts
 
@@ -273,7 +290,7 @@ def plot_trial_endings(groups: Sequence[tuple[str, Sequence[Mapping]]], tasks: S
 
 # the rungs DAgger on the grip refits (:func:`dagger_rung`): rung 2, whose grip cannot read the
 # hidden forces the expert closes on
-DAGGER_RUNGS = ("bc_image", "bc_locator", *TOUCH_RUNGS)
+DAGGER_RUNGS = ("bc_image", "bc_locator", *TOUCH_RUNGS, *YAW_RUNGS)
 
 
 def _rollout_task(ckpt: str, task: str, seeds: list[int], out: str, config) -> tuple[str, int, int]:
@@ -420,11 +437,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--bc-steps", type=count(1), default=None,
                    help="updates per BC rung (default: the profile's bc.steps, quick 4000)")
     p.add_argument("--rungs", nargs="+", default=list(DEFAULT_RUNGS),
-                   choices=list(DEFAULT_RUNGS + SPLIT_RUNGS + TOUCH_RUNGS),
+                   choices=list(DEFAULT_RUNGS + SPLIT_RUNGS + TOUCH_RUNGS + YAW_RUNGS),
                    help=f"the ladder's own rungs to train and evaluate (default {' '.join(DEFAULT_RUNGS)}; "
                         f"{' and '.join(SPLIT_RUNGS)} split rung 1 -> 2 into the object pose and the hidden forces; "
                         f"{' and '.join(TOUCH_RUNGS)} replan rung 2 at contact, with and without the pads' "
-                        f"pinch history)")
+                        f"pinch history; {' '.join(YAW_RUNGS)} reads the locator's yaw estimate too)")
     p.add_argument("--locator", default=None,
                    help="trained object locator for bc_locator (default: train one in OUT/locator)")
     p.add_argument("--workers", type=count(1), default=1, help="evaluation processes (default 1; same trials)")

@@ -29,7 +29,7 @@ from hapticwam.configs import LOCATOR_FRAMES
 from hapticwam.data import schema
 from hapticwam.data.tasks import model_tasks, task_index
 from hapticwam.models.locator import FEATURE_DIM as LOCATOR_DIM
-from hapticwam.models.locator import ObjectLocator, soft_argmax_keypoints
+from hapticwam.models.locator import YAW_DIM, LocatorConfig, ObjectLocator, soft_argmax_keypoints
 
 CHUNK = 16
 _CS = {k: i for i, k in enumerate(schema.CONTACT_STATE)}
@@ -211,6 +211,9 @@ class BCConfig:
     # which image the locator reads: "current" (the replan's frame) or "start" (the episode's first
     # frame, the object at rest and unoccluded; ModelConfig.locator_frame)
     locator_frame: str = "current"
+    # the locator's estimate of the object's yaw too (a LocatorConfig(yaw=True) locator; README,
+    # *Session 22*): without it rung 2 grips every object at the demonstrations' mean turn
+    locator_yaw: bool = False
     hidden: int = 512
     layers: int = 3
     image_dim: int = 128
@@ -245,6 +248,8 @@ class BCConfig:
                              "then reads only the episode's first frame)")
         if not (self.privileged or self.image or self.locator):
             raise ValueError("BCConfig: a rung needs the object pose (privileged), the image or the locator")
+        if self.locator_yaw and not self.locator:
+            raise ValueError("BCConfig.locator_yaw needs locator=True (the yaw is the locator's estimate)")
         if self.hidden < 1 or self.layers < 1:
             raise ValueError(f"BCConfig.hidden and layers must be >= 1, got {self.hidden}, {self.layers}")
 
@@ -279,8 +284,10 @@ class BCNet(nn.Module):
         self.register_buffer("target_std", torch.tensor(norm.target_std, dtype=torch.float32))
         self.image = ImageEncoder(cfg.image_dim) if cfg.image else None
         # frozen, pretrained apart (hapticwam.train.locator); weights from set_locator or the checkpoint
-        self.locator = ObjectLocator(tasks=self.tasks).requires_grad_(False) if cfg.locator else None
-        d = n_feat + (cfg.image_dim if cfg.image else 0) + (LOCATOR_DIM if cfg.locator else 0)
+        self.locator = (ObjectLocator(LocatorConfig(yaw=cfg.locator_yaw), tasks=self.tasks).requires_grad_(False)
+                        if cfg.locator else None)
+        d = (n_feat + (cfg.image_dim if cfg.image else 0) + (LOCATOR_DIM if cfg.locator else 0)
+             + (YAW_DIM if cfg.locator_yaw else 0))
         mods = []
         for _ in range(cfg.layers):
             mods += [nn.Linear(d, cfg.hidden), nn.LayerNorm(cfg.hidden), nn.GELU()]
@@ -297,6 +304,10 @@ class BCNet(nn.Module):
             raise ValueError("BCNet.set_locator: this rung has no object locator (BCConfig.locator)")
         if locator.tasks != self.tasks:
             raise ValueError(f"BCNet.set_locator: the locator's tasks {locator.tasks} != the rung's {self.tasks}")
+        if locator.cfg != self.locator.cfg:
+            raise ValueError(f"BCNet.set_locator: BCConfig.locator_yaw={self.cfg.locator_yaw} needs a locator trained "
+                             f"with yaw={self.cfg.locator_yaw} (hapticwam train-locator --set locator.yaw=...), "
+                             f"got {locator.cfg}")
         self.locator.load_state_dict(locator.state_dict(), strict=True)
         self.locator.eval().requires_grad_(False)
 
@@ -318,7 +329,7 @@ class BCNet(nn.Module):
                 raise ValueError("BCNet: this rung needs the scene image (rgb) for its locator")
             task_id = feats[:, TASK_COL:TASK_COL + len(self.tasks)].argmax(1)
             with torch.no_grad():
-                x = torch.cat([x, self.locator.features(rgb, task_id, feats[:, :3])], 1)
+                x = torch.cat([x, self.locator.features(rgb, task_id, feats[:, :3], self.cfg.locator_yaw)], 1)
         return self.mlp(x).view(-1, CHUNK, schema.ACTION_DIM)
 
     def loss(self, feats, rgb, targets, weight: torch.Tensor | None = None) -> torch.Tensor:

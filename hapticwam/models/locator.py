@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -30,6 +31,21 @@ from hapticwam.data.tasks import model_tasks
 
 OFFSET_SCALE_M = 0.05              # standardisation of (estimate - TCP)
 FEATURE_DIM = 6                    # [standardised estimate (3), (estimate - TCP) / OFFSET_SCALE_M (3)]
+YAW_DIM = 2                        # LocatorConfig.yaw: (cos 2 yaw, sin 2 yaw) of the estimate
+
+
+def yaw_target(quat: np.ndarray) -> np.ndarray:
+    """(B, 4) wxyz object quaternions (turned about the vertical only) -> (B, 2) ``(cos 2 yaw, sin 2 yaw)``."""
+    q = np.asarray(quat, np.float64).reshape(-1, 4)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([np.cos(2 * yaw), np.sin(2 * yaw)], 1).astype(np.float32)
+
+
+def yaw_of(cs2: np.ndarray) -> np.ndarray:
+    """(B, 2) ``(cos 2 yaw, sin 2 yaw)`` -> (B,) yaw in (-pi/2, pi/2] (rad)."""
+    cs2 = np.asarray(cs2, np.float64).reshape(-1, 2)
+    return 0.5 * np.arctan2(cs2[:, 1], cs2[:, 0])
 
 
 @dataclass(frozen=True)
@@ -37,12 +53,17 @@ class LocatorConfig:
     keypoints: int = 32            # soft-argmax maps
     channels: int = 16             # conv width (32 x 32 maps: the cost of every replan and update)
     hidden: int = 128              # head width
+    # also the object's yaw, as (cos 2 yaw, sin 2 yaw): every object's grip repeats every half turn
+    # (README, *Session 22*: rung 2 without it closes ~11 degrees off the box it grips)
+    yaw: bool = False
 
     def __post_init__(self):
         for name in ("keypoints", "channels", "hidden"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"LocatorConfig.{name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.yaw, bool):
+            raise ValueError(f"LocatorConfig.yaw must be true or false, got {self.yaw!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -87,7 +108,7 @@ class ObjectLocator(nn.Module):
             nn.Conv2d(c, c, 3, 1, 1), nn.GELU(), nn.Conv2d(c, cfg.keypoints, 3, 1, 1))
         n_tasks = len(self.tasks)
         self.head = nn.Sequential(nn.Linear(3 * cfg.keypoints + n_tasks, cfg.hidden), nn.GELU(),
-                                  nn.Linear(cfg.hidden, 3))
+                                  nn.Linear(cfg.hidden, 3 + (YAW_DIM if cfg.yaw else 0)))
         self.register_buffer("pos_mean", torch.zeros(3))
         self.register_buffer("pos_std", torch.ones(3))
 
@@ -95,17 +116,38 @@ class ObjectLocator(nn.Module):
         """``(B, 3K)``: soft-argmax x, y in [-1, 1] and the peak logit of each map."""
         return soft_argmax_keypoints(self.conv(_image_tensor(rgb)))             # (B, 3K)
 
-    def standardized(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
-        """``(B, 3)`` the estimate in units of the training labels' standard deviation."""
+    def outputs(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
+        """``(B, 3)`` or with ``cfg.yaw`` ``(B, 5)``: the standardised position estimate, then the
+        raw ``(cos 2 yaw, sin 2 yaw)`` estimate."""
         onehot = nn.functional.one_hot(task_id.long().reshape(-1), len(self.tasks)).float()
         return self.head(torch.cat([self.keypoints(rgb), onehot.to(rgb.device)], 1))
+
+    def standardized(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
+        """``(B, 3)`` the estimate in units of the training labels' standard deviation."""
+        return self.outputs(rgb, task_id)[:, :3]
+
+    def yaw(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
+        """``(B, 2)`` the estimated ``(cos 2 yaw, sin 2 yaw)``, scaled to unit length (``cfg.yaw``)."""
+        if not self.cfg.yaw:
+            raise ValueError("ObjectLocator.yaw: this locator was trained without yaw (LocatorConfig.yaw)")
+        v = self.outputs(rgb, task_id)[:, 3:]
+        return v / v.norm(dim=1, keepdim=True).clamp_min(1e-6)
 
     def forward(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
         return self.standardized(rgb, task_id) * self.pos_std + self.pos_mean   # (B, 3) m
 
-    def features(self, rgb: torch.Tensor, task_id: torch.Tensor, tcp: torch.Tensor) -> torch.Tensor:
+    def features(self, rgb: torch.Tensor, task_id: torch.Tensor, tcp: torch.Tensor,
+                 with_yaw: bool = False) -> torch.Tensor:
         """``(B, FEATURE_DIM)`` what a policy reads: the standardised estimate and
-        ``(estimate - tcp) / OFFSET_SCALE_M`` (``tcp (B, 3)`` m)."""
-        z = self.standardized(rgb, task_id)
+        ``(estimate - tcp) / OFFSET_SCALE_M`` (``tcp (B, 3)`` m); ``with_yaw`` (a ``cfg.yaw``
+        locator): then the unit ``(cos 2 yaw, sin 2 yaw)`` estimate, ``(B, FEATURE_DIM + YAW_DIM)``."""
+        if with_yaw and not self.cfg.yaw:
+            raise ValueError("ObjectLocator.features: with_yaw needs a locator trained with yaw (LocatorConfig.yaw)")
+        out = self.outputs(rgb, task_id)
+        z = out[:, :3]
         pos = z * self.pos_std + self.pos_mean
-        return torch.cat([z, (pos - tcp.float()) / OFFSET_SCALE_M], 1)
+        parts = [z, (pos - tcp.float()) / OFFSET_SCALE_M]
+        if with_yaw:
+            v = out[:, 3:]
+            parts.append(v / v.norm(dim=1, keepdim=True).clamp_min(1e-6))
+        return torch.cat(parts, 1)

@@ -6,9 +6,11 @@
 Samples: the scene image (the latest frame strictly before each 10 Hz action tick, exactly what a
 policy reads) of every successful nominal episode, labelled with the simulator's object position
 at that tick (:func:`hapticwam.data.ticks.tick_samples`); labels are used in training only.
-Images are shifted by up to ``crop`` pixels (edge padding) as augmentation.  Validation: the
-dataset's ``val`` episodes, the position error in mm (mean, median, 90th percentile), over all
-ticks and over the ticks before the grasp (the object at rest).  The checkpoint (``kind``
+Images are shifted by up to ``crop`` pixels (edge padding) as augmentation.  With
+``LocatorTrainConfig.yaw`` the locator learns the object's yaw too (``(cos 2 yaw, sin 2 yaw)``, the
+same loss).  Validation: the dataset's ``val`` episodes, the position error in mm (mean, median,
+90th percentile), over all ticks and over the ticks before the grasp (the object at rest); with
+yaw, the yaw error in degrees (modulo a half turn) of the frames with the object at rest.  The checkpoint (``kind``
 ``locator``) holds the weights with the label statistics as buffers, the configs and the data
 fingerprint; a finished run with the same configs and data is reused, another one refused.
 """
@@ -27,7 +29,7 @@ from hapticwam.configs import LocatorTrainConfig
 from hapticwam.data import schema
 from hapticwam.data.tasks import checkpoint_tasks, model_tasks, task_index
 from hapticwam.fileio import write_json
-from hapticwam.models.locator import LocatorConfig, ObjectLocator
+from hapticwam.models.locator import LocatorConfig, ObjectLocator, yaw_of, yaw_target
 from hapticwam.train.bc import _augment, data_fingerprint, load_samples
 from hapticwam.checkpoint import (CheckpointError, load_checkpoint, read_checkpoint_config,
                                         save_checkpoint)
@@ -42,7 +44,7 @@ def _task_ids(tasks, names) -> np.ndarray:
     return np.asarray([task_index(names, t, "locator") for t in tasks], np.int64)
 
 
-FRAME_KEYS = ("rgb", "task", "object_pos", "robot_state", "contact_state", "t")
+FRAME_KEYS = ("rgb", "task", "object_pos", "object_quat", "robot_state", "contact_state", "t")
 
 
 def _rendered_frames(n_per_task: int, sim, progress: bool, what: str, frame) -> dict[str, np.ndarray]:
@@ -124,6 +126,18 @@ def validate_locator(loc: ObjectLocator, va: dict, batch: int = 512) -> dict:
     if no_contact.any():
         out.update({"val_err_mm_before_grasp_mean": float(err[no_contact].mean()),
                     "val_err_mm_before_grasp_p90": float(np.percentile(err[no_contact], 90))})
+    if getattr(getattr(loc, "cfg", None), "yaw", False) and "object_quat" in va and "t" in va:
+        rest = at_rest(va)
+        est = np.concatenate([loc.yaw(img[i:i + batch], tid[i:i + batch]).numpy() for i in range(0, len(img), batch)])
+        d = yaw_of(est) - yaw_of(yaw_target(va["object_quat"]))
+        yerr = np.degrees(np.abs((d + np.pi / 2) % np.pi - np.pi / 2))[rest]
+        truth = np.degrees(np.abs(yaw_of(yaw_target(va["object_quat"]))))[rest]
+        if len(yerr):
+            out.update({"val_yaw_err_deg_mean": float(yerr.mean()), "val_yaw_err_deg_p90": float(np.percentile(yerr, 90)),
+                        "val_yaw_err_deg_zero_yaw": float(truth.mean())})   # against answering no turn
+        for task in sorted(set(va["task"][rest])):
+            sel = va["task"][rest] == task
+            out[f"val_yaw_err_deg_{task}"] = float(yerr[sel].mean())
     spread = va["object_pos"] - va["object_pos"].mean(0)
     out["val_label_spread_mm"] = float(1e3 * np.linalg.norm(spread, axis=1).mean())
     # from afar (TCP > 10 cm from the object, object at rest): against the mean start position,
@@ -141,7 +155,10 @@ def validate_locator(loc: ObjectLocator, va: dict, batch: int = 512) -> dict:
 def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcfg: LocatorConfig | None = None,
                   progress: bool = True) -> dict:
     """Train the locator; returns its report (also ``out_dir/report.json``)."""
-    tcfg, mcfg = tcfg or LocatorTrainConfig(), mcfg or LocatorConfig()
+    tcfg = tcfg or LocatorTrainConfig()
+    mcfg = mcfg or LocatorConfig(yaw=tcfg.yaw)
+    if mcfg.yaw != tcfg.yaw:
+        raise ValueError(f"train_locator: LocatorConfig.yaw={mcfg.yaw} but LocatorTrainConfig.yaw={tcfg.yaw}")
     out_dir = Path(out_dir)
     run = {"train": dataclasses.asdict(tcfg), "model": mcfg.to_dict(), "data": str(data_dir),
            "data_fingerprint": data_fingerprint(data_dir), "tasks": list(model_tasks())}
@@ -183,6 +200,11 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
     loc.pos_mean.copy_(torch.as_tensor(y.mean(0)))
     loc.pos_std.copy_(torch.as_tensor(np.maximum(y.std(0), 1e-3)))
     Y = (torch.as_tensor(y) - loc.pos_mean) / loc.pos_std
+    if mcfg.yaw:
+        q = np.asarray(tr["object_quat"], np.float32)
+        if not np.isfinite(q).all():
+            raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training frames lack object orientations")
+        Y = torch.cat([Y, torch.as_tensor(yaw_target(q))], 1)
     img = torch.as_tensor(tr["rgb"])                                           # (N, H, W, 3) uint8
     tid = torch.as_tensor(_task_ids(tr["task"], loc.tasks))
     opt = torch.optim.AdamW(loc.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
@@ -193,7 +215,7 @@ def train_locator(data_dir, out_dir, tcfg: LocatorTrainConfig | None = None, mcf
     for step in bar:
         idx = torch.as_tensor(rng.integers(0, len(Y), tcfg.batch_size))
         im = _augment(img[idx], tcfg.crop, rng)                                # (B, 3, H, W) float
-        loss = torch.nn.functional.smooth_l1_loss(loc.standardized(im, tid[idx]), Y[idx], beta=0.1)
+        loss = torch.nn.functional.smooth_l1_loss(loc.outputs(im, tid[idx]), Y[idx], beta=0.1)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(loc.parameters(), 1.0)

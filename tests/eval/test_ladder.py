@@ -204,3 +204,25 @@ def test_a_dagger_refit_keeps_its_rung():
     assert rung_of("bc_locator_dag2")[0] == 2 and "DAgger on the grip (2 rounds)" in rung_of("bc_locator_dag2")[1]
     assert rung_of("bc_locator") == (2, "BC on proprioception + object locator (image)")
     assert rung_of("teacher")[0] == 4 and rung_of("mystery_dag1") == (None, "")
+
+
+def test_the_yaw_rung_reads_a_yaw_locator_and_refuses_one_without(ladder, tmp_path):
+    """``bc_locator_yaw``: rung 2 reading the locator's yaw estimate too (BCConfig.locator_yaw); without
+    ``--locator`` the ladder trains a yaw locator of its own beside the plain one."""
+    from hapticwam.eval.ladder import DAGGER_RUNGS, YAW_RUNGS, prepare_rungs
+    from hapticwam.checkpoint import read_checkpoint_config
+    out, _ = ladder
+    with pytest.raises(ValueError, match=r"locator without yaw for rungs bc_locator_yaw"):
+        prepare_rungs(DATA, tmp_path / "lad", BCTrainConfig(steps=5), progress=False, rungs=YAW_RUNGS,
+                      locator_dir=out / "locator")
+    assert not (tmp_path / "lad").exists()
+    ckpts = prepare_rungs(DATA, tmp_path / "lad", BCTrainConfig(steps=5), progress=False,
+                          rungs=("bc_locator", *YAW_RUNGS), locator_train=LOC)
+    assert set(YAW_RUNGS) <= set(DAGGER_RUNGS) and set(ckpts) == {"bc_locator", *YAW_RUNGS}
+    doc = read_checkpoint_config(tmp_path / "lad" / "bc_locator_yaw", "bc_locator")["config"]
+    assert doc["model"]["locator_yaw"] and doc["locator"]["dir"].endswith("locator_yaw")
+    assert read_checkpoint_config(tmp_path / "lad" / "locator_yaw", "locator")["config"]["model"]["yaw"]
+    assert not read_checkpoint_config(tmp_path / "lad" / "locator", "locator")["config"]["model"]["yaw"]
+    from hapticwam.policy.bc import load_bc_policy
+    pol = load_bc_policy(tmp_path / "lad" / "bc_locator_yaw")
+    assert pol.net.locator.cfg.yaw

@@ -186,3 +186,26 @@ def test_locator_rung_reads_the_frozen_locator_with_the_task_and_tcp():
     assert net.training and not net.locator.training                      # the locator stays in eval mode
     with pytest.raises(ValueError, match="no object locator"):
         BCNet(BCConfig(hidden=32, layers=1), BCNorm.fit(obs_features(b, True), np.zeros((6, 16, 7)), True)).set_locator(loc)
+
+
+def test_a_yaw_rung_reads_the_locators_yaw_and_needs_a_yaw_locator():
+    from hapticwam.models.locator import LocatorConfig, ObjectLocator
+    with pytest.raises(ValueError, match="locator_yaw needs locator=True"):
+        BCConfig(privileged=True, locator_yaw=True)
+    rng = np.random.default_rng(6)
+    b = _batch(6, rng)
+    f = obs_features(b, False)
+    net = BCNet(BCConfig(privileged=False, locator=True, crop=0, hidden=32, layers=1, locator_yaw=True),
+                BCNorm.fit(f, np.zeros((6, 16, 7)), False))
+    assert net.locator.cfg.yaw
+    with pytest.raises(ValueError, match="locator_yaw=True needs a locator trained with yaw=True"):
+        net.set_locator(ObjectLocator(LocatorConfig(), tasks=net.tasks))
+    torch.manual_seed(1)
+    loc = ObjectLocator(LocatorConfig(yaw=True), tasks=net.tasks)
+    net.set_locator(loc)
+    im = rng.integers(0, 255, (6, 64, 64, 3), dtype=np.uint8)
+    before = net.predict(f, im)
+    with torch.no_grad():                                  # only the yaw outputs of the head change ...
+        net.locator.head[-1].weight[3:].normal_(0, 0.5)
+        net.locator.head[-1].bias[3:].normal_(0, 0.5)
+    assert not np.allclose(before, net.predict(f, im))     # ... and the rung's chunk follows them

@@ -235,3 +235,29 @@ def test_locator_frame_start_reads_the_first_frame_not_the_current_one():
         model.hht.proprio.extra_mlp[-1].weight.zero_()
         model.hht.proprio.extra_mlp[-1].bias.zero_()
     assert torch.equal(run({"rgb": cur, "rgb_start": start}), run({"rgb": cur, "rgb_start": other}))
+
+
+def test_a_yaw_locator_estimates_the_turn_modulo_a_half_turn():
+    from hapticwam.models.locator import YAW_DIM, yaw_of, yaw_target
+    torch.manual_seed(0)
+    loc = ObjectLocator(dataclasses.replace(TINY, yaw=True)).eval()
+    im, tid = _images(3), torch.tensor([0, 1, 2])
+    assert loc.outputs(im, tid).shape == (3, 3 + YAW_DIM) and loc(im, tid).shape == (3, 3)
+    y = loc.yaw(im, tid)
+    torch.testing.assert_close(y.norm(dim=1), torch.ones(3))
+    f = loc.features(im, tid, torch.zeros(3, 3), with_yaw=True)
+    assert f.shape == (3, FEATURE_DIM + YAW_DIM)
+    torch.testing.assert_close(f[:, :FEATURE_DIM], loc.features(im, tid, torch.zeros(3, 3)))
+    torch.testing.assert_close(f[:, FEATURE_DIM:], y)
+    # the label: a turn and the same turn plus a half turn grip alike
+    yaw = np.array([0.3, 0.3 + np.pi, -0.2])
+    quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1)
+    t = yaw_target(quat)
+    np.testing.assert_allclose(t[0], t[1], atol=1e-6)
+    np.testing.assert_allclose(yaw_of(t), [0.3, 0.3, -0.2], atol=1e-6)
+    with pytest.raises(ValueError, match="trained without yaw"):
+        _loc().yaw(im, tid)
+    with pytest.raises(ValueError, match="with_yaw needs a locator trained with yaw"):
+        _loc().features(im, tid, torch.zeros(3, 3), with_yaw=True)
+    with pytest.raises(ValueError, match="LocatorConfig.yaw"):
+        LocatorConfig(yaw=1)

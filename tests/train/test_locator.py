@@ -107,3 +107,18 @@ def test_near_frames_pose_the_arm_near_the_object_independently_of_it(tmp_path):
                                                                     dataset_frames=False),
                         TINY, progress=False)
     assert rep["train_samples"] == 12
+
+
+def test_a_yaw_locator_trains_on_start_frames_and_reports_its_yaw_error(tmp_path):
+    import dataclasses
+    tcfg = LocatorTrainConfig(steps=3, batch_size=4, max_episodes=1, start_frames=2, yaw=True)
+    rep = train_locator(DATA, tmp_path / "loc", tcfg, dataclasses.replace(TINY, yaw=True), progress=False)
+    per_task = [k for k in rep if k.startswith("val_yaw_err_deg_") and k.split("_")[-1] in ("waffles", "carton", "egg")]
+    assert per_task
+    for k in ("val_yaw_err_deg_mean", "val_yaw_err_deg_p90", "val_yaw_err_deg_zero_yaw", *per_task):
+        assert 0.0 <= rep[k] <= 90.0
+    loc = load_locator(tmp_path / "loc")
+    assert loc.cfg.yaw and loc.outputs(torch.zeros(1, 64, 64, 3, dtype=torch.uint8), torch.tensor([0])).shape == (1, 5)
+    with pytest.raises(ValueError, match="LocatorConfig.yaw=False but LocatorTrainConfig.yaw=True"):
+        train_locator(DATA, tmp_path / "x", tcfg, TINY, progress=False)
+    assert not (tmp_path / "x").exists()
