@@ -117,11 +117,14 @@ def _study_pinch(args) -> list[dict]:
     pinches = {label: ps.episode_pinches(d) for label, d in dirs.items()}
     rows = ps.pinch_table(pinches)
     print(f"{'data':>24} {'task':>8} {'episodes':>8} {'closing mm/s':>12} " + " ".join(f"{'r, tick ' + str(k):>9}"
-                                                                                       for k in ps.TICKS))
+                                                                                       for k in ps.TICKS)
+          + f" {'touch gap mm':>12} {'yaw err deg':>11} {'press lag':>9}")
     for r in rows:
         corr = " ".join(f"{'n/a' if r[f'corr_tick{k}'] is None else format(r[f'corr_tick{k}'], '.2f'):>9}"
                         for k in ps.TICKS)
-        print(f"{r['data']:>24} {r['task']:>8} {r['episodes']:>8} {r['closing_mm_s']:>12.1f} {corr}")
+        meet = " ".join(f"{'n/a' if r[k] is None else format(r[k], '.1f'):>{w}}"
+                        for k, w in zip(ps.MEET_KEYS, (12, 11, 9)))
+        print(f"{r['data']:>24} {r['task']:>8} {r['episodes']:>8} {r['closing_mm_s']:>12.1f} {corr} {meet}")
     if args.csv:
         print(f"wrote {ps.write_pinches_csv(pinches, args.csv)}")
     if args.plot:

@@ -10,7 +10,11 @@ features a ``BCConfig(touch_history=True)`` rung reads, tick by tick at 10 Hz) i
 stiffness the history shows ``k`` action ticks into the pinch and the log of the grip the scripted
 expert would close to on that object (:func:`hapticwam.sim.expert.nominal_force_target` of its
 hidden physics), and the speed at which the gripper was closing as the pinch began.  Per dataset
-and task: the correlation of the two logs at each ``k``.  On the touch physics the grip a box needs
+and task: the correlation of the two logs at each ``k``.  And how the pads met the object (README,
+*Session 22*): at the first tick one pad presses, the gap of the pads over the object's grip width
+(``touch_gap_mm``: a gripper turned off the object's yaw, or off its centre, touches it wide and
+pushes it before both pads press), the gripper's yaw off the object's (``yaw_err_deg``, modulo a
+half turn) and the ticks until both pads press (``press_lag_ticks``).  On the touch physics the grip a box needs
 follows its stiffness (README, *Session 16*), so a pinch read at the expert's slow close carries it;
 a policy that closes fast reads mostly its own motion.
 """
@@ -22,13 +26,17 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from hapticwam.data import schema
 from hapticwam.data.episode import load_episode
 from hapticwam.data.manifest import read_manifest
+from hapticwam.data.tasks import get_task
 from hapticwam.data.ticks import tick_samples
 from hapticwam.models.bc import pinch_history
-from hapticwam.sim.expert import nominal_force_target
+from hapticwam.sim.expert import CONTACT_N, nominal_force_target
 
 TICKS = (1, 2, 3)
+FZ = schema.CONTACT_STATE.index("fz")
+MEET_KEYS = ("touch_gap_mm", "yaw_err_deg", "press_lag_ticks")    # how the pads met the object
 SPEED_TICKS = 3            # the closing speed: aperture change over the 0.3 s before the pinch
 
 
@@ -48,9 +56,18 @@ def episode_pinch(ep, ticks: Sequence[int] = TICKS) -> dict | None:
     j = max(i0 - SPEED_TICKS, 0)
     speed = (ap[j] - ap[i0]) / max(float(s["t"][i0] - s["t"][j]), 1e-9)
     stiff = {int(k): (float(ph[i0 + k, 2]) if i0 + k < len(ph) and ph[i0 + k, 0] > 0 else None) for k in ticks}
+    fz = np.nan_to_num(np.asarray(s["contact_state"], np.float64))[:, :, FZ]      # (T, 2) pad normal forces
+    i1 = int(np.flatnonzero(fz.max(1) > CONTACT_N)[0])                 # one pad presses (at or before both)
+    rs = s["robot_state"][i1].astype(np.float64)
+    q = np.asarray(s["object_quat"][0], np.float64)                    # the object's yaw where it started
+    obj_yaw = np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+    d = np.arctan2(rs[4], rs[3]) - obj_yaw                             # rot6d: the tool x axis first
     return {"task": ep.meta["task"], "name": ep.name,
             "log_target": float(np.log(nominal_force_target(float(hidden["min_grip_n"]), float(hidden["crush_n"])))),
-            "closing_mm_s": 1e3 * float(speed), "log_stiffness": stiff}
+            "closing_mm_s": 1e3 * float(speed), "log_stiffness": stiff,
+            "touch_gap_mm": 1e3 * float(rs[9] - get_task(ep.meta["task"]).grip_width),
+            "yaw_err_deg": float(np.degrees(abs((d + np.pi / 2) % np.pi - np.pi / 2))),
+            "press_lag_ticks": int(i0 - i1)}
 
 
 def episode_pinches(data_dir, ticks: Sequence[int] = TICKS, split: str | None = None) -> list[dict]:
@@ -73,7 +90,7 @@ def _corr(x: np.ndarray, y: np.ndarray) -> float | None:
 
 
 def pinch_table(pinches: Mapping[str, list[dict]], ticks: Sequence[int] = TICKS) -> list[dict]:
-    """Rows ``{"data", "task", "episodes", "closing_mm_s", "corr_tick<k>", "n_tick<k>"}`` per dataset
+    """Rows ``{"data", "task", "episodes", "closing_mm_s", <MEET_KEYS>, "corr_tick<k>", "n_tick<k>"}`` per dataset
     label and task: the correlation of the log stiffness ``k`` ticks into the pinch with the log grip
     the object needs, over the episodes still pinching then."""
     rows = []
@@ -82,6 +99,9 @@ def pinch_table(pinches: Mapping[str, list[dict]], ticks: Sequence[int] = TICKS)
             sel = [p for p in eps if p["task"] == task]
             row = {"data": label, "task": task, "episodes": len(sel),
                    "closing_mm_s": float(np.median([p["closing_mm_s"] for p in sel]))}
+            for key in MEET_KEYS:                  # absent from a pinch table written before session 22
+                vals = [p[key] for p in sel if p.get(key) is not None]
+                row[key] = float(np.median(vals)) if vals else None
             for k in ticks:
                 pts = [(p["log_stiffness"][k], p["log_target"]) for p in sel if p["log_stiffness"].get(k) is not None]
                 xy = np.asarray(pts, np.float64).reshape(-1, 2)
@@ -97,16 +117,18 @@ def pinch_signal(datasets: Mapping[str, str | Path], ticks: Sequence[int] = TICK
 
 
 def write_pinches_csv(pinches: Mapping[str, list[dict]], path) -> Path:
-    """One row per episode: ``data, task, name, log_target, closing_mm_s, log_stiffness_tick<k>``
-    (empty where the pinch had ended); :func:`read_pinches_csv` reads it back."""
+    """One row per episode: ``data, task, name, log_target, closing_mm_s``, :data:`MEET_KEYS`,
+    ``log_stiffness_tick<k>`` (empty where the pinch had ended); :func:`read_pinches_csv` reads it back."""
     ticks = sorted({k for eps in pinches.values() for p in eps for k in p["log_stiffness"]})
     path = Path(path)
     with path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["data", "task", "name", "log_target", "closing_mm_s", *(f"log_stiffness_tick{k}" for k in ticks)])
+        w.writerow(["data", "task", "name", "log_target", "closing_mm_s", *MEET_KEYS,
+                    *(f"log_stiffness_tick{k}" for k in ticks)])
         for label, eps in pinches.items():
             for p in eps:
                 w.writerow([label, p["task"], p["name"], f"{p['log_target']:.9g}", f"{p['closing_mm_s']:.9g}",
+                            *("" if p.get(k) is None else f"{p[k]:.9g}" for k in MEET_KEYS),
                             *("" if p["log_stiffness"].get(k) is None else f"{p['log_stiffness'][k]:.9g}"
                               for k in ticks)])
     return path
@@ -122,6 +144,9 @@ def read_pinches_csv(path) -> dict[str, list[dict]]:
                          for k, v in r.items() if k.startswith("log_stiffness_tick")}
                 p = {"task": r["task"], "name": r["name"], "log_target": float(r["log_target"]),
                      "closing_mm_s": float(r["closing_mm_s"]), "log_stiffness": stiff}
+                for k in MEET_KEYS:                # optional: a table written before session 22 lacks them
+                    if r.get(k) not in (None, ""):
+                        p[k] = int(float(r[k])) if k == "press_lag_ticks" else float(r[k])
             except (KeyError, ValueError) as e:
                 raise ValueError(f"{path}: not a pinch table written by write_pinches_csv ({e})") from None
             out.setdefault(r["data"], []).append(p)

@@ -19,6 +19,33 @@ def test_the_expert_demonstrations_pinch_and_close_slowly_into_it():
     for p in pinches:
         assert np.isfinite(p["log_target"]) and 0.0 < p["closing_mm_s"] < 50.0
         assert p["log_stiffness"][1] is not None and np.isfinite(p["log_stiffness"][1])
+        # the expert turns the gripper to the object and meets it at its width
+        assert p["yaw_err_deg"] < 3.0 and abs(p["touch_gap_mm"]) < 3.0 and p["press_lag_ticks"] >= 0
+
+
+def test_a_gripper_turned_off_the_object_is_measured_in_degrees():
+    ep = load_episode(sorted((DATA / "episodes").glob("carton_nominal_*.npz"))[0])
+    base = episode_pinch(ep)
+    a = dict(ep.arrays)
+    turn = np.deg2rad(30.0)                      # the object's start turned by 30 degrees more
+    q = a["object/quat"].astype(np.float64).copy()
+    rz = np.array([np.cos(turn / 2), 0, 0, np.sin(turn / 2)])
+    w1, x1, y1, z1 = rz
+    w2, x2, y2, z2 = q.T
+    q = np.stack([w1 * w2 - z1 * z2, w1 * x2 - z1 * y2, w1 * y2 + z1 * x2, w1 * z2 + z1 * w2], 1)
+    a["object/quat"] = q.astype(np.float32)
+    ep2 = type(ep)(a, ep.meta)
+    assert abs(episode_pinch(ep2)["yaw_err_deg"] - 30.0) <= base["yaw_err_deg"] + 1e-3
+    rows = pinch_table({"turned": [episode_pinch(ep2)], "as is": [base]}, ticks=(1,))
+    assert {r["data"]: round(r["yaw_err_deg"]) for r in rows}["turned"] in (29, 30, 31)
+
+
+def test_a_pinch_table_from_before_session_22_reads_without_how_the_pads_met(tmp_path):
+    (tmp_path / "old.csv").write_text("data,task,name,log_target,closing_mm_s,log_stiffness_tick1\n"
+                                      "demos,carton,e1,1.5,4.0,9.0\ndemos,carton,e2,1.6,4.2,9.5\n")
+    back = read_pinches_csv(tmp_path / "old.csv")
+    row = pinch_table(back, ticks=(1,))[0]
+    assert row["episodes"] == 2 and row["yaw_err_deg"] is None and row["touch_gap_mm"] is None
 
 
 def test_the_table_correlates_the_logs_per_dataset_and_task():
@@ -49,6 +76,8 @@ def test_the_pinches_round_trip_through_their_csv_and_a_foreign_file_is_named(tm
     back = read_pinches_csv(write_pinches_csv(pinches, tmp_path / "p.csv"))
     assert list(back) == ["demos"] and len(back["demos"]) == len(pinches["demos"])
     assert back["demos"][0]["log_stiffness"][2] is None
+    assert back["demos"][0]["yaw_err_deg"] == pytest.approx(pinches["demos"][0]["yaw_err_deg"], rel=1e-6)
+    assert back["demos"][0]["press_lag_ticks"] == pinches["demos"][0]["press_lag_ticks"]
     for a, b in zip(pinches["demos"], back["demos"]):
         assert a["name"] == b["name"] and b["log_target"] == pytest.approx(a["log_target"], rel=1e-5)
     assert pinch_table(back, ticks=(1,))[0]["corr_tick1"] == pytest.approx(pinch_table(pinches, ticks=(1,))[0]["corr_tick1"],
