@@ -118,3 +118,33 @@ def test_shipped_policies_act_as_when_they_were_shipped(kind):
         finally:
             env.close()
         np.testing.assert_allclose(np.stack(acts), want, atol=1e-5, err_msg=f"{kind} on {task}")
+
+
+def test_shipped_yaw_locator_sees_how_a_box_is_turned():
+    """The shipped yaw locator (session 22) estimates a box's turn from the start frame within a few
+    degrees, where answering "not turned" errs by the start range's ~10 degrees."""
+    import numpy as np
+    import torch
+    from hapticwam.configs import get_profile
+    from hapticwam.data import schema
+    from hapticwam.models.locator import yaw_of, yaw_target
+    from hapticwam.sim.env import make_env
+    from hapticwam.train.locator import load_locator
+    loc = load_locator(CKPTS / "locator_yaw")
+    assert loc.cfg.yaw
+    report = json.loads((CKPTS / "locator_yaw" / "report.json").read_text())
+    assert report["val_yaw_err_deg_waffles"] < 0.6 * report["val_yaw_err_deg_zero_yaw"]
+    env = make_env("carton", get_profile("ci").sim)
+    env.privileged_obs = True
+    try:
+        err, zero = [], []
+        for seed in range(101, 109):
+            obs = env.reset(seed=seed)[0]
+            est = loc.yaw(torch.as_tensor(obs["rgb"][None]), torch.tensor([schema.TASKS.index("carton")])).numpy()
+            truth = yaw_of(yaw_target(obs["object_quat"][None]))
+            d = yaw_of(est) - truth
+            err.append(np.degrees(abs((d[0] + np.pi / 2) % np.pi - np.pi / 2)))
+            zero.append(np.degrees(abs(truth[0])))
+    finally:
+        env.close()
+    assert np.mean(err) < 6.0 and np.mean(err) < 0.5 * np.mean(zero)
