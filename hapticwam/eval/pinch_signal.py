@@ -172,3 +172,26 @@ def plot_pinch_signal(pinches: Mapping[str, list[dict]], tick: int = 1):
     axes[0][0].set_ylabel("log grip the object needs (log N)", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def plot_pad_meeting(pinches: Mapping[str, list[dict]], tasks: Sequence[str] = ("waffles", "carton")):
+    """One panel per task: how far the gripper's yaw was off the object's against the pads' gap over
+    its grip width, at the first touch of each episode, one colour per dataset (its medians in the
+    legend).  A gripper turned off a box meets it wide and pushes it round (README, *Session 22*)."""
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.3), squeeze=False, sharey=True)
+    for ax, task in zip(axes[0], tasks):
+        for label, eps in pinches.items():
+            pts = np.asarray([(p["yaw_err_deg"], p["touch_gap_mm"]) for p in eps if p["task"] == task
+                              and p.get("yaw_err_deg") is not None and p.get("touch_gap_mm") is not None]).reshape(-1, 2)
+            if not len(pts):
+                continue
+            med = np.median(pts, axis=0)
+            ax.scatter(pts[:, 0], pts[:, 1], s=8, alpha=0.5,
+                       label=f"{label} (n={len(pts)}; {med[0]:.1f}°, {med[1]:.1f} mm)")
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("gripper yaw off the object's at the first touch (°)", fontsize=8)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("pads' gap over the grip width (mm)", fontsize=8)
+    fig.tight_layout()
+    return fig

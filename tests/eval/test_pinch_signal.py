@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from hapticwam.data.episode import load_episode
-from hapticwam.eval.pinch_signal import (episode_pinch, episode_pinches, pinch_table, plot_pinch_signal,
+from hapticwam.eval.pinch_signal import (episode_pinch, episode_pinches, pinch_table, plot_pad_meeting, plot_pinch_signal,
                                          read_pinches_csv, write_pinches_csv)
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "dataset"
@@ -85,3 +85,12 @@ def test_the_pinches_round_trip_through_their_csv_and_a_foreign_file_is_named(tm
     (tmp_path / "bad.csv").write_text("data,task\nx,carton\n")
     with pytest.raises(ValueError, match="bad.csv: not a pinch table"):
         read_pinches_csv(tmp_path / "bad.csv")
+
+
+def test_the_pad_meeting_plot_shows_each_datasets_medians():
+    pinches = {"demos": episode_pinches(DATA, ticks=(1,)), "old": [{"task": "carton", "name": "e", "log_target": 1.0,
+                                                                 "closing_mm_s": 2.0, "log_stiffness": {1: 9.0}}]}
+    fig = plot_pad_meeting(pinches, tasks=("carton", "waffles"))
+    assert len(fig.axes) == 2
+    texts = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert len(texts) == 1 and texts[0].startswith("demos (n=")     # a row without the meeting columns is left out
