@@ -72,12 +72,11 @@ def load_samples(data_dir, split: str, image: bool, limit: int | None = None,
                 s["rgb"] = start
         if relabel:                               # the inputs stay what the policy saw and did
             labels, row_weight = relabelled_rows(ep)
+            s["actions"] = action_chunks(labels, s["actions"].shape[1])
+            T, N = s["actions"].shape[:2]               # past the end: the last row's weight
+            s["weight"] = row_weight[np.minimum(np.arange(T)[:, None] + np.arange(N)[None], T - 1)]
             if pace:
-                s["actions"], s["weight"] = paced_chunks(ep, labels, row_weight, s["actions"].shape[1])
-            else:
-                s["actions"] = action_chunks(labels, s["actions"].shape[1])
-                T, N = s["actions"].shape[:2]               # past the end: the last row's weight
-                s["weight"] = row_weight[np.minimum(np.arange(T)[:, None] + np.arange(N)[None], T - 1)]
+                s["actions"], s["weight"] = paced_chunks(ep, s["actions"], s["weight"])
         s["task"] = np.asarray([ep.meta["task"]] * len(s["t"]))
         if pinch:
             s["pinch_history"] = pinch_history(s["robot_state"], s["contact_state"])

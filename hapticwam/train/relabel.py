@@ -31,7 +31,6 @@ import numpy as np
 from hapticwam.data.episode import Episode
 from hapticwam.data.events import tick_at
 from hapticwam.data.tasks import get_task
-from hapticwam.data.ticks import action_chunks
 from hapticwam.sim.expert import CONTACT_N, nominal_force_target
 from hapticwam.sim.scene import GRIPPER_KP
 
@@ -85,14 +84,11 @@ def pace_chunks(aperture: np.ndarray, width: float) -> tuple[np.ndarray, np.ndar
     return out.astype(np.float32), changed
 
 
-def paced_chunks(ep: Episode, labels: np.ndarray, row_weight: np.ndarray,
-                 n_actions: int) -> tuple[np.ndarray, np.ndarray]:
-    """The episode's relabelled rows (:func:`relabelled_rows`) as ``(T, N, 7)`` action chunks with
-    their paced apertures (:func:`pace_chunks`, the episode task's grip width) and the chunks' loss
-    weights ``(T, N, 7)``: the rows' weights, and 1 on every aperture the pacing raised."""
-    chunks = action_chunks(labels, n_actions)
-    T = len(labels)
-    weight = row_weight[np.minimum(np.arange(T)[:, None] + np.arange(n_actions)[None], T - 1)].copy()
+def paced_chunks(ep: Episode, chunks: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The episode's relabelled action chunks ``(T, N, 7)`` (of :func:`relabelled_rows`) with their
+    apertures paced (:func:`pace_chunks`, the episode task's grip width), and their loss weights
+    ``(T, N, 7)`` with 1 on every aperture the pacing raised."""
+    chunks, weight = chunks.copy(), weight.copy()
     chunks[..., 6], changed = pace_chunks(chunks[..., 6], get_task(ep.meta["task"]).grip_width)
     weight[..., 6] = np.where(changed, 1.0, weight[..., 6])
     return chunks, weight

@@ -81,7 +81,9 @@ def test_paced_chunks_weigh_the_raised_apertures_of_a_failed_rollout():
     ep = _grip_episode()
     ep.meta["outcome"] = {"success": False}
     labels, row_weight = relabelled_rows(ep)
-    chunks, weight = paced_chunks(ep, labels, row_weight, 16)
+    T = len(labels)
+    chunks, weight = paced_chunks(ep, action_chunks(labels, 16),
+                                  row_weight[np.minimum(np.arange(T)[:, None] + np.arange(16)[None], T - 1)])
     t = ep.arrays["action/t"]
     k = int(np.argmax(t >= 3.0)) - 1                      # the chunk that starts just before the pinch
     assert chunks[k, 1, 6] > labels[k + 1, 6]              # the 30 mm jump is paced ...
