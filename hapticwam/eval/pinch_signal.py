@@ -32,6 +32,7 @@ from hapticwam.data.manifest import read_manifest
 from hapticwam.data.tasks import get_task
 from hapticwam.data.ticks import tick_samples
 from hapticwam.models.bc import pinch_history
+from hapticwam.models.locator import half_turn_deg, quat_yaw
 from hapticwam.sim.expert import CONTACT_N, nominal_force_target
 
 TICKS = (1, 2, 3)
@@ -59,14 +60,13 @@ def episode_pinch(ep, ticks: Sequence[int] = TICKS) -> dict | None:
     fz = np.nan_to_num(np.asarray(s["contact_state"], np.float64))[:, :, FZ]      # (T, 2) pad normal forces
     i1 = int(np.flatnonzero(fz.max(1) > CONTACT_N)[0])                 # one pad presses (at or before both)
     rs = s["robot_state"][i1].astype(np.float64)
-    q = np.asarray(s["object_quat"][0], np.float64)                    # the object's yaw where it started
-    obj_yaw = np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+    obj_yaw = quat_yaw(s["object_quat"][0])[0]                         # the object's yaw where it started
     d = np.arctan2(rs[4], rs[3]) - obj_yaw                             # rot6d: the tool x axis first
     return {"task": ep.meta["task"], "name": ep.name,
             "log_target": float(np.log(nominal_force_target(float(hidden["min_grip_n"]), float(hidden["crush_n"])))),
             "closing_mm_s": 1e3 * float(speed), "log_stiffness": stiff,
             "touch_gap_mm": 1e3 * float(rs[9] - get_task(ep.meta["task"]).grip_width),
-            "yaw_err_deg": float(np.degrees(abs((d + np.pi / 2) % np.pi - np.pi / 2))),
+            "yaw_err_deg": float(half_turn_deg(d)),
             "press_lag_ticks": int(i0 - i1)}
 
 

@@ -34,12 +34,26 @@ FEATURE_DIM = 6                    # [standardised estimate (3), (estimate - TCP
 YAW_DIM = 2                        # LocatorConfig.yaw: (cos 2 yaw, sin 2 yaw) of the estimate
 
 
-def yaw_target(quat: np.ndarray) -> np.ndarray:
-    """(B, 4) wxyz object quaternions (turned about the vertical only) -> (B, 2) ``(cos 2 yaw, sin 2 yaw)``."""
+def quat_yaw(quat: np.ndarray) -> np.ndarray:
+    """(B, 4) wxyz quaternions -> (B,) yaw (rad) of the body's x axis in the plane."""
     q = np.asarray(quat, np.float64).reshape(-1, 4)
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def half_turn_deg(d: np.ndarray) -> np.ndarray:
+    """Yaw differences (rad) -> their size in degrees modulo a half turn, in [0, 90]."""
+    return np.degrees(np.abs((np.asarray(d, np.float64) + np.pi / 2) % np.pi - np.pi / 2))
+
+
+def yaw_target(quat: np.ndarray) -> np.ndarray:
+    """(B, 4) wxyz object quaternions (turned about the vertical only) -> (B, 2) ``(cos 2 yaw, sin 2 yaw)``."""
+    yaw = quat_yaw(quat)
     return np.stack([np.cos(2 * yaw), np.sin(2 * yaw)], 1).astype(np.float32)
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    return v / v.norm(dim=1, keepdim=True).clamp_min(1e-6)
 
 
 def yaw_of(cs2: np.ndarray) -> np.ndarray:
@@ -130,8 +144,7 @@ class ObjectLocator(nn.Module):
         """``(B, 2)`` the estimated ``(cos 2 yaw, sin 2 yaw)``, scaled to unit length (``cfg.yaw``)."""
         if not self.cfg.yaw:
             raise ValueError("ObjectLocator.yaw: this locator was trained without yaw (LocatorConfig.yaw)")
-        v = self.outputs(rgb, task_id)[:, 3:]
-        return v / v.norm(dim=1, keepdim=True).clamp_min(1e-6)
+        return _unit(self.outputs(rgb, task_id)[:, 3:])
 
     def forward(self, rgb: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
         return self.standardized(rgb, task_id) * self.pos_std + self.pos_mean   # (B, 3) m
@@ -148,6 +161,5 @@ class ObjectLocator(nn.Module):
         pos = z * self.pos_std + self.pos_mean
         parts = [z, (pos - tcp.float()) / OFFSET_SCALE_M]
         if with_yaw:
-            v = out[:, 3:]
-            parts.append(v / v.norm(dim=1, keepdim=True).clamp_min(1e-6))
+            parts.append(_unit(out[:, 3:]))
         return torch.cat(parts, 1)

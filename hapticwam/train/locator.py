@@ -29,7 +29,7 @@ from hapticwam.configs import LocatorTrainConfig
 from hapticwam.data import schema
 from hapticwam.data.tasks import checkpoint_tasks, model_tasks, task_index
 from hapticwam.fileio import write_json
-from hapticwam.models.locator import LocatorConfig, ObjectLocator, yaw_of, yaw_target
+from hapticwam.models.locator import LocatorConfig, ObjectLocator, half_turn_deg, quat_yaw, yaw_of, yaw_target
 from hapticwam.train.bc import _augment, data_fingerprint, load_samples
 from hapticwam.checkpoint import (CheckpointError, load_checkpoint, read_checkpoint_config,
                                         save_checkpoint)
@@ -129,12 +129,12 @@ def validate_locator(loc: ObjectLocator, va: dict, batch: int = 512) -> dict:
     if getattr(getattr(loc, "cfg", None), "yaw", False) and "object_quat" in va and "t" in va:
         rest = at_rest(va)
         est = np.concatenate([loc.yaw(img[i:i + batch], tid[i:i + batch]).numpy() for i in range(0, len(img), batch)])
-        d = yaw_of(est) - yaw_of(yaw_target(va["object_quat"]))
-        yerr = np.degrees(np.abs((d + np.pi / 2) % np.pi - np.pi / 2))[rest]
-        truth = np.degrees(np.abs(yaw_of(yaw_target(va["object_quat"]))))[rest]
+        truth = quat_yaw(va["object_quat"])
+        yerr = half_turn_deg(yaw_of(est) - truth)[rest]
+        zero = half_turn_deg(truth)[rest]
         if len(yerr):
             out.update({"val_yaw_err_deg_mean": float(yerr.mean()), "val_yaw_err_deg_p90": float(np.percentile(yerr, 90)),
-                        "val_yaw_err_deg_zero_yaw": float(truth.mean())})   # against answering no turn
+                        "val_yaw_err_deg_zero_yaw": float(zero.mean())})   # against answering no turn
         for task in sorted(set(va["task"][rest])):
             sel = va["task"][rest] == task
             out[f"val_yaw_err_deg_{task}"] = float(yerr[sel].mean())
