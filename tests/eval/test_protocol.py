@@ -242,4 +242,6 @@ def test_workers_from_a_script_without_the_main_guard_fail_with_the_fix_named(ck
         f"         seeds={{{TASK!r}: {SEEDS!r}}}, profile='ci', progress=False, workers=2)\n")
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600)
     assert r.returncode != 0
-    assert "if __name__ == '__main__':" in r.stderr.splitlines()[-1], r.stderr[-2000:]
+    # the script's own error names the fix (the interpreter may print resource-tracker warnings after it)
+    last_error = [line for line in r.stderr.splitlines() if line.startswith("RuntimeError:")][-1:]
+    assert last_error and "if __name__ == '__main__':" in last_error[0], r.stderr[-2000:]
