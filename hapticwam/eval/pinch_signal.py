@@ -16,7 +16,8 @@ and task: the correlation of the two logs at each ``k``.  And how the pads met t
 pushes it before both pads press), the gripper's yaw off the object's (``yaw_err_deg``, modulo a
 half turn) and the ticks until both pads press (``press_lag_ticks``).  On the touch physics the grip a box needs
 follows its stiffness (README, *Session 16*), so a pinch read at the expert's slow close carries it;
-a policy that closes fast reads mostly its own motion.
+a pinch that begins after one pad has pushed the object round (rung 2 closing off the box's turn,
+*Session 22*) reads mostly that push.
 """
 from __future__ import annotations
 
@@ -42,8 +43,8 @@ SPEED_TICKS = 3            # the closing speed: aperture change over the 0.3 s b
 
 
 def episode_pinch(ep, ticks: Sequence[int] = TICKS) -> dict | None:
-    """``{"task", "log_target", "closing_mm_s", "log_stiffness": {k: value or None}}`` of one
-    episode's first pinch, or None when its pads never both press."""
+    """``{"task", "name", "log_target", "closing_mm_s", "log_stiffness": {k: value or None},
+    <MEET_KEYS>}`` of one episode's first pinch, or None when its pads never both press."""
     hidden = ep.meta.get("hidden") or {}
     if not {"min_grip_n", "crush_n"} <= set(hidden):
         raise ValueError(f"{ep.name}: meta.hidden must hold min_grip_n and crush_n")

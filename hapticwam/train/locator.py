@@ -116,7 +116,13 @@ def validate_locator(loc: ObjectLocator, va: dict, batch: int = 512) -> dict:
     """Position errors (mm) of ``loc`` on samples ``va`` (keys rgb, task, object_pos, contact_state)."""
     tid = torch.as_tensor(_task_ids(va["task"], loc.tasks))
     img = torch.as_tensor(va["rgb"])
-    pred = np.concatenate([loc(img[i:i + batch], tid[i:i + batch]).numpy() for i in range(0, len(img), batch)])
+    with_yaw = bool(getattr(getattr(loc, "cfg", None), "yaw", False))
+    if with_yaw:                          # one pass: the standardised position, then the yaw outputs
+        raw = np.concatenate([loc.outputs(img[i:i + batch], tid[i:i + batch]).numpy()
+                              for i in range(0, len(img), batch)])
+        pred = raw[:, :3] * loc.pos_std.numpy() + loc.pos_mean.numpy()
+    else:
+        pred = np.concatenate([loc(img[i:i + batch], tid[i:i + batch]).numpy() for i in range(0, len(img), batch)])
     err = 1e3 * np.linalg.norm(pred - va["object_pos"], axis=1)
     # "before the grasp": no pad in contact yet (tactile normal force of both pads ~0)
     fz = np.nan_to_num(np.asarray(va["contact_state"], np.float64))[:, :, schema.CONTACT_STATE.index("fz")]
@@ -126,11 +132,10 @@ def validate_locator(loc: ObjectLocator, va: dict, batch: int = 512) -> dict:
     if no_contact.any():
         out.update({"val_err_mm_before_grasp_mean": float(err[no_contact].mean()),
                     "val_err_mm_before_grasp_p90": float(np.percentile(err[no_contact], 90))})
-    if getattr(getattr(loc, "cfg", None), "yaw", False) and "object_quat" in va and "t" in va:
+    if with_yaw and "object_quat" in va and "t" in va:
         rest = at_rest(va)
-        est = np.concatenate([loc.yaw(img[i:i + batch], tid[i:i + batch]).numpy() for i in range(0, len(img), batch)])
         truth = quat_yaw(va["object_quat"])
-        yerr = half_turn_deg(yaw_of(est) - truth)[rest]
+        yerr = half_turn_deg(yaw_of(raw[:, 3:]) - truth)[rest]
         zero = half_turn_deg(truth)[rest]
         if len(yerr):
             out.update({"val_yaw_err_deg_mean": float(yerr.mean()), "val_yaw_err_deg_p90": float(np.percentile(yerr, 90)),
