@@ -1,7 +1,8 @@
 """The simulated rig, the demonstration counts and the training windows' timing (paper, Experimental Setup)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Mapping
 
 from hapticwam.configs.checks import check as _check
 from hapticwam.data import schema
@@ -39,7 +40,7 @@ class SimConfig:
 
 
 # settings a recorded config may lack (written before the field existed), and what such a config meant
-RECORDED_DEFAULTS = {"sim": {"physics": "uniform"}}
+RECORDED_DEFAULTS = {"sim": {"physics": "uniform"}, "collect": {"fixed_squeeze_mm": {}}}
 
 
 def with_recorded_defaults(config: dict) -> dict:
@@ -61,9 +62,19 @@ class CollectConfig:
     seed: int = 0                 # base seed; episode i of a task uses seed + i
     workers: int = 1
     val_fraction: float = 0.11    # of nominal episodes (paper: 94 of 855 episodes)
+    # per task, a nominal demonstrator whose grip is chosen from the image alone (beyond the paper):
+    # it closes to the object's visible width minus this squeeze (mm) and keeps that aperture instead
+    # of closing on the pinch to a force set by the hidden physics (`hapticwam study touch` tunes the
+    # squeeze on calibration seeds).  A policy that cannot sense the hidden physics can imitate this
+    # grip; the force-aware one it can only average.  Empty: the force-aware expert for every task
+    fixed_squeeze_mm: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self):
         _check(self.nominal >= 0 and self.failures >= 0, "CollectConfig counts must be >= 0")
+        for task, mm in dict(self.fixed_squeeze_mm).items():
+            _check(task in schema.TASKS, f"CollectConfig.fixed_squeeze_mm: unknown task {task!r}; expected some of {schema.TASKS}")
+            _check(isinstance(mm, (int, float)) and not isinstance(mm, bool) and 0.0 < float(mm) < 40.0,
+                   f"CollectConfig.fixed_squeeze_mm[{task!r}]: expected a squeeze in mm in (0, 40), got {mm!r}")
         _check(0.0 <= self.val_fraction < 1.0, f"CollectConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
 
 

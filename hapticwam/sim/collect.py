@@ -53,7 +53,8 @@ def plan_episodes(tasks, nominal: int, failures: int, seed: int = 0) -> list[Epi
 
 
 def record_episode(env, seed: int, kind: str = "nominal", failure_mode: str | None = None,
-                   source: str = "expert", policy_fn=None, image_fn=None) -> tuple[dict, dict]:
+                   source: str = "expert", policy_fn=None, image_fn=None,
+                   fixed_squeeze_m: float | None = None) -> tuple[dict, dict]:
     """Run one episode on a ``record=True`` env; returns (arrays, meta) in the dataset format.
 
     With ``policy_fn`` (obs -> action row or None to stop) a learned policy drives the rig
@@ -67,12 +68,18 @@ def record_episode(env, seed: int, kind: str = "nominal", failure_mode: str | No
     ``outcome["protective_stop"] = True`` with ``outcome["stop_time"]`` (s) and
     ``outcome["stop_reason"]`` (e.g. ``"force 212.3 N > 150 N"``); an episode where neither happened
     carries none of the optional keys, so its meta is what it was before the stop existed.
+
+    ``fixed_squeeze_m`` (the scripted expert only): it closes to the object's visible width minus this
+    squeeze instead of on force (:class:`~hapticwam.sim.expert.ScriptedExpert`; ``CollectConfig.fixed_squeeze_mm``),
+    recorded in the meta's ``expert`` entry.
     """
     from hapticwam.sim.expert import run_expert_episode
     extra = {}
     if policy_fn is None:
-        outcome, _, expert = run_expert_episode(env, seed, kind, failure_mode)
+        outcome, _, expert = run_expert_episode(env, seed, kind, failure_mode, fixed_squeeze=fixed_squeeze_m)
         extra["expert"] = {"force_target_n": float(expert.f_target), "open_aperture_m": expert.open_aperture}
+        if fixed_squeeze_m is not None:
+            extra["expert"]["fixed_squeeze_m"] = float(fixed_squeeze_m)
     else:
         env.image_demand = image_fn
         try:
@@ -117,7 +124,9 @@ _ENVS: dict = {}
 
 
 def _run_job(args) -> dict:
-    out_dir, job, sim_cfg = args
+    out_dir, job, sim_cfg, squeeze_mm = args
+    # CollectConfig.fixed_squeeze_mm: the nominal demonstrations of that task grip at a fixed aperture
+    squeeze_m = 1e-3 * float(squeeze_mm[job.task]) if job.kind == "nominal" and job.task in squeeze_mm else None
     from hapticwam.sim.env import make_env
     env = _ENVS.get(job.task)
     if env is None:
@@ -128,7 +137,7 @@ def _run_job(args) -> dict:
     # episode file atomically
     for k in range(MAX_REPLACEMENTS + 1):
         seed = job.seed + k * REPLACE_SEED_STEP
-        arrays, meta = record_episode(env, seed, job.kind, job.failure_mode)
+        arrays, meta = record_episode(env, seed, job.kind, job.failure_mode, fixed_squeeze_m=squeeze_m)
         if not (meta["sim_unstable"] or meta["outcome"].get("protective_stop")):
             break
     else:
@@ -150,16 +159,17 @@ def collect(out_dir, tasks, nominal: int, failures: int, seed: int = 0, workers:
     from hapticwam.configs import get_profile
     cfg = cfg or get_profile("quick")
     sim_cfg = asdict(cfg.sim)
+    squeeze_mm = dict(cfg.collect.fixed_squeeze_mm)
     writer = DatasetWriter(out_dir, cfg.to_dict(), command, profile=cfg.name)
     jobs = [j for j in plan_episodes(tasks, nominal, failures, seed) if not writer.has(j.name)]
     bar = tqdm(total=len(jobs), desc=f"collect -> {Path(out_dir).name}", unit="ep", disable=not progress)
     if workers <= 1:
         for job in jobs:
-            writer.register(_run_job((str(out_dir), job, sim_cfg)))
+            writer.register(_run_job((str(out_dir), job, sim_cfg, squeeze_mm)))
             bar.update(1)
     else:
         pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"))
-        futs = [pool.submit(_run_job, (str(out_dir), job, sim_cfg)) for job in jobs]
+        futs = [pool.submit(_run_job, (str(out_dir), job, sim_cfg, squeeze_mm)) for job in jobs]
         try:
             for f in as_completed(futs):
                 writer.register(f.result())

@@ -32,7 +32,7 @@ from hapticwam.data.ticks import action_chunks, tick_samples
 from hapticwam.models.bc import BCConfig, BCNet, BCNorm, chunk_to_target, obs_features, pinch_history
 from hapticwam.checkpoint import CheckpointError, read_checkpoint_config, save_checkpoint
 from hapticwam.errors import WorkbenchError
-from hapticwam.train.relabel import paced_chunks, relabelled_rows
+from hapticwam.train.relabel import demonstrator_squeeze, paced_chunks, relabelled_rows
 from hapticwam.train.schedule import head_schedule
 
 KINDS = ("bc_state", "bc_image", "bc_locator")
@@ -52,13 +52,14 @@ def _episodes(data_dir, split: str, limit: int | None, failed_too: bool = False)
 
 def load_samples(data_dir, split: str, image: bool, limit: int | None = None,
                  start_frame: bool = False, relabel: bool = False, pinch: bool = False,
-                 pace: bool = False) -> dict[str, np.ndarray]:
+                 pace: bool = False, squeeze: dict[str, float] | None = None) -> dict[str, np.ndarray]:
     """Every action tick of the split's successful nominal episodes, concatenated; with
     ``start_frame`` the ``rgb`` key holds each episode's first frame (``BCConfig.locator_frame``).
     ``relabel`` (DAgger on the grip, :mod:`hapticwam.train.relabel`): every nominal episode, failed
     ones too, its chunks' apertures relabelled by the expert's rule, and a ``"weight"`` (T, 16, 7)
     per target element (1 on a successful episode; on a failed one only on relabelled apertures);
-    with ``pace`` too the chunks' closing pace (:func:`hapticwam.train.relabel.paced_chunks`).
+    with ``pace`` too the chunks' closing pace (:func:`hapticwam.train.relabel.paced_chunks`); ``squeeze``:
+    per task a fixed-grip demonstrator's rule instead (:func:`hapticwam.train.relabel.demonstrator_squeeze`).
     ``pinch`` (``BCConfig.touch_history``): a ``"pinch_history"`` (T, 3), each episode's
     :func:`hapticwam.models.bc.pinch_history` from its own start."""
     root = Path(data_dir).resolve()
@@ -71,7 +72,7 @@ def load_samples(data_dir, split: str, image: bool, limit: int | None = None,
             if start_frame:
                 s["rgb"] = start
         if relabel:                               # the inputs stay what the policy saw and did
-            labels, row_weight = relabelled_rows(ep)
+            labels, row_weight = relabelled_rows(ep, squeeze)
             s["actions"] = action_chunks(labels, s["actions"].shape[1])
             T, N = s["actions"].shape[:2]               # past the end: the last row's weight
             s["weight"] = row_weight[np.minimum(np.arange(T)[:, None] + np.arange(N)[None], T - 1)]
@@ -112,7 +113,8 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     ``rollouts``: datasets written by ``hapticwam rollout`` (of this rung, for DAgger) whose
     successful episodes join the training samples with their executed rows; with ``relabel_grip``
     every rollout episode joins, failed ones too, its grip relabelled by the scripted expert's
-    force rule (:mod:`hapticwam.train.relabel`, beyond the paper; a failed rollout's other rows
+    force rule, or the demonstrations' own fixed grip where ``data_dir`` was collected with
+    ``CollectConfig.fixed_squeeze_mm`` (:mod:`hapticwam.train.relabel`, beyond the paper; a failed rollout's other rows
     carry no loss weight); with ``tcfg.relabel_pace`` too the closing pace of its chunks
     (:func:`hapticwam.train.relabel.paced_chunks`).  The normaliser and the validation stay the
     demonstrations'."""
@@ -160,9 +162,11 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     except ValueError:
         va = None
     n_demo = len(tr["t"])
+    squeeze = demonstrator_squeeze(read_manifest(data_dir))     # the demonstrations' grip rule relabels
     for r in rollouts:
         tr = concat_samples(tr, load_samples(r, "train", with_rgb, None, start, relabel=relabel_grip,
-                                             pinch=mcfg.touch_history, pace=relabel_grip and tcfg.relabel_pace))
+                                             pinch=mcfg.touch_history, pace=relabel_grip and tcfg.relabel_pace,
+                                             squeeze=squeeze))
     f_tr = obs_features(tr, mcfg.privileged, mcfg.uses_hidden_forces, run["tasks"], mcfg.touch_history)
     if not np.isfinite(f_tr).all():
         raise ValueError(f"{Path(data_dir) / 'manifest.json'}: some training episodes lack what rung "

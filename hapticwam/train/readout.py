@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from hapticwam.configs import LEGACY_MODEL_KEYS, ExperimentConfig, ReadoutTrainConfig, TrainConfig, WindowConfig
 from hapticwam.data.episode import load_episode
+from hapticwam.data.manifest import read_manifest
 from hapticwam.data.events import tick_at
 from hapticwam.data.windows import actions_at, action_times, collate, make_window
 from hapticwam.errors import UsageError, WorkbenchError
@@ -39,7 +40,7 @@ from hapticwam.models.readout import ActionReadout, ReadoutConfig, touch_inputs
 from hapticwam.models.wam import N_GEN, HapticWAM, wam_from_checkpoint
 from hapticwam.models.wam_obs import to_tensors
 from hapticwam.train.bc import _episodes, concat_samples, data_fingerprint
-from hapticwam.train.relabel import relabelled_rows
+from hapticwam.train.relabel import demonstrator_squeeze, relabelled_rows
 from hapticwam.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_config, save_checkpoint
 from hapticwam.train.schedule import head_schedule
 
@@ -87,10 +88,11 @@ def window_features(model: HapticWAM, batch: dict, generator: torch.Generator,
 
 def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainConfig,
                      progress: bool = True, flow_steps: int | None = None,
-                     relabel: bool = False) -> dict[str, np.ndarray]:
+                     relabel: bool = False, squeeze: dict[str, float] | None = None) -> dict[str, np.ndarray]:
     """Features of every successful nominal ``split`` episode (module docstring).  ``relabel``:
     every nominal episode, failed ones too, with its grip rows relabelled by the expert's rule
-    (:func:`hapticwam.train.relabel.grip_labels`) and a ``"weight"`` ``(N, 16, 7)`` per target
+    (:func:`hapticwam.train.relabel.grip_labels`; ``squeeze``: per task a fixed-grip demonstrator's,
+    :func:`hapticwam.train.relabel.demonstrator_squeeze`) and a ``"weight"`` ``(N, 16, 7)`` per target
     element: 1 on a successful episode, on a failed one only on relabelled apertures."""
     wcfg = WindowConfig()
     root = Path(data_dir).resolve()
@@ -112,7 +114,7 @@ def extract_features(model: HapticWAM, data_dir, split: str, cfg: ReadoutTrainCo
                                                           size=cfg.close_windows)])
         anchors = np.sort(anchors)
         if relabel:
-            labels, row_weight = relabelled_rows(ep)
+            labels, row_weight = relabelled_rows(ep, squeeze)
         g = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
         for s in range(0, len(anchors), cfg.batch_windows):
             ws = [make_window(ep, float(a), wcfg) for a in anchors[s:s + cfg.batch_windows]]
@@ -298,12 +300,13 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
     except ValueError:
         va = None
     n_demo = len(tr["state"])
+    squeeze = demonstrator_squeeze(read_manifest(data_dir))     # the demonstrations' grip rule relabels
     for i, r in enumerate(rollouts):
         relabel = tcfg.relabel_rollouts
         rkey = hashlib.sha256(f"{key}:{run['rollouts'][i]['data_fingerprint']}{':relabel' if relabel else ''}"
                               .encode()).hexdigest()[:16]
         more = _cached(out_dir / "state" / f"features_rollouts{i}.npz", rkey,
-                       lambda r=r: extract_features(model, r, "train", tcfg, progress, flow_steps, relabel))
+                       lambda r=r: extract_features(model, r, "train", tcfg, progress, flow_steps, relabel, squeeze))
         tr = concat_samples(tr, more, "target")
     t_feat = time.perf_counter() - t0
     ro, losses = fit_readout(tr, cfg, tcfg, progress, tasks=model.tasks)

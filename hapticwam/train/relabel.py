@@ -42,15 +42,19 @@ NEAR_STEP_M = 0.0006
 PINCH_STEP_M = 0.0015   # the cap of its proportional squeeze per row
 
 
-def grip_labels(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
+def grip_labels(ep: Episode, fixed_squeeze_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(value, relabelled)``: the episode's action rows ``(T, 7)`` with the aperture of every
-    row in a grip (module docstring) replaced by the expert's command, and which rows those are."""
+    row in a grip (module docstring) replaced by the expert's command, and which rows those are.
+    ``fixed_squeeze_m``: the demonstrator grips at a fixed aperture instead
+    (``CollectConfig.fixed_squeeze_mm``, :class:`~hapticwam.sim.expert.ScriptedExpert`'s
+    ``fixed_squeeze``): its command in a grip is the object's grip width less the squeeze, whatever
+    the hidden physics."""
     a = ep.arrays
     for key in ("action/t", "action/value", "robot/t", "robot/gripper", "tactile/t", "tactile/state"):
         if key not in a:
             raise ValueError(f"{ep.name}: grip relabelling needs the {key!r} stream")
     hidden = ep.meta.get("hidden")
-    if not isinstance(hidden, dict) or not {"min_grip_n", "crush_n"} <= set(hidden):
+    if fixed_squeeze_m is None and (not isinstance(hidden, dict) or not {"min_grip_n", "crush_n"} <= set(hidden)):
         raise ValueError(f"{ep.name}: meta.hidden must hold min_grip_n and crush_n to relabel its grip")
     t = np.asarray(a["action/t"], np.float64)
     value = np.asarray(a["action/value"], np.float32).copy()
@@ -59,9 +63,20 @@ def grip_labels(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
     fz = np.asarray(a["tactile/state"], np.float64)[np.maximum(it, 0), :, 2]       # (T, 2) pad normal forces
     pressing = (it >= 0) & (fz.min(axis=1) > CONTACT_N) & (measured > MIN_APERTURE_M)
     relabelled = pressing & (value[:, 6] <= measured + RELEASE_M)
+    if fixed_squeeze_m is not None:
+        value[relabelled, 6] = max(get_task(ep.meta["task"]).grip_width - float(fixed_squeeze_m), 0.0)
+        return value, relabelled
     f_target = nominal_force_target(float(hidden["min_grip_n"]), float(hidden["crush_n"]))
     value[relabelled, 6] = np.maximum(measured[relabelled] - f_target / GRIPPER_KP, 0.0)
     return value, relabelled
+
+
+def demonstrator_squeeze(manifest: dict) -> dict[str, float]:
+    """A dataset manifest's fixed-grip demonstrator, per task: the squeeze (m) of
+    ``CollectConfig.fixed_squeeze_mm`` (empty: the force-aware expert for every task).  Rollouts of a
+    policy cloned from that dataset are relabelled by the same rule (:func:`relabelled_rows`)."""
+    collect = (manifest.get("config") or {}).get("collect") or {}
+    return {str(k): 1e-3 * float(v) for k, v in dict(collect.get("fixed_squeeze_mm") or {}).items()}
 
 
 def pace_chunks(aperture: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
@@ -94,11 +109,12 @@ def paced_chunks(ep: Episode, chunks: np.ndarray, weight: np.ndarray) -> tuple[n
     return chunks, weight
 
 
-def relabelled_rows(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
-    """The episode's rows with the expert's grip (:func:`grip_labels`) and the loss weight ``(T, 7)``
-    of each element: 1 everywhere on a successful episode; on a failed one only on the relabelled
-    apertures (its arm motion and its release carry no label)."""
-    labels, relabelled = grip_labels(ep)
+def relabelled_rows(ep: Episode, squeeze: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The episode's rows with the expert's grip (:func:`grip_labels`; ``squeeze``: per task the fixed
+    grip of the demonstrator, :func:`demonstrator_squeeze`) and the loss weight ``(T, 7)`` of each
+    element: 1 everywhere on a successful episode; on a failed one only on the relabelled apertures
+    (its arm motion and its release carry no label)."""
+    labels, relabelled = grip_labels(ep, (squeeze or {}).get(ep.meta["task"]))
     if ep.meta.get("outcome", {}).get("success", False):
         return labels, np.ones(labels.shape, np.float32)
     weight = np.zeros(labels.shape, np.float32)

@@ -203,3 +203,30 @@ def test_ctrl_c_with_workers_cancels_queued_episodes_and_registers_finished_ones
     assert 1 <= len(files) < 8                                         # the queued episodes never ran
     for e in manifest(out)["episodes"]:
         assert load_episode(out / e["file"]).checksum() == e["checksum"]
+
+
+def test_fixed_squeeze_demonstrator_grips_at_the_visible_width_and_a_resume_keeps_it(first, tmp_path, capsys):
+    """`CollectConfig.fixed_squeeze_mm`: the task's nominal demonstrations close to the object's grip width
+    minus the squeeze and keep it (the image-chosen grip); the deliberate failures keep their own grip; a
+    resume with another squeeze is refused and a bad squeeze is a one-line error."""
+    from hapticwam.data.tasks import get_task
+    out = tmp_path / "fixed"
+    args = collect_args(out) + ["--set", 'collect.fixed_squeeze_mm={"egg": 3}']
+    assert cli.main(args) == 0
+    eps = {e["name"]: e for e in manifest(out)["episodes"]}
+    nom = load_episode(out / eps[NOMINAL]["file"])
+    assert nom.meta["expert"]["fixed_squeeze_m"] == pytest.approx(0.003)
+    goal = get_task("egg").grip_width - 0.003
+    assert float(nom.arrays["action/value"][:, 6].min()) == pytest.approx(goal, abs=1e-6)
+    first_nom = {e["name"]: e for e in manifest(first)["episodes"]}[NOMINAL]
+    force_aware = load_episode(first / first_nom["file"]).arrays["action/value"][:, 6].min()
+    assert abs(float(force_aware) - goal) > 1e-4        # the force-aware expert closed elsewhere on this seed
+    assert "fixed_squeeze_m" not in load_episode(out / eps[FAILURE]["file"]).meta["expert"]
+    assert eps[FAILURE]["checksum"] == checksums(first)[FAILURE]
+    capsys.readouterr()
+    assert cli.main(collect_args(out) + ["--set", 'collect.fixed_squeeze_mm={"egg": 4}']) == 2
+    err = capsys.readouterr().err.strip()
+    assert "another config" in err and "fixed_squeeze_mm" in err and len(err.splitlines()) == 1
+    assert cli.main(collect_args(tmp_path / "bad") + ["--set", 'collect.fixed_squeeze_mm={"eggs": 3}']) == 2
+    assert "fixed_squeeze_mm: unknown task 'eggs'" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -82,6 +82,40 @@ def test_train_bc_with_relabelled_rollouts_reuses_refuses_and_names_bad_input(da
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 
+def test_rollouts_of_a_rung_cloned_from_a_fixed_grip_demonstrator_are_relabelled_by_its_rule(
+        dataset, tmp_path, grip_rollouts, monkeypatch):
+    """CollectConfig.fixed_squeeze_mm on the demonstrations: DAgger relabels the rollouts' grips to the
+    demonstrator's one aperture (the grip width less the squeeze), not to the force-aware expert's."""
+    import json
+    import shutil
+    from hapticwam.data.tasks import get_task
+    from hapticwam.train import bc as bc_mod
+    rolls = grip_rollouts(tmp_path / "rolls")
+    task = read_manifest(rolls)["episodes"][1]["task"]
+    s = load_samples(rolls, "train", image=False, relabel=True, squeeze={task: 0.004})
+    force = load_samples(rolls, "train", image=False, relabel=True)
+    grip = s["weight"][..., 6] > 0
+    n0 = len(load_episode(rolls / read_manifest(rolls)["episodes"][0]["file"]).arrays["action/t"])
+    rel = grip_labels(load_episode(rolls / read_manifest(rolls)["episodes"][1]["file"]))[1]
+    np.testing.assert_allclose(s["actions"][n0:, 0, 6][rel], get_task(task).grip_width - 0.004, atol=1e-6)
+    assert not np.allclose(s["actions"][n0:, 0, 6][rel], force["actions"][n0:, 0, 6][rel])
+    assert grip.any()
+    fixed = tmp_path / "fixed_demos"
+    shutil.copytree(dataset, fixed)
+    m = json.loads((fixed / "manifest.json").read_text())
+    m["config"].setdefault("collect", {})["fixed_squeeze_mm"] = {task: 4.0}
+    (fixed / "manifest.json").write_text(json.dumps(m))
+    seen = []
+    real = bc_mod.load_samples
+    monkeypatch.setattr(bc_mod, "load_samples", lambda *a, **k: seen.append(k.get("squeeze")) or real(*a, **k))
+    train_bc(fixed, tmp_path / "dag", TCFG, BCConfig(privileged=True, hidden_forces=False), progress=False,
+             rollouts=[rolls], relabel_grip=True)
+    assert seen[-1] == {task: pytest.approx(0.004)}
+    train_bc(dataset, tmp_path / "dag_force", TCFG, BCConfig(privileged=True, hidden_forces=False), progress=False,
+             rollouts=[rolls], relabel_grip=True)
+    assert seen[-1] == {}
+
+
 def test_same_seed_same_rung_with_rollouts(dataset, tmp_path, grip_rollouts):
     rolls = grip_rollouts(tmp_path / "rolls")
     mcfg = BCConfig(privileged=True, hidden_forces=False)

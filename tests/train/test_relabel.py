@@ -6,8 +6,9 @@ from hapticwam.data.synthetic import synthetic_episode
 from hapticwam.data.ticks import action_chunks
 from hapticwam.sim.expert import nominal_force_target
 from hapticwam.sim.scene import GRIPPER_KP
-from hapticwam.train.relabel import (FREE_STEP_M, NEAR_M, NEAR_STEP_M, PINCH_STEP_M, grip_labels, pace_chunks,
-                                     paced_chunks, relabelled_rows)
+from hapticwam.data.tasks import get_task
+from hapticwam.train.relabel import (FREE_STEP_M, NEAR_M, NEAR_STEP_M, PINCH_STEP_M, demonstrator_squeeze, grip_labels,
+                                     pace_chunks, paced_chunks, relabelled_rows)
 
 
 def _grip_episode(crush_n=10.0, min_grip_n=2.0):
@@ -56,6 +57,28 @@ def test_an_episode_without_the_hidden_forces_is_refused_by_name():
     m["hidden"] = {"min_grip_n": 1.0, "crush_n": 5.0}
     with pytest.raises(ValueError, match="tactile/state"):
         grip_labels(Episode(a, m))
+
+
+def test_a_fixed_grip_demonstrator_relabels_every_grip_row_to_its_one_aperture():
+    """CollectConfig.fixed_squeeze_mm: the rule is the grip width less the squeeze, whatever the
+    hidden physics (none needed); the same rows as the force rule's are relabelled."""
+    ep = _grip_episode(crush_n=4.0, min_grip_n=3.0)
+    force, rows_force = grip_labels(ep)
+    del ep.meta["hidden"]
+    value, relabelled = grip_labels(ep, fixed_squeeze_m=0.007)
+    assert np.array_equal(relabelled, rows_force) and relabelled.sum() > 5
+    assert np.allclose(value[relabelled, 6], get_task("carton").grip_width - 0.007)
+    assert not np.allclose(value[relabelled, 6], force[relabelled, 6])
+    assert np.array_equal(value[~relabelled], ep.arrays["action/value"][~relabelled])
+    # relabelled_rows takes the rule per task; another task's squeeze leaves the force rule (and its need)
+    ep.meta["outcome"] = {"success": False}
+    labels, w = relabelled_rows(ep, {"carton": 0.007})
+    assert np.array_equal(labels, value) and w[relabelled, 6].all() and not w[:, :6].any()
+    with pytest.raises(ValueError, match="meta.hidden"):
+        relabelled_rows(ep, {"egg": 0.003})
+    assert demonstrator_squeeze({"config": {"collect": {"fixed_squeeze_mm": {"egg": 3, "carton": 7.5}}}}) == {
+        "egg": pytest.approx(0.003), "carton": pytest.approx(0.0075)}
+    assert demonstrator_squeeze({"config": {"collect": {"nominal": 4}}}) == {} == demonstrator_squeeze({})
 
 
 def test_a_chunk_never_closes_faster_than_the_expert_and_keeps_its_openings():
