@@ -88,7 +88,9 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
     expert of that rig (its hidden physics), so its checkpoint is rewritten when it names another.
 
     ``bc_locator`` reads ``locator_dir`` (a trained object locator) or, without one, a locator
-    trained here in ``out_dir/locator`` (``locator_train``: its :class:`LocatorTrainConfig`)."""
+    trained here in ``out_dir/locator`` (``locator_train``: its :class:`LocatorTrainConfig`);
+    ``locator_dir`` may also be a list of two, one locator without yaw and one with (``bc_locator_yaw``),
+    each rung reading the one of its kind."""
     from hapticwam.models.bc import BCConfig
     from hapticwam.policy.replay import write_replay_checkpoint
     from hapticwam.train.bc import BCTrainConfig, train_bc
@@ -111,13 +113,21 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
         yaw = [n in YAW_RUNGS for n in locator_rungs]
         if locator_dir is not None:
             from hapticwam.checkpoint import read_checkpoint_config
-            has_yaw = bool(read_checkpoint_config(locator_dir, "locator")["config"]["model"].get("yaw", False))
-            if any(y != has_yaw for y in yaw):
-                raise ValueError(f"{locator_dir}: a locator {'with' if has_yaw else 'without'} yaw for rungs "
-                                 f"{', '.join(n for n, y in zip(locator_rungs, yaw) if y != has_yaw)}: "
+            given = [locator_dir] if isinstance(locator_dir, (str, Path)) else list(locator_dir)
+            dirs = {}
+            for d in given:
+                has_yaw = bool(read_checkpoint_config(d, "locator")["config"]["model"].get("yaw", False))
+                if has_yaw in dirs:
+                    raise ValueError(f"--locator: {dirs[has_yaw]} and {d} are both locators "
+                                     f"{'with' if has_yaw else 'without'} yaw; give at most one of each")
+                dirs[has_yaw] = d
+            missing = [n for n, y in zip(locator_rungs, yaw) if y not in dirs]
+            if missing:
+                d, has_yaw = next(iter(dirs.items()))[::-1]
+                raise ValueError(f"{d}: a locator {'with' if has_yaw else 'without'} yaw for rungs "
+                                 f"{', '.join(missing)}: "
                                  f"{' '.join(YAW_RUNGS)} needs a yaw locator (train-locator --set locator.yaw=true), "
-                                 f"the other locator rungs one without")
-            dirs = {False: locator_dir, True: locator_dir}
+                                 f"the other locator rungs one without (--locator may be given twice, one of each)")
         else:
             ltcfg = locator_train or LocatorTrainConfig()
             dirs = {False: out_dir / "locator", True: out_dir / "locator_yaw"}
@@ -442,8 +452,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         f"{' and '.join(SPLIT_RUNGS)} split rung 1 -> 2 into the object pose and the hidden forces; "
                         f"{' and '.join(TOUCH_RUNGS)} replan rung 2 at contact, with and without the pads' "
                         f"pinch history; {' '.join(YAW_RUNGS)} reads the locator's yaw estimate too)")
-    p.add_argument("--locator", default=None,
-                   help="trained object locator for bc_locator (default: train one in OUT/locator)")
+    p.add_argument("--locator", action="append", default=None,
+                   help="trained object locator for bc_locator (default: train one in OUT/locator); give it twice, "
+                        "one without yaw and one with, for bc_locator and bc_locator_yaw together")
     p.add_argument("--workers", type=count(1), default=1, help="evaluation processes (default 1; same trials)")
     p.add_argument("--dagger-rounds", type=count(0), default=0,
                    help=f"rounds of DAgger on the grip for rung 2 ({', '.join(DAGGER_RUNGS)}), evaluated beside "

@@ -226,3 +226,14 @@ def test_the_yaw_rung_reads_a_yaw_locator_and_refuses_one_without(ladder, tmp_pa
     from hapticwam.policy.bc import load_bc_policy
     pol = load_bc_policy(tmp_path / "lad" / "bc_locator_yaw")
     assert pol.net.locator.cfg.yaw
+    # two locators given (in either order): each rung reads the one of its kind; two of one kind are refused
+    lad = tmp_path / "lad"
+    both = prepare_rungs(DATA, tmp_path / "lad2", BCTrainConfig(steps=5), progress=False,
+                         rungs=("bc_locator", *YAW_RUNGS), locator_dir=[lad / "locator_yaw", lad / "locator"])
+    assert set(both) == {"bc_locator", *YAW_RUNGS} and not (tmp_path / "lad2" / "locator").exists()
+    for name, loc in (("bc_locator", "locator"), ("bc_locator_yaw", "locator_yaw")):
+        assert read_checkpoint_config(tmp_path / "lad2" / name, "bc_locator")["config"]["locator"]["dir"] == str(lad / loc)
+    with pytest.raises(ValueError, match=r"both locators without yaw; give at most one of each"):
+        prepare_rungs(DATA, tmp_path / "lad3", BCTrainConfig(steps=5), progress=False, rungs=YAW_RUNGS,
+                      locator_dir=[lad / "locator", out / "locator"])
+    assert not (tmp_path / "lad3").exists()
