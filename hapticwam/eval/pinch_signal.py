@@ -196,3 +196,55 @@ def plot_pad_meeting(pinches: Mapping[str, list[dict]], tasks: Sequence[str] = (
     axes[0][0].set_ylabel("pads' gap over the grip width (mm)", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def grip_window_rows(trials: Sequence[Mapping], task: str = "egg", physics: str = "uniform") -> list[dict]:
+    """Per trial of ``task`` (trial summaries: ``model``, ``task``, ``seed``, ``pinch_peak_n``, ``success``
+    and ``cracked`` / ``grasp_label``): the start's hidden holding and crushing forces
+    (:func:`hapticwam.sim.tasks.sample_task` of ``physics``), the trial's peak pinch and its end:
+    ``"placed"``, ``"damaged"`` (cracked or crushed), ``"slipped"`` (under-grasp) or ``"other"``."""
+    from hapticwam.sim.tasks import sample_task
+    out = []
+    for r in trials:
+        if r["task"] != task:
+            continue
+        hp, _ = sample_task(task, int(r["seed"]), physics)
+        label = str(r.get("grasp_label", ""))
+        end = ("placed" if _truth(r["success"]) else "damaged" if _truth(r.get("cracked")) or label == "over_grasp"
+               else "slipped" if label == "under_grasp" else "other")
+        out.append({"model": r["model"], "seed": int(r["seed"]), "min_grip_n": hp.min_grip_n, "crush_n": hp.crush_n,
+                    "peak_n": float(r["pinch_peak_n"]), "end": end})
+    return out
+
+
+def _truth(v) -> bool:
+    return v is True or str(v).strip().lower() in ("true", "1")
+
+
+GRIP_END_COLOURS = {"placed": "tab:green", "damaged": "tab:red", "slipped": "tab:blue", "other": "0.6"}
+
+
+def plot_grip_window(trials: Sequence[Mapping], models: Sequence[str], task: str = "egg", physics: str = "uniform",
+                     fixed_n: float | None = None):
+    """One panel per model: every start of ``task`` (ordered by its crush force) as a grey bar from the
+    force that holds the object still to the force that damages it, and the trial's peak pinch as a dot
+    coloured by how it ended (:func:`grip_window_rows`); ``fixed_n``: a dashed line at a fixed grip's force."""
+    import matplotlib.pyplot as plt
+    rows = grip_window_rows(trials, task, physics)
+    fig, axes = plt.subplots(1, len(models), figsize=(3.6 * len(models), 3.3), squeeze=False, sharey=True)
+    for ax, m in zip(axes[0], models):
+        sel = sorted((r for r in rows if r["model"] == m), key=lambda r: (r["crush_n"], r["seed"]))
+        x = np.arange(len(sel))
+        ax.vlines(x, [r["min_grip_n"] for r in sel], [r["crush_n"] for r in sel], color="0.8", lw=5)
+        for end, colour in GRIP_END_COLOURS.items():
+            pts = [(i, r["peak_n"]) for i, r in zip(x, sel) if r["end"] == end]
+            if pts:
+                ax.scatter(*zip(*pts), s=16, color=colour, zorder=3, label=f"{end} ({len(pts)})")
+        if fixed_n is not None:
+            ax.axhline(fixed_n, color="k", ls="--", lw=0.8)
+        ax.set_title(f"{m}: {sum(r['end'] == 'placed' for r in sel)}/{len(sel)} {task}s placed", fontsize=9)
+        ax.set_xlabel("start, by crush force", fontsize=8)
+        ax.legend(fontsize=7, loc="upper left")
+    axes[0][0].set_ylabel("peak pinch (N); bar: holding to crush force", fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from hapticwam.data.episode import load_episode
-from hapticwam.eval.pinch_signal import (episode_pinch, episode_pinches, pinch_table, plot_pad_meeting, plot_pinch_signal,
+from hapticwam.eval.pinch_signal import (episode_pinch, episode_pinches, grip_window_rows, pinch_table, plot_grip_window,
+                                         plot_pad_meeting, plot_pinch_signal,
                                          read_pinches_csv, write_pinches_csv)
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "dataset"
@@ -94,3 +95,24 @@ def test_the_pad_meeting_plot_shows_each_datasets_medians():
     assert len(fig.axes) == 2
     texts = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert len(texts) == 1 and texts[0].startswith("demos (n=")     # a row without the meeting columns is left out
+
+
+def test_the_grip_window_puts_each_trial_beside_its_starts_hidden_forces():
+    """grip_window_rows / plot_grip_window (README, *Session 23*): the start's holding and crushing
+    forces come from the seed (as the rig draws them), the end from the trial's outcome (CSV strings too)."""
+    from hapticwam.sim.tasks import sample_task
+    trials = [{"model": "a", "task": "egg", "seed": 201, "pinch_peak_n": "5.0", "success": "False", "cracked": "True",
+               "grasp_label": "over_grasp"},
+              {"model": "a", "task": "egg", "seed": 202, "pinch_peak_n": 2.0, "success": True, "grasp_label": "clean"},
+              {"model": "b", "task": "egg", "seed": 201, "pinch_peak_n": 1.0, "success": False, "grasp_label": "under_grasp"},
+              {"model": "a", "task": "carton", "seed": 201, "pinch_peak_n": 3.0, "success": True}]
+    rows = grip_window_rows(trials, "egg")
+    assert [(r["model"], r["end"]) for r in rows] == [("a", "damaged"), ("a", "placed"), ("b", "slipped")]
+    hp = sample_task("egg", 201)[0]
+    assert rows[0]["min_grip_n"] == pytest.approx(hp.min_grip_n) and rows[0]["crush_n"] == pytest.approx(hp.crush_n)
+    assert rows[0]["crush_n"] != rows[1]["crush_n"] and rows[0]["peak_n"] == 5.0
+    assert grip_window_rows(trials, "egg", physics="touch")[0]["crush_n"] == pytest.approx(
+        sample_task("egg", 201, "touch")[0].crush_n)
+    fig = plot_grip_window(trials, ["a", "b"], "egg", fixed_n=2.9)
+    assert [ax.get_title() for ax in fig.axes] == ["a: 1/2 eggs placed", "b: 0/1 eggs placed"]
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["placed (1)", "damaged (1)"]
