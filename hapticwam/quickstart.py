@@ -225,24 +225,16 @@ def _stage_dp(out: Path, cfg) -> dict:
 
 def ladder_rungs(cfg) -> tuple[str, ...]:
     """The learning ladder's own rungs: replay, BC on state and, as rung 2, BC on the image -- through
-    the object locator when the profile's WAMs read one (quick; and through a locator that reads the
-    object's yaw too, ``bc_locator_yaw``: README, *Session 22*), else end to end (ci)."""
-    return ("replay", "bc_state", *(("bc_locator", "bc_locator_yaw") if cfg.model.object_locator else ("bc_image",)))
+    the object locator when the profile's WAMs read one (quick), else end to end (ci)."""
+    return ("replay", "bc_state", "bc_locator" if cfg.model.object_locator else "bc_image")
 
 
 def _stage_ladder_rungs(out: Path, cfg) -> dict:
-    """The learning ladder's own rungs (:func:`ladder_rungs`), trained on the dataset; ``bc_locator``
-    reads the WAMs' locator (``out/locator``), ``bc_locator_yaw`` a yaw locator trained here on the same
-    schedule (``out/ladder/locator_yaw``)."""
-    import dataclasses
+    """The learning ladder's own rungs (:func:`ladder_rungs`), trained on the dataset."""
     from hapticwam.eval.ladder import prepare_rungs
-    locators = None
-    if cfg.model.object_locator:
-        from hapticwam.train.locator import train_locator
-        train_locator(out / "dataset", out / "ladder" / "locator_yaw", dataclasses.replace(cfg.locator, yaw=True))
-        locators = [out / "locator", out / "ladder" / "locator_yaw"]
     return prepare_rungs(out / "dataset", out / "ladder", bc_train=cfg.bc, rungs=ladder_rungs(cfg),
-                         locator_dir=locators, locator_train=cfg.locator, sim=cfg.sim)
+                         locator_dir=out / "locator" if cfg.model.object_locator else None, locator_train=cfg.locator,
+                         sim=cfg.sim)
 
 
 def _eval_models(out: Path, cfg) -> dict[str, str]:

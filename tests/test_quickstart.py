@@ -44,24 +44,15 @@ def test_ladder_stages_train_profile_sized_rungs_and_evaluate_them_with_the_mode
     import hapticwam.eval.ladder as ladder
     seen = {}
     monkeypatch.setattr(ladder, "prepare_rungs", lambda data, out, bc_train=None, rungs=(), **k:
-                        seen.update(data=data, out=out, steps=bc_train.steps, rungs=rungs,
-                                    locators=k.get("locator_dir")) or {})
+                        seen.update(data=data, out=out, steps=bc_train.steps, rungs=rungs) or {})
     qs._stage_ladder_rungs(tmp_path, qs.get_profile("ci"))
     assert seen["steps"] == 50 and seen["rungs"] == ("replay", "bc_state", "bc_image")
     assert seen["data"] == tmp_path / "dataset" and seen["out"] == tmp_path / "ladder"
     models = qs._eval_models(tmp_path, qs.get_profile("ci"))
     assert {"teacher", "student", "action_only", "dp", "replay", "bc_state", "bc_image"} == set(models)
-    # the main job's WAMs read the object locator: its rung 2 is BC through the same locator, and
-    # through a yaw locator trained in the stage on the same schedule
-    assert qs.ladder_rungs(qs.get_profile("quick")) == ("replay", "bc_state", "bc_locator", "bc_locator_yaw")
-    assert {"bc_locator", "bc_locator_yaw"} <= set(qs._eval_models(tmp_path, qs.get_profile("quick")))
-    import hapticwam.train.locator as tl
-    trained = []
-    monkeypatch.setattr(tl, "train_locator", lambda data, out, tcfg: trained.append((data, out, tcfg.yaw)) or {})
-    qs._stage_ladder_rungs(tmp_path, qs.get_profile("quick"))
-    assert trained == [(tmp_path / "dataset", tmp_path / "ladder" / "locator_yaw", True)]
-    assert seen["rungs"][2:] == ("bc_locator", "bc_locator_yaw")
-    assert seen["locators"] == [tmp_path / "locator", tmp_path / "ladder" / "locator_yaw"]
+    # the main job's WAMs read the object locator: its rung 2 is BC through the same locator
+    assert qs.ladder_rungs(qs.get_profile("quick")) == ("replay", "bc_state", "bc_locator")
+    assert "bc_locator" in qs._eval_models(tmp_path, qs.get_profile("quick"))
 
 
 def test_the_evaluated_wams_are_the_frozen_ones_with_their_readouts(tmp_path, monkeypatch):
