@@ -193,7 +193,8 @@ def _check_same_run(path: Path, manifest: dict, config: dict, profile) -> None:
     if manifest.get("profile") != profile:
         raise DatasetError(f"{path}: profile: the dataset was written with profile {manifest.get('profile')!r}, "
                            f"this run uses {profile!r}; resume with the same profile or write another directory")
-    diff = first_difference(with_recorded_defaults(manifest.get("config")), config)
+    # both sides with the recorded defaults: a config (stored or given) that predates a field meant its default
+    diff = first_difference(with_recorded_defaults(manifest.get("config")), with_recorded_defaults(config))
     if diff is not None:
         raise DatasetError(f"{path}: the dataset was written with another config ({diff}); resume with the same "
                            f"config or write another directory")
