@@ -123,7 +123,7 @@ def prepare_rungs(data_dir, out_dir, bc_train=None, progress: bool = True,
                 dirs[has_yaw] = d
             missing = [n for n, y in zip(locator_rungs, yaw) if y not in dirs]
             if missing:
-                d, has_yaw = next(iter(dirs.items()))[::-1]
+                has_yaw, d = next(iter(dirs.items()))
                 raise ValueError(f"{d}: a locator {'with' if has_yaw else 'without'} yaw for rungs "
                                  f"{', '.join(missing)}: "
                                  f"{' '.join(YAW_RUNGS)} needs a yaw locator (train-locator --set locator.yaw=true), "

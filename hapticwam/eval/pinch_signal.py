@@ -32,6 +32,7 @@ from hapticwam.data.episode import load_episode
 from hapticwam.data.manifest import read_manifest
 from hapticwam.data.tasks import get_task
 from hapticwam.data.ticks import tick_samples
+from hapticwam.eval.stats import truthy
 from hapticwam.models.bc import pinch_history
 from hapticwam.models.locator import half_turn_deg, quat_yaw
 from hapticwam.sim.expert import CONTACT_N, nominal_force_target
@@ -210,15 +211,11 @@ def grip_window_rows(trials: Sequence[Mapping], task: str = "egg", physics: str 
             continue
         hp, _ = sample_task(task, int(r["seed"]), physics)
         label = str(r.get("grasp_label", ""))
-        end = ("placed" if _truth(r["success"]) else "damaged" if _truth(r.get("cracked")) or label == "over_grasp"
+        end = ("placed" if truthy(r["success"]) else "damaged" if truthy(r.get("cracked")) or label == "over_grasp"
                else "slipped" if label == "under_grasp" else "other")
         out.append({"model": r["model"], "seed": int(r["seed"]), "min_grip_n": hp.min_grip_n, "crush_n": hp.crush_n,
                     "peak_n": float(r["pinch_peak_n"]), "end": end})
     return out
-
-
-def _truth(v) -> bool:
-    return v is True or str(v).strip().lower() in ("true", "1")
 
 
 GRIP_END_COLOURS = {"placed": "tab:green", "damaged": "tab:red", "slipped": "tab:blue", "other": "0.6"}

@@ -145,7 +145,8 @@ def _get(row, key, default=None):
     return default if v is None or (isinstance(v, str) and v == "") else v
 
 
-def _truthy(v) -> bool:
+def truthy(v) -> bool:
+    """A trial field as a bool: a CSV's "True" / "1" / "yes" strings or a bool."""
     if isinstance(v, str):
         return v.strip().lower() in ("1", "true", "yes", "y", "t")
     return bool(v)
@@ -156,7 +157,7 @@ def contacted(row: Mapping) -> bool:
     ``outcome_level >= 1`` (a held grasp implies contact) or ``pinch_peak_n > CONTACT_N``."""
     t = _get(row, "touched")
     if t is not None:
-        return _truthy(t)
+        return truthy(t)
     return int(_get(row, "outcome_level", 0)) >= 1 or float(_get(row, "pinch_peak_n", 0.0)) > CONTACT_N
 
 
@@ -176,7 +177,7 @@ def grasp_label(row: Mapping, f_ref: float) -> str:
     spec = _TASK_SPECS.get(str(row["task"]))
     level = int(row["outcome_level"])
     if spec is not None and spec.damage == "crack":
-        over = _truthy(_get(row, "cracked", False))
+        over = truthy(_get(row, "cracked", False))
     else:
         over = float(row["pinch_peak_n"]) > f_ref
     if over:

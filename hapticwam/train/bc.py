@@ -162,7 +162,8 @@ def train_bc(data_dir, out_dir, tcfg: BCTrainConfig | None = None, mcfg: BCConfi
     except ValueError:
         va = None
     n_demo = len(tr["t"])
-    squeeze = demonstrator_squeeze(read_manifest(data_dir))     # the demonstrations' grip rule relabels
+    # the demonstrations' grip rule relabels the rollouts
+    squeeze = demonstrator_squeeze(read_manifest(data_dir)) if relabel_grip else {}
     for r in rollouts:
         tr = concat_samples(tr, load_samples(r, "train", with_rgb, None, start, relabel=relabel_grip,
                                              pinch=mcfg.touch_history, pace=relabel_grip and tcfg.relabel_pace,

@@ -300,7 +300,8 @@ def train_readout(model_dir, data_dir, out_dir, tcfg: ReadoutTrainConfig | None 
     except ValueError:
         va = None
     n_demo = len(tr["state"])
-    squeeze = demonstrator_squeeze(read_manifest(data_dir))     # the demonstrations' grip rule relabels
+    # the demonstrations' grip rule relabels the rollouts
+    squeeze = demonstrator_squeeze(read_manifest(data_dir)) if tcfg.relabel_rollouts else {}
     for i, r in enumerate(rollouts):
         relabel = tcfg.relabel_rollouts
         rkey = hashlib.sha256(f"{key}:{run['rollouts'][i]['data_fingerprint']}{':relabel' if relabel else ''}"
